@@ -12,7 +12,7 @@ import numpy as np
 from racelog import __version__
 from racelog.errors import RacelogError
 from racelog.physics import NOISE_PROB
-from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
+from racelog.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
 from racelog.track import load_map, shipped_maps
 
 
@@ -54,6 +54,86 @@ def cmd_map(args: argparse.Namespace) -> int:
     return 0
 
 
+def _split_settings(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    for name in names:
+        parse_setting(name)  # raises a one-line error for unknown names
+    if any(len(n.split("-")) != 3 for n in names):
+        raise RacelogError(f"--settings takes evaluation settings like NS-ZV-D, got {text!r}")
+    return [parse_setting(n).name for n in names]
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Evaluate agents on the paper's settings with shared initial states and noise, recorded."""
+    from tqdm import tqdm
+
+    from racelog.evaluation import EvalConfig, builtin_agent, evaluate
+    from racelog.queries import format_table, run_query
+    from racelog.recording import Recorder
+
+    if args.episodes < 1:
+        raise RacelogError(f"--episodes must be positive, got {args.episodes}")
+    track = load_map(args.map)
+    settings = _split_settings(args.settings)
+    cfg = EvalConfig(settings=settings, episodes=args.episodes, seed=args.seed,
+                     speed_bound=args.speed_bound, noise_prob=args.noise)  # fmt: skip
+    agents = [builtin_agent(a, track, args.speed_bound, args.noise, args.seed) for a in args.agent]
+    config = {"map": track.name, "agents": args.agent, "settings": settings,
+              "episodes": args.episodes, "max_steps": cfg.max_steps,
+              "speed_bound": args.speed_bound, "noise_prob": args.noise}  # fmt: skip
+    bar = tqdm(total=len(settings) * len(agents), desc="eval", unit="agent-setting")
+    with Recorder(args.root, "eval", config, args.seed, track, name=args.name) as rec, bar:
+        evaluate(track, agents, cfg, rec, progress=bar.update)
+    print(f"recorded run {rec.run_id} in {rec.path}")
+    columns, rows = run_query("success_rate", args.root, [rec.run_id])
+    keep = ["agent", "setting", "n", "goal_rate", "crash_rate", "timeout_rate"]
+    idx = [columns.index(c) for c in keep]
+    print(format_table(keep, [tuple(r[i] for i in idx) for r in rows]))
+    return 0
+
+
+def cmd_runs(args: argparse.Namespace) -> int:
+    """List the runs under a recordings root."""
+    from datetime import datetime
+
+    from racelog.recording import list_runs
+
+    runs = list_runs(args.root)
+    if not runs:
+        print(f"no runs under {args.root}")
+        return 0
+    print(f"{'run_id':<40} {'kind':<8} {'status':<12} {'episodes':>9} {'started':<20} duration")
+    for m in runs:
+        start, end = m.get("started_at"), m.get("finished_at") or m.get("heartbeat_at")
+        dur = ""
+        if start and end:
+            secs = (datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds()
+            dur = f"{secs:.0f} s"
+        episodes = (m.get("counts") or {}).get("episodes", 0)
+        print(f"{m['run_id']:<40} {m.get('kind', ''):<8} {m.get('status', ''):<12} "
+              f"{episodes:>9} {(start or '')[:19]:<20} {dur}")  # fmt: skip
+    return 0
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    """Run a query from queries/ (or SQL text) over a recordings root."""
+    import csv
+    import json
+
+    from racelog.queries import format_table, run_query
+
+    columns, rows = run_query(args.name, args.root, args.run)
+    if args.format == "csv":
+        writer = csv.writer(sys.stdout)
+        writer.writerow(columns)
+        writer.writerows(rows)
+    elif args.format == "json":
+        print(json.dumps([dict(zip(columns, r, strict=True)) for r in rows], default=str, indent=1))
+    else:
+        print(format_table(columns, rows))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="racelog",
@@ -76,6 +156,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=NOISE_PROB,
                    help="probability that the acceleration is not applied (0.1)")  # fmt: skip
     p.set_defaults(func=cmd_map)
+
+    p = sub.add_parser("eval", help="evaluate agents on the six settings, recorded",
+                       description=cmd_eval.__doc__)  # fmt: skip
+    p.add_argument("--agent", action="append", required=True,
+                   help="agent to evaluate, repeatable: random, expert, optimal")  # fmt: skip
+    p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
+    p.add_argument("--settings", default=",".join(EVAL_SETTINGS),
+                   help="comma-separated evaluation settings (all six)")  # fmt: skip
+    p.add_argument("--episodes", type=int, default=10_000, help="episodes per setting (10000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of starts and noise (0)")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--name", help="run id to use instead of a generated one")
+    p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
+    p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("runs", help="list recorded runs", description=cmd_runs.__doc__)
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.set_defaults(func=cmd_runs)
+
+    p = sub.add_parser("query", help="run a DuckDB query over recorded runs",
+                       description=cmd_query.__doc__)  # fmt: skip
+    p.add_argument("name", help="query name in queries/ (success_rate, returns, steps_to_goal, "
+                   "action_quality, training_curve, compare) or SQL text")  # fmt: skip
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--run", action="append", help="restrict to this run id (repeatable)")
+    p.add_argument("--format", choices=("table", "csv", "json"), default="table")
+    p.set_defaults(func=cmd_query)
     return parser
 
 

@@ -1,0 +1,25 @@
+-- racelog views over a recordings root. Relative paths resolve against the
+-- current directory (or DuckDB's file_search_path): run from inside the root,
+--   cd recordings && duckdb -c ".read ../queries/views.sql" -c ".read ../queries/success_rate.sql"
+-- `racelog query` sets file_search_path to --root and racelog_runs to the --run ids.
+SET VARIABLE racelog_runs = coalesce(getvariable('racelog_runs'), ['*']);
+
+CREATE OR REPLACE VIEW runs AS
+SELECT * FROM read_json(
+    list_transform(getvariable('racelog_runs'), lambda r: r || '/run.json'),
+    union_by_name = true, format = 'auto');
+
+CREATE OR REPLACE VIEW episodes AS
+SELECT * FROM read_parquet(
+    list_transform(getvariable('racelog_runs'), lambda r: r || '/episodes/*.parquet'),
+    union_by_name = true);
+
+CREATE OR REPLACE VIEW steps AS
+SELECT * FROM read_parquet(
+    list_transform(getvariable('racelog_runs'), lambda r: r || '/steps/*.parquet'),
+    union_by_name = true);
+
+CREATE OR REPLACE VIEW metrics AS
+SELECT * FROM read_parquet(
+    list_transform(getvariable('racelog_runs'), lambda r: r || '/metrics/*.parquet'),
+    union_by_name = true);

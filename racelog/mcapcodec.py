@@ -1,0 +1,104 @@
+"""Protobuf schemas of racelog's MCAP topics, and a numpy encoder for columnar batches.
+
+One MCAP message holds a batch of rows as packed repeated fields, so a step
+costs a few bytes of memcpy, not a Python call. The schemas are registered in
+every MCAP file as a FileDescriptorSet, so any protobuf-aware MCAP reader
+(mcap-protobuf-support, Foxglove) decodes the messages without racelog.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from google.protobuf import descriptor_pb2
+
+PACKAGE = "racelog"
+F = descriptor_pb2.FieldDescriptorProto
+
+# (name, kind) in field-number order; kind: str, i32 (sfixed32), f32, f64, or an enum name.
+STEP_FIELDS = [
+    ("run_id", "str"), ("phase", "str"), ("agent", "str"), ("setting", "str"),
+    ("episode", "i32"), ("step", "i32"), ("x", "i32"), ("y", "i32"), ("vx", "i32"), ("vy", "i32"),
+    ("action", "i32"), ("ax", "i32"), ("ay", "i32"), ("applied_ax", "i32"), ("applied_ay", "i32"),
+    ("next_x", "i32"), ("next_y", "i32"), ("next_vx", "i32"), ("next_vy", "i32"),
+    ("reward", "f32"), ("outcome", "MoveOutcome"), ("action_class", "ActionClass"),
+]  # fmt: skip
+EPISODE_FIELDS = [
+    ("run_id", "str"), ("phase", "str"), ("agent", "str"), ("setting", "str"),
+    ("episode", "i32"), ("start_x", "i32"), ("start_y", "i32"), ("start_vx", "i32"),
+    ("start_vy", "i32"), ("outcome", "EpisodeOutcome"), ("steps", "i32"),
+    ("total_reward", "f64"), ("discounted_return", "f64"),
+]  # fmt: skip
+METRIC_FIELDS = [
+    ("run_id", "str"), ("agent", "str"), ("metric", "str"), ("index", "i32"), ("value", "f64"),
+]  # fmt: skip
+ENUMS = {
+    "MoveOutcome": ["MOVE_RUNNING", "MOVE_GOAL", "MOVE_CRASH"],
+    "EpisodeOutcome": ["EPISODE_TIMEOUT", "EPISODE_GOAL", "EPISODE_CRASH"],
+    "ActionClass": ["CLASS_OPTIMAL", "CLASS_SECURE", "CLASS_FATAL", "CLASS_NOT_COMPUTED"],
+}
+MESSAGES = {"StepBatch": STEP_FIELDS, "EpisodeBatch": EPISODE_FIELDS, "MetricBatch": METRIC_FIELDS}
+TOPICS = {"StepBatch": "/steps", "EpisodeBatch": "/episodes", "MetricBatch": "/metrics"}
+
+
+def file_descriptor_set() -> bytes:
+    """Serialized FileDescriptorSet holding all racelog message types."""
+    fdp = descriptor_pb2.FileDescriptorProto(name="racelog.proto", package=PACKAGE, syntax="proto3")
+    for name, values in ENUMS.items():
+        enum = fdp.enum_type.add(name=name)
+        for number, value in enumerate(values):
+            enum.value.add(name=value, number=number)
+    for msg_name, fields in MESSAGES.items():
+        msg = fdp.message_type.add(name=msg_name)
+        for number, (fname, kind) in enumerate(fields, start=1):
+            f = msg.field.add(name=fname, number=number, json_name=fname)
+            if kind == "str":
+                f.type, f.label = F.TYPE_STRING, F.LABEL_OPTIONAL
+                continue
+            f.label = F.LABEL_REPEATED
+            if kind in ENUMS:
+                f.type, f.type_name = F.TYPE_ENUM, f".{PACKAGE}.{kind}"
+            else:
+                f.type = {"i32": F.TYPE_SFIXED32, "f32": F.TYPE_FLOAT, "f64": F.TYPE_DOUBLE}[kind]
+    return descriptor_pb2.FileDescriptorSet(file=[fdp]).SerializeToString()
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def _length_delimited(number: int, payload: bytes) -> bytes:
+    return _varint(number << 3 | 2) + _varint(len(payload)) + payload
+
+
+_DTYPES = {"i32": "<i4", "f32": "<f4", "f64": "<f8"}
+
+
+def encode(message: str, values: dict) -> bytes:
+    """Encode one batch message; ``values`` maps field names to a str or a 1-d array."""
+    parts = []
+    for number, (name, kind) in enumerate(MESSAGES[message], start=1):
+        value = values.get(name)
+        if value is None:
+            continue
+        if kind == "str":
+            if value:
+                parts.append(_length_delimited(number, str(value).encode()))
+            continue
+        arr = np.asarray(value)
+        if len(arr) == 0:
+            continue
+        if kind in ENUMS:
+            # Packed enums are varints; every code is < 128, so one byte each.
+            payload = arr.astype(np.uint8).tobytes()
+        else:
+            payload = np.ascontiguousarray(arr, dtype=_DTYPES[kind]).tobytes()
+        parts.append(_length_delimited(number, payload))
+    return b"".join(parts)

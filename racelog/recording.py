@@ -1,0 +1,412 @@
+"""Runs on disk: the manifest, and streaming of steps, episodes and metrics to Parquet and MCAP.
+
+Layout of a run (the data contract; see README "Data contract"):
+
+    <root>/<run_id>/run.json              manifest (status running/finished/failed/interrupted)
+    <root>/<run_id>/run-000001.mcap ...   MCAP parts, one per flush, each a complete file
+    <root>/<run_id>/episodes/*.parquet    one row per episode
+    <root>/<run_id>/steps/*.parquet       one row per step
+    <root>/<run_id>/metrics/*.parquet     training metrics (long format)
+    <root>/<run_id>/agents/  replays/
+
+Every file is written under a hidden temporary name and renamed into place, so
+a run killed at any moment leaves only complete files: it loses at most what
+was buffered since the last flush (``flush_seconds``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import secrets
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from racelog import __version__, mcapcodec
+from racelog.errors import RacelogError
+from racelog.physics import GAMMA
+
+MOVE_OUTCOMES = ["running", "goal", "crash"]
+EPISODE_OUTCOMES = ["timeout", "goal", "crash"]  # code = outcome of the last move
+ACTION_CLASSES = ["optimal", "secure", "fatal"]  # code 3 (or -1) = not computed
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
+STATUSES = ("running", "finished", "failed", "interrupted")
+
+_STR = pa.dictionary(pa.int32(), pa.string())
+STEP_SCHEMA = pa.schema(
+    [("run_id", _STR), ("phase", _STR), ("agent", _STR), ("setting", _STR)]
+    + [(c, pa.int32()) for c in ("episode", "step", "x", "y", "vx", "vy", "action", "ax", "ay",
+                                 "applied_ax", "applied_ay", "next_x", "next_y", "next_vx",
+                                 "next_vy")]
+    + [("reward", pa.float32()), ("outcome", _STR), ("action_class", _STR)]
+)  # fmt: skip
+EPISODE_SCHEMA = pa.schema(
+    [("run_id", _STR), ("phase", _STR), ("agent", _STR), ("setting", _STR)]
+    + [(c, pa.int32()) for c in ("episode", "start_x", "start_y", "start_vx", "start_vy")]
+    + [("outcome", _STR), ("steps", pa.int32()), ("total_reward", pa.float64()),
+       ("discounted_return", pa.float64())]
+)  # fmt: skip
+METRIC_SCHEMA = pa.schema(
+    [("run_id", _STR), ("agent", _STR), ("metric", _STR), ("index", pa.int64()),
+     ("value", pa.float64())]
+)  # fmt: skip
+TABLES = {"steps": STEP_SCHEMA, "episodes": EPISODE_SCHEMA, "metrics": METRIC_SCHEMA}
+MCAP_MESSAGE = {"steps": "StepBatch", "episodes": "EpisodeBatch", "metrics": "MetricBatch"}
+CODED = {"outcome", "action_class"}  # int code columns stored as strings in Parquet
+MAX_MESSAGE_ROWS = 65_536
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def new_run_id(kind: str) -> str:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return f"{kind}-{stamp}-{secrets.token_hex(3)}"
+
+
+def validate_name(name: str) -> str:
+    if not NAME_RE.match(name):
+        raise RacelogError(
+            f"invalid run name {name!r}: use 1-80 letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit"
+        )
+    return name
+
+
+def versions() -> dict[str, str | None]:
+    def version(pkg: str) -> str | None:
+        try:
+            return metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "racelog": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": version("torch"),
+        "pyarrow": pa.__version__,
+        "duckdb": version("duckdb"),
+        "mcap": version("mcap"),
+        "git_commit": git_commit(),
+    }
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+            text=True, timeout=5, check=False,
+        )  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _coded(codes: np.ndarray, names: list[str]) -> pa.Array:
+    codes = np.asarray(codes).astype(np.int32)
+    mask = (codes < 0) | (codes >= len(names))
+    return pa.DictionaryArray.from_arrays(
+        pa.array(np.where(mask, 0, codes), mask=mask), pa.array(names)
+    )
+
+
+def _constant(value: str, n: int) -> pa.Array:
+    return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value]))
+
+
+@dataclass
+class _Buffer:
+    """Pending batches of one table: (constant columns, array columns) pairs."""
+
+    chunks: list[tuple[dict[str, str], dict[str, np.ndarray]]] = field(default_factory=list)
+    rows: int = 0
+
+
+class Recorder:
+    """One run: its folder, its manifest and buffered writers for its three tables.
+
+    Use as a context manager: leaving normally marks the run finished, Ctrl-C
+    interrupted, an exception failed; data buffered so far is flushed in all
+    three cases.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        kind: str,
+        config: dict[str, Any],
+        seed: int | None,
+        track=None,
+        name: str | None = None,
+        flush_seconds: float = 2.0,
+        max_rows: int = 500_000,
+        argv: list[str] | None = None,
+    ):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.run_id = validate_name(name) if name else new_run_id(kind)
+        self.path = self.root / self.run_id
+        try:
+            self.path.mkdir()  # atomic: two runs never share a folder
+        except FileExistsError:
+            raise RacelogError(f"run {self.run_id!r} already exists in {self.root}") from None
+        for sub in (*TABLES, "agents", "replays"):
+            (self.path / sub).mkdir()
+        self.flush_seconds = flush_seconds
+        self.max_rows = max_rows
+        self.buffers = {t: _Buffer() for t in TABLES}
+        self.parts = 0
+        self.counts = {t: 0 for t in TABLES}
+        self._last_flush = time.monotonic()
+        self._schema_bytes = mcapcodec.file_descriptor_set()
+        self.manifest: dict[str, Any] = {
+            "run_id": self.run_id,
+            "kind": kind,
+            "status": "running",
+            "argv": list(sys.argv if argv is None else argv),
+            "config": config,
+            "seed": seed,
+            "map": None if track is None else {"name": track.name, "sha256": track.sha256},
+            "versions": versions(),
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "started_at": now_iso(),
+            "finished_at": None,
+            "heartbeat_at": now_iso(),
+            "counts": self.counts,
+            "flush_seconds": flush_seconds,
+        }
+        for table, schema in TABLES.items():  # empty parts: SQL over the run binds from the start
+            self._write_parquet(table, schema.empty_table(), 0)
+        self._write_manifest()
+
+    # -- writing ---------------------------------------------------------------------------
+    def add(self, table: str, constants: dict[str, str], columns: dict[str, np.ndarray]) -> None:
+        """Buffer rows of a table: ``constants`` are strings shared by the rows."""
+        n = len(next(iter(columns.values())))
+        if n == 0:
+            return
+        buf = self.buffers[table]
+        buf.chunks.append(({"run_id": self.run_id, **constants}, columns))
+        buf.rows += n
+        if buf.rows >= self.max_rows or time.monotonic() - self._last_flush >= self.flush_seconds:
+            self.flush()
+
+    def steps(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
+        self.add("steps", {"phase": phase, "agent": agent, "setting": setting}, columns)
+
+    def episodes(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
+        self.add("episodes", {"phase": phase, "agent": agent, "setting": setting}, columns)
+
+    def metrics(self, agent: str, index, **values) -> None:
+        """One or more metrics at progress index/indices (episode or iteration)."""
+        idx = np.atleast_1d(np.asarray(index, dtype=np.int64))
+        for metric, value in values.items():
+            vals = np.broadcast_to(np.asarray(value, dtype=np.float64), idx.shape)
+            self.add("metrics", {"agent": agent, "metric": metric}, {"index": idx, "value": vals})
+
+    def flush(self) -> None:
+        """Write everything buffered: one Parquet part per table, one MCAP part."""
+        self._last_flush = time.monotonic()
+        if not any(b.rows for b in self.buffers.values()):
+            self._heartbeat()
+            return
+        self.parts += 1
+        messages = []
+        for table, buf in self.buffers.items():
+            if not buf.rows:
+                continue
+            arrow = pa.concat_tables([self._arrow(table, c, cols) for c, cols in buf.chunks])
+            self._write_parquet(table, arrow, self.parts)
+            messages += self._messages(table, buf.chunks)
+            self.counts[table] += buf.rows
+            self.buffers[table] = _Buffer()
+        self._write_mcap(messages, self.parts)
+        self._heartbeat()
+
+    def _arrow(self, table: str, constants: dict[str, str], cols: dict[str, np.ndarray]):
+        schema = TABLES[table]
+        n = len(next(iter(cols.values())))
+        arrays = []
+        for f in schema:
+            if f.name in constants:
+                arrays.append(_constant(constants[f.name], n))
+            elif f.name == "outcome":
+                names = MOVE_OUTCOMES if table == "steps" else EPISODE_OUTCOMES
+                arrays.append(_coded(cols["outcome"], names))
+            elif f.name == "action_class":
+                arrays.append(_coded(cols.get("action_class", np.full(n, -1)), ACTION_CLASSES))
+            else:
+                arrays.append(pa.array(np.asarray(cols[f.name]), type=f.type))
+        return pa.Table.from_arrays(arrays, schema=schema)
+
+    def _messages(self, table: str, chunks) -> list[tuple[str, bytes]]:
+        msg = MCAP_MESSAGE[table]
+        out = []
+        for constants, cols in chunks:
+            n = len(next(iter(cols.values())))
+            if "action_class" in (f for f, _ in mcapcodec.MESSAGES[msg]) and table == "steps":
+                ac = np.asarray(cols.get("action_class", np.full(n, -1)))
+                cols = {**cols, "action_class": np.where(ac < 0, 3, ac)}
+            for lo in range(0, n, MAX_MESSAGE_ROWS):
+                part = {k: np.asarray(v)[lo : lo + MAX_MESSAGE_ROWS] for k, v in cols.items()}
+                out.append((msg, mcapcodec.encode(msg, {**constants, **part})))
+        return out
+
+    def _write_parquet(self, table: str, arrow: pa.Table, part: int) -> None:
+        path = self.path / table / f"part-{part:06d}.parquet"
+        tmp = path.with_name(f".{path.name}.tmp")
+        pq.write_table(arrow, tmp, compression="zstd", compression_level=1)
+        os.replace(tmp, path)
+
+    def _write_mcap(self, messages: list[tuple[str, bytes]], part: int) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        path = self.path / f"run-{part:06d}.mcap"
+        tmp = path.with_name(f".{path.name}.tmp")
+        with open(tmp, "wb") as fh:
+            writer = Writer(fh, compression=CompressionType.LZ4, chunk_size=4 << 20)
+            writer.start(profile="", library=f"racelog {__version__}")
+            channels = {}
+            for msg in mcapcodec.MESSAGES:
+                schema_id = writer.register_schema(
+                    name=f"{mcapcodec.PACKAGE}.{msg}", encoding="protobuf", data=self._schema_bytes
+                )
+                channels[msg] = writer.register_channel(
+                    topic=mcapcodec.TOPICS[msg], message_encoding="protobuf", schema_id=schema_id
+                )
+            stamp = time.time_ns()
+            for seq, (msg, data) in enumerate(messages):
+                writer.add_message(channels[msg], log_time=stamp, data=data, publish_time=stamp,
+                                   sequence=seq)  # fmt: skip
+            writer.finish()
+        os.replace(tmp, path)
+
+    # -- manifest --------------------------------------------------------------------------
+    def _write_manifest(self) -> None:
+        data = json.dumps(self.manifest, indent=2, default=_json_default).encode()
+        write_atomic(self.path / "run.json", data)
+
+    def _heartbeat(self) -> None:
+        self.manifest["heartbeat_at"] = now_iso()
+        self._write_manifest()
+
+    def update_config(self, **entries: Any) -> None:
+        self.manifest["config"].update(entries)
+        self._write_manifest()
+
+    def note(self, **entries: Any) -> None:
+        """Add top-level facts to the manifest (e.g. chosen agents)."""
+        self.manifest.update(entries)
+        self._write_manifest()
+
+    def close(self, status: str = "finished", error: str | None = None) -> None:
+        self.flush()
+        self.manifest["status"] = status
+        self.manifest["finished_at"] = now_iso()
+        if error:
+            self.manifest["error"] = error
+        self._write_manifest()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close("finished")
+        elif issubclass(exc_type, KeyboardInterrupt):
+            self.close("interrupted")
+        else:
+            self.close("failed", error=f"{exc_type.__name__}: {exc}")
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot store {type(obj).__name__} in run.json")
+
+
+def discounted_return(rewards_at_end: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Discounted return of episodes whose only non-zero reward comes at the last step."""
+    return rewards_at_end * GAMMA ** (np.asarray(steps) - 1)
+
+
+# -- reading runs ---------------------------------------------------------------------------
+def read_manifest(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RacelogError(f"{path}: unreadable run manifest ({exc})") from None
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> str:
+    """A 'running' run whose process is gone (same host) or silent too long is interrupted."""
+    status = manifest.get("status", "running")
+    if status != "running":
+        return status
+    if manifest.get("host") == socket.gethostname():
+        return "running" if _pid_alive(int(manifest.get("pid", -1))) else "interrupted"
+    beat = manifest.get("heartbeat_at")
+    if beat:
+        age = (datetime.now(UTC) - datetime.fromisoformat(beat)).total_seconds()
+        limit = max(stale_after, 10 * float(manifest.get("flush_seconds", 2.0)))
+        if age > limit:
+            return "interrupted"
+    return "running"
+
+
+def list_runs(root: str | os.PathLike, repair: bool = True) -> list[dict[str, Any]]:
+    """Manifests of all runs under root, oldest first; stale 'running' runs marked interrupted."""
+    root = Path(root)
+    runs = []
+    for path in sorted(root.glob("*/run.json")):
+        m = read_manifest(path)
+        status = effective_status(m)
+        if repair and status != m.get("status"):
+            m["status"] = status
+            write_atomic(path, json.dumps(m, indent=2).encode())
+        runs.append(m)
+    return sorted(runs, key=lambda m: (m.get("started_at") or "", m["run_id"]))
+
+
+def find_run(root: str | os.PathLike, run_id: str) -> Path:
+    path = Path(root) / run_id
+    if not (path / "run.json").is_file():
+        raise RacelogError(f"no run {run_id!r} under {root} (see 'racelog runs --root {root}')")
+    return path
