@@ -17,6 +17,7 @@ from __future__ import annotations
 import heapq
 from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -133,10 +134,28 @@ class Oracle:
 
     def lookup(self, states: np.ndarray) -> np.ndarray:
         """Indices of states (N, 4) in the oracle; -1 for states it does not hold."""
-        keys = self.index.encode(np.asarray(states, dtype=np.int64))
-        pos = np.searchsorted(self.keys, keys)
-        pos = np.minimum(pos, len(self.keys) - 1)
-        return np.where(self.keys[pos] == keys, pos, -1)
+        states = np.asarray(states, dtype=np.int64)
+        dense_index, dense = self._dense
+        x, y, vx, vy = states[:, 0], states[:, 1], states[:, 2], states[:, 3]
+        v = dense_index.vbound
+        inside = (
+            (x >= 0) & (x < self.track.width) & (y >= 0) & (y < self.track.height)
+            & (np.abs(vx) <= v) & (np.abs(vy) <= v)
+        )  # fmt: skip
+        if inside.all():
+            return dense[dense_index.encode(states)]
+        out = np.full(len(states), -1, dtype=np.int64)
+        out[inside] = dense[dense_index.encode(states[inside])]
+        return out
+
+    @cached_property
+    def _dense(self) -> tuple[StateIndex, np.ndarray]:
+        """A dense key -> index table over the velocity range the states use (fast lookups)."""
+        v = int(np.abs(self.states[:, 2:]).max(initial=0))
+        index = StateIndex(self.track, v)
+        dense = np.full(self.track.width * self.track.height * index.span**2, -1, dtype=np.int64)
+        dense[index.encode(self.states)] = np.arange(self.n_states)
+        return index, dense
 
     def _require(self, states: np.ndarray) -> np.ndarray:
         idx = self.lookup(states)

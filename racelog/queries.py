@@ -26,9 +26,13 @@ def connect(root: str | os.PathLike, runs: list[str] | None = None) -> duckdb.Du
         if not (root / run / "run.json").is_file():
             raise RacelogError(f"no run {run!r} under {root} (see 'racelog runs --root {root}')")
     con = duckdb.connect()
-    con.execute("SET file_search_path = ?", [str(root.resolve())])
-    con.execute("SET VARIABLE racelog_runs = ?", [list(runs) if runs else ["*"]])
-    con.execute((QUERIES_DIR / "views.sql").read_text())
+    try:
+        con.execute("SET file_search_path = ?", [str(root.resolve())])
+        con.execute("SET VARIABLE racelog_runs = ?", [list(runs) if runs else ["*"]])
+        con.execute((QUERIES_DIR / "views.sql").read_text())
+    except duckdb.Error as exc:
+        con.close()
+        raise RacelogError(f"cannot read the runs under {root}: {_first_line(exc)}") from None
     return con
 
 
@@ -51,10 +55,14 @@ def run_query(
         columns = [d[0] for d in rel.description] if rel.description else []
         return columns, rel.fetchall()
     except duckdb.Error as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise RacelogError(f"query failed: {first}") from None
+        raise RacelogError(f"query failed: {_first_line(exc)}") from None
     finally:
         con.close()
+
+
+def _first_line(exc: Exception) -> str:
+    lines = [ln for ln in str(exc).strip().splitlines() if ln.strip()]
+    return lines[0] if lines else type(exc).__name__
 
 
 def format_table(columns: list[str], rows: list[tuple]) -> str:

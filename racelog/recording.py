@@ -48,9 +48,10 @@ STATUSES = ("running", "finished", "failed", "interrupted")
 _STR = pa.dictionary(pa.int32(), pa.string())
 STEP_SCHEMA = pa.schema(
     [("run_id", _STR), ("phase", _STR), ("agent", _STR), ("setting", _STR)]
-    + [(c, pa.int32()) for c in ("episode", "step", "x", "y", "vx", "vy", "action", "ax", "ay",
-                                 "applied_ax", "applied_ay", "next_x", "next_y", "next_vx",
-                                 "next_vy")]
+    + [("episode", pa.int32()), ("step", pa.int32())]
+    + [(c, pa.int16()) for c in ("x", "y", "vx", "vy")]
+    + [(c, pa.int8()) for c in ("action", "ax", "ay", "applied_ax", "applied_ay")]
+    + [(c, pa.int16()) for c in ("next_x", "next_y", "next_vx", "next_vy")]
     + [("reward", pa.float32()), ("outcome", _STR), ("action_class", _STR)]
 )  # fmt: skip
 EPISODE_SCHEMA = pa.schema(
@@ -63,7 +64,7 @@ METRIC_SCHEMA = pa.schema(
     [("run_id", _STR), ("agent", _STR), ("metric", _STR), ("index", pa.int64()),
      ("value", pa.float64())]
 )  # fmt: skip
-TABLES = {"steps": STEP_SCHEMA, "episodes": EPISODE_SCHEMA, "metrics": METRIC_SCHEMA}
+TABLES = {"steps": STEP_SCHEMA, "metrics": METRIC_SCHEMA, "episodes": EPISODE_SCHEMA}
 MCAP_MESSAGE = {"steps": "StepBatch", "episodes": "EpisodeBatch", "metrics": "MetricBatch"}
 CODED = {"outcome", "action_class"}  # int code columns stored as strings in Parquet
 MAX_MESSAGE_ROWS = 65_536
@@ -236,16 +237,20 @@ class Recorder:
             self._heartbeat()
             return
         self.parts += 1
-        messages = []
+        messages, staged = [], []
         for table, buf in self.buffers.items():
             if not buf.rows:
                 continue
             arrow = pa.concat_tables([self._arrow(table, c, cols) for c, cols in buf.chunks])
-            self._write_parquet(table, arrow, self.parts)
+            staged.append(self._write_parquet(table, arrow, self.parts, commit=False))
             messages += self._messages(table, buf.chunks)
+        staged.append(self._write_mcap(messages, self.parts, commit=False))
+        # Commit steps before episodes: an episode row never shows without its steps.
+        for tmp, final in staged:
+            os.replace(tmp, final)
+        for table, buf in self.buffers.items():
             self.counts[table] += buf.rows
             self.buffers[table] = _Buffer()
-        self._write_mcap(messages, self.parts)
         self._heartbeat()
 
     def _arrow(self, table: str, constants: dict[str, str], cols: dict[str, np.ndarray]):
@@ -277,13 +282,16 @@ class Recorder:
                 out.append((msg, mcapcodec.encode(msg, {**constants, **part})))
         return out
 
-    def _write_parquet(self, table: str, arrow: pa.Table, part: int) -> None:
+    def _write_parquet(self, table: str, arrow: pa.Table, part: int, commit: bool = True):
         path = self.path / table / f"part-{part:06d}.parquet"
         tmp = path.with_name(f".{path.name}.tmp")
-        pq.write_table(arrow, tmp, compression="zstd", compression_level=1)
-        os.replace(tmp, path)
+        strings = [f.name for f in arrow.schema if pa.types.is_dictionary(f.type)]
+        pq.write_table(arrow, tmp, compression="lz4", use_dictionary=strings)
+        if commit:
+            os.replace(tmp, path)
+        return tmp, path
 
-    def _write_mcap(self, messages: list[tuple[str, bytes]], part: int) -> None:
+    def _write_mcap(self, messages: list[tuple[str, bytes]], part: int, commit: bool = True):
         from mcap.writer import CompressionType, Writer
 
         path = self.path / f"run-{part:06d}.mcap"
@@ -304,7 +312,9 @@ class Recorder:
                 writer.add_message(channels[msg], log_time=stamp, data=data, publish_time=stamp,
                                    sequence=seq)  # fmt: skip
             writer.finish()
-        os.replace(tmp, path)
+        if commit:
+            os.replace(tmp, path)
+        return tmp, path
 
     # -- manifest --------------------------------------------------------------------------
     def _write_manifest(self) -> None:

@@ -1,0 +1,266 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from racelog.errors import RacelogError
+from racelog.evaluation import EvalConfig, builtin_agent, evaluate
+from racelog.queries import run_query
+from racelog.recording import Recorder, list_runs
+from racelog.track import load_map
+
+SETTINGS = ("NS-ZV-D", "NS-ZV-N", "RS-RV-D", "RS-RV-N")
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rec")
+    track = load_map("barto-small")
+    cfg = EvalConfig(settings=SETTINGS, episodes=300, seed=4)
+    agents = [builtin_agent(a, track, 5, 0.1, 4) for a in ("random", "expert", "optimal")]
+    with Recorder(root, "eval", {"test": True}, 4, track, flush_seconds=0.05) as rec:
+        results = evaluate(track, agents, cfg, rec)
+    return root, rec, results
+
+
+def test_manifest(recorded):
+    root, rec, _ = recorded
+    m = json.loads((rec.path / "run.json").read_text())
+    assert m["status"] == "finished" and m["seed"] == 4 and m["kind"] == "eval"
+    assert m["map"]["name"] == "barto-small" and len(m["map"]["sha256"]) == 64
+    for key in ("racelog", "python", "numpy", "torch"):
+        assert m["versions"][key]
+    assert m["started_at"] and m["finished_at"] and m["host"]
+    assert m["counts"]["episodes"] == 3 * len(SETTINGS) * 300
+
+
+def test_success_rate_query_matches_python(recorded):
+    root, rec, results = recorded
+    cols, rows = run_query("success_rate", root)
+    got = {(r[cols.index("agent")], r[cols.index("setting")]): r for r in rows}
+    assert len(got) == len(results)
+    for (agent, setting), ep in results.items():
+        r = got[agent, setting]
+        n = len(ep["outcome"])
+        assert r[cols.index("n")] == n
+        for code, name in ((1, "goal"), (2, "crash"), (0, "timeout")):
+            p = np.mean(ep["outcome"] == code)
+            assert r[cols.index(f"{name}_rate")] == pytest.approx(p, abs=1e-4)
+            lo, hi = r[cols.index(f"{name}_lo")], r[cols.index(f"{name}_hi")]
+            assert lo <= p + 1e-4 and p - 1e-4 <= hi
+            if 0 < p < 1:  # Wilson interval, computed here independently
+                z = 1.96
+                centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+                half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+                assert (lo, hi) == pytest.approx((centre - half, centre + half), abs=1e-4)
+
+
+def test_returns_and_steps_queries_match_python(recorded):
+    root, _, results = recorded
+    cols, rows = run_query("returns", root)
+    ret = {(r[cols.index("agent")], r[cols.index("setting")]): r for r in rows}
+    cols2, rows2 = run_query("steps_to_goal", root)
+    stg = {(r[cols2.index("agent")], r[cols2.index("setting")]): r for r in rows2}
+    for key, ep in results.items():
+        reward = np.where(ep["outcome"] == 1, 100.0, np.where(ep["outcome"] == 2, -50.0, 0.0))
+        disc = reward * 0.99 ** (ep["steps"] - 1)
+        assert ret[key][cols.index("mean_discounted_return")] == pytest.approx(
+            disc.mean(), abs=1e-4
+        )
+        goal = ep["outcome"] == 1
+        if goal.any():
+            assert stg[key][cols2.index("mean_steps")] == pytest.approx(ep["steps"][goal].mean(),
+                                                                        abs=1e-4)  # fmt: skip
+
+
+def test_steps_table_is_consistent_with_episodes(recorded):
+    root, rec, results = recorded
+    con = duckdb.connect()
+    df = con.execute(
+        f"SELECT agent, setting, episode, count(*) AS n, max(step) AS last, "
+        f"arg_max(outcome, step) AS final FROM read_parquet('{rec.path}/steps/*.parquet') "
+        f"GROUP BY ALL"
+    ).fetchall()
+    by_key = {(a, s, e): (n, last, final) for a, s, e, n, last, final in df}
+    for (agent, setting), ep in results.items():
+        for i in range(0, 300, 37):
+            n, last, final = by_key[agent, setting, i]
+            assert n == ep["steps"][i] and last == n - 1
+            assert final == {0: "running", 1: "goal", 2: "crash"}[int(ep["outcome"][i])]
+
+
+def test_action_classes_only_in_deterministic_settings(recorded):
+    root, _, _ = recorded
+    cols, rows = run_query("action_quality", root)
+    settings = {r[cols.index("setting")] for r in rows}
+    assert settings == {"NS-ZV-D", "RS-RV-D"}
+    expert = [r for r in rows if r[cols.index("agent")] == "expert"]
+    for r in expert:  # the expert's own decisions are optimal wherever the goal is reachable
+        assert r[cols.index("optimal")] + r[cols.index("fatal")] == pytest.approx(1.0, abs=1e-4)
+
+
+def test_timeout_episode_ends_with_a_running_step(tmp_path):
+    track = load_map("barto-big")
+    cfg = EvalConfig(settings=("NS-ZV-D",), episodes=20, max_steps=5)
+    with Recorder(tmp_path, "eval", {}, 0, track) as rec:
+        res = evaluate(track, [builtin_agent("expert", track, 5, 0.1, 0)], cfg, rec)
+    assert (res["expert", "NS-ZV-D"]["outcome"] == 0).all()  # 21 steps needed, 5 allowed
+    cols, rows = run_query("SELECT DISTINCT outcome FROM episodes", tmp_path)
+    assert rows == [("timeout",)]
+    cols, rows = run_query(
+        "SELECT outcome, count(*) FROM steps WHERE step = 4 GROUP BY 1", tmp_path
+    )
+    assert rows == [("running", 20)]
+
+
+def test_mcap_matches_parquet_message_for_message(recorded):
+    root, rec, _ = recorded
+    decoded = {"/steps": [], "/episodes": [], "/metrics": []}
+    parts = sorted(rec.path.glob("run-*.mcap"))
+    assert parts
+    for part in parts:
+        with open(part, "rb") as fh:
+            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+            topics = {c.topic for c in reader.get_summary().channels.values()}
+            assert topics == {"/steps", "/episodes", "/metrics"}
+            for _, channel, _, msg in reader.iter_decoded_messages():
+                decoded[channel.topic].append(msg)
+    cols = ["episode", "step", "x", "y", "vx", "vy", "action", "ax", "ay", "applied_ax",
+            "applied_ay", "next_x", "next_y", "next_vx", "next_vy", "reward"]  # fmt: skip
+    from_mcap = {c: np.concatenate([np.asarray(getattr(m, c)) for m in decoded["/steps"]])
+                 for c in cols}  # fmt: skip
+    agents = np.concatenate([[m.agent] * len(m.episode) for m in decoded["/steps"]])
+    outcome = np.concatenate([np.asarray(m.outcome) for m in decoded["/steps"]])
+    table = duckdb.connect().execute(
+        f"SELECT * FROM read_parquet('{rec.path}/steps/part-*.parquet')"
+    ).fetchnumpy()  # fmt: skip
+    assert len(table["x"]) == len(from_mcap["x"]) == rec.counts["steps"]
+    for c in cols:
+        assert np.array_equal(np.asarray(table[c], dtype=float), from_mcap[c].astype(float)), c
+    assert np.array_equal(np.asarray(table["agent"], dtype=str), agents)
+    names = np.array(["running", "goal", "crash"])
+    assert np.array_equal(np.asarray(table["outcome"], dtype=str), names[outcome])
+    n_episodes = sum(len(m.episode) for m in decoded["/episodes"])
+    assert n_episodes == rec.counts["episodes"]
+
+
+WRITER = textwrap.dedent("""
+    import sys, numpy as np
+    from racelog.recording import Recorder
+    rec = Recorder(sys.argv[1], "stress", {}, 0, name="victim", flush_seconds=0.2)
+    i = 0
+    with rec:
+        while True:
+            n = 5000
+            z = np.zeros(n, dtype=np.int64)
+            rec.steps("eval", "a", "NS-ZV-D", episode=np.full(n, i), step=np.arange(n), x=z, y=z,
+                      vx=z, vy=z, action=z, ax=z, ay=z, applied_ax=z, applied_ay=z, next_x=z,
+                      next_y=z, next_vx=z, next_vy=z, reward=np.zeros(n), outcome=z)
+            rec.episodes("eval", "a", "NS-ZV-D", episode=[i], start_x=[0], start_y=[0],
+                         start_vx=[0], start_vy=[0], outcome=[0], steps=[n],
+                         total_reward=[0.0], discounted_return=[0.0])
+            i += 1
+""")
+
+
+def _start_writer(root: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(root)])
+    deadline = time.time() + 60
+    while len(list((root / "victim").glob("run-*.mcap"))) < 3:
+        assert time.time() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    return proc
+
+
+def test_sigkill_keeps_earlier_data_readable(tmp_path):
+    proc = _start_writer(tmp_path)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    run = tmp_path / "victim"
+    n_steps = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
+    n_eps = run_query("SELECT count(*) FROM episodes", tmp_path)[1][0][0]
+    assert n_eps > 0 and n_steps >= 5000 * n_eps  # whole parts only
+    # every visible episode has all its steps (steps parts are committed first)
+    partial = run_query(
+        "SELECT count(*) FROM episodes e WHERE e.steps != "
+        "(SELECT count(*) FROM steps s WHERE s.episode = e.episode)",
+        tmp_path,
+    )
+    assert partial[1] == [(0,)]
+    total = 0
+    for part in sorted(run.glob("run-*.mcap")):
+        with open(part, "rb") as fh:
+            for _, _, _msg in make_reader(fh).iter_messages():
+                total += 1
+    assert total > 0
+    [m] = list_runs(tmp_path)
+    assert m["status"] == "interrupted"
+    proc = subprocess.run([sys.executable, "-m", "racelog.cli", "runs", "--root", str(tmp_path)],
+                          capture_output=True, text=True)  # fmt: skip
+    assert "victim" in proc.stdout and "interrupted" in proc.stdout
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_data(tmp_path):
+    proc = _start_writer(tmp_path)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=30)
+    m = json.loads((tmp_path / "victim" / "run.json").read_text())
+    assert m["status"] == "interrupted" and m["finished_at"]
+    n_steps = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
+    assert n_steps == m["counts"]["steps"] > 0
+
+
+def test_truncated_parquet_is_a_clear_error(tmp_path, recorded):
+    root, rec, _ = recorded
+    import shutil
+
+    copy = tmp_path / "root"
+    shutil.copytree(root, copy)
+    part = sorted((copy / rec.run_id / "episodes").glob("part-*.parquet"))[-1]
+    data = part.read_bytes()
+    part.write_bytes(data[: len(data) // 2])
+    proc = subprocess.run([sys.executable, "-m", "racelog.cli", "query", "success_rate", "--root",
+                           str(copy)], capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and part.name in proc.stderr
+
+
+@pytest.mark.parametrize("query, message", [
+    ("no_such_query", "unknown query 'no_such_query'"),
+    ("SELECT nope FROM episodes", "query failed"),
+])  # fmt: skip
+def test_bad_queries_fail_in_one_line(recorded, query, message):
+    root, _, _ = recorded
+    proc = subprocess.run([sys.executable, "-m", "racelog.cli", "query", query, "--root",
+                           str(root)], capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.startswith(f"racelog: error: {message}")
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_run_filter_and_unknown_run(recorded):
+    root, rec, _ = recorded
+    assert run_query("SELECT count(DISTINCT run_id) FROM episodes", root, [rec.run_id])[1] == [(1,)]
+    with pytest.raises(RacelogError, match="no run 'missing'"):
+        run_query("success_rate", root, ["missing"])
+
+
+def test_run_names_are_validated_and_unique(tmp_path):
+    with pytest.raises(RacelogError, match="invalid run name"):
+        Recorder(tmp_path, "eval", {}, 0, name="../escape")
+    Recorder(tmp_path, "eval", {}, 0, name="same").close()
+    with pytest.raises(RacelogError, match="already exists"):
+        Recorder(tmp_path, "eval", {}, 0, name="same")
+    assert json.loads((tmp_path / "same" / "run.json").read_text())["status"] == "finished"
+    assert os.path.isdir(tmp_path / "same" / "agents")
