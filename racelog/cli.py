@@ -63,32 +63,125 @@ def _split_settings(text: str) -> list[str]:
     return [parse_setting(n).name for n in names]
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    """Evaluate agents on the paper's settings with shared initial states and noise, recorded."""
-    from tqdm import tqdm
-
-    from racelog.evaluation import EvalConfig, builtin_agent, evaluate
-    from racelog.queries import format_table, run_query
-    from racelog.recording import Recorder
+def _eval_config(args: argparse.Namespace, settings: list[str]):
+    from racelog.evaluation import EvalConfig
 
     if args.episodes < 1:
         raise RacelogError(f"--episodes must be positive, got {args.episodes}")
-    track = load_map(args.map)
-    settings = _split_settings(args.settings)
-    cfg = EvalConfig(settings=settings, episodes=args.episodes, seed=args.seed,
-                     speed_bound=args.speed_bound, noise_prob=args.noise)  # fmt: skip
-    agents = [builtin_agent(a, track, args.speed_bound, args.noise, args.seed) for a in args.agent]
-    config = {"map": track.name, "agents": args.agent, "settings": settings,
-              "episodes": args.episodes, "max_steps": cfg.max_steps,
-              "speed_bound": args.speed_bound, "noise_prob": args.noise}  # fmt: skip
-    bar = tqdm(total=len(settings) * len(agents), desc="eval", unit="agent-setting")
-    with Recorder(args.root, "eval", config, args.seed, track, name=args.name) as rec, bar:
+    return EvalConfig(settings=settings, episodes=args.episodes, seed=args.seed,
+                      speed_bound=args.speed_bound, noise_prob=args.noise)  # fmt: skip
+
+
+def _evaluate_and_print(track, agents, cfg, rec) -> None:
+    """The evaluation protocol on the given agents into ``rec``, then the success table."""
+    from tqdm import tqdm
+
+    from racelog.evaluation import evaluate
+    from racelog.queries import format_table, run_query
+
+    with tqdm(total=len(cfg.settings) * len(agents), desc="eval", unit="agent-setting") as bar:
         evaluate(track, agents, cfg, rec, progress=bar.update)
-    print(f"recorded run {rec.run_id} in {rec.path}")
-    columns, rows = run_query("success_rate", args.root, [rec.run_id])
+    rec.flush()
+    success = _query_text("success_rate").rstrip().rstrip(";")
+    sql = f"SELECT * FROM ({success}) WHERE phase = 'eval'"
+    columns, rows = run_query(sql, rec.root, [rec.run_id])
     keep = ["agent", "setting", "n", "goal_rate", "crash_rate", "timeout_rate"]
     idx = [columns.index(c) for c in keep]
     print(format_table(keep, [tuple(r[i] for i in idx) for r in rows]))
+
+
+def _query_text(name: str) -> str:
+    from racelog.queries import QUERIES_DIR
+
+    return (QUERIES_DIR / f"{name}.sql").read_text()
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Evaluate agents on the paper's settings with shared initial states and noise, recorded."""
+    from racelog.agents import resolve_agent
+    from racelog.recording import Recorder
+
+    track = load_map(args.map)
+    cfg = _eval_config(args, _split_settings(args.settings))
+    agents = [resolve_agent(a, track, args.root, args.speed_bound, args.noise, args.seed)
+              for a in args.agent]  # fmt: skip
+    config = {"map": track.name, "agents": args.agent, "settings": list(cfg.settings),
+              "episodes": args.episodes, "max_steps": cfg.max_steps,
+              "speed_bound": args.speed_bound, "noise_prob": args.noise}  # fmt: skip
+    with Recorder(args.root, "eval", config, args.seed, track, name=args.name) as rec:
+        _evaluate_and_print(track, agents, cfg, rec)
+    print(f"recorded run {rec.run_id} in {rec.path}")
+    return 0
+
+
+def cmd_record_dqn(args: argparse.Namespace) -> int:
+    """Train DQN as in the paper, record every episode, evaluate it beside expert and optimal."""
+    import torch
+    from tqdm import tqdm
+
+    from racelog.agents import resolve_agent, save_agent
+    from racelog.dqn import DQNConfig, DQNTrainer
+    from racelog.evaluation import Agent
+    from racelog.recording import Recorder
+
+    torch.set_num_threads(1)
+    if args.episodes < 1:
+        raise RacelogError(f"--episodes must be positive, got {args.episodes}")
+    mode = parse_setting(args.mode)
+    if mode.random_velocity or len(args.mode.split("-")) != 2:
+        raise RacelogError(f"unknown mode {args.mode!r}: use NS-D, NS-N, RS-D or RS-N")
+    track = load_map(args.map)
+    cfg = DQNConfig(mode=mode.name.replace("-ZV", ""), episodes=args.episodes, seed=args.seed,
+                    num_envs=args.num_envs, noise_prob=args.noise,
+                    speed_bound=args.speed_bound)  # fmt: skip
+    eval_cfg = _eval_config(
+        argparse.Namespace(episodes=args.eval_episodes, seed=args.seed,
+                           speed_bound=args.speed_bound, noise=args.noise),
+        _split_settings(args.settings),
+    )  # fmt: skip
+    config = {
+        "map": track.name,
+        "dqn": cfg.as_dict(),
+        "eval": {
+            "settings": list(eval_cfg.settings),
+            "episodes": eval_cfg.episodes,
+            "max_steps": eval_cfg.max_steps,
+            "agents": ["best", "final", "expert", "optimal"],
+        },
+    }
+    with Recorder(args.root, "dqn", config, args.seed, track, name=args.name) as rec:
+        trainer = DQNTrainer(track, cfg)
+        bar = tqdm(total=cfg.episodes, desc=f"dqn {cfg.mode}", unit="ep")
+
+        def progress(k: int, eps: float, mean: float) -> None:
+            bar.update(k)
+            bar.set_postfix(eps=f"{eps:.4f}", ret100=f"{mean:.1f}", refresh=False)
+
+        with bar:
+            result = trainer.train(rec, progress)
+        for name, net in (("best", result.best), ("final", result.final)):
+            save_agent(rec.path / "agents" / name, net, track, run_id=rec.run_id, name=name,
+                       trained_episodes=result.episodes_done)  # fmt: skip
+        rec.note(training={
+            "episodes": result.episodes_done, "transitions": result.transitions,
+            "learning_steps": result.learning_steps, "seconds": round(result.seconds, 2),
+            "best_mean_return_100": result.best_mean_return, "best_at_episode": result.best_episode,
+        })  # fmt: skip
+        print(f"trained {result.episodes_done:,} episodes ({result.transitions:,} transitions, "
+              f"{result.learning_steps:,} learning steps) in {result.seconds:.0f} s; "
+              f"best mean return {result.best_mean_return:.2f} "
+              f"at episode {result.best_episode}")  # fmt: skip
+        print(f"agents saved in {rec.path / 'agents'} (best, final)")
+        if result.interrupted:
+            raise KeyboardInterrupt
+        agents = [Agent(f"{rec.run_id}:best", resolve_agent(f"{rec.run_id}:best", track, rec.root,
+                        args.speed_bound, args.noise, args.seed).policy),
+                  Agent(f"{rec.run_id}:final", resolve_agent(f"{rec.run_id}:final", track,
+                        rec.root, args.speed_bound, args.noise, args.seed).policy)]  # fmt: skip
+        agents += [resolve_agent(a, track, rec.root, args.speed_bound, args.noise, args.seed)
+                   for a in ("expert", "optimal")]  # fmt: skip
+        _evaluate_and_print(track, agents, eval_cfg, rec)
+    print(f"recorded run {rec.run_id} in {rec.path}")
     return 0
 
 
@@ -160,7 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="evaluate agents on the six settings, recorded",
                        description=cmd_eval.__doc__)  # fmt: skip
     p.add_argument("--agent", action="append", required=True,
-                   help="agent to evaluate, repeatable: random, expert, optimal")  # fmt: skip
+                   help="agent to evaluate, repeatable: random, expert, optimal, "
+                   "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt")  # fmt: skip
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
     p.add_argument("--settings", default=",".join(EVAL_SETTINGS),
                    help="comma-separated evaluation settings (all six)")  # fmt: skip
@@ -171,6 +265,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
     p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("record", help="train an agent, record everything, evaluate it",
+                       description="Train, record and evaluate an agent.")  # fmt: skip
+    rsub = p.add_subparsers(dest="learner", metavar="LEARNER", required=True)
+    p = rsub.add_parser("dqn", help="deep Q-learning as in the paper",
+                        description=cmd_record_dqn.__doc__)  # fmt: skip
+    p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
+    p.add_argument("--mode", default="NS-N", help="training mode NS-D, NS-N, RS-D, RS-N (NS-N)")
+    p.add_argument("--episodes", type=int, default=100_000, help="training episodes (100000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of training and evaluation (0)")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--name", help="run id to use instead of a generated one")
+    p.add_argument("--num-envs", type=int, default=32, help="episodes stepped together (32)")
+    p.add_argument("--eval-episodes", type=int, default=10_000,
+                   help="evaluation episodes per setting (10000)")  # fmt: skip
+    p.add_argument("--settings", default=",".join(EVAL_SETTINGS),
+                   help="evaluation settings (all six)")  # fmt: skip
+    p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
+    p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
+    p.set_defaults(func=cmd_record_dqn)
 
     p = sub.add_parser("runs", help="list recorded runs", description=cmd_runs.__doc__)
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")

@@ -1,0 +1,138 @@
+"""Agents: the paper's MLP, its safe on-disk format, and turning any agent spec into a policy.
+
+A saved agent is two files side by side: ``NAME.pt`` (a torch state_dict, loaded
+with ``weights_only=True``, no pickle) and ``NAME.json`` (what it needs to run:
+kind, feature layout, network shape, input scale, map name and sha256, and
+provenance). Specs users type: ``random``, ``expert``, ``optimal``,
+``RUN_ID:NAME`` (an agent saved in a run of the recordings root) or a path.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from racelog.errors import RacelogError
+from racelog.evaluation import Agent, builtin_agent
+from racelog.features import FEATURE_NAMES, N_FEATURES
+from racelog.physics import ACTIONS
+from racelog.track import Track
+
+BUILTIN = ("random", "expert", "optimal")
+HIDDEN = (64, 64)
+
+
+class QNetwork(nn.Module):
+    """The paper's 15x64x64x9 MLP; inputs are divided by a fixed per-map scale first."""
+
+    def __init__(self, input_scale: float, hidden: tuple[int, ...] = HIDDEN):
+        super().__init__()
+        self.register_buffer("input_scale", torch.tensor(float(input_scale)))
+        layers, width = [], N_FEATURES
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        layers.append(nn.Linear(width, len(ACTIONS)))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x / self.input_scale)
+
+
+def input_scale(track: Track) -> float:
+    return float(max(track.width, track.height))
+
+
+@dataclass
+class SavedAgent:
+    name: str
+    network: QNetwork
+    meta: dict[str, Any]
+
+    def policy(self):
+        net = self.network.eval()
+
+        def act(features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
+            with torch.no_grad():
+                return net(torch.from_numpy(features)).argmax(dim=1).numpy()
+
+        return act
+
+
+def save_agent(path_stem: Path, network: QNetwork, track: Track, **meta: Any) -> Path:
+    """Write NAME.pt and NAME.json; returns the .pt path."""
+    path_stem.parent.mkdir(parents=True, exist_ok=True)
+    pt, js = path_stem.with_suffix(".pt"), path_stem.with_suffix(".json")
+    torch.save({k: v.detach().clone() for k, v in network.state_dict().items()}, pt)
+    info = {
+        "format": "racelog-agent-1",
+        "kind": "mlp",
+        "features": list(FEATURE_NAMES),
+        "layers": [N_FEATURES, *HIDDEN, len(ACTIONS)],
+        "input_scale": float(network.input_scale),
+        "map": {"name": track.name, "sha256": track.sha256},
+        **meta,
+    }
+    js.write_text(json.dumps(info, indent=2))
+    return pt
+
+
+def load_agent(path: Path, name: str | None = None) -> SavedAgent:
+    pt = path.with_suffix(".pt")
+    js = path.with_suffix(".json")
+    if not pt.is_file() or not js.is_file():
+        raise RacelogError(f"{path}: not a saved racelog agent (needs {pt.name} and {js.name})")
+    try:
+        meta = json.loads(js.read_text())
+    except json.JSONDecodeError as exc:
+        raise RacelogError(f"{js}: unreadable agent metadata ({exc})") from None
+    if meta.get("format") != "racelog-agent-1" or meta.get("features") != list(FEATURE_NAMES):
+        raise RacelogError(f"{js}: not a racelog agent or an unknown feature layout")
+    hidden = tuple(meta["layers"][1:-1])
+    net = QNetwork(meta["input_scale"], hidden)
+    try:
+        state = torch.load(pt, weights_only=True, map_location="cpu")
+        net.load_state_dict(state)
+    except Exception as exc:  # torch raises many types for bad files
+        raise RacelogError(f"{pt}: cannot load agent weights ({type(exc).__name__})") from None
+    return SavedAgent(name or pt.stem, net, meta)
+
+
+def resolve_agent(
+    spec: str, track: Track, root: Path, speed_bound: int, noise_prob: float, seed: int
+) -> Agent:
+    """An evaluable Agent from a user's spec; checks a saved agent's map."""
+    if spec in BUILTIN:
+        return builtin_agent(spec, track, speed_bound, noise_prob, seed)
+    if ":" in spec and not Path(spec).exists():
+        run_id, name = spec.split(":", 1)
+        run = Path(root) / run_id
+        if not (run / "run.json").is_file():
+            raise RacelogError(f"unknown agent {spec!r}: no run {run_id!r} under {root}")
+        path = run / "agents" / name
+        if not path.with_suffix(".pt").is_file():
+            have = sorted(p.stem for p in (run / "agents").glob("*.pt"))
+            listing = ", ".join(have) or "none"
+            raise RacelogError(f"unknown agent {spec!r}: run {run_id} has agents {listing}")
+        label = spec
+    else:
+        path = Path(spec)
+        if not path.with_suffix(".pt").is_file():
+            raise RacelogError(
+                f"unknown agent {spec!r}: use {', '.join(BUILTIN)}, RUN_ID:NAME or a path "
+                "to NAME.pt"
+            )
+        label = path.stem
+    saved = load_agent(path)
+    trained_on = saved.meta.get("map", {})
+    if trained_on.get("sha256") != track.sha256:
+        raise RacelogError(
+            f"agent {spec!r} was trained on map {trained_on.get('name')!r}, not {track.name!r}"
+        )
+    return Agent(label, saved.policy())

@@ -1,0 +1,239 @@
+"""Deep Q-learning as in the paper (section 4.2), with every training episode recorded.
+
+The paper fixes: the 15x64x64x9 MLP on the 15 features, MSE loss, a replay
+buffer of 1e5, epsilon from 1 multiplied by 0.999 after every episode down to
+1e-4, gamma 0.99, a fixed target network, rewards +100 / -50 / 0, 1e5
+episodes; `best` = highest mean return over the last 100 training episodes,
+`final` = the weights after the last episode.
+
+What it leaves open is chosen here (DQNConfig), after the authors' own DQN
+library defaults: Adam with lr 5e-4, batch 64, a soft target update with tau
+1e-3 after every learning step, one learning step per 10 transitions,
+learning from 1,000 stored transitions on, and training episodes capped at
+1000 steps (a capped episode is truncated, not terminal). The "return" of
+`best` is the discounted return (gamma 0.99) of an episode. To use the batched
+simulator, `num_envs` episodes run side by side (as with vectorised envs in
+CleanRL / SB3); epsilon still decays once per finished episode.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from racelog.agents import QNetwork, input_scale
+from racelog.features import N_FEATURES, FeatureTable
+from racelog.physics import ACTIONS, GAMMA, MAX_STEPS, NOISE_PROB, RUNNING, Simulator, apply_noise
+from racelog.recording import discounted_return
+from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
+from racelog.track import Track
+
+
+@dataclass
+class DQNConfig:
+    mode: str = "NS-N"
+    episodes: int = 100_000
+    seed: int = 0
+    num_envs: int = 32  # episodes stepped together
+    buffer_size: int = 100_000
+    batch_size: int = 64
+    learning_rate: float = 5e-4
+    gamma: float = GAMMA
+    tau: float = 1e-3  # soft target update after every learning step
+    train_every: int = 10  # transitions per learning step
+    learning_starts: int = 1_000  # transitions stored before learning begins
+    eps_start: float = 1.0
+    eps_decay: float = 0.999  # per finished episode
+    eps_end: float = 1e-4
+    max_steps: int = MAX_STEPS  # step cap of a training episode
+    best_window: int = 100
+    noise_prob: float = NOISE_PROB
+    speed_bound: int = DEFAULT_SPEED_BOUND
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class ReplayBuffer:
+    """Fixed-size circular buffer of transitions in numpy arrays."""
+
+    def __init__(self, size: int):
+        self.size, self.pos, self.full = size, 0, False
+        self.obs = np.zeros((size, N_FEATURES), dtype=np.float32)
+        self.next_obs = np.zeros((size, N_FEATURES), dtype=np.float32)
+        self.action = np.zeros(size, dtype=np.int64)
+        self.reward = np.zeros(size, dtype=np.float32)
+        self.terminal = np.zeros(size, dtype=np.float32)
+
+    def __len__(self) -> int:
+        return self.size if self.full else self.pos
+
+    def add(self, obs, action, reward, next_obs, terminal) -> None:
+        n = len(obs)
+        idx = (self.pos + np.arange(n)) % self.size
+        self.obs[idx], self.action[idx], self.reward[idx] = obs, action, reward
+        self.next_obs[idx], self.terminal[idx] = next_obs, terminal
+        self.full = self.full or self.pos + n >= self.size
+        self.pos = (self.pos + n) % self.size
+
+    def sample(self, rng: np.random.Generator, batch: int):
+        idx = rng.integers(0, len(self), batch)
+        return (torch.from_numpy(self.obs[idx]), torch.from_numpy(self.action[idx]),
+                torch.from_numpy(self.reward[idx]), torch.from_numpy(self.next_obs[idx]),
+                torch.from_numpy(self.terminal[idx]))  # fmt: skip
+
+
+@dataclass
+class DQNResult:
+    final: QNetwork
+    best: QNetwork
+    best_mean_return: float
+    best_episode: int
+    episodes_done: int
+    transitions: int
+    learning_steps: int
+    seconds: float
+    interrupted: bool = False
+
+
+class DQNTrainer:
+    """Trains one agent; ``train`` records into a Recorder and reports progress."""
+
+    def __init__(self, track: Track, cfg: DQNConfig):
+        self.track, self.cfg = track, cfg
+        self.setting = parse_setting(cfg.mode, cfg.speed_bound, cfg.noise_prob)
+        self.sim = Simulator(track)
+        self.features = FeatureTable(track)
+        self.rng = np.random.default_rng(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.q = QNetwork(input_scale(track))
+        self.target = copy.deepcopy(self.q)
+        self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.learning_rate)
+        self.buffer = ReplayBuffer(cfg.buffer_size)
+        self.loss_sum, self.loss_n, self.learning_steps = 0.0, 0, 0
+
+    def learn(self) -> None:
+        obs, act, rew, nxt, term = self.buffer.sample(self.rng, self.cfg.batch_size)
+        with torch.no_grad():
+            target = rew + self.cfg.gamma * (1.0 - term) * self.target(nxt).max(dim=1).values
+        q = self.q(obs).gather(1, act[:, None])[:, 0]
+        loss = nn.functional.mse_loss(q, target)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.target.parameters()), list(self.q.parameters()),
+                                 self.cfg.tau)  # fmt: skip
+        self.loss_sum += loss.detach().item()
+        self.loss_n += 1
+        self.learning_steps += 1
+
+    def train(self, recorder=None, progress=None, agent_name: str = "dqn") -> DQNResult:
+        cfg, track, rng = self.cfg, self.track, self.rng
+        n_envs = min(cfg.num_envs, cfg.episodes)
+        states = self.setting.sample(track, n_envs, rng)
+        starts = states.copy()
+        episode = np.arange(n_envs)
+        steps = np.zeros(n_envs, dtype=np.int64)
+        active = np.ones(n_envs, dtype=bool)
+        launched, done_count, transitions, pending = n_envs, 0, 0, 0
+        eps = cfg.eps_start
+        window: deque[float] = deque(maxlen=cfg.best_window)
+        best_mean, best_episode, best_state = -np.inf, -1, copy.deepcopy(self.q.state_dict())
+        t_start, t_rate, n_rate = time.perf_counter(), time.perf_counter(), 0
+        interrupted = False
+        try:
+            while active.any():
+                idx = np.flatnonzero(active)
+                s = states[idx]
+                obs = self.features.of_states(s)
+                with torch.no_grad():
+                    greedy = self.q(torch.from_numpy(obs)).argmax(dim=1).numpy()
+                explore = rng.random(len(idx)) < eps
+                actions = np.where(explore, rng.integers(0, 9, len(idx)), greedy)
+                applied = apply_noise(actions, rng.random(len(idx)), self.setting.noise)
+                res = self.sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], applied)
+                nxt = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
+                terminal = res.outcome != RUNNING
+                self.buffer.add(obs, actions, res.reward, self.features.of_states(nxt), terminal)
+                if recorder is not None:
+                    acc, app = ACTIONS[actions], ACTIONS[applied]
+                    recorder.steps(
+                        "train", agent_name, cfg.mode, episode=episode[idx], step=steps[idx],
+                        x=s[:, 0], y=s[:, 1], vx=s[:, 2], vy=s[:, 3], action=actions,
+                        ax=acc[:, 0], ay=acc[:, 1], applied_ax=app[:, 0], applied_ay=app[:, 1],
+                        next_x=res.x, next_y=res.y, next_vx=res.vx, next_vy=res.vy,
+                        reward=res.reward, outcome=res.outcome,
+                    )  # fmt: skip
+                states[idx] = nxt
+                steps[idx] += 1
+                transitions += len(idx)
+                n_rate += len(idx)
+                pending += len(idx)
+                while pending >= cfg.train_every and len(self.buffer) >= cfg.learning_starts:
+                    self.learn()
+                    pending -= cfg.train_every
+                if len(self.buffer) < cfg.learning_starts:
+                    pending = 0
+                finished = terminal | (steps[idx] >= cfg.max_steps)
+                if not finished.any():
+                    continue
+                fin = idx[finished]
+                outcome = np.where(terminal[finished], res.outcome[finished], 0)
+                reward_end = np.where(terminal[finished], res.reward[finished], 0.0)
+                disc = discounted_return(reward_end, steps[fin])
+                if recorder is not None:
+                    recorder.episodes(
+                        "train", agent_name, cfg.mode, episode=episode[fin],
+                        start_x=starts[fin, 0], start_y=starts[fin, 1], start_vx=starts[fin, 2],
+                        start_vy=starts[fin, 3], outcome=outcome, steps=steps[fin],
+                        total_reward=reward_end, discounted_return=disc,
+                    )  # fmt: skip
+                means, epsilons = [], []
+                for g in disc:  # in finishing order, as if sequential
+                    window.append(float(g))
+                    done_count += 1
+                    eps = max(eps * cfg.eps_decay, cfg.eps_end)
+                    means.append(float(np.mean(window)))
+                    epsilons.append(eps)
+                    if len(window) == cfg.best_window and means[-1] > best_mean:
+                        best_mean, best_episode = means[-1], done_count
+                        best_state = copy.deepcopy(self.q.state_dict())
+                if recorder is not None:
+                    index = np.arange(done_count - len(disc) + 1, done_count + 1)
+                    recorder.metrics(agent_name, index, epsilon=np.array(epsilons),
+                                     mean_return_100=np.array(means))  # fmt: skip
+                    now = time.perf_counter()
+                    if now - t_rate >= 2.0:
+                        extra = {}
+                        if self.loss_n:
+                            extra["loss"] = self.loss_sum / self.loss_n
+                            self.loss_sum, self.loss_n = 0.0, 0
+                        rate = n_rate / (now - t_rate)
+                        recorder.metrics(agent_name, done_count, steps_per_second=rate, **extra)
+                        t_rate, n_rate = now, 0
+                if progress is not None:
+                    progress(len(fin), eps, means[-1])
+                # Start new episodes in the freed slots while the budget lasts.
+                k = min(len(fin), cfg.episodes - launched)
+                reuse, stop = fin[:k], fin[k:]
+                if k:
+                    fresh = self.setting.sample(track, k, rng)
+                    states[reuse], starts[reuse] = fresh, fresh
+                    episode[reuse] = launched + np.arange(k)
+                    steps[reuse] = 0
+                    launched += k
+                active[stop] = False
+        except KeyboardInterrupt:
+            interrupted = True
+        best = QNetwork(input_scale(track))
+        best.load_state_dict(best_state)
+        return DQNResult(self.q, best, float(best_mean), best_episode, done_count, transitions,
+                         self.learning_steps, time.perf_counter() - t_start,
+                         interrupted)  # fmt: skip

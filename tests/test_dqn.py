@@ -1,0 +1,156 @@
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from racelog.agents import QNetwork, load_agent, resolve_agent, save_agent
+from racelog.dqn import DQNConfig, DQNTrainer, ReplayBuffer
+from racelog.errors import RacelogError
+from racelog.queries import run_query
+from racelog.recording import Recorder
+from racelog.track import load_map
+
+TINY = dict(episodes=150, num_envs=8, learning_starts=50, max_steps=50)
+
+
+def _train(seed, recorder=None, **kw):
+    torch.set_num_threads(1)
+    cfg = DQNConfig(mode="NS-N", seed=seed, **{**TINY, **kw})
+    return DQNTrainer(load_map("barto-small"), cfg).train(recorder)
+
+
+def test_same_seed_same_run_and_different_seed_differs():
+    a, b, c = _train(3), _train(3), _train(4)
+    for x, y in zip(a.final.state_dict().values(), b.final.state_dict().values(), strict=True):
+        assert torch.equal(x, y)
+    assert a.transitions == b.transitions and a.learning_steps == b.learning_steps > 0
+    diffs = [not torch.equal(x, y) for x, y in
+             zip(a.final.state_dict().values(), c.final.state_dict().values(), strict=True)]  # fmt: skip
+    assert any(diffs)
+
+
+def test_training_is_recorded(tmp_path):
+    track = load_map("barto-small")
+    with Recorder(tmp_path, "dqn", {}, 0, track, name="t") as rec:
+        res = _train(0, rec)
+    assert res.episodes_done == TINY["episodes"]
+    cols, rows = run_query("SELECT count(*), count(DISTINCT episode), max(episode) FROM episodes "
+                           "WHERE phase = 'train'", tmp_path)  # fmt: skip
+    assert rows == [(150, 150, 149)]
+    assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(res.transitions,)]
+    assert run_query("SELECT sum(steps) FROM episodes", tmp_path)[1] == [(res.transitions,)]
+    names = {r[0] for r in run_query("SELECT DISTINCT metric FROM metrics", tmp_path)[1]}
+    assert {"epsilon", "mean_return_100"} <= names
+    eps = run_query("SELECT value FROM metrics WHERE metric = 'epsilon' ORDER BY index",
+                    tmp_path)[1]  # fmt: skip
+    assert eps[0][0] == pytest.approx(0.999) and eps[-1][0] == pytest.approx(0.999**150)
+    curve = run_query("training_curve", tmp_path)[1]
+    assert len(curve) == 150
+
+
+def test_best_is_the_highest_running_mean(tmp_path):
+    res = _train(1, best_window=20)
+    assert res.best_episode >= 20
+    assert np.isfinite(res.best_mean_return)
+
+
+def test_replay_buffer_wraps():
+    buf = ReplayBuffer(5)
+    obs = np.arange(7 * 15, dtype=np.float32).reshape(7, 15)
+    buf.add(obs[:4], np.arange(4), np.zeros(4), obs[:4], np.zeros(4))
+    assert len(buf) == 4
+    buf.add(obs[4:], np.arange(4, 7), np.ones(3), obs[4:], np.ones(3))
+    assert len(buf) == 5 and buf.pos == 2
+    assert buf.action.tolist() == [5, 6, 2, 3, 4]
+
+
+def test_agent_roundtrip_and_map_check(tmp_path):
+    track = load_map("barto-small")
+    net = QNetwork(35.0)
+    save_agent(tmp_path / "a", net, track, name="a")
+    meta = json.loads((tmp_path / "a.json").read_text())
+    assert meta["layers"] == [15, 64, 64, 9] and meta["map"]["sha256"] == track.sha256
+    loaded = load_agent(tmp_path / "a")
+    x = torch.randn(4, 15)
+    assert torch.equal(loaded.network(x), net(x))
+    agent = resolve_agent(str(tmp_path / "a.pt"), track, tmp_path, 5, 0.1, 0)
+    states = np.array([[0, 5, 0, 0]])
+    assert agent.policy(np.zeros((1, 15), np.float32), states, 0).shape == (1,)
+    with pytest.raises(RacelogError, match="trained on map 'barto-small', not 'barto-big'"):
+        resolve_agent(str(tmp_path / "a.pt"), load_map("barto-big"), tmp_path, 5, 0.1, 0)
+    (tmp_path / "bad.pt").write_bytes(b"not a torch file")
+    (tmp_path / "bad.json").write_text((tmp_path / "a.json").read_text())
+    with pytest.raises(RacelogError, match="cannot load agent weights"):
+        load_agent(tmp_path / "bad")
+    with pytest.raises(RacelogError, match="unknown agent 'nobody'"):
+        resolve_agent("nobody", track, tmp_path, 5, 0.1, 0)
+    with pytest.raises(RacelogError, match="no run 'missing'"):
+        resolve_agent("missing:best", track, tmp_path, 5, 0.1, 0)
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "racelog.cli", *args], capture_output=True,
+                          text=True, **kw)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
+    root = str(tmp_path)
+    p = _cli("record", "dqn", "--map", "barto-small", "--episodes", "200", "--eval-episodes", "30",
+             "--root", root, "--name", "e2e", "--num-envs", "16")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "goal_rate" in p.stdout and "recorded run e2e" in p.stdout
+    m = json.loads((tmp_path / "e2e" / "run.json").read_text())
+    assert m["status"] == "finished" and m["training"]["episodes"] == 200
+    assert (tmp_path / "e2e" / "agents" / "best.pt").is_file()
+    agents = {r[0] for r in run_query("SELECT DISTINCT agent FROM episodes WHERE phase = 'eval'",
+                                      tmp_path)[1]}  # fmt: skip
+    assert agents == {"e2e:best", "e2e:final", "expert", "optimal"}
+    p = _cli("eval", "--agent", "e2e:best", "--map", "barto-small", "--episodes", "20",
+             "--settings", "NS-ZV-D", "--root", root, "--name", "again")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    p = _cli("eval", "--agent", "e2e:best", "--map", "barto-big", "--episodes", "20",
+             "--root", root, "--name", "wrongmap")  # fmt: skip
+    assert p.returncode == 2 and "trained on map 'barto-small'" in p.stderr
+    assert not (tmp_path / "wrongmap").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["record", "dqn", "--mode", "XX-N"], "unknown setting 'XX-N'"),
+    (["record", "dqn", "--mode", "NS-ZV-N"], "unknown mode 'NS-ZV-N'"),
+    (["record", "dqn", "--episodes", "-5"], "--episodes must be positive"),
+    (["record", "dqn", "--map", "nowhere"], "nowhere: no such map"),
+    (["eval", "--agent", "nobody"], "unknown agent 'nobody'"),
+    (["eval", "--agent", "expert", "--settings", "NS-ZV-Q"], "unknown setting 'NS-ZV-Q'"),
+    (["eval", "--agent", "expert", "--episodes", "0"], "--episodes must be positive"),
+])  # fmt: skip
+def test_bad_input_is_one_line_and_leaves_no_run(tmp_path, args, message):
+    p = _cli(*args, "--root", str(tmp_path))
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [p.stderr.strip()] and message in p.stderr
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "racelog.cli", "record", "dqn", "--map",
+                             "barto-small", "--episodes", "100000", "--root", str(tmp_path),
+                             "--name", "cc"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    deadline = time.time() + 120
+    while not list((tmp_path / "cc").glob("run-*.mcap")) if (tmp_path / "cc").exists() else True:
+        assert time.time() < deadline and proc.poll() is None
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    m = json.loads((tmp_path / "cc" / "run.json").read_text())
+    assert m["status"] == "interrupted"
+    assert (tmp_path / "cc" / "agents" / "final.pt").is_file()
+    n = run_query("SELECT count(*) FROM episodes", tmp_path)[1][0][0]
+    assert n == m["counts"]["episodes"] > 0
