@@ -29,9 +29,8 @@ def test_same_seed_same_run_and_different_seed_differs():
     for x, y in zip(a.final.state_dict().values(), b.final.state_dict().values(), strict=True):
         assert torch.equal(x, y)
     assert a.transitions == b.transitions and a.learning_steps == b.learning_steps > 0
-    diffs = [not torch.equal(x, y) for x, y in
-             zip(a.final.state_dict().values(), c.final.state_dict().values(), strict=True)]  # fmt: skip
-    assert any(diffs)
+    pairs = zip(a.final.state_dict().values(), c.final.state_dict().values(), strict=True)
+    assert any(not torch.equal(x, y) for x, y in pairs)
 
 
 def test_training_is_recorded(tmp_path):
