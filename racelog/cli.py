@@ -21,8 +21,10 @@ def cmd_maps(args: argparse.Namespace) -> int:
     print(f"{'name':<20} {'size':>7} {'start':>5} {'goal':>5} {'free':>5}")
     for name in shipped_maps():
         t = load_map(name)
-        print(f"{name:<20} {t.height:>3}x{t.width:<3} {len(t.start_cells):>5} "
-              f"{len(t.goal_cells):>5} {len(t.spawn_cells):>5}")  # fmt: skip
+        print(
+            f"{name:<20} {t.height:>3}x{t.width:<3} {len(t.start_cells):>5} "
+            f"{len(t.goal_cells):>5} {len(t.spawn_cells):>5}"
+        )
     return 0
 
 
@@ -45,8 +47,10 @@ def cmd_map(args: argparse.Namespace) -> int:
     print(f"  dead states                {int(oracle.dead.sum()):,}")
     print(f"  initial states             {len(initial):,} ({int(solvable.sum()):,} can reach goal)")
     if solvable.any():
-        print(f"  optimal steps from starts  min {steps[solvable].min()}, "
-              f"mean {steps[solvable].mean():.2f}, max {steps[solvable].max()}")  # fmt: skip
+        print(
+            f"  optimal steps from starts  min {steps[solvable].min()}, "
+            f"mean {steps[solvable].mean():.2f}, max {steps[solvable].max()}"
+        )
     prob = oracle.goal_probability(initial)
     print(
         f"  max goal probability (noise {args.noise}) mean {prob.mean():.6f}, min {prob.min():.6f}"
@@ -68,8 +72,13 @@ def _eval_config(args: argparse.Namespace, settings: list[str]):
 
     if args.episodes < 1:
         raise RacelogError(f"--episodes must be positive, got {args.episodes}")
-    return EvalConfig(settings=settings, episodes=args.episodes, seed=args.seed,
-                      speed_bound=args.speed_bound, noise_prob=args.noise)  # fmt: skip
+    return EvalConfig(
+        settings=settings,
+        episodes=args.episodes,
+        seed=args.seed,
+        speed_bound=args.speed_bound,
+        noise_prob=args.noise,
+    )
 
 
 def _evaluate_and_print(track, agents, cfg, rec) -> None:
@@ -103,11 +112,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     track = load_map(args.map)
     cfg = _eval_config(args, _split_settings(args.settings))
-    agents = [resolve_agent(a, track, args.root, args.speed_bound, args.noise, args.seed)
-              for a in args.agent]  # fmt: skip
-    config = {"map": track.name, "agents": args.agent, "settings": list(cfg.settings),
-              "episodes": args.episodes, "max_steps": cfg.max_steps,
-              "speed_bound": args.speed_bound, "noise_prob": args.noise}  # fmt: skip
+    agents = [
+        resolve_agent(a, track, args.root, args.speed_bound, args.noise, args.seed)
+        for a in args.agent
+    ]
+    config = {
+        "map": track.name,
+        "agents": args.agent,
+        "settings": list(cfg.settings),
+        "episodes": args.episodes,
+        "max_steps": cfg.max_steps,
+        "speed_bound": args.speed_bound,
+        "noise_prob": args.noise,
+    }
     with Recorder(args.root, "eval", config, args.seed, track, name=args.name) as rec:
         _evaluate_and_print(track, agents, cfg, rec)
     print(f"recorded run {rec.run_id} in {rec.path}")
@@ -131,14 +148,23 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
     if mode.random_velocity or len(args.mode.split("-")) != 2:
         raise RacelogError(f"unknown mode {args.mode!r}: use NS-D, NS-N, RS-D or RS-N")
     track = load_map(args.map)
-    cfg = DQNConfig(mode=mode.name.replace("-ZV", ""), episodes=args.episodes, seed=args.seed,
-                    num_envs=args.num_envs, noise_prob=args.noise,
-                    speed_bound=args.speed_bound)  # fmt: skip
+    cfg = DQNConfig(
+        mode=mode.name.replace("-ZV", ""),
+        episodes=args.episodes,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        noise_prob=args.noise,
+        speed_bound=args.speed_bound,
+    )
     eval_cfg = _eval_config(
-        argparse.Namespace(episodes=args.eval_episodes, seed=args.seed,
-                           speed_bound=args.speed_bound, noise=args.noise),
+        argparse.Namespace(
+            episodes=args.eval_episodes,
+            seed=args.seed,
+            speed_bound=args.speed_bound,
+            noise=args.noise,
+        ),
         _split_settings(args.settings),
-    )  # fmt: skip
+    )
     config = {
         "map": track.name,
         "dqn": cfg.as_dict(),
@@ -160,28 +186,137 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
         with bar:
             result = trainer.train(rec, progress)
         for name, net in (("best", result.best), ("final", result.final)):
-            save_agent(rec.path / "agents" / name, net, track, run_id=rec.run_id, name=name,
-                       trained_episodes=result.episodes_done)  # fmt: skip
-        rec.note(training={
-            "episodes": result.episodes_done, "transitions": result.transitions,
-            "learning_steps": result.learning_steps, "seconds": round(result.seconds, 2),
-            "best_mean_return_100": result.best_mean_return, "best_at_episode": result.best_episode,
-        })  # fmt: skip
-        print(f"trained {result.episodes_done:,} episodes ({result.transitions:,} transitions, "
-              f"{result.learning_steps:,} learning steps) in {result.seconds:.0f} s; "
-              f"best mean return {result.best_mean_return:.2f} "
-              f"at episode {result.best_episode}")  # fmt: skip
+            save_agent(
+                rec.path / "agents" / name,
+                net,
+                track,
+                run_id=rec.run_id,
+                name=name,
+                trained_episodes=result.episodes_done,
+            )
+        rec.note(
+            training={
+                "episodes": result.episodes_done,
+                "transitions": result.transitions,
+                "learning_steps": result.learning_steps,
+                "seconds": round(result.seconds, 2),
+                "best_mean_return_100": result.best_mean_return,
+                "best_at_episode": result.best_episode,
+            }
+        )
+        print(
+            f"trained {result.episodes_done:,} episodes ({result.transitions:,} transitions, "
+            f"{result.learning_steps:,} learning steps) in {result.seconds:.0f} s; "
+            f"best mean return {result.best_mean_return:.2f} "
+            f"at episode {result.best_episode}"
+        )
         print(f"agents saved in {rec.path / 'agents'} (best, final)")
         if result.interrupted:
             raise KeyboardInterrupt
-        agents = [Agent(f"{rec.run_id}:best", resolve_agent(f"{rec.run_id}:best", track, rec.root,
-                        args.speed_bound, args.noise, args.seed).policy),
-                  Agent(f"{rec.run_id}:final", resolve_agent(f"{rec.run_id}:final", track,
-                        rec.root, args.speed_bound, args.noise, args.seed).policy)]  # fmt: skip
-        agents += [resolve_agent(a, track, rec.root, args.speed_bound, args.noise, args.seed)
-                   for a in ("expert", "optimal")]  # fmt: skip
+        agents = [
+            Agent(
+                f"{rec.run_id}:best",
+                resolve_agent(
+                    f"{rec.run_id}:best", track, rec.root, args.speed_bound, args.noise, args.seed
+                ).policy,
+            ),
+            Agent(
+                f"{rec.run_id}:final",
+                resolve_agent(
+                    f"{rec.run_id}:final", track, rec.root, args.speed_bound, args.noise, args.seed
+                ).policy,
+            ),
+        ]
+        agents += [
+            resolve_agent(a, track, rec.root, args.speed_bound, args.noise, args.seed)
+            for a in ("expert", "optimal")
+        ]
         _evaluate_and_print(track, agents, eval_cfg, rec)
     print(f"recorded run {rec.run_id} in {rec.path}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Render recorded episodes of a run to rerun .rrd files (open them with `rerun FILE.rrd`)."""
+    from pathlib import Path
+
+    from racelog import replay
+    from racelog.recording import find_run, read_manifest
+
+    if args.compare:
+        return _replay_compare(args)
+    run = find_run(args.root, args.run)
+    track = _run_track(read_manifest(run / "run.json"))
+    if args.training:
+        out = Path(args.out) if args.out else run / "replays" / "training.rrd"
+        replay.write_training(out, run)
+        print(f"wrote {out}  (open with: rerun {out})")
+        return 0
+    episodes = replay.select_episodes(
+        run, args.phase, args.agent, args.setting, args.episode, args.where, args.limit
+    )
+    if not episodes:
+        if args.episode:
+            have = replay.episode_range(run, args.phase, args.agent, args.setting)
+            raise RacelogError(
+                f"no episode {', '.join(map(str, args.episode))} of run {args.run} matches the "
+                f"filters (episodes there: {have})"
+            )
+        raise RacelogError(f"no episode of run {args.run} matches the filters")
+    if args.out and len(episodes) == 1 and args.out.endswith(".rrd"):
+        paths = [Path(args.out)]
+    else:
+        folder = Path(args.out) if args.out else run / "replays"
+        paths = [folder / f"{ep.label}.rrd" for ep in episodes]
+    for ep, path in zip(episodes, paths, strict=True):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        replay.write_episode(path, track, ep)
+    where = paths[0] if len(paths) == 1 else paths[0].parent
+    print(f"wrote {len(paths)} replay file(s) to {where}  (open with: rerun {paths[0]})")
+    return 0
+
+
+def _run_track(manifest: dict):
+    """The map a run was recorded on, checked against its sha256."""
+    info = manifest.get("map") or {}
+    track = load_map(info.get("name", "barto-big"))
+    if info.get("sha256") and info["sha256"] != track.sha256:
+        raise RacelogError(
+            f"run {manifest['run_id']} used a map {info['name']!r} whose text differs from "
+            f"the one found now (sha256 {info['sha256'][:12]})"
+        )
+    return track
+
+
+def _replay_compare(args: argparse.Namespace) -> int:
+    """Overlay one evaluation episode of several runs or agents, the expert's in black."""
+    from pathlib import Path
+
+    from racelog import replay
+    from racelog.recording import find_run, read_manifest
+
+    if not args.setting or not args.episode or len(args.episode) != 1:
+        raise RacelogError("--compare needs --setting S and exactly one --episode N")
+    episodes, track = [], None
+    for spec in [args.run, *args.compare]:
+        run_id, _, agent = spec.partition(":")
+        run = find_run(args.root, run_id)
+        track = track or _run_track(read_manifest(run / "run.json"))
+        for ep in replay.select_episodes(run, "eval", None, args.setting, args.episode):
+            wanted = not agent or ep.agent in (agent, f"{run_id}:{agent}")
+            if wanted and all((e.run_id, e.agent) != (ep.run_id, ep.agent) for e in episodes):
+                episodes.append(ep)
+    if not episodes:
+        raise RacelogError(f"no eval episode {args.episode[0]} in setting {args.setting} there")
+    start = tuple(int(episodes[0].cols[c][0]) for c in ("x", "y", "vx", "vy"))
+    expert = replay.expert_episode(track, start, args.setting, args.episode[0])
+    default = find_run(args.root, args.run.partition(":")[0]) / "replays"
+    out = (
+        Path(args.out) if args.out else default / f"compare-{args.setting}-ep{args.episode[0]}.rrd"
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    replay.write_compare(out, track, episodes, expert)
+    print(f"wrote {out} ({len(episodes)} episodes + the expert's optimal trajectory)")
     return 0
 
 
@@ -203,8 +338,10 @@ def cmd_runs(args: argparse.Namespace) -> int:
             secs = (datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds()
             dur = f"{secs:.0f} s"
         episodes = (m.get("counts") or {}).get("episodes", 0)
-        print(f"{m['run_id']:<40} {m.get('kind', ''):<8} {m.get('status', ''):<12} "
-              f"{episodes:>9} {(start or '')[:19]:<20} {dur}")  # fmt: skip
+        print(
+            f"{m['run_id']:<40} {m.get('kind', ''):<8} {m.get('status', ''):<12} "
+            f"{episodes:>9} {(start or '')[:19]:<20} {dur}"
+        )
     return 0
 
 
@@ -239,25 +376,45 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("maps", help="list the shipped maps", description=cmd_maps.__doc__)
     p.set_defaults(func=cmd_maps)
 
-    p = sub.add_parser("map", help="show a map and its exact oracle facts",
-                       description=cmd_map.__doc__)  # fmt: skip
+    p = sub.add_parser(
+        "map", help="show a map and its exact oracle facts", description=cmd_map.__doc__
+    )
     p.add_argument("map", nargs="?", default="barto-big", help="shipped name or path (barto-big)")
-    p.add_argument("--setting", default="NS-ZV-D",
-                   help="setting whose initial states seed the oracle (NS-ZV-D)")  # fmt: skip
-    p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND,
-                   help="B of RV starts: velocities in {0..B-1} (5)")  # fmt: skip
-    p.add_argument("--noise", type=float, default=NOISE_PROB,
-                   help="probability that the acceleration is not applied (0.1)")  # fmt: skip
+    p.add_argument(
+        "--setting",
+        default="NS-ZV-D",
+        help="setting whose initial states seed the oracle (NS-ZV-D)",
+    )
+    p.add_argument(
+        "--speed-bound",
+        type=int,
+        default=DEFAULT_SPEED_BOUND,
+        help="B of RV starts: velocities in {0..B-1} (5)",
+    )
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=NOISE_PROB,
+        help="probability that the acceleration is not applied (0.1)",
+    )
     p.set_defaults(func=cmd_map)
 
-    p = sub.add_parser("eval", help="evaluate agents on the six settings, recorded",
-                       description=cmd_eval.__doc__)  # fmt: skip
-    p.add_argument("--agent", action="append", required=True,
-                   help="agent to evaluate, repeatable: random, expert, optimal, "
-                   "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt")  # fmt: skip
+    p = sub.add_parser(
+        "eval", help="evaluate agents on the six settings, recorded", description=cmd_eval.__doc__
+    )
+    p.add_argument(
+        "--agent",
+        action="append",
+        required=True,
+        help="agent to evaluate, repeatable: random, expert, optimal, "
+        "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt",
+    )
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
-    p.add_argument("--settings", default=",".join(EVAL_SETTINGS),
-                   help="comma-separated evaluation settings (all six)")  # fmt: skip
+    p.add_argument(
+        "--settings",
+        default=",".join(EVAL_SETTINGS),
+        help="comma-separated evaluation settings (all six)",
+    )
     p.add_argument("--episodes", type=int, default=10_000, help="episodes per setting (10000)")
     p.add_argument("--seed", type=int, default=0, help="seed of starts and noise (0)")
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
@@ -266,11 +423,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("record", help="train an agent, record everything, evaluate it",
-                       description="Train, record and evaluate an agent.")  # fmt: skip
+    p = sub.add_parser(
+        "record",
+        help="train an agent, record everything, evaluate it",
+        description="Train, record and evaluate an agent.",
+    )
     rsub = p.add_subparsers(dest="learner", metavar="LEARNER", required=True)
-    p = rsub.add_parser("dqn", help="deep Q-learning as in the paper",
-                        description=cmd_record_dqn.__doc__)  # fmt: skip
+    p = rsub.add_parser(
+        "dqn", help="deep Q-learning as in the paper", description=cmd_record_dqn.__doc__
+    )
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
     p.add_argument("--mode", default="NS-N", help="training mode NS-D, NS-N, RS-D, RS-N (NS-N)")
     p.add_argument("--episodes", type=int, default=100_000, help="training episodes (100000)")
@@ -278,22 +439,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--name", help="run id to use instead of a generated one")
     p.add_argument("--num-envs", type=int, default=32, help="episodes stepped together (32)")
-    p.add_argument("--eval-episodes", type=int, default=10_000,
-                   help="evaluation episodes per setting (10000)")  # fmt: skip
-    p.add_argument("--settings", default=",".join(EVAL_SETTINGS),
-                   help="evaluation settings (all six)")  # fmt: skip
+    p.add_argument(
+        "--eval-episodes", type=int, default=10_000, help="evaluation episodes per setting (10000)"
+    )
+    p.add_argument(
+        "--settings", default=",".join(EVAL_SETTINGS), help="evaluation settings (all six)"
+    )
     p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
     p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
     p.set_defaults(func=cmd_record_dqn)
+
+    p = sub.add_parser(
+        "replay",
+        help="render recorded episodes to rerun .rrd files",
+        description=cmd_replay.__doc__,
+    )
+    p.add_argument("run", help="run id (see 'racelog runs')")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--phase", default="eval", help="train or eval (eval)")
+    p.add_argument("--agent", help="only this agent")
+    p.add_argument("--setting", help="only this setting (or training mode)")
+    p.add_argument("--episode", type=int, action="append", help="episode number (repeatable)")
+    p.add_argument("--where", help="extra SQL condition on episodes, e.g. \"outcome = 'crash'\"")
+    p.add_argument("--limit", type=int, help="at most this many episodes")
+    p.add_argument("--out", help="output .rrd (one episode) or folder (default RUN/replays)")
+    p.add_argument(
+        "--compare",
+        nargs="+",
+        metavar="RUN[:AGENT]",
+        help="overlay these runs' (or agents') episode on RUN's, the expert's in black",
+    )
+    p.add_argument("--training", action="store_true", help="write the run's training curves")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("runs", help="list recorded runs", description=cmd_runs.__doc__)
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.set_defaults(func=cmd_runs)
 
-    p = sub.add_parser("query", help="run a DuckDB query over recorded runs",
-                       description=cmd_query.__doc__)  # fmt: skip
-    p.add_argument("name", help="query name in queries/ (success_rate, returns, steps_to_goal, "
-                   "action_quality, training_curve, compare) or SQL text")  # fmt: skip
+    p = sub.add_parser(
+        "query", help="run a DuckDB query over recorded runs", description=cmd_query.__doc__
+    )
+    p.add_argument(
+        "name",
+        help="query name in queries/ (success_rate, returns, steps_to_goal, "
+        "action_quality, training_curve, compare) or SQL text",
+    )
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--run", action="append", help="restrict to this run id (repeatable)")
     p.add_argument("--format", choices=("table", "csv", "json"), default="table")

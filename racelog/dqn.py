@@ -84,9 +84,13 @@ class ReplayBuffer:
 
     def sample(self, rng: np.random.Generator, batch: int):
         idx = rng.integers(0, len(self), batch)
-        return (torch.from_numpy(self.obs[idx]), torch.from_numpy(self.action[idx]),
-                torch.from_numpy(self.reward[idx]), torch.from_numpy(self.next_obs[idx]),
-                torch.from_numpy(self.terminal[idx]))  # fmt: skip
+        return (
+            torch.from_numpy(self.obs[idx]),
+            torch.from_numpy(self.action[idx]),
+            torch.from_numpy(self.reward[idx]),
+            torch.from_numpy(self.next_obs[idx]),
+            torch.from_numpy(self.terminal[idx]),
+        )
 
 
 @dataclass
@@ -114,7 +118,7 @@ class DQNTrainer:
         torch.manual_seed(cfg.seed)
         self.q = QNetwork(input_scale(track))
         self.target = copy.deepcopy(self.q)
-        self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.learning_rate)
+        self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.learning_rate, fused=True)
         self.buffer = ReplayBuffer(cfg.buffer_size)
         self.loss_sum, self.loss_n, self.learning_steps = 0.0, 0, 0
 
@@ -128,8 +132,9 @@ class DQNTrainer:
         loss.backward()
         self.opt.step()
         with torch.no_grad():
-            torch._foreach_lerp_(list(self.target.parameters()), list(self.q.parameters()),
-                                 self.cfg.tau)  # fmt: skip
+            torch._foreach_lerp_(
+                list(self.target.parameters()), list(self.q.parameters()), self.cfg.tau
+            )
         self.loss_sum += loss.detach().item()
         self.loss_n += 1
         self.learning_steps += 1
@@ -165,12 +170,27 @@ class DQNTrainer:
                 if recorder is not None:
                     acc, app = ACTIONS[actions], ACTIONS[applied]
                     recorder.steps(
-                        "train", agent_name, cfg.mode, episode=episode[idx], step=steps[idx],
-                        x=s[:, 0], y=s[:, 1], vx=s[:, 2], vy=s[:, 3], action=actions,
-                        ax=acc[:, 0], ay=acc[:, 1], applied_ax=app[:, 0], applied_ay=app[:, 1],
-                        next_x=res.x, next_y=res.y, next_vx=res.vx, next_vy=res.vy,
-                        reward=res.reward, outcome=res.outcome,
-                    )  # fmt: skip
+                        "train",
+                        agent_name,
+                        cfg.mode,
+                        episode=episode[idx],
+                        step=steps[idx],
+                        x=s[:, 0],
+                        y=s[:, 1],
+                        vx=s[:, 2],
+                        vy=s[:, 3],
+                        action=actions,
+                        ax=acc[:, 0],
+                        ay=acc[:, 1],
+                        applied_ax=app[:, 0],
+                        applied_ay=app[:, 1],
+                        next_x=res.x,
+                        next_y=res.y,
+                        next_vx=res.vx,
+                        next_vy=res.vy,
+                        reward=res.reward,
+                        outcome=res.outcome,
+                    )
                 states[idx] = nxt
                 steps[idx] += 1
                 transitions += len(idx)
@@ -190,11 +210,19 @@ class DQNTrainer:
                 disc = discounted_return(reward_end, steps[fin])
                 if recorder is not None:
                     recorder.episodes(
-                        "train", agent_name, cfg.mode, episode=episode[fin],
-                        start_x=starts[fin, 0], start_y=starts[fin, 1], start_vx=starts[fin, 2],
-                        start_vy=starts[fin, 3], outcome=outcome, steps=steps[fin],
-                        total_reward=reward_end, discounted_return=disc,
-                    )  # fmt: skip
+                        "train",
+                        agent_name,
+                        cfg.mode,
+                        episode=episode[fin],
+                        start_x=starts[fin, 0],
+                        start_y=starts[fin, 1],
+                        start_vx=starts[fin, 2],
+                        start_vy=starts[fin, 3],
+                        outcome=outcome,
+                        steps=steps[fin],
+                        total_reward=reward_end,
+                        discounted_return=disc,
+                    )
                 means, epsilons = [], []
                 for g in disc:  # in finishing order, as if sequential
                     window.append(float(g))
@@ -207,8 +235,12 @@ class DQNTrainer:
                         best_state = copy.deepcopy(self.q.state_dict())
                 if recorder is not None:
                     index = np.arange(done_count - len(disc) + 1, done_count + 1)
-                    recorder.metrics(agent_name, index, epsilon=np.array(epsilons),
-                                     mean_return_100=np.array(means))  # fmt: skip
+                    recorder.metrics(
+                        agent_name,
+                        index,
+                        epsilon=np.array(epsilons),
+                        mean_return_100=np.array(means),
+                    )
                     now = time.perf_counter()
                     if now - t_rate >= 2.0:
                         extra = {}
@@ -234,6 +266,14 @@ class DQNTrainer:
             interrupted = True
         best = QNetwork(input_scale(track))
         best.load_state_dict(best_state)
-        return DQNResult(self.q, best, float(best_mean), best_episode, done_count, transitions,
-                         self.learning_steps, time.perf_counter() - t_start,
-                         interrupted)  # fmt: skip
+        return DQNResult(
+            self.q,
+            best,
+            float(best_mean),
+            best_episode,
+            done_count,
+            transitions,
+            self.learning_steps,
+            time.perf_counter() - t_start,
+            interrupted,
+        )

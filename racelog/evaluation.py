@@ -37,8 +37,9 @@ class Agent:
 def oracle_for(track: Track, speed_bound: int, noise_prob: float) -> Oracle:
     """The oracle over every state reachable from all evaluation starts of a map."""
     setting = Setting(True, True, False, speed_bound, noise_prob)
-    initial = np.concatenate([setting.initial_states(track),
-                              parse_setting("NS-ZV-D").initial_states(track)])  # fmt: skip
+    initial = np.concatenate(
+        [setting.initial_states(track), parse_setting("NS-ZV-D").initial_states(track)]
+    )
     return Oracle.build(track, initial, noise_prob=noise_prob)
 
 
@@ -79,10 +80,16 @@ def noise_draws(k: int, t: int, n: int, seed: int) -> np.ndarray:
 
 
 def run_setting(
-    track: Track, agent: Agent, setting: Setting, k: int, cfg: EvalConfig, recorder=None,
-    sim: Simulator | None = None, features: FeatureTable | None = None,
+    track: Track,
+    agent: Agent,
+    setting: Setting,
+    k: int,
+    cfg: EvalConfig,
+    recorder=None,
+    sim: Simulator | None = None,
+    features: FeatureTable | None = None,
     phase: str = "eval",
-) -> dict[str, np.ndarray]:  # fmt: skip
+) -> dict[str, np.ndarray]:
     """Evaluate one agent on one setting; returns the episode columns (also recorded)."""
     sim = sim or Simulator(track)
     features = features or FeatureTable(track)
@@ -105,13 +112,28 @@ def run_setting(
             cls = oracle.action_class(s, actions) if oracle is not None else None
             acc, app = ACTIONS[actions], ACTIONS[applied]
             recorder.steps(
-                phase, agent.name, setting.name, episode=active, step=np.full(len(s), t),
-                x=s[:, 0], y=s[:, 1], vx=s[:, 2], vy=s[:, 3], action=actions,
-                ax=acc[:, 0], ay=acc[:, 1], applied_ax=app[:, 0], applied_ay=app[:, 1],
-                next_x=res.x, next_y=res.y, next_vx=res.vx, next_vy=res.vy,
-                reward=res.reward, outcome=res.outcome,
+                phase,
+                agent.name,
+                setting.name,
+                episode=active,
+                step=np.full(len(s), t),
+                x=s[:, 0],
+                y=s[:, 1],
+                vx=s[:, 2],
+                vy=s[:, 3],
+                action=actions,
+                ax=acc[:, 0],
+                ay=acc[:, 1],
+                applied_ax=app[:, 0],
+                applied_ay=app[:, 1],
+                next_x=res.x,
+                next_y=res.y,
+                next_vx=res.vx,
+                next_vy=res.vy,
+                reward=res.reward,
+                outcome=res.outcome,
                 **({} if cls is None else {"action_class": cls}),
-            )  # fmt: skip
+            )
         state[active] = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
         steps[active] = t + 1
         done = res.outcome != RUNNING
@@ -119,10 +141,16 @@ def run_setting(
         reward_end[active[done]] = res.reward[done]
         active = active[~done]
     episodes = {
-        "episode": np.arange(n), "start_x": start[:, 0], "start_y": start[:, 1],
-        "start_vx": start[:, 2], "start_vy": start[:, 3], "outcome": outcome, "steps": steps,
-        "total_reward": reward_end, "discounted_return": discounted_return(reward_end, steps),
-    }  # fmt: skip
+        "episode": np.arange(n),
+        "start_x": start[:, 0],
+        "start_y": start[:, 1],
+        "start_vx": start[:, 2],
+        "start_vy": start[:, 3],
+        "outcome": outcome,
+        "steps": steps,
+        "total_reward": reward_end,
+        "discounted_return": discounted_return(reward_end, steps),
+    }
     if recorder is not None:
         recorder.episodes(phase, agent.name, setting.name, **episodes)
     return episodes
@@ -138,9 +166,15 @@ def evaluate(
         setting = parse_setting(name, cfg.speed_bound, cfg.noise_prob)
         for agent in agents:
             out[agent.name, setting.name] = run_setting(
-                track, agent, setting, EVAL_SETTINGS.index(setting.name), cfg, recorder, sim,
+                track,
+                agent,
+                setting,
+                EVAL_SETTINGS.index(setting.name),
+                cfg,
+                recorder,
+                sim,
                 features,
-            )  # fmt: skip
+            )
             if progress is not None:
                 progress(1)
     return out

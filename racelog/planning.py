@@ -125,8 +125,9 @@ class Oracle:
         dead = ~_safe_states(nxt)
         classes = _classify(nxt, steps, dead)
         goal_prob, policy = _max_goal_probability(nxt, noise_prob, tol)
-        return cls(track, index, keys, states, nxt, steps, dead, classes, noise_prob, goal_prob,
-                   policy)  # fmt: skip
+        return cls(
+            track, index, keys, states, nxt, steps, dead, classes, noise_prob, goal_prob, policy
+        )
 
     @property
     def n_states(self) -> int:
@@ -139,9 +140,13 @@ class Oracle:
         x, y, vx, vy = states[:, 0], states[:, 1], states[:, 2], states[:, 3]
         v = dense_index.vbound
         inside = (
-            (x >= 0) & (x < self.track.width) & (y >= 0) & (y < self.track.height)
-            & (np.abs(vx) <= v) & (np.abs(vy) <= v)
-        )  # fmt: skip
+            (x >= 0)
+            & (x < self.track.width)
+            & (y >= 0)
+            & (y < self.track.height)
+            & (np.abs(vx) <= v)
+            & (np.abs(vy) <= v)
+        )
         if inside.all():
             return dense[dense_index.encode(states)]
         out = np.full(len(states), -1, dtype=np.int64)

@@ -53,17 +53,26 @@ STEP_SCHEMA = pa.schema(
     + [(c, pa.int8()) for c in ("action", "ax", "ay", "applied_ax", "applied_ay")]
     + [(c, pa.int16()) for c in ("next_x", "next_y", "next_vx", "next_vy")]
     + [("reward", pa.float32()), ("outcome", _STR), ("action_class", _STR)]
-)  # fmt: skip
+)
 EPISODE_SCHEMA = pa.schema(
     [("run_id", _STR), ("phase", _STR), ("agent", _STR), ("setting", _STR)]
     + [(c, pa.int32()) for c in ("episode", "start_x", "start_y", "start_vx", "start_vy")]
-    + [("outcome", _STR), ("steps", pa.int32()), ("total_reward", pa.float64()),
-       ("discounted_return", pa.float64())]
-)  # fmt: skip
+    + [
+        ("outcome", _STR),
+        ("steps", pa.int32()),
+        ("total_reward", pa.float64()),
+        ("discounted_return", pa.float64()),
+    ]
+)
 METRIC_SCHEMA = pa.schema(
-    [("run_id", _STR), ("agent", _STR), ("metric", _STR), ("index", pa.int64()),
-     ("value", pa.float64())]
-)  # fmt: skip
+    [
+        ("run_id", _STR),
+        ("agent", _STR),
+        ("metric", _STR),
+        ("index", pa.int64()),
+        ("value", pa.float64()),
+    ]
+)
 TABLES = {"steps": STEP_SCHEMA, "metrics": METRIC_SCHEMA, "episodes": EPISODE_SCHEMA}
 MCAP_MESSAGE = {"steps": "StepBatch", "episodes": "EpisodeBatch", "metrics": "MetricBatch"}
 CODED = {"outcome", "action_class"}  # int code columns stored as strings in Parquet
@@ -110,9 +119,13 @@ def versions() -> dict[str, str | None]:
 def git_commit() -> str | None:
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
-            text=True, timeout=5, check=False,
-        )  # fmt: skip
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None
@@ -309,8 +322,9 @@ class Recorder:
                 )
             stamp = time.time_ns()
             for seq, (msg, data) in enumerate(messages):
-                writer.add_message(channels[msg], log_time=stamp, data=data, publish_time=stamp,
-                                   sequence=seq)  # fmt: skip
+                writer.add_message(
+                    channels[msg], log_time=stamp, data=data, publish_time=stamp, sequence=seq
+                )
             writer.finish()
         if commit:
             os.replace(tmp, path)

@@ -38,15 +38,19 @@ def test_training_is_recorded(tmp_path):
     with Recorder(tmp_path, "dqn", {}, 0, track, name="t") as rec:
         res = _train(0, rec)
     assert res.episodes_done == TINY["episodes"]
-    cols, rows = run_query("SELECT count(*), count(DISTINCT episode), max(episode) FROM episodes "
-                           "WHERE phase = 'train'", tmp_path)  # fmt: skip
+    cols, rows = run_query(
+        "SELECT count(*), count(DISTINCT episode), max(episode) FROM episodes "
+        "WHERE phase = 'train'",
+        tmp_path,
+    )
     assert rows == [(150, 150, 149)]
     assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(res.transitions,)]
     assert run_query("SELECT sum(steps) FROM episodes", tmp_path)[1] == [(res.transitions,)]
     names = {r[0] for r in run_query("SELECT DISTINCT metric FROM metrics", tmp_path)[1]}
     assert {"epsilon", "mean_return_100"} <= names
-    eps = run_query("SELECT value FROM metrics WHERE metric = 'epsilon' ORDER BY index",
-                    tmp_path)[1]  # fmt: skip
+    eps = run_query("SELECT value FROM metrics WHERE metric = 'epsilon' ORDER BY index", tmp_path)[
+        1
+    ]
     assert eps[0][0] == pytest.approx(0.999) and eps[-1][0] == pytest.approx(0.999**150)
     curve = run_query("training_curve", tmp_path)[1]
     assert len(curve) == 150
@@ -93,41 +97,85 @@ def test_agent_roundtrip_and_map_check(tmp_path):
 
 
 def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "racelog.cli", *args], capture_output=True,
-                          text=True, **kw)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "racelog.cli", *args], capture_output=True, text=True, **kw
+    )
 
 
 @pytest.mark.slow
 def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
     root = str(tmp_path)
-    p = _cli("record", "dqn", "--map", "barto-small", "--episodes", "200", "--eval-episodes", "30",
-             "--root", root, "--name", "e2e", "--num-envs", "16")  # fmt: skip
+    p = _cli(
+        "record",
+        "dqn",
+        "--map",
+        "barto-small",
+        "--episodes",
+        "200",
+        "--eval-episodes",
+        "30",
+        "--root",
+        root,
+        "--name",
+        "e2e",
+        "--num-envs",
+        "16",
+    )
     assert p.returncode == 0, p.stderr
     assert "goal_rate" in p.stdout and "recorded run e2e" in p.stdout
     m = json.loads((tmp_path / "e2e" / "run.json").read_text())
     assert m["status"] == "finished" and m["training"]["episodes"] == 200
     assert (tmp_path / "e2e" / "agents" / "best.pt").is_file()
-    agents = {r[0] for r in run_query("SELECT DISTINCT agent FROM episodes WHERE phase = 'eval'",
-                                      tmp_path)[1]}  # fmt: skip
+    agents = {
+        r[0]
+        for r in run_query("SELECT DISTINCT agent FROM episodes WHERE phase = 'eval'", tmp_path)[1]
+    }
     assert agents == {"e2e:best", "e2e:final", "expert", "optimal"}
-    p = _cli("eval", "--agent", "e2e:best", "--map", "barto-small", "--episodes", "20",
-             "--settings", "NS-ZV-D", "--root", root, "--name", "again")  # fmt: skip
+    p = _cli(
+        "eval",
+        "--agent",
+        "e2e:best",
+        "--map",
+        "barto-small",
+        "--episodes",
+        "20",
+        "--settings",
+        "NS-ZV-D",
+        "--root",
+        root,
+        "--name",
+        "again",
+    )
     assert p.returncode == 0, p.stderr
-    p = _cli("eval", "--agent", "e2e:best", "--map", "barto-big", "--episodes", "20",
-             "--root", root, "--name", "wrongmap")  # fmt: skip
+    p = _cli(
+        "eval",
+        "--agent",
+        "e2e:best",
+        "--map",
+        "barto-big",
+        "--episodes",
+        "20",
+        "--root",
+        root,
+        "--name",
+        "wrongmap",
+    )
     assert p.returncode == 2 and "trained on map 'barto-small'" in p.stderr
     assert not (tmp_path / "wrongmap").exists()
 
 
-@pytest.mark.parametrize("args, message", [
-    (["record", "dqn", "--mode", "XX-N"], "unknown setting 'XX-N'"),
-    (["record", "dqn", "--mode", "NS-ZV-N"], "unknown mode 'NS-ZV-N'"),
-    (["record", "dqn", "--episodes", "-5"], "--episodes must be positive"),
-    (["record", "dqn", "--map", "nowhere"], "nowhere: no such map"),
-    (["eval", "--agent", "nobody"], "unknown agent 'nobody'"),
-    (["eval", "--agent", "expert", "--settings", "NS-ZV-Q"], "unknown setting 'NS-ZV-Q'"),
-    (["eval", "--agent", "expert", "--episodes", "0"], "--episodes must be positive"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["record", "dqn", "--mode", "XX-N"], "unknown setting 'XX-N'"),
+        (["record", "dqn", "--mode", "NS-ZV-N"], "unknown mode 'NS-ZV-N'"),
+        (["record", "dqn", "--episodes", "-5"], "--episodes must be positive"),
+        (["record", "dqn", "--map", "nowhere"], "nowhere: no such map"),
+        (["eval", "--agent", "nobody"], "unknown agent 'nobody'"),
+        (["eval", "--agent", "expert", "--settings", "NS-ZV-Q"], "unknown setting 'NS-ZV-Q'"),
+        (["eval", "--agent", "expert", "--episodes", "0"], "--episodes must be positive"),
+    ],
+)
 def test_bad_input_is_one_line_and_leaves_no_run(tmp_path, args, message):
     p = _cli(*args, "--root", str(tmp_path))
     assert p.returncode == 2, p.stderr
@@ -137,10 +185,26 @@ def test_bad_input_is_one_line_and_leaves_no_run(tmp_path, args, message):
 
 @pytest.mark.slow
 def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "racelog.cli", "record", "dqn", "--map",
-                             "barto-small", "--episodes", "100000", "--root", str(tmp_path),
-                             "--name", "cc"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "racelog.cli",
+            "record",
+            "dqn",
+            "--map",
+            "barto-small",
+            "--episodes",
+            "100000",
+            "--root",
+            str(tmp_path),
+            "--name",
+            "cc",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while not list((tmp_path / "cc").glob("run-*.mcap")) if (tmp_path / "cc").exists() else True:
         assert time.time() < deadline and proc.poll() is None

@@ -117,22 +117,29 @@ def test_batched_equals_single_many_random_states(name):
     rng = np.random.default_rng(7)
     n = 5000
     states = np.stack(
-        [rng.integers(0, t.width, n), rng.integers(0, t.height, n),
-         rng.integers(-8, 9, n), rng.integers(-8, 9, n)], axis=1,
-    )  # fmt: skip
+        [
+            rng.integers(0, t.width, n),
+            rng.integers(0, t.height, n),
+            rng.integers(-8, 9, n),
+            rng.integers(-8, 9, n),
+        ],
+        axis=1,
+    )
     actions = rng.integers(0, 9, n)
     r = _batched(sim, states, actions)
     for i in range(n):
         m = step_single(t, *(int(v) for v in states[i]), *(int(v) for v in ACTIONS[actions[i]]))
-        assert (r.x[i], r.y[i], r.vx[i], r.vy[i], r.outcome[i]) == (
-            m.x, m.y, m.vx, m.vy, m.outcome)  # fmt: skip
+        assert (r.x[i], r.y[i], r.vx[i], r.vy[i], r.outcome[i]) == (m.x, m.y, m.vx, m.vy, m.outcome)
     assert set(np.unique(r.outcome)) == {RUNNING, GOAL_REACHED, CRASH} or name == "halves"
 
 
 def test_rewards_by_outcome():
     sim = SIMS["goal-before-wall"]
-    r = _batched(sim, [(0, 0, 4, 0), (0, 0, 0, 0), (0, 1, 0, 0)], [action_index(1, 0), NOOP,
-                 action_index(0, 1)])  # fmt: skip
+    r = _batched(
+        sim,
+        [(0, 0, 4, 0), (0, 0, 0, 0), (0, 1, 0, 0)],
+        [action_index(1, 0), NOOP, action_index(0, 1)],
+    )
     assert r.outcome.tolist() == [GOAL_REACHED, RUNNING, CRASH]
     assert r.reward.tolist() == [100.0, 0.0, -50.0]
 

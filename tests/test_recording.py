@@ -79,8 +79,9 @@ def test_returns_and_steps_queries_match_python(recorded):
         )
         goal = ep["outcome"] == 1
         if goal.any():
-            assert stg[key][cols2.index("mean_steps")] == pytest.approx(ep["steps"][goal].mean(),
-                                                                        abs=1e-4)  # fmt: skip
+            assert stg[key][cols2.index("mean_steps")] == pytest.approx(
+                ep["steps"][goal].mean(), abs=1e-4
+            )
 
 
 def test_steps_table_is_consistent_with_episodes(recorded):
@@ -135,15 +136,34 @@ def test_mcap_matches_parquet_message_for_message(recorded):
             assert topics == {"/steps", "/episodes", "/metrics"}
             for _, channel, _, msg in reader.iter_decoded_messages():
                 decoded[channel.topic].append(msg)
-    cols = ["episode", "step", "x", "y", "vx", "vy", "action", "ax", "ay", "applied_ax",
-            "applied_ay", "next_x", "next_y", "next_vx", "next_vy", "reward"]  # fmt: skip
-    from_mcap = {c: np.concatenate([np.asarray(getattr(m, c)) for m in decoded["/steps"]])
-                 for c in cols}  # fmt: skip
+    cols = [
+        "episode",
+        "step",
+        "x",
+        "y",
+        "vx",
+        "vy",
+        "action",
+        "ax",
+        "ay",
+        "applied_ax",
+        "applied_ay",
+        "next_x",
+        "next_y",
+        "next_vx",
+        "next_vy",
+        "reward",
+    ]
+    from_mcap = {
+        c: np.concatenate([np.asarray(getattr(m, c)) for m in decoded["/steps"]]) for c in cols
+    }
     agents = np.concatenate([[m.agent] * len(m.episode) for m in decoded["/steps"]])
     outcome = np.concatenate([np.asarray(m.outcome) for m in decoded["/steps"]])
-    table = duckdb.connect().execute(
-        f"SELECT * FROM read_parquet('{rec.path}/steps/part-*.parquet')"
-    ).fetchnumpy()  # fmt: skip
+    table = (
+        duckdb.connect()
+        .execute(f"SELECT * FROM read_parquet('{rec.path}/steps/part-*.parquet')")
+        .fetchnumpy()
+    )
     assert len(table["x"]) == len(from_mcap["x"]) == rec.counts["steps"]
     for c in cols:
         assert np.array_equal(np.asarray(table[c], dtype=float), from_mcap[c].astype(float)), c
@@ -206,8 +226,11 @@ def test_sigkill_keeps_earlier_data_readable(tmp_path):
     assert total > 0
     [m] = list_runs(tmp_path)
     assert m["status"] == "interrupted"
-    proc = subprocess.run([sys.executable, "-m", "racelog.cli", "runs", "--root", str(tmp_path)],
-                          capture_output=True, text=True)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "racelog.cli", "runs", "--root", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
     assert "victim" in proc.stdout and "interrupted" in proc.stdout
 
 
@@ -230,20 +253,29 @@ def test_truncated_parquet_is_a_clear_error(tmp_path, recorded):
     part = sorted((copy / rec.run_id / "episodes").glob("part-*.parquet"))[-1]
     data = part.read_bytes()
     part.write_bytes(data[: len(data) // 2])
-    proc = subprocess.run([sys.executable, "-m", "racelog.cli", "query", "success_rate", "--root",
-                           str(copy)], capture_output=True, text=True)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "racelog.cli", "query", "success_rate", "--root", str(copy)],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and part.name in proc.stderr
 
 
-@pytest.mark.parametrize("query, message", [
-    ("no_such_query", "unknown query 'no_such_query'"),
-    ("SELECT nope FROM episodes", "query failed"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "query, message",
+    [
+        ("no_such_query", "unknown query 'no_such_query'"),
+        ("SELECT nope FROM episodes", "query failed"),
+    ],
+)
 def test_bad_queries_fail_in_one_line(recorded, query, message):
     root, _, _ = recorded
-    proc = subprocess.run([sys.executable, "-m", "racelog.cli", "query", query, "--root",
-                           str(root)], capture_output=True, text=True)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "racelog.cli", "query", query, "--root", str(root)],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     assert proc.stderr.startswith(f"racelog: error: {message}")
     assert len(proc.stderr.strip().splitlines()) == 1

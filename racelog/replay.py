@@ -1,0 +1,454 @@
+"""Recorded episodes rendered offline to rerun .rrd files, opened later with the `rerun` viewer.
+
+One file per episode (each with its own recording id, so the viewer keeps them
+apart), or one file overlaying several agents from the same initial state
+(the paper's traces figure, with the expert's optimal trajectory in black).
+Everything is sent with rerun's columnar ``send_columns``: a handful of calls
+per episode, not one per step. Coordinates: x = column, y = row (pointing
+down, as in the map file), one cell = one unit.
+"""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from racelog.errors import RacelogError
+from racelog.physics import line_points
+from racelog.track import FREE, GOAL, START, WALL, Track
+
+CELL_COLORS = {
+    WALL: (60, 60, 60),
+    FREE: (235, 235, 230),
+    START: (150, 70, 200),
+    GOAL: (40, 170, 70),
+}
+AGENT_COLORS = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (188, 189, 34),
+    (23, 190, 207),
+    (44, 160, 44),
+]
+EXPERT_COLOR = (0, 0, 0)
+STEP_COLUMNS = [
+    "step",
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "ax",
+    "ay",
+    "applied_ax",
+    "applied_ay",
+    "next_x",
+    "next_y",
+    "next_vx",
+    "next_vy",
+    "reward",
+    "outcome",
+    "action_class",
+]
+
+
+@dataclass
+class Episode:
+    """One recorded episode: its facts and its steps as arrays."""
+
+    run_id: str
+    phase: str
+    agent: str
+    setting: str
+    episode: int
+    outcome: str
+    steps: int
+    total_reward: float
+    discounted_return: float
+    cols: dict[str, np.ndarray]
+
+    @property
+    def label(self) -> str:
+        return f"{self.phase}-{self.agent}-{self.setting}-ep{self.episode}".replace(":", "_")
+
+    def positions(self) -> np.ndarray:
+        """(steps+1, 2) positions: the start, then after each move (the end cell if it ended)."""
+        c = self.cols
+        pts = [(int(c["x"][0]), int(c["y"][0]))]
+        for i in range(len(c["x"])):
+            pts.append(self.move_cells(i)[-1])
+        return np.array(pts, dtype=np.float32)
+
+    def move_cells(self, i: int) -> list[tuple[int, int]]:
+        """Cells move i visits, up to where it ended (goal or crash cell included)."""
+        c = self.cols
+        pts = line_points(
+            int(c["x"][i]), int(c["y"][i]), int(c["next_vx"][i]), int(c["next_vy"][i])
+        )
+        if c["outcome"][i] == "running":
+            return pts
+        # the move ended at the first goal/wall cell on its line
+        return pts[: self._end_index(pts) + 1]
+
+    def _end_index(self, pts: list[tuple[int, int]]) -> int:
+        track = self._track
+        for k, (px, py) in enumerate(pts):
+            if track.cell(px, py) in (WALL, GOAL):
+                return k
+        return len(pts) - 1
+
+    _track: Track | None = None
+
+
+def select_episodes(
+    run: Path,
+    phase: str | None = None,
+    agent: str | None = None,
+    setting: str | None = None,
+    episodes: list[int] | None = None,
+    where: str | None = None,
+    limit: int | None = None,
+) -> list[Episode]:
+    """Episodes of one run matching the filters, with their steps, via DuckDB."""
+    conds, params = [], []
+    for col, val in (("phase", phase), ("agent", agent), ("setting", setting)):
+        if val is not None:
+            conds.append(f"{col} = ?")
+            params.append(val)
+    if episodes:
+        conds.append(f"episode IN ({', '.join('?' * len(episodes))})")
+        params += list(episodes)
+    if where:
+        conds.append(f"({where})")
+    cond = " AND ".join(conds) or "true"
+    con = duckdb.connect()
+    ep_glob, st_glob = str(run / "episodes" / "*.parquet"), str(run / "steps" / "*.parquet")
+    try:
+        con.execute(f"CREATE VIEW episodes AS SELECT * FROM read_parquet('{ep_glob}')")
+        con.execute(f"CREATE VIEW steps AS SELECT * FROM read_parquet('{st_glob}')")
+        sql = (
+            f"SELECT run_id, phase, agent, setting, episode, outcome, steps, total_reward, "
+            f"discounted_return FROM episodes WHERE {cond} "
+            f"ORDER BY phase, agent, setting, episode"
+        )
+        if limit is not None:
+            sql += f" LIMIT {int(limit)}"
+        rows = con.execute(sql, params).fetchall()
+        if not rows:
+            return []
+        con.execute(
+            "CREATE TEMP TABLE chosen (phase VARCHAR, agent VARCHAR, setting VARCHAR, "
+            "episode INTEGER)"
+        )
+        con.executemany("INSERT INTO chosen VALUES (?, ?, ?, ?)", [r[1:5] for r in rows])
+        steps = con.execute(
+            "SELECT s.phase, s.agent, s.setting, s.episode, "
+            + ", ".join(f"s.{c}" for c in STEP_COLUMNS)
+            + " FROM steps s JOIN chosen c USING (phase, agent, setting, episode) "
+            "ORDER BY s.phase, s.agent, s.setting, s.episode, s.step"
+        ).fetchnumpy()
+    except duckdb.Error as exc:
+        raise RacelogError(f"cannot select episodes: {str(exc).splitlines()[0]}") from None
+    finally:
+        con.close()
+    keys = list(
+        zip(steps["phase"], steps["agent"], steps["setting"], steps["episode"], strict=True)
+    )
+    out, lo = [], 0
+    bounds = {}
+    for i in range(1, len(keys) + 1):
+        if i == len(keys) or keys[i] != keys[lo]:
+            bounds[
+                tuple(str(v) if not isinstance(v, (int, np.integer)) else int(v) for v in keys[lo])
+            ] = (lo, i)
+            lo = i
+    for r in rows:
+        lo, hi = bounds[(r[1], r[2], r[3], int(r[4]))]
+        cols = {c: np.asarray(steps[c][lo:hi]) for c in STEP_COLUMNS}
+        cols["outcome"] = np.asarray(cols["outcome"], dtype=str)
+        cols["action_class"] = np.array(["" if v is None else str(v) for v in cols["action_class"]])
+        out.append(
+            Episode(
+                r[0], r[1], r[2], r[3], int(r[4]), r[5], int(r[6]), float(r[7]), float(r[8]), cols
+            )
+        )
+    return out
+
+
+def episode_range(run: Path, phase=None, agent=None, setting=None) -> str:
+    """'lo..hi' of the episode numbers matching the filters, or 'none'."""
+    conds, params = [], []
+    for col, val in (("phase", phase), ("agent", agent), ("setting", setting)):
+        if val is not None:
+            conds.append(f"{col} = ?")
+            params.append(val)
+    sql = (
+        f"SELECT min(episode), max(episode), count(*) FROM "
+        f"read_parquet('{run}/episodes/*.parquet') WHERE {' AND '.join(conds) or 'true'}"
+    )
+    lo, hi, n = duckdb.connect().execute(sql, params).fetchone()
+    return f"{lo}..{hi}" if n else "none"
+
+
+def _log_map(rec: rr.RecordingStream, track: Track) -> None:
+    """The map as an image, one pixel per cell, shifted so cell (x, y) is centred on (x, y)."""
+    palette = np.array([CELL_COLORS[c] for c in range(4)], dtype=np.uint8)
+    rec.log("map", rr.Transform3D(translation=[-0.5, -0.5, 0.0]), static=True)
+    rec.log(
+        "map/cells",
+        rr.Image(
+            palette[track.grid], color_model="RGB", draw_order=-10.0, magnification_filter="Nearest"
+        ),
+        static=True,
+    )
+
+
+def _blueprint(series: list[str]) -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="track", origin="/", contents=["map/**", "episodes/**"]),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="per step", origin="/", contents=series or ["plots/**"]),
+                rrb.TextDocumentView(name="episode", origin="/", contents=["facts/**"]),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="step", play_state="following", state="collapsed"),
+        collapse_panels=True,
+    )
+
+
+def _log_episode(rec: rr.RecordingStream, ep: Episode, base: str, color, trail_only: bool = False):
+    """Columnar logging of one episode on the `step` timeline under entity `base`."""
+    c = ep.cols
+    n = len(c["x"])
+    pos = ep.positions()  # n + 1 rows
+    t_all = np.arange(n + 1)
+    times = [rr.TimeColumn("step", sequence=t_all)]
+    # the car and its trail so far
+    rec.send_columns(
+        f"{base}/car",
+        times,
+        rr.Points2D.columns(
+            positions=pos, colors=np.tile(color, (n + 1, 1)), radii=np.full(n + 1, 0.35)
+        ),
+    )
+    trail = np.concatenate([pos[: k + 1] for k in range(n + 1)])
+    rec.send_columns(
+        f"{base}/trail",
+        times,
+        rr.LineStrips2D.columns(
+            strips=np.split(trail, np.cumsum(np.arange(1, n + 1))),
+            colors=np.tile(color, (n + 1, 1)),
+            radii=np.full(n + 1, 0.08),
+        ),
+    )
+    if trail_only:
+        return
+    t_moves = [rr.TimeColumn("step", sequence=np.arange(1, n + 1))]
+    cells = [ep.move_cells(i) for i in range(n)]
+    flat = np.array([p for cs in cells for p in cs], dtype=np.float32)
+    rec.send_columns(
+        f"{base}/visited",
+        t_moves,
+        rr.Points2D.columns(
+            positions=flat,
+            colors=np.tile((250, 200, 0), (len(flat), 1)),
+            radii=np.full(len(flat), 0.2),
+        ).partition([len(cs) for cs in cells]),
+    )
+    start = np.stack([c["x"], c["y"]], axis=1).astype(np.float32)
+    t_dec = [rr.TimeColumn("step", sequence=np.arange(n))]
+    rec.send_columns(
+        f"{base}/velocity",
+        t_moves,
+        rr.Arrows2D.columns(
+            origins=pos[1:],
+            vectors=np.stack([c["next_vx"], c["next_vy"]], axis=1).astype(np.float32),
+            colors=np.tile((30, 30, 200), (n, 1)),
+        ),
+    )
+    for name, ax, ay, col in (
+        ("chosen_acceleration", "ax", "ay", (0, 160, 220)),
+        ("applied_acceleration", "applied_ax", "applied_ay", (230, 60, 0)),
+    ):
+        rec.send_columns(
+            f"{base}/{name}",
+            t_dec,
+            rr.Arrows2D.columns(
+                origins=start,
+                vectors=np.stack([c[ax], c[ay]], axis=1).astype(np.float32),
+                colors=np.tile(col, (n, 1)),
+            ),
+        )
+    if ep.outcome in ("goal", "crash"):
+        marker = (40, 200, 60) if ep.outcome == "goal" else (220, 20, 20)
+        rec.send_columns(
+            f"{base}/{ep.outcome}",
+            [rr.TimeColumn("step", sequence=[n])],
+            rr.Points2D.columns(
+                positions=pos[-1:], colors=[marker], radii=[0.6], labels=[ep.outcome]
+            ),
+        )
+    speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"])).astype(np.float64)
+    rec.send_columns(
+        f"plots/{ep.label}/reward",
+        t_moves,
+        rr.Scalars.columns(scalars=c["reward"].astype(np.float64)),
+    )
+    rec.send_columns(f"plots/{ep.label}/speed", t_moves, rr.Scalars.columns(scalars=speed))
+    code = {"optimal": 0.0, "secure": 1.0, "fatal": 2.0}
+    if any(c["action_class"]):
+        vals = np.array([code.get(v, np.nan) for v in c["action_class"]])
+        rec.send_columns(f"plots/{ep.label}/action_class", t_dec, rr.Scalars.columns(scalars=vals))
+
+
+def _facts(ep: Episode) -> str:
+    return (
+        f"### {ep.agent} · {ep.setting} · episode {ep.episode}\n\n"
+        f"- run: `{ep.run_id}` ({ep.phase})\n- outcome: **{ep.outcome}**\n"
+        f"- steps: {ep.steps}\n- total reward: {ep.total_reward:g}\n"
+        f"- discounted return: {ep.discounted_return:.3f}\n"
+        f"- start: ({int(ep.cols['x'][0])}, {int(ep.cols['y'][0])}) velocity "
+        f"({int(ep.cols['vx'][0])}, {int(ep.cols['vy'][0])})\n"
+        "- action class plot: 0 optimal, 1 secure, 2 fatal\n"
+    )
+
+
+def _new_recording() -> rr.RecordingStream:
+    return rr.RecordingStream("racelog", recording_id=str(uuid.uuid4()), send_properties=False)
+
+
+def write_episode(path: Path, track: Track, ep: Episode) -> Path:
+    """One episode to one .rrd file."""
+    ep._track = track
+    rec = _new_recording()
+    tmp = path.with_name(f".{path.name}.tmp")
+    rec.save(tmp, default_blueprint=_blueprint([f"plots/{ep.label}/**"]))
+    _log_map(rec, track)
+    rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
+    _log_episode(rec, ep, f"episodes/{ep.label}", AGENT_COLORS[0])
+    rec.flush()
+    rec.disconnect()
+    tmp.replace(path)
+    return path
+
+
+def expert_episode(
+    track: Track, start: tuple[int, int, int, int], setting: str, episode: int
+) -> Episode:
+    """The expert's deterministic optimal trajectory from a state, as an Episode."""
+    from racelog.evaluation import EvalConfig, oracle_for
+    from racelog.physics import ACTIONS, OUTCOMES, RUNNING, Simulator
+
+    cfg = EvalConfig()
+    oracle = oracle_for(track, cfg.speed_bound, cfg.noise_prob)
+    sim, state, rows = Simulator(track), np.array([start], dtype=np.int64), []
+    for t in range(cfg.max_steps):
+        a = oracle.expert_actions(state)
+        r = sim.step(state[:, 0], state[:, 1], state[:, 2], state[:, 3], a)
+        ax, ay = (int(v) for v in ACTIONS[a[0]])
+        rows.append(
+            (
+                t,
+                *state[0],
+                ax,
+                ay,
+                ax,
+                ay,
+                r.x[0],
+                r.y[0],
+                r.vx[0],
+                r.vy[0],
+                r.reward[0],
+                OUTCOMES[r.outcome[0]],
+                "",
+            )
+        )
+        state = np.stack([r.x, r.y, r.vx, r.vy], axis=1)
+        if r.outcome[0] != RUNNING:
+            break
+    cols = {c: np.array([row[i] for row in rows]) for i, c in enumerate(STEP_COLUMNS)}
+    last = rows[-1][14]
+    outcome = "timeout" if last == "running" else last
+    return Episode(
+        "-", "eval", "expert", setting, episode, outcome, len(rows), float(rows[-1][13]), 0.0, cols
+    )
+
+
+def write_compare(
+    path: Path, track: Track, episodes: list[Episode], expert: Episode | None
+) -> Path:
+    """Several agents' episodes from one initial state overlaid; the expert's in black."""
+    rec = _new_recording()
+    tmp = path.with_name(f".{path.name}.tmp")
+    rec.save(tmp, default_blueprint=_blueprint([f"plots/{e.label}/**" for e in episodes]))
+    _log_map(rec, track)
+    lines = ["### traces from one initial state\n"]
+    for i, ep in enumerate(episodes):
+        ep._track = track
+        _log_episode(
+            rec, ep, f"episodes/{ep.label}", AGENT_COLORS[i % len(AGENT_COLORS)], trail_only=True
+        )
+        lines.append(
+            f"- {ep.agent}: {ep.outcome} in {ep.steps} steps, return {ep.discounted_return:.3f}"
+        )
+    if expert is not None:
+        expert._track = track
+        _log_episode(rec, expert, "episodes/expert-optimal", EXPERT_COLOR, trail_only=True)
+        lines.append(f"- optimal (expert, black): {expert.outcome} in {expert.steps} steps")
+    rec.log(
+        "facts/compare", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True
+    )
+    rec.flush()
+    rec.disconnect()
+    tmp.replace(path)
+    return path
+
+
+def write_training(path: Path, run: Path) -> Path:
+    """A run's training metrics as time series on an `episode` timeline."""
+    con = duckdb.connect()
+    try:
+        rows = con.execute(
+            f"SELECT agent, metric, index, value FROM read_parquet('{run}/metrics/*.parquet') "
+            "ORDER BY agent, metric, index"
+        ).fetchnumpy()
+    except duckdb.Error as exc:
+        raise RacelogError(
+            f"cannot read metrics of {run.name}: {str(exc).splitlines()[0]}"
+        ) from None
+    finally:
+        con.close()
+    if len(rows["index"]) == 0:
+        raise RacelogError(f"run {run.name} has no training metrics")
+    rec = _new_recording()
+    tmp = path.with_name(f".{path.name}.tmp")
+    rec.save(
+        tmp,
+        default_blueprint=rrb.Blueprint(rrb.TimeSeriesView(name="training", origin="/training")),
+    )
+    keys = list(zip(rows["agent"], rows["metric"], strict=True))
+    lo = 0
+    for i in range(1, len(keys) + 1):
+        if i == len(keys) or keys[i] != keys[lo]:
+            agent, metric = keys[lo]
+            rec.send_columns(
+                f"training/{agent}/{metric}".replace(":", "_"),
+                [rr.TimeColumn("episode", sequence=rows["index"][lo:i])],
+                rr.Scalars.columns(scalars=rows["value"][lo:i]),
+            )
+            lo = i
+    rec.flush()
+    rec.disconnect()
+    tmp.replace(path)
+    return path
