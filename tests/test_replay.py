@@ -166,7 +166,8 @@ def test_many_episodes_and_compare(run, tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["replay", "nope"], "no run 'nope'"),
     (["replay", "r", "--agent", "nobody"], "no episode of run r matches"),
-    (["replay", "r", "--episode", "999"], "no episode 999 of run r matches the filters (episodes there: 0..39)"),
+    (["replay", "r", "--episode", "999"], "no episode 999 of run r matches the filters "
+     "(episodes there: 0..39)"),
     (["replay", "r", "--where", "no_such_column = 1"], "cannot select episodes"),
 ])  # fmt: skip
 def test_bad_replay_requests(run, tmp_path, args, message):
@@ -179,7 +180,7 @@ def test_bad_replay_requests(run, tmp_path, args, message):
 
 
 @pytest.mark.skipif(
-    shutil.which("vulkaninfo") is None and not Path("/usr/share/vulkan/icd.d").exists(),
+    not list(Path("/usr/share/vulkan/icd.d").glob("lvp_icd*.json")),
     reason="needs Debian's mesa-vulkan-drivers (scripts/test.sh installs it)",
 )
 def test_real_viewer_screenshot_is_not_blank(run, tmp_path):
