@@ -65,6 +65,44 @@ class SavedAgent:
         return act
 
 
+@dataclass
+class LinearPolicy:
+    """A linear classifier as plain arrays: classes[argmax(((x - mean) / scale) W^T + b)]."""
+
+    coef: np.ndarray  # (k, 15)
+    intercept: np.ndarray  # (k,)
+    mean: np.ndarray  # (15,)
+    scale: np.ndarray  # (15,)
+    classes: np.ndarray  # (k,) action indices
+
+    def act(self, features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
+        z = ((features - self.mean) / self.scale) @ self.coef.T + self.intercept
+        return self.classes[np.argmax(z, axis=1)]
+
+
+def save_linear(path_stem: Path, policy: LinearPolicy, track: Track, **meta: Any) -> Path:
+    """Write NAME.npz (plain arrays, no pickle) and NAME.json."""
+    path_stem.parent.mkdir(parents=True, exist_ok=True)
+    npz = path_stem.with_suffix(".npz")
+    np.savez(
+        npz,
+        coef=policy.coef,
+        intercept=policy.intercept,
+        mean=policy.mean,
+        scale=policy.scale,
+        classes=policy.classes,
+    )
+    info = {
+        "format": "racelog-agent-1",
+        "kind": "linear",
+        "features": list(FEATURE_NAMES),
+        "map": {"name": track.name, "sha256": track.sha256},
+        **meta,
+    }
+    path_stem.with_suffix(".json").write_text(json.dumps(info, indent=2))
+    return npz
+
+
 def save_agent(path_stem: Path, network: QNetwork, track: Track, **meta: Any) -> Path:
     """Write NAME.pt and NAME.json; returns the .pt path."""
     path_stem.parent.mkdir(parents=True, exist_ok=True)
@@ -83,25 +121,54 @@ def save_agent(path_stem: Path, network: QNetwork, track: Track, **meta: Any) ->
     return pt
 
 
-def load_agent(path: Path, name: str | None = None) -> SavedAgent:
-    pt = path.with_suffix(".pt")
+def _agent_files(path: Path) -> tuple[Path, Path] | None:
     js = path.with_suffix(".json")
-    if not pt.is_file() or not js.is_file():
-        raise RacelogError(f"{path}: not a saved racelog agent (needs {pt.name} and {js.name})")
+    for suffix in (".pt", ".npz"):
+        if path.with_suffix(suffix).is_file() and js.is_file():
+            return path.with_suffix(suffix), js
+    return None
+
+
+def load_agent(path: Path, name: str | None = None):
+    """A saved agent (MLP or linear) with a ``policy()`` and its metadata ``meta``."""
+    files = _agent_files(path)
+    if files is None:
+        raise RacelogError(
+            f"{path}: not a saved racelog agent (needs NAME.pt or NAME.npz beside NAME.json)"
+        )
+    weights, js = files
     try:
         meta = json.loads(js.read_text())
     except json.JSONDecodeError as exc:
         raise RacelogError(f"{js}: unreadable agent metadata ({exc})") from None
     if meta.get("format") != "racelog-agent-1" or meta.get("features") != list(FEATURE_NAMES):
         raise RacelogError(f"{js}: not a racelog agent or an unknown feature layout")
-    hidden = tuple(meta["layers"][1:-1])
-    net = QNetwork(meta["input_scale"], hidden)
+    if meta.get("kind") == "linear":
+        try:
+            with np.load(weights, allow_pickle=False) as z:
+                lin = LinearPolicy(z["coef"], z["intercept"], z["mean"], z["scale"], z["classes"])
+        except (OSError, ValueError, KeyError) as exc:
+            raise RacelogError(
+                f"{weights}: cannot load agent arrays ({type(exc).__name__})"
+            ) from None
+        return SavedLinear(name or weights.stem, lin, meta)
+    net = QNetwork(meta["input_scale"], tuple(meta["layers"][1:-1]))
     try:
-        state = torch.load(pt, weights_only=True, map_location="cpu")
+        state = torch.load(weights, weights_only=True, map_location="cpu")
         net.load_state_dict(state)
     except Exception as exc:  # torch raises many types for bad files
-        raise RacelogError(f"{pt}: cannot load agent weights ({type(exc).__name__})") from None
-    return SavedAgent(name or pt.stem, net, meta)
+        raise RacelogError(f"{weights}: cannot load agent weights ({type(exc).__name__})") from None
+    return SavedAgent(name or weights.stem, net, meta)
+
+
+@dataclass
+class SavedLinear:
+    name: str
+    linear: LinearPolicy
+    meta: dict[str, Any]
+
+    def policy(self):
+        return self.linear.act
 
 
 def resolve_agent(
@@ -116,17 +183,17 @@ def resolve_agent(
         if not (run / "run.json").is_file():
             raise RacelogError(f"unknown agent {spec!r}: no run {run_id!r} under {root}")
         path = run / "agents" / name
-        if not path.with_suffix(".pt").is_file():
-            have = sorted(p.stem for p in (run / "agents").glob("*.pt"))
+        if _agent_files(path) is None:
+            have = sorted(p.stem for p in (run / "agents").glob("*.json"))
             listing = ", ".join(have) or "none"
             raise RacelogError(f"unknown agent {spec!r}: run {run_id} has agents {listing}")
         label = spec
     else:
         path = Path(spec)
-        if not path.with_suffix(".pt").is_file():
+        if _agent_files(path) is None:
             raise RacelogError(
                 f"unknown agent {spec!r}: use {', '.join(BUILTIN)}, RUN_ID:NAME or a path "
-                "to NAME.pt"
+                "to a saved agent (NAME.pt or NAME.npz)"
             )
         label = path.stem
     saved = load_agent(path)

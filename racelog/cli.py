@@ -320,6 +320,244 @@ def _replay_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_dataset(args: argparse.Namespace) -> int:
+    """Generate one of the paper's expert data sets (Table 2) as Parquet plus a JSON sidecar."""
+    import time
+    from pathlib import Path
+
+    from racelog import datasets
+
+    recipe = datasets.parse_recipe(args.recipe)
+    track = load_map(args.map)
+    out = (
+        Path(args.out)
+        if args.out
+        else datasets.default_path(Path(args.root), track, recipe.name, args.size, args.seed)
+    )
+    t0 = time.perf_counter()
+    cols, counts = datasets.generate(
+        track, recipe, args.size, args.seed, args.speed_bound, args.noise
+    )
+    meta = {
+        "recipe": recipe.name,
+        "map": {"name": track.name, "sha256": track.sha256},
+        "seed": args.seed,
+        "size": args.size,
+        "speed_bound": args.speed_bound,
+        "counts": counts,
+    }
+    datasets.write(out, cols, meta)
+    print(
+        f"wrote {counts['rows']:,} rows of {recipe.name} on {track.name} to {out} "
+        f"in {time.perf_counter() - t0:.1f} s (sampled {counts['sampled']:,}, left out "
+        f"{counts['unsolvable_skipped']:,} with no path to the goal"
+        + (f", {counts['not_unique_skipped']:,} not unique" if recipe.unique else "")
+        + ")"
+    )
+    return 0
+
+
+def _resolve_dataset(spec: str, track, args):
+    """A data set file, or a recipe name generated on the fly (once) under ROOT/datasets."""
+    from pathlib import Path
+
+    from racelog import datasets
+
+    path = Path(spec)
+    if not path.exists() and spec.upper() in datasets.RECIPES:
+        path = datasets.default_path(Path(args.root), track, spec.upper(), args.size, args.seed)
+        if not path.is_file():
+            cols, counts = datasets.generate(
+                track,
+                datasets.parse_recipe(spec),
+                args.size,
+                args.seed,
+                args.speed_bound,
+                args.noise,
+            )
+            datasets.write(
+                path,
+                cols,
+                {
+                    "recipe": spec.upper(),
+                    "map": {"name": track.name, "sha256": track.sha256},
+                    "seed": args.seed,
+                    "size": args.size,
+                    "speed_bound": args.speed_bound,
+                    "counts": counts,
+                },
+            )
+            print(f"generated data set {path}")
+    elif not path.exists():
+        raise RacelogError(
+            f"unknown data set {spec!r}: give a file or a recipe ({', '.join(datasets.RECIPES)})"
+        )
+    return datasets.load(path, track)
+
+
+def cmd_record_imitation(args: argparse.Namespace) -> int:
+    """Train an imitation learner on an expert data set, record it, evaluate its best snapshot."""
+    import shutil
+
+    import torch
+    from tqdm import tqdm
+
+    from racelog.agents import resolve_agent, save_agent, save_linear
+    from racelog.evaluation import Agent
+    from racelog.imitation import (
+        BCConfig,
+        BCTrainer,
+        DAggerConfig,
+        DAggerTrainer,
+        net_policy,
+        train_linear,
+    )
+    from racelog.recording import Recorder
+
+    torch.set_num_threads(1)
+    learner = args.learner
+    track = load_map(args.map)
+    data = _resolve_dataset(args.dataset, track, args)
+    eval_cfg = _eval_config(
+        argparse.Namespace(
+            episodes=args.eval_episodes,
+            seed=args.seed,
+            speed_bound=args.speed_bound,
+            noise=args.noise,
+        ),
+        _split_settings(args.settings),
+    )
+    if args.val_episodes < 1:
+        raise RacelogError(f"--val-episodes must be positive, got {args.val_episodes}")
+    bc_cfg = BCConfig(epochs=args.epochs, seed=args.seed)
+    dagger_cfg = DAggerConfig(iterations=args.iterations)
+    config = {
+        "map": track.name,
+        "learner": learner,
+        "dataset": str(data.path),
+        "dataset_meta": data.meta,
+        "bc": bc_cfg.as_dict(),
+        "dagger": vars(dagger_cfg) if learner == "dagger" else None,
+        "validation": {"episodes": args.val_episodes, "seed": args.seed + 1_000_003},
+        "eval": {"settings": list(eval_cfg.settings), "episodes": eval_cfg.episodes},
+    }
+    with Recorder(args.root, learner, config, args.seed, track, name=args.name) as rec:
+        agents_dir = rec.path / "agents"
+        snapshots = []  # (name, policy)
+        meta = {"run_id": rec.run_id, "learner": learner, "dataset": data.meta.get("recipe")}
+        if learner in ("lr", "lda"):
+            lin = train_linear(learner, data.features, data.actions, args.seed)
+            save_linear(agents_dir / "final", lin, track, name="final", **meta)
+            agree = float(np.mean(lin.act(data.features, None, 0) == data.actions))
+            rec.metrics(learner, 0, train_agreement=agree)
+            snapshots.append(("final", lin.act))
+        else:
+            bc = BCTrainer(track, bc_cfg)
+            feats, acts = data.features, data.actions
+            with tqdm(
+                total=bc_cfg.epochs,
+                desc=f"{learner} pre-train" if learner == "dagger" else learner,
+                unit="epoch",
+            ) as bar:
+                for e in range(1, bc_cfg.epochs + 1):
+                    loss = bc.epoch(feats, acts)
+                    rec.metrics(
+                        learner,
+                        e,
+                        loss=loss,
+                        agreement=bc.agreement(feats, acts),
+                        data_size=len(acts),
+                    )
+                    if learner == "mlp":
+                        name = f"epoch-{e:02d}"
+                        save_agent(agents_dir / name, bc.net, track, name=name, **meta)
+                        snapshots.append((name, net_policy(_copy_net(bc.net))))
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+            if learner == "dagger":
+                dagger = DAggerTrainer(
+                    track,
+                    bc,
+                    dagger_cfg,
+                    data.meta.get("recipe", "RS-RV")[:5],
+                    args.speed_bound,
+                    args.noise,
+                    args.seed,
+                )
+                with tqdm(total=dagger_cfg.iterations, desc="dagger", unit="iter") as bar:
+                    for it in range(1, dagger_cfg.iterations + 1):
+                        states, agree, skipped = dagger.collect(rec)
+                        feats = np.concatenate([feats, dagger.features.of_states(states)])
+                        acts = np.concatenate([acts, dagger.label(states)])
+                        for _ in range(dagger_cfg.epochs_per_iteration):
+                            loss = bc.epoch(feats, acts)
+                        rec.metrics(
+                            learner,
+                            it,
+                            iteration_loss=loss,
+                            rollout_agreement=agree,
+                            data_size=len(acts),
+                            unsolvable_left_out=skipped,
+                        )
+                        name = f"iter-{it:02d}"
+                        save_agent(agents_dir / name, bc.net, track, name=name, **meta)
+                        snapshots.append((name, net_policy(_copy_net(bc.net))))
+                        bar.update(1)
+                        bar.set_postfix(agree=f"{agree:.3f}", data=len(acts), refresh=False)
+        best, scores = _select_snapshot(track, snapshots, args, eval_cfg)
+        for suffix in (".pt", ".npz", ".json"):
+            src = agents_dir / f"{best}{suffix}"
+            if src.is_file():
+                shutil.copyfile(src, agents_dir / f"best{suffix}")
+        rec.note(
+            selection={
+                "chosen": best,
+                "by": "mean goal rate over the settings on the validation seed",
+                "validation_goal_rate": scores,
+            }
+        )
+        if len(scores) > 1:
+            print(f"best snapshot on validation: {best} (mean goal rate {scores[best]:.4f})")
+        agents = [
+            Agent(
+                f"{rec.run_id}:best",
+                resolve_agent(
+                    f"{rec.run_id}:best", track, rec.root, args.speed_bound, args.noise, args.seed
+                ).policy,
+            )
+        ]
+        agents += [
+            resolve_agent(a, track, rec.root, args.speed_bound, args.noise, args.seed)
+            for a in ("expert", "optimal")
+        ]
+        _evaluate_and_print(track, agents, eval_cfg, rec)
+    print(f"recorded run {rec.run_id} in {rec.path}")
+    return 0
+
+
+def _copy_net(net):
+    import copy
+
+    return copy.deepcopy(net).eval()
+
+
+def _select_snapshot(track, snapshots, args, eval_cfg):
+    """Mean goal rate of each snapshot on the validation seed (not recorded); the best name."""
+    from dataclasses import replace
+
+    from racelog.evaluation import Agent, evaluate
+
+    if len(snapshots) == 1:
+        return snapshots[0][0], {snapshots[0][0]: float("nan")}
+    cfg = replace(eval_cfg, episodes=args.val_episodes, seed=args.seed + 1_000_003)
+    scores = {}
+    for name, policy in snapshots:
+        res = evaluate(track, [Agent(name, policy)], cfg)
+        scores[name] = float(np.mean([np.mean(v["outcome"] == 1) for v in res.values()]))
+    best = max(scores, key=lambda k: (scores[k], k))
+    return best, scores
+
+
 def cmd_runs(args: argparse.Namespace) -> int:
     """List the runs under a recordings root."""
     from datetime import datetime
@@ -449,6 +687,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
     p.set_defaults(func=cmd_record_dqn)
 
+    for learner, text in (
+        ("lr", "logistic regression (passive imitation)"),
+        ("lda", "linear discriminant analysis (passive imitation)"),
+        ("mlp", "the paper's MLP on expert labels (passive imitation)"),
+        ("dagger", "DAgger with the MLP (active imitation)"),
+    ):
+        p = rsub.add_parser(learner, help=text, description=cmd_record_imitation.__doc__)
+        p.add_argument(
+            "--dataset",
+            required=True,
+            help="data set file, or a recipe (RS-RV, NS-ZV-T, ...) to generate",
+        )
+        p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
+        p.add_argument("--seed", type=int, default=0, help="seed (0)")
+        p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+        p.add_argument("--name", help="run id to use instead of a generated one")
+        p.add_argument(
+            "--size", type=int, default=100_000, help="rows when generating a recipe (100000)"
+        )
+        p.add_argument(
+            "--epochs", type=int, default=20, help="MLP epochs / DAgger pre-training (20)"
+        )
+        p.add_argument("--iterations", type=int, default=20, help="DAgger iterations (20)")
+        p.add_argument(
+            "--val-episodes",
+            type=int,
+            default=1000,
+            help="validation episodes per setting for picking a snapshot (1000)",
+        )
+        p.add_argument(
+            "--eval-episodes",
+            type=int,
+            default=10_000,
+            help="evaluation episodes per setting (10000)",
+        )
+        p.add_argument("--settings", default=",".join(EVAL_SETTINGS), help="evaluation settings")
+        p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
+        p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
+        p.set_defaults(func=cmd_record_imitation, learner=learner)
+
     p = sub.add_parser(
         "replay",
         help="render recorded episodes to rerun .rrd files",
@@ -471,6 +749,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--training", action="store_true", help="write the run's training curves")
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser(
+        "dataset",
+        help="generate an expert data set (the paper's Table 2)",
+        description=cmd_dataset.__doc__,
+    )
+    p.add_argument("recipe", help="RS-RV, NS-ZV-T, RS-ZV-T, RS-RV-T, RS-RV-E or RS-RV-U")
+    p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
+    p.add_argument("--size", type=int, default=100_000, help="rows (100000)")
+    p.add_argument("--seed", type=int, default=0, help="seed (0)")
+    p.add_argument("--root", default="recordings", help="default output under ROOT/datasets")
+    p.add_argument("--out", help="output .parquet file (a .json sidecar goes beside it)")
+    p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
+    p.add_argument("--noise", type=float, default=NOISE_PROB, help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_dataset)
 
     p = sub.add_parser("runs", help="list recorded runs", description=cmd_runs.__doc__)
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")

@@ -1,0 +1,177 @@
+"""The paper's expert data sets (Table 2), generated batched and labelled by the expert.
+
+Recipes: RS-RV, NS-ZV-T, RS-ZV-T, RS-RV-T, RS-RV-E, RS-RV-U. The start part
+(NS/RS, ZV/RV) says where states are sampled; T adds every state on the
+expert's optimal trajectory to the goal, E adds every optimal action of the
+sampled state (one row each), U keeps only states whose optimal action is
+unique. Labels are the expert's (lowest-index optimal action, computed
+through the exact oracle, which the tests cross-check against A*); states
+with no path to the goal are left out and counted.
+
+A data set is a Parquet file (15 feature columns, ``action``, provenance
+columns ``sample`` and ``t``) with a JSON sidecar ``FILE.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from racelog import __version__
+from racelog.errors import RacelogError
+from racelog.evaluation import oracle_for
+from racelog.features import FEATURE_NAMES, FeatureTable
+from racelog.physics import MAX_STEPS, NOISE_PROB, RUNNING, Simulator
+from racelog.planning import OPTIMAL, UNREACHABLE
+from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
+from racelog.track import Track
+
+RECIPES = ("RS-RV", "NS-ZV-T", "RS-ZV-T", "RS-RV-T", "RS-RV-E", "RS-RV-U")
+FORMAT = "racelog-dataset-1"
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    start: str  # e.g. RS-RV
+    trajectory: bool  # T
+    exhaustive: bool  # E
+    unique: bool  # U
+
+
+def parse_recipe(name: str) -> Recipe:
+    key = name.upper()
+    if key not in RECIPES:
+        raise RacelogError(f"unknown data set recipe {name!r}: use one of {', '.join(RECIPES)}")
+    parts = key.split("-")
+    opts = parts[2] if len(parts) == 3 else ""
+    return Recipe(key, "-".join(parts[:2]), "T" in opts, "E" in opts, "U" in opts)
+
+
+def generate(
+    track: Track,
+    recipe: Recipe,
+    size: int,
+    seed: int,
+    speed_bound: int = DEFAULT_SPEED_BOUND,
+    noise_prob: float = NOISE_PROB,
+) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """``size`` rows of a recipe; returns (columns, counts)."""
+    if size < 1:
+        raise RacelogError(f"--size must be positive, got {size}")
+    oracle = oracle_for(track, speed_bound, noise_prob)
+    setting = parse_setting(f"{recipe.start}-D", speed_bound, noise_prob)
+    sim, rng = Simulator(track), np.random.default_rng(seed)
+    counts = {"sampled": 0, "unsolvable_skipped": 0, "not_unique_skipped": 0}
+    chunks, rows, sample_id = [], 0, 0
+    while rows < size:
+        batch = max(256, min(8192, 2 * (size - rows)))
+        states = setting.sample(track, batch, rng)
+        idx = oracle.lookup(states)
+        counts["sampled"] += batch
+        solvable = oracle.steps[idx] < UNREACHABLE
+        counts["unsolvable_skipped"] += int((~solvable).sum())
+        states, idx = states[solvable], idx[solvable]
+        ids = sample_id + np.arange(len(states))
+        sample_id += batch
+        optimal = oracle.classes[idx] == OPTIMAL
+        if recipe.unique:
+            unique = optimal.sum(axis=1) == 1
+            counts["not_unique_skipped"] += int((~unique).sum())
+            states, ids, optimal = states[unique], ids[unique], optimal[unique]
+        if recipe.exhaustive:
+            s_rep, a = np.nonzero(optimal)
+            chunk = (states[s_rep], a, ids[s_rep], np.zeros(len(a), dtype=np.int64))
+        elif recipe.trajectory:
+            chunk = _trajectories(sim, oracle, states, ids)
+        else:
+            chunk = (states, oracle.expert_actions(states), ids, np.zeros(len(states), np.int64))
+        chunks.append(chunk)
+        rows += len(chunk[1])
+    st = np.concatenate([c[0] for c in chunks])[:size]
+    cols = {
+        name: col
+        for name, col in zip(FEATURE_NAMES, FeatureTable(track).of_states(st).T, strict=True)
+    }
+    cols["action"] = np.concatenate([c[1] for c in chunks])[:size].astype(np.int8)
+    cols["sample"] = np.concatenate([c[2] for c in chunks])[:size].astype(np.int64)
+    cols["t"] = np.concatenate([c[3] for c in chunks])[:size].astype(np.int32)
+    counts["rows"] = size
+    return cols, counts
+
+
+def _trajectories(sim: Simulator, oracle, states: np.ndarray, ids: np.ndarray):
+    """Every state on the expert's trajectory from each state to the goal, batched."""
+    out_s, out_a, out_id, out_t = [], [], [], []
+    cur, cur_id = states, ids
+    for t in range(MAX_STEPS):
+        if len(cur) == 0:
+            break
+        acts = oracle.expert_actions(cur)
+        out_s.append(cur)
+        out_a.append(acts)
+        out_id.append(cur_id)
+        out_t.append(np.full(len(cur), t))
+        res = sim.step(cur[:, 0], cur[:, 1], cur[:, 2], cur[:, 3], acts)
+        run = res.outcome == RUNNING
+        cur = np.stack([res.x, res.y, res.vx, res.vy], axis=1)[run]
+        cur_id = cur_id[run]
+    # Order rows sample by sample, so a size cut keeps whole trajectories first.
+    s, a, i, t = (np.concatenate(v) for v in (out_s, out_a, out_id, out_t))
+    order = np.lexsort((t, i))
+    return s[order], a[order], i[order], t[order]
+
+
+def write(path: Path, cols: dict[str, np.ndarray], meta: dict) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(pa.table(cols), tmp, compression="zstd")
+    tmp.replace(path)
+    sidecar(path).write_text(
+        json.dumps({"format": FORMAT, "racelog": __version__, **meta}, indent=2)
+    )
+    return path
+
+
+def sidecar(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
+
+
+def default_path(root: Path, track: Track, recipe: str, size: int, seed: int) -> Path:
+    return Path(root) / "datasets" / f"{track.name}-{recipe}-{size}-s{seed}.parquet"
+
+
+@dataclass
+class Dataset:
+    path: Path
+    meta: dict
+    features: np.ndarray  # (n, 15) float32
+    actions: np.ndarray  # (n,) int64
+
+
+def load(path: Path, track: Track) -> Dataset:
+    """Read a data set; one clear error if it is not a racelog data set or for another map."""
+    side = sidecar(path)
+    if not path.is_file():
+        raise RacelogError(f"{path}: no such data set file")
+    try:
+        meta = json.loads(side.read_text())
+    except (OSError, json.JSONDecodeError):
+        raise RacelogError(f"{path}: not a racelog data set (no readable {side.name})") from None
+    if meta.get("format") != FORMAT:
+        raise RacelogError(f"{path}: not a racelog data set ({side.name} has no format {FORMAT})")
+    if meta.get("map", {}).get("sha256") != track.sha256:
+        raise RacelogError(
+            f"{path}: data set made on map {meta.get('map', {}).get('name')!r}, not {track.name!r}"
+        )
+    try:
+        table = pq.read_table(path, columns=[*FEATURE_NAMES, "action"])
+    except (pa.ArrowInvalid, OSError, KeyError) as exc:
+        raise RacelogError(f"{path}: not a racelog data set ({str(exc).splitlines()[0]})") from None
+    feats = np.stack([table[c].to_numpy() for c in FEATURE_NAMES], axis=1).astype(np.float32)
+    return Dataset(path, meta, feats, table["action"].to_numpy().astype(np.int64))

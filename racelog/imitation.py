@@ -1,0 +1,223 @@
+"""Imitation of the expert (paper section 4.1): passive (LR, LDA, MLP) and active (DAgger).
+
+Small trainer API in the spirit of the `imitation` library: ``train_linear``
+fits LR or LDA on a data set; ``BCTrainer`` trains the paper's MLP with MSE
+against one-hot expert labels; ``DAggerTrainer`` pre-trains on the data set,
+then each iteration follows the current policy (beta = 0) to collect new
+states, labels them with the expert and retrains on the aggregate.
+
+Choices the paper leaves open (documented in the README): features are
+standardised inside the linear models; the MLP uses Adam (lr 1e-3), batch
+256, the data set's feature scale like DQN's network; DAgger pre-trains for
+the MLP's epochs and rolls out from the data set's start distribution in the
+deterministic model, episodes capped at 1000 steps. Expert labels come from
+the exact oracle's table, so a state is never planned twice.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from racelog.agents import LinearPolicy, QNetwork, input_scale
+from racelog.evaluation import oracle_for
+from racelog.features import FeatureTable
+from racelog.physics import ACTIONS, MAX_STEPS, RUNNING, Simulator
+from racelog.planning import OPTIMAL, UNREACHABLE
+from racelog.recording import discounted_return
+from racelog.settings import parse_setting
+from racelog.track import Track
+
+
+def train_linear(kind: str, features: np.ndarray, actions: np.ndarray, seed: int) -> LinearPolicy:
+    """Fit scikit-learn's LogisticRegression or LDA on standardised features."""
+    from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
+    from sklearn.linear_model import LogisticRegression
+
+    mean = features.mean(axis=0)
+    scale = features.std(axis=0)
+    scale[scale == 0] = 1.0
+    x = (features - mean) / scale
+    if kind == "lr":
+        model = LogisticRegression(max_iter=1000, random_state=seed).fit(x, actions)
+    elif kind == "lda":
+        model = LinearDiscriminantAnalysis().fit(x, actions)
+    else:
+        raise ValueError(kind)
+    coef, intercept = np.atleast_2d(model.coef_), np.atleast_1d(model.intercept_)
+    if len(model.classes_) == 2:  # binary: one score for class 1 against class 0
+        coef, intercept = np.vstack([-coef, coef]) / 2, np.array([-intercept[0], intercept[0]]) / 2
+    return LinearPolicy(
+        coef.astype(np.float64),
+        intercept.astype(np.float64),
+        mean.astype(np.float64),
+        scale.astype(np.float64),
+        model.classes_.astype(np.int64),
+    )
+
+
+def net_policy(net: QNetwork):
+    def act(features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
+        with torch.inference_mode():
+            return net(torch.from_numpy(features)).argmax(dim=1).numpy()
+
+    return act
+
+
+@dataclass
+class BCConfig:
+    epochs: int = 20
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    seed: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class BCTrainer:
+    """The paper's 15x64x64x9 MLP fitted by MSE to one-hot expert actions."""
+
+    def __init__(self, track: Track, cfg: BCConfig):
+        self.cfg = cfg
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.net = QNetwork(input_scale(track))
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, fused=True)
+
+    def epoch(self, features: np.ndarray, actions: np.ndarray) -> float:
+        """One pass over the data in random order; returns the mean loss."""
+        x_all = torch.from_numpy(features)
+        target_all = nn.functional.one_hot(torch.from_numpy(actions), len(ACTIONS)).float()
+        order = torch.from_numpy(self.rng.permutation(len(actions)))
+        total = 0.0
+        bs = self.cfg.batch_size
+        for lo in range(0, len(order), bs):
+            idx = order[lo : lo + bs]
+            loss = nn.functional.mse_loss(self.net(x_all[idx]), target_all[idx])
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            total += loss.detach().item() * len(idx)
+        return total / len(order)
+
+    def agreement(self, features: np.ndarray, actions: np.ndarray) -> float:
+        with torch.inference_mode():
+            pred = self.net(torch.from_numpy(features)).argmax(dim=1).numpy()
+        return float(np.mean(pred == actions))
+
+
+@dataclass
+class DAggerConfig:
+    iterations: int = 20
+    states_per_iteration: int = 5_000
+    epochs_per_iteration: int = 8
+    max_steps: int = MAX_STEPS
+
+
+class DAggerTrainer:
+    """DAgger with beta = 0 around a BCTrainer; rollouts recorded as training episodes."""
+
+    def __init__(
+        self,
+        track: Track,
+        bc: BCTrainer,
+        cfg: DAggerConfig,
+        start: str,
+        speed_bound: int,
+        noise_prob: float,
+        seed: int,
+    ):
+        self.track, self.bc, self.cfg = track, bc, cfg
+        self.setting = parse_setting(f"{start}-D", speed_bound, noise_prob)
+        self.oracle = oracle_for(track, speed_bound, noise_prob)
+        self.sim, self.features = Simulator(track), FeatureTable(track)
+        self.rng = np.random.default_rng([seed, 4242])
+        self.episodes = 0
+
+    def collect(self, recorder=None, agent: str = "dagger") -> tuple[np.ndarray, float, int]:
+        """Follow the current policy until enough states are visited; returns (states,
+        agreement with the expert on them, unsolvable states left out)."""
+        need, got = self.cfg.states_per_iteration, []
+        policy = net_policy(self.bc.net)
+        while sum(len(g) for g in got) < need:
+            n = max(64, (need - sum(len(g) for g in got)) // 8)
+            got.append(self._rollouts(n, policy, recorder, agent))
+        states = np.concatenate(got)[:need]
+        idx = self.oracle.lookup(states)
+        solvable = self.oracle.steps[idx] < UNREACHABLE
+        with torch.inference_mode():
+            pred = self.bc.net(torch.from_numpy(self.features.of_states(states))).argmax(1).numpy()
+        agree = float(np.mean(self.oracle.classes[idx, pred] == OPTIMAL)) if len(idx) else 0.0
+        return states[solvable], agree, int((~solvable).sum())
+
+    def _rollouts(self, n: int, policy: Callable, recorder, agent: str) -> np.ndarray:
+        """n episodes of the current policy from the data set's starts; all visited states."""
+        start = self.setting.sample(self.track, n, self.rng)
+        state, active = start.copy(), np.arange(n)
+        steps = np.zeros(n, dtype=np.int32)
+        outcome, reward_end = np.zeros(n, dtype=np.int8), np.zeros(n)
+        visited = []
+        ep_ids = self.episodes + np.arange(n)
+        for t in range(self.cfg.max_steps):
+            if len(active) == 0:
+                break
+            s = state[active]
+            visited.append(s)
+            acts = policy(self.features.of_states(s), s, t)
+            res = self.sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], acts)
+            if recorder is not None:
+                acc = ACTIONS[acts]
+                recorder.steps(
+                    "train",
+                    agent,
+                    self.setting.name,
+                    episode=ep_ids[active],
+                    step=np.full(len(s), t),
+                    x=s[:, 0],
+                    y=s[:, 1],
+                    vx=s[:, 2],
+                    vy=s[:, 3],
+                    action=acts,
+                    ax=acc[:, 0],
+                    ay=acc[:, 1],
+                    applied_ax=acc[:, 0],
+                    applied_ay=acc[:, 1],
+                    next_x=res.x,
+                    next_y=res.y,
+                    next_vx=res.vx,
+                    next_vy=res.vy,
+                    reward=res.reward,
+                    outcome=res.outcome,
+                    action_class=self.oracle.action_class(s, acts),
+                )
+            state[active] = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
+            steps[active] = t + 1
+            done = res.outcome != RUNNING
+            outcome[active[done]] = res.outcome[done]
+            reward_end[active[done]] = res.reward[done]
+            active = active[~done]
+        if recorder is not None:
+            recorder.episodes(
+                "train",
+                agent,
+                self.setting.name,
+                episode=ep_ids,
+                start_x=start[:, 0],
+                start_y=start[:, 1],
+                start_vx=start[:, 2],
+                start_vy=start[:, 3],
+                outcome=outcome,
+                steps=steps,
+                total_reward=reward_end,
+                discounted_return=discounted_return(reward_end, steps),
+            )
+        self.episodes += n
+        return np.concatenate(visited)
+
+    def label(self, states: np.ndarray) -> np.ndarray:
+        return self.oracle.expert_actions(states)
