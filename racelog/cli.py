@@ -496,7 +496,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
                             it,
                             iteration_loss=loss,
                             rollout_agreement=agree,
-                            data_size=len(acts),
+                            iteration_data_size=len(acts),
                             unsolvable_left_out=skipped,
                         )
                         name = f"iter-{it:02d}"
