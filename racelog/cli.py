@@ -99,6 +99,19 @@ def _evaluate_and_print(track, agents, cfg, rec) -> None:
     print(format_table(keep, [tuple(r[i] for i in idx) for r in rows]))
 
 
+def _write_replays(rec, track, k: int) -> None:
+    """Replays of the first k evaluation episodes per agent and setting into RUN/replays."""
+    from racelog import replay
+
+    if k <= 0:
+        return
+    rec.flush()
+    episodes = replay.select_episodes(rec.path, "eval", where=f"episode < {int(k)}")
+    for ep in episodes:
+        replay.write_episode(rec.path / "replays" / f"{ep.label}.rrd", track, ep)
+    print(f"wrote {len(episodes)} replays to {rec.path / 'replays'} (open with: rerun FILE.rrd)")
+
+
 def _query_text(name: str) -> str:
     from racelog.queries import QUERIES_DIR
 
@@ -127,6 +140,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     }
     with Recorder(args.root, "eval", config, args.seed, track, name=args.name) as rec:
         _evaluate_and_print(track, agents, cfg, rec)
+        _write_replays(rec, track, args.replays)
     print(f"recorded run {rec.run_id} in {rec.path}")
     return 0
 
@@ -232,6 +246,7 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
             for a in ("expert", "optimal")
         ]
         _evaluate_and_print(track, agents, eval_cfg, rec)
+        _write_replays(rec, track, args.replays)
     print(f"recorded run {rec.run_id} in {rec.path}")
     return 0
 
@@ -531,6 +546,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
             for a in ("expert", "optimal")
         ]
         _evaluate_and_print(track, agents, eval_cfg, rec)
+        _write_replays(rec, track, args.replays)
     print(f"recorded run {rec.run_id} in {rec.path}")
     return 0
 
@@ -659,6 +675,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", help="run id to use instead of a generated one")
     p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
     p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
+    p.add_argument(
+        "--replays",
+        type=int,
+        default=0,
+        metavar="K",
+        help="write .rrd replays of the first K eval episodes per agent and setting",
+    )
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
@@ -685,6 +708,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
     p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
+    p.add_argument(
+        "--replays",
+        type=int,
+        default=0,
+        metavar="K",
+        help="write .rrd replays of the first K eval episodes per agent and setting",
+    )
     p.set_defaults(func=cmd_record_dqn)
 
     for learner, text in (
@@ -725,6 +755,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--settings", default=",".join(EVAL_SETTINGS), help="evaluation settings")
         p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
         p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
+        p.add_argument(
+            "--replays",
+            type=int,
+            default=0,
+            metavar="K",
+            help="write .rrd replays of the first K eval episodes per agent and setting",
+        )
         p.set_defaults(func=cmd_record_imitation, learner=learner)
 
     p = sub.add_parser(

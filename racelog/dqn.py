@@ -53,6 +53,7 @@ class DQNConfig:
     eps_end: float = 1e-4
     max_steps: int = MAX_STEPS  # step cap of a training episode
     best_window: int = 100
+    q_init: float = 0.0  # initial bias of the output layer (optimistic if > 0)
     noise_prob: float = NOISE_PROB
     speed_bound: int = DEFAULT_SPEED_BOUND
 
@@ -117,6 +118,8 @@ class DQNTrainer:
         self.rng = np.random.default_rng(cfg.seed)
         torch.manual_seed(cfg.seed)
         self.q = QNetwork(input_scale(track))
+        with torch.no_grad():
+            self.q.net[-1].bias.fill_(cfg.q_init)
         self.target = copy.deepcopy(self.q)
         self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.learning_rate, fused=True)
         self.buffer = ReplayBuffer(cfg.buffer_size)
