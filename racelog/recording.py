@@ -19,11 +19,13 @@ from __future__ import annotations
 import json
 import os
 import platform
+import queue
 import re
 import secrets
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -214,6 +216,13 @@ class Recorder:
             "counts": self.counts,
             "flush_seconds": flush_seconds,
         }
+        self._manifest_lock = threading.Lock()
+        self._writer_error: Exception | None = None
+        self._queue: queue.Queue = queue.Queue(maxsize=2)
+        self._writer = threading.Thread(
+            target=self._drain, name=f"racelog-writer-{self.run_id}", daemon=True
+        )
+        self._writer.start()
         for table, schema in TABLES.items():  # empty parts: SQL over the run binds from the start
             self._write_parquet(table, schema.empty_table(), 0)
         self._write_manifest()
@@ -228,7 +237,7 @@ class Recorder:
         buf.chunks.append(({"run_id": self.run_id, **constants}, columns))
         buf.rows += n
         if buf.rows >= self.max_rows or time.monotonic() - self._last_flush >= self.flush_seconds:
-            self.flush()
+            self._enqueue()
 
     def steps(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
         self.add("steps", {"phase": phase, "agent": agent, "setting": setting}, columns)
@@ -244,27 +253,58 @@ class Recorder:
             self.add("metrics", {"agent": agent, "metric": metric}, {"index": idx, "value": vals})
 
     def flush(self) -> None:
-        """Write everything buffered: one Parquet part per table, one MCAP part."""
+        """Write everything buffered and wait until it is on disk."""
+        self._enqueue()
+        self._sync()
+
+    def _enqueue(self) -> None:
+        """Hand the buffers to the writer thread (at most two parts wait: bounded memory)."""
         self._last_flush = time.monotonic()
+        self._raise_writer_error()
         if not any(b.rows for b in self.buffers.values()):
-            self._heartbeat()
+            self._queue.put(None)  # heartbeat only
             return
         self.parts += 1
+        job, self.buffers = (self.parts, self.buffers), {t: _Buffer() for t in TABLES}
+        self._queue.put(job)
+
+    def _sync(self) -> None:
+        self._queue.join()
+        self._raise_writer_error()
+
+    def _raise_writer_error(self) -> None:
+        if self._writer_error is not None:
+            raise RacelogError(f"writing run {self.run_id} failed: {self._writer_error}")
+
+    def _drain(self) -> None:
+        while True:
+            job = self._queue.get()
+            try:
+                if job == "stop":
+                    return
+                if job is not None and self._writer_error is None:
+                    self._write_part(*job)
+                self._heartbeat()
+            except Exception as exc:  # surfaced in the recording thread
+                self._writer_error = exc
+            finally:
+                self._queue.task_done()
+
+    def _write_part(self, part: int, buffers: dict[str, _Buffer]) -> None:
+        """One Parquet part per table and one MCAP part, committed steps first."""
         messages, staged = [], []
-        for table, buf in self.buffers.items():
+        for table, buf in buffers.items():
             if not buf.rows:
                 continue
             arrow = pa.concat_tables([self._arrow(table, c, cols) for c, cols in buf.chunks])
-            staged.append(self._write_parquet(table, arrow, self.parts, commit=False))
+            staged.append(self._write_parquet(table, arrow, part, commit=False))
             messages += self._messages(table, buf.chunks)
-        staged.append(self._write_mcap(messages, self.parts, commit=False))
+        staged.append(self._write_mcap(messages, part, commit=False))
         # Commit steps before episodes: an episode row never shows without its steps.
         for tmp, final in staged:
             os.replace(tmp, final)
-        for table, buf in self.buffers.items():
+        for table, buf in buffers.items():
             self.counts[table] += buf.rows
-            self.buffers[table] = _Buffer()
-        self._heartbeat()
 
     def _arrow(self, table: str, constants: dict[str, str], cols: dict[str, np.ndarray]):
         schema = TABLES[table]
@@ -332,8 +372,9 @@ class Recorder:
 
     # -- manifest --------------------------------------------------------------------------
     def _write_manifest(self) -> None:
-        data = json.dumps(self.manifest, indent=2, default=_json_default).encode()
-        write_atomic(self.path / "run.json", data)
+        with self._manifest_lock:
+            data = json.dumps(self.manifest, indent=2, default=_json_default).encode()
+            write_atomic(self.path / "run.json", data)
 
     def _heartbeat(self) -> None:
         self.manifest["heartbeat_at"] = now_iso()
@@ -349,7 +390,11 @@ class Recorder:
         self._write_manifest()
 
     def close(self, status: str = "finished", error: str | None = None) -> None:
-        self.flush()
+        try:
+            self.flush()
+        finally:
+            self._queue.put("stop")
+            self._writer.join()
         self.manifest["status"] = status
         self.manifest["finished_at"] = now_iso()
         if error:
