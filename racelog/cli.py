@@ -107,8 +107,9 @@ def _write_replays(rec, track, k: int) -> None:
         return
     rec.flush()
     episodes = replay.select_episodes(rec.path, "eval", where=f"episode < {int(k)}")
-    for ep in episodes:
-        replay.write_episode(rec.path / "replays" / f"{ep.label}.rrd", track, ep)
+    replay.write_episodes(
+        track, [(rec.path / "replays" / f"{ep.label}.rrd", ep) for ep in episodes]
+    )
     print(f"wrote {len(episodes)} replays to {rec.path / 'replays'} (open with: rerun FILE.rrd)")
 
 
@@ -283,9 +284,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     else:
         folder = Path(args.out) if args.out else run / "replays"
         paths = [folder / f"{ep.label}.rrd" for ep in episodes]
-    for ep, path in zip(episodes, paths, strict=True):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        replay.write_episode(path, track, ep)
+    for path in {p.parent for p in paths}:
+        path.mkdir(parents=True, exist_ok=True)
+    replay.write_episodes(track, list(zip(paths, episodes, strict=True)))
     where = paths[0] if len(paths) == 1 else paths[0].parent
     print(f"wrote {len(paths)} replay file(s) to {where}  (open with: rerun {paths[0]})")
     return 0

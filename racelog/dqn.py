@@ -10,7 +10,8 @@ What it leaves open is chosen here (DQNConfig), after the authors' own DQN
 library defaults: Adam with lr 5e-4, batch 64, a soft target update with tau
 1e-3 after every learning step, one learning step per 10 transitions,
 learning from 1,000 stored transitions on, and training episodes capped at
-1000 steps (a capped episode is truncated, not terminal). The "return" of
+200 steps (a capped episode is truncated, not terminal; evaluation keeps
+1000). The "return" of
 `best` is the discounted return (gamma 0.99) of an episode. To use the batched
 simulator, `num_envs` episodes run side by side (as with vectorised envs in
 CleanRL / SB3); epsilon still decays once per finished episode.
@@ -29,7 +30,7 @@ from torch import nn
 
 from racelog.agents import QNetwork, input_scale
 from racelog.features import N_FEATURES, FeatureTable
-from racelog.physics import ACTIONS, GAMMA, MAX_STEPS, NOISE_PROB, RUNNING, Simulator, apply_noise
+from racelog.physics import ACTIONS, GAMMA, NOISE_PROB, RUNNING, Simulator, apply_noise
 from racelog.recording import discounted_return
 from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
 from racelog.track import Track
@@ -51,7 +52,7 @@ class DQNConfig:
     eps_start: float = 1.0
     eps_decay: float = 0.999  # per finished episode
     eps_end: float = 1e-4
-    max_steps: int = MAX_STEPS  # step cap of a training episode
+    max_steps: int = 200  # step cap of a training episode (evaluation keeps 1000)
     best_window: int = 100
     q_init: float = 0.0  # initial bias of the output layer (optimistic if > 0)
     noise_prob: float = NOISE_PROB

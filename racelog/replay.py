@@ -385,6 +385,15 @@ def expert_episode(
     )
 
 
+def write_episodes(track: Track, jobs: list[tuple[Path, Episode]], workers: int = 2) -> None:
+    """Many episode files; rerun's writers release the GIL, so threads overlap them."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        for _ in pool.map(lambda job: write_episode(job[0], track, job[1]), jobs):
+            pass
+
+
 def write_compare(
     path: Path, track: Track, episodes: list[Episode], expert: Episode | None
 ) -> Path:
