@@ -131,6 +131,14 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
         for r in run_query("SELECT DISTINCT agent FROM episodes WHERE phase = 'eval'", tmp_path)[1]
     }
     assert agents == {"e2e:best", "e2e:final", "expert", "optimal"}
+    p = _cli("replay", "e2e", "--root", root, "--training")
+    assert p.returncode == 0, p.stderr
+    import rerun.chunk as rrc
+
+    paths = {
+        c.entity_path for c in rrc.RrdReader(tmp_path / "e2e" / "replays" / "training.rrd").stream()
+    }
+    assert {"/training/dqn/mean_return_100", "/training/dqn/epsilon"} <= paths
     p = _cli(
         "eval",
         "--agent",
