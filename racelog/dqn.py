@@ -26,7 +26,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from torch import nn
 
 from racelog.agents import QNetwork, input_scale
 from racelog.features import N_FEATURES, FeatureTable
@@ -60,6 +59,31 @@ class DQNConfig:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+def mlp_forward(params: list[torch.Tensor], scale: float, x: torch.Tensor):
+    """Q-values of the 15x64x64x9 ReLU MLP from its parameter list; also the activations."""
+    w1, b1, w2, b2, w3, b3 = params
+    x = x / scale
+    h1 = torch.relu(torch.addmm(b1, x, w1.t()))
+    h2 = torch.relu(torch.addmm(b2, h1, w2.t()))
+    return torch.addmm(b3, h2, w3.t()), (x, h1, h2)
+
+
+def mlp_mse_grads(params, scale: float, obs, act, target) -> float:
+    """Set ``p.grad`` to the gradient of mean((Q(obs)[act] - target)^2); return the loss."""
+    w1, b1, w2, b2, w3, b3 = params
+    q, (x, h1, h2) = mlp_forward(params, scale, obs)
+    rows = torch.arange(len(act))
+    err = q[rows, act] - target
+    dq = torch.zeros_like(q)
+    dq[rows, act] = err * (2.0 / len(act))
+    dh2 = (dq @ w3) * (h2 > 0)
+    dh1 = (dh2 @ w2) * (h1 > 0)
+    grads = (dh1.t() @ x, dh1.sum(0), dh2.t() @ h1, dh2.sum(0), dq.t() @ h2, dq.sum(0))
+    for p, g in zip(params, grads, strict=True):
+        p.grad = g
+    return float((err * err).mean())
 
 
 class ReplayBuffer:
@@ -123,23 +147,27 @@ class DQNTrainer:
             self.q.net[-1].bias.fill_(cfg.q_init)
         self.target = copy.deepcopy(self.q)
         self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.learning_rate, fused=True)
+        self._params = list(self.q.parameters())  # W1, b1, W2, b2, W3, b3
+        self._target_params = list(self.target.parameters())
+        self._scale = float(self.q.input_scale)
         self.buffer = ReplayBuffer(cfg.buffer_size)
         self.loss_sum, self.loss_n, self.learning_steps = 0.0, 0, 0
 
     def learn(self) -> None:
+        """One MSE step on a replay batch against the target network, then a soft update.
+
+        The gradient of this tiny MLP is written out by hand (a few matmuls):
+        on these CPUs autograd's and nn.Module's per-call overhead cost several
+        times the arithmetic. ``test_dqn`` checks it against autograd.
+        """
         obs, act, rew, nxt, term = self.buffer.sample(self.rng, self.cfg.batch_size)
         with torch.no_grad():
-            target = rew + self.cfg.gamma * (1.0 - term) * self.target(nxt).max(dim=1).values
-        q = self.q(obs).gather(1, act[:, None])[:, 0]
-        loss = nn.functional.mse_loss(q, target)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
-        with torch.no_grad():
-            torch._foreach_lerp_(
-                list(self.target.parameters()), list(self.q.parameters()), self.cfg.tau
-            )
-        self.loss_sum += loss.detach().item()
+            q_next, _ = mlp_forward(self._target_params, self._scale, nxt)
+            target = rew + self.cfg.gamma * (1.0 - term) * q_next.max(dim=1).values
+            loss = mlp_mse_grads(self._params, self._scale, obs, act, target)
+            self.opt.step()
+            torch._foreach_lerp_(self._target_params, self._params, self.cfg.tau)
+        self.loss_sum += loss
         self.loss_n += 1
         self.learning_steps += 1
 

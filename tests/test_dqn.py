@@ -225,3 +225,22 @@ def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
     assert (tmp_path / "cc" / "agents" / "final.pt").is_file()
     n = run_query("SELECT count(*) FROM episodes", tmp_path)[1][0][0]
     assert n == m["counts"]["episodes"] > 0
+
+
+def test_hand_written_gradient_matches_autograd():
+    from racelog.dqn import mlp_mse_grads
+
+    torch.manual_seed(0)
+    net = QNetwork(33.0)
+    params = list(net.parameters())
+    obs = torch.rand(64, 15) * 30
+    act = torch.randint(0, 9, (64,))
+    target = torch.randn(64) * 10
+    q = net(obs).gather(1, act[:, None])[:, 0]
+    loss = torch.nn.functional.mse_loss(q, target)
+    expected = torch.autograd.grad(loss, params)
+    with torch.no_grad():
+        got = mlp_mse_grads(params, 33.0, obs, act, target)
+    assert got == pytest.approx(float(loss), rel=1e-5)
+    for p, g in zip(params, expected, strict=True):
+        assert torch.allclose(p.grad, g, atol=1e-6, rtol=1e-4)
