@@ -56,13 +56,18 @@ class SavedAgent:
     meta: dict[str, Any]
 
     def policy(self):
-        net = self.network.eval()
+        return net_policy(self.network)
 
-        def act(features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
-            with torch.no_grad():
-                return net(torch.from_numpy(features)).argmax(dim=1).numpy()
 
-        return act
+def net_policy(net: QNetwork):
+    """Greedy policy of a Q-network (or of the imitation MLP): argmax over its 9 outputs."""
+    net = net.eval()
+
+    def act(features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
+        with torch.inference_mode():
+            return net(torch.from_numpy(features)).argmax(dim=1).numpy()
+
+    return act
 
 
 @dataclass

@@ -99,6 +99,18 @@ def _evaluate_and_print(track, agents, cfg, rec) -> None:
     print(format_table(keep, [tuple(r[i] for i in idx) for r in rows]))
 
 
+def _evaluate_run_agents(rec, track, args, eval_cfg, names: list[str]) -> None:
+    """How every run ends: its agents beside expert and optimal, the table, the replays."""
+    from racelog.agents import resolve_agent
+
+    specs = [f"{rec.run_id}:{n}" for n in names] + ["expert", "optimal"]
+    agents = [
+        resolve_agent(a, track, rec.root, args.speed_bound, args.noise, args.seed) for a in specs
+    ]
+    _evaluate_and_print(track, agents, eval_cfg, rec)
+    _write_replays(rec, track, args.replays)
+
+
 def _write_replays(rec, track, k: int) -> None:
     """Replays of the first k evaluation episodes per agent and setting into RUN/replays."""
     from racelog import replay
@@ -151,9 +163,8 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from racelog.agents import resolve_agent, save_agent
+    from racelog.agents import save_agent
     from racelog.dqn import DQNConfig, DQNTrainer
-    from racelog.evaluation import Agent
     from racelog.recording import Recorder
 
     torch.set_num_threads(1)
@@ -228,26 +239,7 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
         print(f"agents saved in {rec.path / 'agents'} (best, final)")
         if result.interrupted:
             raise KeyboardInterrupt
-        agents = [
-            Agent(
-                f"{rec.run_id}:best",
-                resolve_agent(
-                    f"{rec.run_id}:best", track, rec.root, args.speed_bound, args.noise, args.seed
-                ).policy,
-            ),
-            Agent(
-                f"{rec.run_id}:final",
-                resolve_agent(
-                    f"{rec.run_id}:final", track, rec.root, args.speed_bound, args.noise, args.seed
-                ).policy,
-            ),
-        ]
-        agents += [
-            resolve_agent(a, track, rec.root, args.speed_bound, args.noise, args.seed)
-            for a in ("expert", "optimal")
-        ]
-        _evaluate_and_print(track, agents, eval_cfg, rec)
-        _write_replays(rec, track, args.replays)
+        _evaluate_run_agents(rec, track, args, eval_cfg, ["best", "final"])
     print(f"recorded run {rec.run_id} in {rec.path}")
     return 0
 
@@ -418,8 +410,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from racelog.agents import resolve_agent, save_agent, save_linear
-    from racelog.evaluation import Agent
+    from racelog.agents import save_agent, save_linear
     from racelog.imitation import (
         BCConfig,
         BCTrainer,
@@ -534,20 +525,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
         )
         if len(scores) > 1:
             print(f"best snapshot on validation: {best} (mean goal rate {scores[best]:.4f})")
-        agents = [
-            Agent(
-                f"{rec.run_id}:best",
-                resolve_agent(
-                    f"{rec.run_id}:best", track, rec.root, args.speed_bound, args.noise, args.seed
-                ).policy,
-            )
-        ]
-        agents += [
-            resolve_agent(a, track, rec.root, args.speed_bound, args.noise, args.seed)
-            for a in ("expert", "optimal")
-        ]
-        _evaluate_and_print(track, agents, eval_cfg, rec)
-        _write_replays(rec, track, args.replays)
+        _evaluate_run_agents(rec, track, args, eval_cfg, ["best"])
     print(f"recorded run {rec.run_id} in {rec.path}")
     return 0
 
@@ -619,6 +597,36 @@ def cmd_query(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_args(p: argparse.ArgumentParser) -> None:
+    """Options every recorded run takes."""
+    p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
+    p.add_argument(
+        "--settings",
+        default=",".join(EVAL_SETTINGS),
+        help="comma-separated evaluation settings (all six)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the run (0)")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--name", help="run id to use instead of a generated one")
+    p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
+    p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
+    p.add_argument(
+        "--replays",
+        type=int,
+        default=0,
+        metavar="K",
+        help="write .rrd replays of the first K eval episodes per agent and setting",
+    )
+
+
+def _record_args(p: argparse.ArgumentParser) -> None:
+    """Options of the record commands: the run's, plus its final evaluation size."""
+    _run_args(p)
+    p.add_argument(
+        "--eval-episodes", type=int, default=10_000, help="evaluation episodes per setting (10000)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="racelog",
@@ -664,25 +672,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="agent to evaluate, repeatable: random, expert, optimal, "
         "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt",
     )
-    p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
-    p.add_argument(
-        "--settings",
-        default=",".join(EVAL_SETTINGS),
-        help="comma-separated evaluation settings (all six)",
-    )
     p.add_argument("--episodes", type=int, default=10_000, help="episodes per setting (10000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of starts and noise (0)")
-    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
-    p.add_argument("--name", help="run id to use instead of a generated one")
-    p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
-    p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
-    p.add_argument(
-        "--replays",
-        type=int,
-        default=0,
-        metavar="K",
-        help="write .rrd replays of the first K eval episodes per agent and setting",
-    )
+    _run_args(p)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
@@ -694,28 +685,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = rsub.add_parser(
         "dqn", help="deep Q-learning as in the paper", description=cmd_record_dqn.__doc__
     )
-    p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
     p.add_argument("--mode", default="NS-N", help="training mode NS-D, NS-N, RS-D, RS-N (NS-N)")
     p.add_argument("--episodes", type=int, default=100_000, help="training episodes (100000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of training and evaluation (0)")
-    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
-    p.add_argument("--name", help="run id to use instead of a generated one")
     p.add_argument("--num-envs", type=int, default=32, help="episodes stepped together (32)")
-    p.add_argument(
-        "--eval-episodes", type=int, default=10_000, help="evaluation episodes per setting (10000)"
-    )
-    p.add_argument(
-        "--settings", default=",".join(EVAL_SETTINGS), help="evaluation settings (all six)"
-    )
-    p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
-    p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
-    p.add_argument(
-        "--replays",
-        type=int,
-        default=0,
-        metavar="K",
-        help="write .rrd replays of the first K eval episodes per agent and setting",
-    )
+    _record_args(p)
     p.set_defaults(func=cmd_record_dqn)
 
     for learner, text in (
@@ -730,10 +703,6 @@ def build_parser() -> argparse.ArgumentParser:
             required=True,
             help="data set file, or a recipe (RS-RV, NS-ZV-T, ...) to generate",
         )
-        p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
-        p.add_argument("--seed", type=int, default=0, help="seed (0)")
-        p.add_argument("--root", default="recordings", help="recordings root (recordings)")
-        p.add_argument("--name", help="run id to use instead of a generated one")
         p.add_argument(
             "--size", type=int, default=100_000, help="rows when generating a recipe (100000)"
         )
@@ -747,22 +716,7 @@ def build_parser() -> argparse.ArgumentParser:
             default=1000,
             help="validation episodes per setting for picking a snapshot (1000)",
         )
-        p.add_argument(
-            "--eval-episodes",
-            type=int,
-            default=10_000,
-            help="evaluation episodes per setting (10000)",
-        )
-        p.add_argument("--settings", default=",".join(EVAL_SETTINGS), help="evaluation settings")
-        p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
-        p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
-        p.add_argument(
-            "--replays",
-            type=int,
-            default=0,
-            metavar="K",
-            help="write .rrd replays of the first K eval episodes per agent and setting",
-        )
+        _record_args(p)
         p.set_defaults(func=cmd_record_imitation, learner=learner)
 
     p = sub.add_parser(

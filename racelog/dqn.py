@@ -29,7 +29,7 @@ import torch
 
 from racelog.agents import QNetwork, input_scale
 from racelog.features import N_FEATURES, FeatureTable
-from racelog.physics import ACTIONS, GAMMA, NOISE_PROB, RUNNING, Simulator, apply_noise
+from racelog.physics import GAMMA, NOISE_PROB, RUNNING, Simulator, apply_noise
 from racelog.recording import discounted_return
 from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
 from racelog.track import Track
@@ -200,28 +200,16 @@ class DQNTrainer:
                 terminal = res.outcome != RUNNING
                 self.buffer.add(obs, actions, res.reward, self.features.of_states(nxt), terminal)
                 if recorder is not None:
-                    acc, app = ACTIONS[actions], ACTIONS[applied]
-                    recorder.steps(
+                    recorder.moves(
                         "train",
                         agent_name,
                         cfg.mode,
-                        episode=episode[idx],
-                        step=steps[idx],
-                        x=s[:, 0],
-                        y=s[:, 1],
-                        vx=s[:, 2],
-                        vy=s[:, 3],
-                        action=actions,
-                        ax=acc[:, 0],
-                        ay=acc[:, 1],
-                        applied_ax=app[:, 0],
-                        applied_ay=app[:, 1],
-                        next_x=res.x,
-                        next_y=res.y,
-                        next_vx=res.vx,
-                        next_vy=res.vy,
-                        reward=res.reward,
-                        outcome=res.outcome,
+                        episode[idx],
+                        steps[idx],
+                        s,
+                        actions,
+                        applied,
+                        res,
                     )
                 states[idx] = nxt
                 steps[idx] += 1

@@ -17,7 +17,7 @@ import numpy as np
 
 from racelog.errors import RacelogError
 from racelog.features import FeatureTable
-from racelog.physics import ACTIONS, MAX_STEPS, RUNNING, Simulator, apply_noise
+from racelog.physics import MAX_STEPS, RUNNING, Simulator, apply_noise
 from racelog.planning import Oracle
 from racelog.recording import discounted_return
 from racelog.settings import EVAL_SETTINGS, Setting, parse_setting
@@ -110,29 +110,8 @@ def run_setting(
         res = sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], applied)
         if recorder is not None:
             cls = oracle.action_class(s, actions) if oracle is not None else None
-            acc, app = ACTIONS[actions], ACTIONS[applied]
-            recorder.steps(
-                phase,
-                agent.name,
-                setting.name,
-                episode=active,
-                step=np.full(len(s), t),
-                x=s[:, 0],
-                y=s[:, 1],
-                vx=s[:, 2],
-                vy=s[:, 3],
-                action=actions,
-                ax=acc[:, 0],
-                ay=acc[:, 1],
-                applied_ax=app[:, 0],
-                applied_ay=app[:, 1],
-                next_x=res.x,
-                next_y=res.y,
-                next_vx=res.vx,
-                next_vy=res.vy,
-                reward=res.reward,
-                outcome=res.outcome,
-                **({} if cls is None else {"action_class": cls}),
+            recorder.moves(
+                phase, agent.name, setting.name, active, t, s, actions, applied, res, cls
             )
         state[active] = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
         steps[active] = t + 1

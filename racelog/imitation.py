@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from racelog.agents import LinearPolicy, QNetwork, input_scale
+from racelog.agents import LinearPolicy, QNetwork, input_scale, net_policy
 from racelog.evaluation import oracle_for
 from racelog.features import FeatureTable
 from racelog.physics import ACTIONS, MAX_STEPS, RUNNING, Simulator
@@ -58,14 +58,6 @@ def train_linear(kind: str, features: np.ndarray, actions: np.ndarray, seed: int
         scale.astype(np.float64),
         model.classes_.astype(np.int64),
     )
-
-
-def net_policy(net: QNetwork):
-    def act(features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
-        with torch.inference_mode():
-            return net(torch.from_numpy(features)).argmax(dim=1).numpy()
-
-    return act
 
 
 @dataclass
@@ -171,29 +163,17 @@ class DAggerTrainer:
             acts = policy(self.features.of_states(s), s, t)
             res = self.sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], acts)
             if recorder is not None:
-                acc = ACTIONS[acts]
-                recorder.steps(
+                recorder.moves(
                     "train",
                     agent,
                     self.setting.name,
-                    episode=ep_ids[active],
-                    step=np.full(len(s), t),
-                    x=s[:, 0],
-                    y=s[:, 1],
-                    vx=s[:, 2],
-                    vy=s[:, 3],
-                    action=acts,
-                    ax=acc[:, 0],
-                    ay=acc[:, 1],
-                    applied_ax=acc[:, 0],
-                    applied_ay=acc[:, 1],
-                    next_x=res.x,
-                    next_y=res.y,
-                    next_vx=res.vx,
-                    next_vy=res.vy,
-                    reward=res.reward,
-                    outcome=res.outcome,
-                    action_class=self.oracle.action_class(s, acts),
+                    ep_ids[active],
+                    t,
+                    s,
+                    acts,
+                    acts,
+                    res,
+                    self.oracle.action_class(s, acts),
                 )
             state[active] = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
             steps[active] = t + 1

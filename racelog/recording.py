@@ -242,6 +242,49 @@ class Recorder:
     def steps(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
         self.add("steps", {"phase": phase, "agent": agent, "setting": setting}, columns)
 
+    def moves(
+        self,
+        phase: str,
+        agent: str,
+        setting: str,
+        episode,
+        step,
+        states: np.ndarray,
+        actions: np.ndarray,
+        applied: np.ndarray,
+        result,
+        action_class=None,
+    ) -> None:
+        """Step rows for one batched move: states (N, 4), chosen and applied action indices,
+        the simulator's StepBatch, and optionally action class codes."""
+        from racelog.physics import ACTIONS
+
+        acc, app = ACTIONS[actions], ACTIONS[applied]
+        extra = {} if action_class is None else {"action_class": action_class}
+        self.steps(
+            phase,
+            agent,
+            setting,
+            episode=episode,
+            step=np.broadcast_to(step, len(states)),
+            x=states[:, 0],
+            y=states[:, 1],
+            vx=states[:, 2],
+            vy=states[:, 3],
+            action=actions,
+            ax=acc[:, 0],
+            ay=acc[:, 1],
+            applied_ax=app[:, 0],
+            applied_ay=app[:, 1],
+            next_x=result.x,
+            next_y=result.y,
+            next_vx=result.vx,
+            next_vy=result.vy,
+            reward=result.reward,
+            outcome=result.outcome,
+            **extra,
+        )
+
     def episodes(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
         self.add("episodes", {"phase": phase, "agent": agent, "setting": setting}, columns)
 
