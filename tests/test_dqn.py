@@ -241,6 +241,6 @@ def test_hand_written_gradient_matches_autograd():
     expected = torch.autograd.grad(loss, params)
     with torch.no_grad():
         got = mlp_mse_grads(params, 33.0, obs, act, target)
-    assert got == pytest.approx(float(loss), rel=1e-5)
+    assert got == pytest.approx(loss.item(), rel=1e-5)
     for p, g in zip(params, expected, strict=True):
         assert torch.allclose(p.grad, g, atol=1e-6, rtol=1e-4)
