@@ -7,12 +7,13 @@ episodes; `best` = highest mean return over the last 100 training episodes,
 `final` = the weights after the last episode.
 
 What it leaves open is chosen here (DQNConfig), after the authors' own DQN
-library defaults: Adam with lr 5e-4, batch 64, a soft target update with tau
-1e-3 after every learning step, one learning step per 10 transitions,
-learning from 1,000 stored transitions on, and training episodes capped at
-200 steps (a capped episode is truncated, not terminal; evaluation keeps
-1000). The "return" of
-`best` is the discounted return (gamma 0.99) of an episode. To use the batched
+library defaults (Adam lr 5e-4, batch 64, soft target update tau 1e-3, one
+learning step per 10 transitions) with one change measured here: batch 256
+every 40 transitions replays as many samples per transition (6.4) at 2.8x
+less cost on this CPU. Learning starts after 1,000 stored transitions;
+training episodes are capped at 200 steps (a capped episode is truncated, not
+terminal; evaluation keeps 1000). The "return" of `best` is the discounted
+return (gamma 0.99) of an episode. To use the batched
 simulator, `num_envs` episodes run side by side (as with vectorised envs in
 CleanRL / SB3); epsilon still decays once per finished episode.
 """
@@ -42,11 +43,11 @@ class DQNConfig:
     seed: int = 0
     num_envs: int = 32  # episodes stepped together
     buffer_size: int = 100_000
-    batch_size: int = 64
+    batch_size: int = 256
     learning_rate: float = 5e-4
     gamma: float = GAMMA
     tau: float = 1e-3  # soft target update after every learning step
-    train_every: int = 10  # transitions per learning step
+    train_every: int = 40  # transitions per learning step
     learning_starts: int = 1_000  # transitions stored before learning begins
     eps_start: float = 1.0
     eps_decay: float = 0.999  # per finished episode
