@@ -83,10 +83,12 @@ class Episode:
     def positions(self) -> np.ndarray:
         """(steps+1, 2) positions: the start, then after each move (the end cell if it ended)."""
         c = self.cols
-        pts = [(int(c["x"][0]), int(c["y"][0]))]
-        for i in range(len(c["x"])):
-            pts.append(self.move_cells(i)[-1])
-        return np.array(pts, dtype=np.float32)
+        pts = np.empty((len(c["x"]) + 1, 2), dtype=np.float32)
+        pts[0] = c["x"][0], c["y"][0]
+        pts[1:, 0], pts[1:, 1] = c["next_x"], c["next_y"]  # p + v' of running moves
+        if len(c["x"]) and c["outcome"][-1] != "running":
+            pts[-1] = self.move_cells(len(c["x"]) - 1)[-1]  # where the last move ended
+        return pts
 
     def move_cells(self, i: int) -> list[tuple[int, int]]:
         """Cells move i visits, up to where it ended (goal or crash cell included)."""
