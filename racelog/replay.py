@@ -20,7 +20,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from racelog.errors import RacelogError
-from racelog.physics import line_points
+from racelog.physics import step_single
 from racelog.track import FREE, GOAL, START, WALL, Track
 
 CELL_COLORS = {
@@ -80,35 +80,21 @@ class Episode:
     def label(self) -> str:
         return f"{self.phase}-{self.agent}-{self.setting}-ep{self.episode}".replace(":", "_")
 
-    def positions(self) -> np.ndarray:
+    def positions(self, track: Track) -> np.ndarray:
         """(steps+1, 2) positions: the start, then after each move (the end cell if it ended)."""
         c = self.cols
         pts = np.empty((len(c["x"]) + 1, 2), dtype=np.float32)
         pts[0] = c["x"][0], c["y"][0]
         pts[1:, 0], pts[1:, 1] = c["next_x"], c["next_y"]  # p + v' of running moves
         if len(c["x"]) and c["outcome"][-1] != "running":
-            pts[-1] = self.move_cells(len(c["x"]) - 1)[-1]  # where the last move ended
+            pts[-1] = self.move_cells(len(c["x"]) - 1, track)[-1]  # where the last move ended
         return pts
 
-    def move_cells(self, i: int) -> list[tuple[int, int]]:
+    def move_cells(self, i: int, track: Track) -> list[tuple[int, int]]:
         """Cells move i visits, up to where it ended (goal or crash cell included)."""
         c = self.cols
-        pts = line_points(
-            int(c["x"][i]), int(c["y"][i]), int(c["next_vx"][i]), int(c["next_vy"][i])
-        )
-        if c["outcome"][i] == "running":
-            return pts
-        # the move ended at the first goal/wall cell on its line
-        return pts[: self._end_index(pts) + 1]
-
-    def _end_index(self, pts: list[tuple[int, int]]) -> int:
-        track = self._track
-        for k, (px, py) in enumerate(pts):
-            if track.cell(px, py) in (WALL, GOAL):
-                return k
-        return len(pts) - 1
-
-    _track: Track | None = None
+        x, y, vx, vy = (int(c[k][i]) for k in ("x", "y", "next_vx", "next_vy"))
+        return list(step_single(track, x, y, vx, vy, 0, 0).visited)  # same line as v' = v
 
 
 def select_episodes(
@@ -229,11 +215,13 @@ def _blueprint(series: list[str]) -> rrb.Blueprint:
     )
 
 
-def _log_episode(rec: rr.RecordingStream, ep: Episode, base: str, color, trail_only: bool = False):
+def _log_episode(
+    rec: rr.RecordingStream, ep: Episode, track: Track, base: str, color, trail_only: bool = False
+):
     """Columnar logging of one episode on the `step` timeline under entity `base`."""
     c = ep.cols
     n = len(c["x"])
-    pos = ep.positions()  # n + 1 rows
+    pos = ep.positions(track)  # n + 1 rows
     t_all = np.arange(n + 1)
     times = [rr.TimeColumn("step", sequence=t_all)]
     # the car and its trail so far
@@ -257,7 +245,7 @@ def _log_episode(rec: rr.RecordingStream, ep: Episode, base: str, color, trail_o
     if trail_only:
         return
     t_moves = [rr.TimeColumn("step", sequence=np.arange(1, n + 1))]
-    cells = [ep.move_cells(i) for i in range(n)]
+    cells = [ep.move_cells(i, track) for i in range(n)]
     flat = np.array([p for cs in cells for p in cs], dtype=np.float32)
     rec.send_columns(
         f"{base}/visited",
@@ -332,13 +320,12 @@ def _new_recording() -> rr.RecordingStream:
 
 def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
-    ep._track = track
     rec = _new_recording()
     tmp = path.with_name(f".{path.name}.tmp")
     rec.save(tmp, default_blueprint=_blueprint([f"plots/{ep.label}/**"]))
     _log_map(rec, track)
     rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
-    _log_episode(rec, ep, f"episodes/{ep.label}", AGENT_COLORS[0])
+    _log_episode(rec, ep, track, f"episodes/{ep.label}", AGENT_COLORS[0])
     rec.flush()
     rec.disconnect()
     tmp.replace(path)
@@ -406,16 +393,13 @@ def write_compare(
     _log_map(rec, track)
     lines = ["### traces from one initial state\n"]
     for i, ep in enumerate(episodes):
-        ep._track = track
-        _log_episode(
-            rec, ep, f"episodes/{ep.label}", AGENT_COLORS[i % len(AGENT_COLORS)], trail_only=True
-        )
+        color = AGENT_COLORS[i % len(AGENT_COLORS)]
+        _log_episode(rec, ep, track, f"episodes/{ep.label}", color, trail_only=True)
         lines.append(
             f"- {ep.agent}: {ep.outcome} in {ep.steps} steps, return {ep.discounted_return:.3f}"
         )
     if expert is not None:
-        expert._track = track
-        _log_episode(rec, expert, "episodes/expert-optimal", EXPERT_COLOR, trail_only=True)
+        _log_episode(rec, expert, track, "episodes/expert-optimal", EXPERT_COLOR, trail_only=True)
         lines.append(f"- optimal (expert, black): {expert.outcome} in {expert.steps} steps")
     rec.log(
         "facts/compare", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True
