@@ -632,6 +632,14 @@ def build_parser() -> argparse.ArgumentParser:
         prog="racelog",
         description="Run, record, query and replay learning experiments on the Racetrack "
         "benchmark (deep Q-learning vs imitation of an optimal A* expert).",
+        epilog="typical use:\n"
+        "  racelog record dqn --mode RS-N            train, record, evaluate (recordings/RUN_ID)\n"
+        "  racelog record dagger --dataset RS-RV     imitation of the A* expert\n"
+        "  racelog runs                              what has been recorded\n"
+        "  racelog query success_rate                SQL in queries/ over all runs\n"
+        "  racelog replay RUN_ID --episode 0         .rrd files; open with: rerun FILE.rrd\n"
+        "'racelog COMMAND --help' explains each command.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"racelog {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
