@@ -375,12 +375,23 @@ def expert_episode(
 
 
 def write_episodes(track: Track, jobs: list[tuple[Path, Episode]], workers: int = 2) -> None:
-    """Many episode files; rerun's writers release the GIL, so threads overlap them."""
-    from concurrent.futures import ThreadPoolExecutor
+    """Many episode files, split over worker processes (rerun's per-file cost is Python-bound)."""
+    if len(jobs) < 64 or workers <= 1:
+        for path, ep in jobs:
+            write_episode(path, track, ep)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
 
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        for _ in pool.map(lambda job: write_episode(job[0], track, job[1]), jobs):
+    chunks = [jobs[i::workers] for i in range(workers)]
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        for _ in pool.map(_write_chunk, [track] * workers, chunks):
             pass
+
+
+def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]]) -> None:
+    for path, ep in jobs:
+        write_episode(path, track, ep)
 
 
 def write_compare(
