@@ -67,14 +67,15 @@ def _split_settings(text: str) -> list[str]:
     return [parse_setting(n).name for n in names]
 
 
-def _eval_config(args: argparse.Namespace, settings: list[str]):
+def _eval_config(args: argparse.Namespace, episodes: int, flag: str = "--episodes"):
+    """The evaluation protocol's config from a command's options."""
     from racelog.evaluation import EvalConfig
 
-    if args.episodes < 1:
-        raise RacelogError(f"--episodes must be positive, got {args.episodes}")
+    if episodes < 1:
+        raise RacelogError(f"{flag} must be positive, got {episodes}")
     return EvalConfig(
-        settings=settings,
-        episodes=args.episodes,
+        settings=_split_settings(args.settings),
+        episodes=episodes,
         seed=args.seed,
         speed_bound=args.speed_bound,
         noise_prob=args.noise,
@@ -137,7 +138,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from racelog.recording import Recorder
 
     track = load_map(args.map)
-    cfg = _eval_config(args, _split_settings(args.settings))
+    cfg = _eval_config(args, args.episodes)
     agents = [
         resolve_agent(a, track, args.root, args.speed_bound, args.noise, args.seed)
         for a in args.agent
@@ -182,15 +183,7 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
         noise_prob=args.noise,
         speed_bound=args.speed_bound,
     )
-    eval_cfg = _eval_config(
-        argparse.Namespace(
-            episodes=args.eval_episodes,
-            seed=args.seed,
-            speed_bound=args.speed_bound,
-            noise=args.noise,
-        ),
-        _split_settings(args.settings),
-    )
+    eval_cfg = _eval_config(args, args.eval_episodes, "--eval-episodes")
     config = {
         "map": track.name,
         "dqn": cfg.as_dict(),
@@ -423,19 +416,17 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     learner = args.learner
+    for flag, value in (
+        ("--val-episodes", args.val_episodes),
+        ("--epochs", args.epochs),
+        ("--iterations", args.iterations),
+        ("--size", args.size),
+    ):
+        if value < 1:
+            raise RacelogError(f"{flag} must be positive, got {value}")
     track = load_map(args.map)
+    eval_cfg = _eval_config(args, args.eval_episodes, "--eval-episodes")
     data = _resolve_dataset(args.dataset, track, args)
-    eval_cfg = _eval_config(
-        argparse.Namespace(
-            episodes=args.eval_episodes,
-            seed=args.seed,
-            speed_bound=args.speed_bound,
-            noise=args.noise,
-        ),
-        _split_settings(args.settings),
-    )
-    if args.val_episodes < 1:
-        raise RacelogError(f"--val-episodes must be positive, got {args.val_episodes}")
     bc_cfg = BCConfig(epochs=args.epochs, seed=args.seed)
     dagger_cfg = DAggerConfig(iterations=args.iterations)
     config = {

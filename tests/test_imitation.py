@@ -176,3 +176,10 @@ def test_record_imitation_end_to_end(tmp_path, learner):
     assert expected | {"best"} == names
     assert m["selection"]["chosen"] in expected
     assert "goal_rate" in p.stdout
+
+
+@pytest.mark.parametrize("flag", ["--epochs", "--iterations", "--val-episodes", "--size"])
+def test_non_positive_counts_fail_before_any_work(tmp_path, flag):
+    p = _cli("record", "dagger", "--dataset", "RS-RV", flag, "0", "--root", str(tmp_path))
+    assert p.returncode == 2 and f"{flag} must be positive, got 0" in p.stderr
+    assert not any(tmp_path.iterdir())  # no data set generated, no run folder
