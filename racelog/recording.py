@@ -154,6 +154,22 @@ def _constant(value: str, n: int) -> pa.Array:
     return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value]))
 
 
+def _merge_runs(chunks):
+    """Concatenate consecutive chunks that share constants and columns (order kept)."""
+    merged = []
+    for constants, cols in chunks:
+        if merged and merged[-1][0] == constants and merged[-1][1][0].keys() == cols.keys():
+            merged[-1][1].append(cols)
+        else:
+            merged.append((constants, [cols]))
+    return [
+        (c, {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]})
+        if len(parts) > 1
+        else (c, parts[0])
+        for c, parts in merged
+    ]
+
+
 @dataclass
 class _Buffer:
     """Pending batches of one table: (constant columns, array columns) pairs."""
@@ -339,9 +355,10 @@ class Recorder:
         for table, buf in buffers.items():
             if not buf.rows:
                 continue
-            arrow = pa.concat_tables([self._arrow(table, c, cols) for c, cols in buf.chunks])
+            chunks = _merge_runs(buf.chunks)
+            arrow = pa.concat_tables([self._arrow(table, c, cols) for c, cols in chunks])
             staged.append(self._write_parquet(table, arrow, part, commit=False))
-            messages += self._messages(table, buf.chunks)
+            messages += self._messages(table, chunks)
         staged.append(self._write_mcap(messages, part, commit=False))
         # Commit steps before episodes: an episode row never shows without its steps.
         for tmp, final in staged:
