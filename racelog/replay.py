@@ -40,6 +40,7 @@ AGENT_COLORS = [
     (23, 190, 207),
     (44, 160, 44),
 ]
+COLOR_NAMES = ["blue", "orange", "red", "purple", "brown", "pink", "olive", "cyan", "green"]
 EXPERT_COLOR = (0, 0, 0)
 STEP_COLUMNS = [
     "step",
@@ -407,7 +408,8 @@ def write_compare(
         color = AGENT_COLORS[i % len(AGENT_COLORS)]
         _log_episode(rec, ep, track, f"episodes/{ep.label}", color, trail_only=True)
         lines.append(
-            f"- {ep.agent}: {ep.outcome} in {ep.steps} steps, return {ep.discounted_return:.3f}"
+            f"- {ep.agent} ({COLOR_NAMES[i % len(COLOR_NAMES)]}): {ep.outcome} in {ep.steps} "
+            f"steps, return {ep.discounted_return:.3f}"
         )
     if expert is not None:
         _log_episode(rec, expert, track, "episodes/expert-optimal", EXPERT_COLOR, trail_only=True)
