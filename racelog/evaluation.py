@@ -79,6 +79,75 @@ def noise_draws(k: int, t: int, n: int, seed: int) -> np.ndarray:
     return np.random.default_rng([seed, k, t + 1]).random(n)
 
 
+@dataclass
+class Rollout:
+    """Episode columns of a batch of episodes, and (if asked) every state they visited."""
+
+    episodes: dict[str, np.ndarray]
+    visited: np.ndarray | None = None
+
+
+def rollout(
+    sim: Simulator,
+    features: FeatureTable,
+    policy: Policy,
+    start: np.ndarray,
+    max_steps: int,
+    noise: Callable[[int], np.ndarray] | None = None,
+    noise_prob: float = 0.0,
+    oracle: Oracle | None = None,
+    recorder=None,
+    tag: tuple[str, str, str] = ("eval", "agent", "setting"),
+    episode_ids: np.ndarray | None = None,
+    keep_states: bool = False,
+) -> Rollout:
+    """Run one episode per start state, all cars together, until each ends or max_steps.
+
+    ``noise(t)`` gives the uniforms of step t for all episodes (None: deterministic);
+    ``oracle`` adds action classes to the recorded steps; ``tag`` is (phase, agent,
+    setting) of the recorded rows; ``episode_ids`` number them (default 0..n-1).
+    """
+    n = len(start)
+    ids = np.arange(n) if episode_ids is None else episode_ids
+    state, active = start.copy(), np.arange(n)
+    outcome = np.zeros(n, dtype=np.int8)  # 0 = timeout unless a move ends the episode
+    steps = np.zeros(n, dtype=np.int32)
+    reward_end = np.zeros(n)
+    visited = []
+    for t in range(max_steps):
+        if len(active) == 0:
+            break
+        s = state[active]
+        if keep_states:
+            visited.append(s)
+        actions = np.asarray(policy(features.of_states(s), s, t), dtype=np.int64)
+        applied = actions if noise is None else apply_noise(actions, noise(t)[active], noise_prob)
+        res = sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], applied)
+        if recorder is not None:
+            cls = None if oracle is None else oracle.action_class(s, actions)
+            recorder.moves(*tag, ids[active], t, s, actions, applied, res, cls)
+        state[active] = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
+        steps[active] = t + 1
+        done = res.outcome != RUNNING
+        outcome[active[done]] = res.outcome[done]
+        reward_end[active[done]] = res.reward[done]
+        active = active[~done]
+    episodes = {
+        "episode": ids,
+        "start_x": start[:, 0],
+        "start_y": start[:, 1],
+        "start_vx": start[:, 2],
+        "start_vy": start[:, 3],
+        "outcome": outcome,
+        "steps": steps,
+        "total_reward": reward_end,
+        "discounted_return": discounted_return(reward_end, steps),
+    }
+    if recorder is not None:
+        recorder.episodes(*tag, **episodes)
+    return Rollout(episodes, np.concatenate(visited) if keep_states and visited else None)
+
+
 def run_setting(
     track: Track,
     agent: Agent,
@@ -91,48 +160,20 @@ def run_setting(
     phase: str = "eval",
 ) -> dict[str, np.ndarray]:
     """Evaluate one agent on one setting; returns the episode columns (also recorded)."""
-    sim = sim or Simulator(track)
-    features = features or FeatureTable(track)
     oracle = None if setting.noisy else oracle_for(track, cfg.speed_bound, cfg.noise_prob)
     n = cfg.episodes
-    start = initial_states(track, setting, k, n, cfg.seed)
-    state = start.copy()
-    active = np.arange(n)
-    outcome = np.zeros(n, dtype=np.int8)  # 0 = timeout unless a move ends the episode
-    steps = np.zeros(n, dtype=np.int32)
-    reward_end = np.zeros(n)
-    for t in range(cfg.max_steps):
-        if len(active) == 0:
-            break
-        s = state[active]
-        actions = np.asarray(agent.policy(features.of_states(s), s, t), dtype=np.int64)
-        applied = apply_noise(actions, noise_draws(k, t, n, cfg.seed)[active], setting.noise)
-        res = sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], applied)
-        if recorder is not None:
-            cls = oracle.action_class(s, actions) if oracle is not None else None
-            recorder.moves(
-                phase, agent.name, setting.name, active, t, s, actions, applied, res, cls
-            )
-        state[active] = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
-        steps[active] = t + 1
-        done = res.outcome != RUNNING
-        outcome[active[done]] = res.outcome[done]
-        reward_end[active[done]] = res.reward[done]
-        active = active[~done]
-    episodes = {
-        "episode": np.arange(n),
-        "start_x": start[:, 0],
-        "start_y": start[:, 1],
-        "start_vx": start[:, 2],
-        "start_vy": start[:, 3],
-        "outcome": outcome,
-        "steps": steps,
-        "total_reward": reward_end,
-        "discounted_return": discounted_return(reward_end, steps),
-    }
-    if recorder is not None:
-        recorder.episodes(phase, agent.name, setting.name, **episodes)
-    return episodes
+    return rollout(
+        sim or Simulator(track),
+        features or FeatureTable(track),
+        agent.policy,
+        initial_states(track, setting, k, n, cfg.seed),
+        cfg.max_steps,
+        noise=(lambda t: noise_draws(k, t, n, cfg.seed)) if setting.noisy else None,
+        noise_prob=setting.noise,
+        oracle=oracle,
+        recorder=recorder,
+        tag=(phase, agent.name, setting.name),
+    ).episodes
 
 
 def evaluate(

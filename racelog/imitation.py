@@ -24,11 +24,10 @@ import torch
 from torch import nn
 
 from racelog.agents import LinearPolicy, QNetwork, input_scale, net_policy
-from racelog.evaluation import oracle_for
+from racelog.evaluation import oracle_for, rollout
 from racelog.features import FeatureTable
-from racelog.physics import ACTIONS, MAX_STEPS, RUNNING, Simulator
+from racelog.physics import ACTIONS, MAX_STEPS, Simulator
 from racelog.planning import OPTIMAL, UNREACHABLE
-from racelog.recording import discounted_return
 from racelog.settings import parse_setting
 from racelog.track import Track
 
@@ -150,54 +149,20 @@ class DAggerTrainer:
     def _rollouts(self, n: int, policy: Callable, recorder, agent: str) -> np.ndarray:
         """n episodes of the current policy from the data set's starts; all visited states."""
         start = self.setting.sample(self.track, n, self.rng)
-        state, active = start.copy(), np.arange(n)
-        steps = np.zeros(n, dtype=np.int32)
-        outcome, reward_end = np.zeros(n, dtype=np.int8), np.zeros(n)
-        visited = []
-        ep_ids = self.episodes + np.arange(n)
-        for t in range(self.cfg.max_steps):
-            if len(active) == 0:
-                break
-            s = state[active]
-            visited.append(s)
-            acts = policy(self.features.of_states(s), s, t)
-            res = self.sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], acts)
-            if recorder is not None:
-                recorder.moves(
-                    "train",
-                    agent,
-                    self.setting.name,
-                    ep_ids[active],
-                    t,
-                    s,
-                    acts,
-                    acts,
-                    res,
-                    self.oracle.action_class(s, acts),
-                )
-            state[active] = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
-            steps[active] = t + 1
-            done = res.outcome != RUNNING
-            outcome[active[done]] = res.outcome[done]
-            reward_end[active[done]] = res.reward[done]
-            active = active[~done]
-        if recorder is not None:
-            recorder.episodes(
-                "train",
-                agent,
-                self.setting.name,
-                episode=ep_ids,
-                start_x=start[:, 0],
-                start_y=start[:, 1],
-                start_vx=start[:, 2],
-                start_vy=start[:, 3],
-                outcome=outcome,
-                steps=steps,
-                total_reward=reward_end,
-                discounted_return=discounted_return(reward_end, steps),
-            )
+        run = rollout(
+            self.sim,
+            self.features,
+            policy,
+            start,
+            self.cfg.max_steps,
+            oracle=self.oracle,
+            recorder=recorder,
+            tag=("train", agent, self.setting.name),
+            episode_ids=self.episodes + np.arange(n),
+            keep_states=True,
+        )
         self.episodes += n
-        return np.concatenate(visited)
+        return run.visited
 
     def label(self, states: np.ndarray) -> np.ndarray:
         return self.oracle.expert_actions(states)
