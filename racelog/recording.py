@@ -40,12 +40,11 @@ import pyarrow.parquet as pq
 from racelog import __version__, mcapcodec
 from racelog.errors import RacelogError
 from racelog.physics import GAMMA
+from racelog.physics import OUTCOMES as MOVE_OUTCOMES
+from racelog.planning import ACTION_CLASSES  # code 3 (or -1) = not computed
 
-MOVE_OUTCOMES = ["running", "goal", "crash"]
-EPISODE_OUTCOMES = ["timeout", "goal", "crash"]  # code = outcome of the last move
-ACTION_CLASSES = ["optimal", "secure", "fatal"]  # code 3 (or -1) = not computed
+EPISODE_OUTCOMES = ("timeout", "goal", "crash")  # code = outcome of the last move
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
-STATUSES = ("running", "finished", "failed", "interrupted")
 
 _STR = pa.dictionary(pa.int32(), pa.string())
 STEP_SCHEMA = pa.schema(
