@@ -439,10 +439,6 @@ class Recorder:
         self.manifest["heartbeat_at"] = now_iso()
         self._write_manifest()
 
-    def update_config(self, **entries: Any) -> None:
-        self.manifest["config"].update(entries)
-        self._write_manifest()
-
     def note(self, **entries: Any) -> None:
         """Add top-level facts to the manifest (e.g. chosen agents)."""
         self.manifest.update(entries)

@@ -50,12 +50,6 @@ class Setting:
             )
         )
 
-    @property
-    def deterministic(self) -> Setting:
-        return Setting(
-            self.random_start, self.random_velocity, False, self.speed_bound, self.noise_prob
-        )
-
     def sample(self, track: Track, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, 4) int64 array of initial states (x, y, vx, vy)."""
         cells = track.spawn_cells if self.random_start else track.start_cells
