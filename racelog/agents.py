@@ -10,6 +10,7 @@ provenance). Specs users type: ``random``, ``expert``, ``optimal``,
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -176,10 +177,27 @@ class SavedLinear:
         return self.linear.act
 
 
+def validate_label(label: str) -> str:
+    """An agent label: what SQL and file names will carry."""
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,79}", label):
+        raise RacelogError(
+            f"invalid agent label {label!r}: use letters, digits, '.', '_', ':' or '-'"
+        )
+    return label
+
+
 def resolve_agent(
     spec: str, track: Track, root: Path, speed_bound: int, noise_prob: float, seed: int
 ) -> Agent:
-    """An evaluable Agent from a user's spec; checks a saved agent's map."""
+    """An evaluable Agent from a user's spec; checks a saved agent's map.
+
+    ``LABEL=SPEC`` gives the agent the name LABEL in the recordings.
+    """
+    label, eq, rest = spec.partition("=")
+    if eq and label and not Path(spec).exists():
+        validate_label(label)
+        agent = resolve_agent(rest, track, root, speed_bound, noise_prob, seed)
+        return Agent(label, agent.policy)
     if spec in BUILTIN:
         return builtin_agent(spec, track, speed_bound, noise_prob, seed)
     if ":" in spec and not Path(spec).exists():

@@ -67,15 +67,17 @@ def _split_settings(text: str) -> list[str]:
     return [parse_setting(n).name for n in names]
 
 
-def _eval_config(args: argparse.Namespace, episodes: int, flag: str = "--episodes"):
-    """The evaluation protocol's config from a command's options."""
+def _eval_config(
+    args: argparse.Namespace, episodes: int, flag: str = "--episodes", allow_zero: bool = False
+):
+    """The evaluation protocol's config from a command's options (0 episodes: no evaluation)."""
     from racelog.evaluation import EvalConfig
 
-    if episodes < 1:
-        raise RacelogError(f"{flag} must be positive, got {episodes}")
+    if episodes < (0 if allow_zero else 1):
+        raise RacelogError(f"{flag} must be {'>= 0' if allow_zero else 'positive'}, got {episodes}")
     return EvalConfig(
         settings=_split_settings(args.settings),
-        episodes=episodes,
+        episodes=max(episodes, 1),
         seed=args.seed,
         speed_bound=args.speed_bound,
         noise_prob=args.noise,
@@ -101,9 +103,15 @@ def _evaluate_and_print(track, agents, cfg, rec) -> None:
 
 
 def _evaluate_run_agents(rec, track, args, eval_cfg, names: list[str]) -> None:
-    """How every run ends: its agents beside expert and optimal, the table, the replays."""
+    """How every run ends: its agents beside expert and optimal, the table, the replays.
+
+    With --eval-episodes 0 the run ends untested (a study evaluates its agents together).
+    """
     from racelog.agents import resolve_agent
 
+    if args.eval_episodes == 0:
+        print("no evaluation (--eval-episodes 0)")
+        return
     specs = [f"{rec.run_id}:{n}" for n in names] + ["expert", "optimal"]
     agents = [
         resolve_agent(a, track, rec.root, args.speed_bound, args.noise, args.seed) for a in specs
@@ -183,13 +191,13 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
         noise_prob=args.noise,
         speed_bound=args.speed_bound,
     )
-    eval_cfg = _eval_config(args, args.eval_episodes, "--eval-episodes")
+    eval_cfg = _eval_config(args, args.eval_episodes, "--eval-episodes", allow_zero=True)
     config = {
         "map": track.name,
         "dqn": cfg.as_dict(),
         "eval": {
             "settings": list(eval_cfg.settings),
-            "episodes": eval_cfg.episodes,
+            "episodes": args.eval_episodes,
             "max_steps": eval_cfg.max_steps,
             "agents": ["best", "final", "expert", "optimal"],
         },
@@ -420,15 +428,16 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
         ("--val-episodes", args.val_episodes),
         ("--epochs", args.epochs),
         ("--iterations", args.iterations),
+        ("--dagger-states", args.dagger_states),
         ("--size", args.size),
     ):
         if value < 1:
             raise RacelogError(f"{flag} must be positive, got {value}")
     track = load_map(args.map)
-    eval_cfg = _eval_config(args, args.eval_episodes, "--eval-episodes")
+    eval_cfg = _eval_config(args, args.eval_episodes, "--eval-episodes", allow_zero=True)
     data = _resolve_dataset(args.dataset, track, args)
     bc_cfg = BCConfig(epochs=args.epochs, seed=args.seed)
-    dagger_cfg = DAggerConfig(iterations=args.iterations)
+    dagger_cfg = DAggerConfig(iterations=args.iterations, states_per_iteration=args.dagger_states)
     config = {
         "map": track.name,
         "learner": learner,
@@ -437,7 +446,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
         "bc": bc_cfg.as_dict(),
         "dagger": vars(dagger_cfg) if learner == "dagger" else None,
         "validation": {"episodes": args.val_episodes, "seed": args.seed + 1_000_003},
-        "eval": {"settings": list(eval_cfg.settings), "episodes": eval_cfg.episodes},
+        "eval": {"settings": list(eval_cfg.settings), "episodes": args.eval_episodes},
     }
     with Recorder(args.root, learner, config, args.seed, track, name=args.name) as rec:
         agents_dir = rec.path / "agents"
@@ -544,6 +553,89 @@ def _select_snapshot(track, snapshots, args, eval_cfg):
     return best, scores
 
 
+def cmd_study(args: argparse.Namespace) -> int:
+    """Run the paper's whole study on a map as parallel jobs: train every method, pick one
+    agent per method on a validation seed, evaluate the picks beside expert and optimal."""
+    import os
+
+    from tqdm import tqdm
+
+    from racelog import study as st
+
+    if args.resume:
+        study = st.Study.load(args.root, args.resume)
+        study.manifest["status"] = "running"
+        study.manifest.setdefault("resumed_at", []).append(st._now())
+    else:
+        cfg = st.StudyConfig(args.map, args.scale, args.seed, args.root)
+        load_map(cfg.map)  # a bad map fails here, before any job starts
+        study = st.Study.create(cfg, args.argv, args.name)
+    cfg = study.config
+    if args.jobs is not None and args.jobs < 1:
+        raise RacelogError(f"--jobs must be positive, got {args.jobs}")
+    study.manifest["backend"] = args.backend
+    study.save()
+    print(
+        f"study {study.study_id}: {cfg.scale} scale on {cfg.map}, seed {cfg.seed}, "
+        f"manifest {study.dir / 'study.json'}"
+    )
+    if args.backend == "ray":
+        backend = st.RayBackend(args.jobs, args.ray_address)
+    else:
+        backend = st.LocalBackend(args.jobs or os.cpu_count() or 1)
+    n_jobs = len(st.training_jobs(cfg, study.study_id, load_map(cfg.map))) + 2
+    bar = tqdm(total=n_jobs, desc=f"study {cfg.scale}", unit="job")
+
+    def progress(name: str, entry: dict) -> None:
+        bar.update(1)
+        secs = entry.get("seconds")
+        bar.write(f"  {name:<22} {entry['status']:<9}" + (f" {secs:7.1f} s" if secs else ""))
+
+    try:
+        with bar:
+            st.run_study(study, backend, progress)
+    finally:
+        backend.close(cancel=True)
+    _print_study(study)
+    return 0
+
+
+def _print_study(study) -> None:
+    from racelog.queries import format_table, run_query
+
+    rows = [
+        (m, p["candidate"], round(p["validation_goal_rate"], 4))
+        for m, p in study.manifest["picks"].items()
+    ]
+    print("picked on validation (mean goal rate over the settings):")
+    print(format_table(["method", "agent", "validation_goal_rate"], rows))
+    cols, rows = run_query(
+        "PIVOT (SELECT agent, setting, round(avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 "
+        "END), 4) AS goal FROM episodes WHERE phase = 'eval' GROUP BY ALL) "
+        "ON setting USING first(goal) ORDER BY agent",
+        study.root,
+        [study.manifest["eval_run"]],
+    )
+    print("goal rate per setting:")
+    print(format_table(cols, rows))
+    print(
+        f"study {study.study_id} finished: runs under {study.root}, manifest "
+        f"{study.dir / 'study.json'}"
+    )
+    print(f"report: racelog report {study.study_id} --root {study.root} --out report/")
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Write a finished study's report: report.md, report.json and PNG figures, every number
+    from the SQL in queries/ over its recorded runs."""
+    from racelog.report import print_summary, write_report
+
+    path = write_report(args.root, args.study, args.out)
+    print_summary(path)
+    print(f"wrote {path} and its figures in {path.parent}")
+    return 0
+
+
 def cmd_runs(args: argparse.Namespace) -> int:
     """List the runs under a recordings root."""
     from datetime import datetime
@@ -614,7 +706,10 @@ def _record_args(p: argparse.ArgumentParser) -> None:
     """Options of the record commands: the run's, plus its final evaluation size."""
     _run_args(p)
     p.add_argument(
-        "--eval-episodes", type=int, default=10_000, help="evaluation episodes per setting (10000)"
+        "--eval-episodes",
+        type=int,
+        default=10_000,
+        help="evaluation episodes per setting (10000; 0 = train only, no evaluation)",
     )
 
 
@@ -669,7 +764,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         required=True,
         help="agent to evaluate, repeatable: random, expert, optimal, "
-        "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt",
+        "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt; "
+        "LABEL=AGENT records it under the name LABEL (e.g. dqn=RUN_ID:best)",
     )
     p.add_argument("--episodes", type=int, default=10_000, help="episodes per setting (10000)")
     _run_args(p)
@@ -709,6 +805,12 @@ def build_parser() -> argparse.ArgumentParser:
             "--epochs", type=int, default=20, help="MLP epochs / DAgger pre-training (20)"
         )
         p.add_argument("--iterations", type=int, default=20, help="DAgger iterations (20)")
+        p.add_argument(
+            "--dagger-states",
+            type=int,
+            default=5_000,
+            help="states DAgger collects per iteration (5000)",
+        )
         p.add_argument(
             "--val-episodes",
             type=int,
@@ -756,6 +858,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=NOISE_PROB, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_dataset)
 
+    p = sub.add_parser(
+        "study",
+        help="the paper's whole study: every method trained, picked, evaluated",
+        description=cmd_study.__doc__,
+        epilog="scales: paper = the paper's budgets (1e5 DQN episodes, 1e5-row data sets, "
+        "1e4 evaluation episodes; about 2 hours here), small = the same pipeline in at most "
+        "20 minutes, smoke = in at most 2 minutes",
+    )
+    p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
+    p.add_argument("--scale", default="small", help="paper, small or smoke (small)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every run in it (0)")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--name", help="study id to use instead of a generated one")
+    p.add_argument("--jobs", type=int, help="jobs in parallel (local: CPU count; ray: its CPUs)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local or ray")
+    p.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--resume", metavar="STUDY_ID", help="run the jobs a stopped study is missing")
+    p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser(
+        "report", help="a study's report with the paper's figures", description=cmd_report.__doc__
+    )
+    p.add_argument("study", help="study id (see ROOT/studies/)")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--out", required=True, help="output folder for report.md and the figures")
+    p.set_defaults(func=cmd_report)
+
     p = sub.add_parser("runs", help="list recorded runs", description=cmd_runs.__doc__)
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.set_defaults(func=cmd_runs)
@@ -778,6 +907,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     np.set_printoptions(linewidth=120)
     try:
         return int(args.func(args) or 0)

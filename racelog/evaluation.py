@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
@@ -33,9 +32,24 @@ class Agent:
     policy: Policy
 
 
-@lru_cache(maxsize=8)
+_ORACLES: dict[tuple[str, int, float], Oracle] = {}
+
+
 def oracle_for(track: Track, speed_bound: int, noise_prob: float) -> Oracle:
-    """The oracle over every state reachable from all evaluation starts of a map."""
+    """The oracle over every state reachable from all evaluation starts of a map.
+
+    Cached by the map's text (sha256), so jobs in one worker process that load the
+    same map again share it.
+    """
+    key = (track.sha256, speed_bound, noise_prob)
+    if key not in _ORACLES:
+        if len(_ORACLES) >= 8:
+            _ORACLES.pop(next(iter(_ORACLES)))
+        _ORACLES[key] = _build_oracle(track, speed_bound, noise_prob)
+    return _ORACLES[key]
+
+
+def _build_oracle(track: Track, speed_bound: int, noise_prob: float) -> Oracle:
     setting = Setting(True, True, False, speed_bound, noise_prob)
     initial = np.concatenate(
         [setting.initial_states(track), parse_setting("NS-ZV-D").initial_states(track)]
