@@ -66,12 +66,18 @@ def _first_line(exc: Exception) -> str:
 
 
 def format_table(columns: list[str], rows: list[tuple]) -> str:
+    """A plain-text table: numbers right-aligned, text left-aligned."""
     cells = [[_fmt(v) for v in row] for row in rows]
     widths = [max([len(c)] + [len(r[i]) for r in cells]) for i, c in enumerate(columns)]
+    text = [any(isinstance(row[i], str) for row in rows) for i in range(len(columns))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(columns, widths, strict=True))]
     lines.append("  ".join("-" * w for w in widths))
     for r in cells:
-        lines.append("  ".join(v.rjust(w) for v, w in zip(r, widths, strict=True)))
+        lines.append(
+            "  ".join(
+                v.ljust(w) if t else v.rjust(w) for v, w, t in zip(r, widths, text, strict=True)
+            ).rstrip()
+        )
     return "\n".join(lines)
 
 

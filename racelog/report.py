@@ -130,7 +130,7 @@ def ceiling(root: Path, study: Study, data: ReportData) -> list[dict]:
         starts = np.array([r[1:] for r in rows if r[0] == setting], dtype=np.int64)
         if len(starts) == 0:
             continue
-        if parse_setting(setting).noise_prob > 0:
+        if parse_setting(setting).noisy:
             exact = float(oracle.goal_probability(starts).mean())
         else:
             exact = float((oracle.steps_to_goal(starts) < UNREACHABLE).mean())
@@ -364,7 +364,7 @@ def fig_action_quality(d: ReportData, path: Path) -> None:
         ax.set_title(f"{s[:5]} (decisions in {s})")
         ax.set_ylim(0, 1)
     axes[0][0].set_ylabel("fraction of decisions")
-    axes[0][0].legend(fontsize=8, loc="lower left")
+    axes[0][-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
     fig.suptitle("Quality of the chosen actions (exact oracle)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -412,7 +412,13 @@ def fig_traces(d: ReportData, track: Track, path: Path) -> None:
                 ms=3,
                 label=f"{_label(a)}: {len(mine)} steps, {end}",
             )
-        ax.set_title(f"{s}, evaluation episode 0 (same initial state for every agent)")
+            marker = {"goal": "*", "crash": "X"}.get(end, "s")  # running: cut at the limit
+            ax.plot(xs[-1], ys[-1], marker, color=COLORS.get(a), ms=11, mec="white")
+        ax.plot([], [], "X", color="gray", label="end: X crash, * goal, square: step limit")
+        ax.set_xlim(-0.5, track.width - 0.5)
+        ax.set_ylim(track.height - 0.5, -0.5)
+        episode = rows[0]["episode"] if rows else "-"
+        ax.set_title(f"{s}, evaluation episode {episode} (same initial state for every agent)")
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
     fig.suptitle("Traces; black: the A* expert's optimal trajectory")
     fig.tight_layout()
@@ -468,11 +474,11 @@ def start_cell_grid(d: ReportData, track: Track, agent: str, setting: str) -> np
     return grid
 
 
-def exact_start_grid(track: Track, cells_from: np.ndarray) -> np.ndarray:
-    """(H, W) exact maximal goal probability from each cell with zero velocity."""
+def exact_start_grid(track: Track) -> np.ndarray:
+    """(H, W) exact maximal goal probability from each spawn cell with zero velocity."""
     from racelog.evaluation import oracle_for
 
-    ys, xs = np.nonzero(~np.isnan(cells_from))
+    xs, ys = track.spawn_cells[:, 0], track.spawn_cells[:, 1]
     grid = np.full(track.grid.shape, np.nan)
     states = np.stack([xs, ys, np.zeros_like(xs), np.zeros_like(xs)], axis=1)
     grid[ys, xs] = oracle_for(track, 5, 0.1).goal_probability(states)
@@ -483,8 +489,7 @@ def fig_start_cells(d: ReportData, track: Track, path: Path) -> None:
     plt = _plt()
     agents = d.agents()
     grids = {a: start_cell_grid(d, track, a, HEATMAP_SETTING) for a in agents}
-    any_cells = np.where(np.isnan(np.stack(list(grids.values()))).all(axis=0), np.nan, 0.0)
-    panels = [("exact", exact_start_grid(track, any_cells))] + list(grids.items())
+    panels = [("exact", exact_start_grid(track))] + list(grids.items())
     cols = 4
     rows = math.ceil(len(panels) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), squeeze=False)
@@ -662,8 +667,9 @@ def markdown(d: ReportData, root: Path) -> str:
         "",
         f"![{FIGURES['fig4_traces.png']}](fig4_traces.png)",
         "",
-        "Query `traces`: evaluation episode 0 of each deterministic setting, which every agent "
-        "starts in the same state. The same overlay opens in rerun with "
+        "Query `traces`: per deterministic setting, the first evaluation episode whose optimal "
+        "race is longer than 3 in 4 of the expert's; every agent starts it in the same state. "
+        "The same overlay opens in rerun with "
         "`racelog replay RUN --compare ...`.",
         "",
         "## 5. DQN training",

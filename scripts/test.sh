@@ -11,6 +11,6 @@ fi
 python3 -m venv .venv
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q -c constraints.txt torch==2.13.0
-.venv/bin/pip install -q -c constraints.txt -e '.[test]'
+.venv/bin/pip install -q -c constraints.txt -e '.[test,ray]'
 .venv/bin/ruff check racelog tests benchmarks
 .venv/bin/python -m pytest -q "$@"

@@ -1,0 +1,300 @@
+"""`racelog study` and `racelog report` end to end at smoke scale, on the real pipeline."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from racelog.cli import main
+from racelog.queries import run_query
+from racelog.report import LEARNERS
+from racelog.settings import EVAL_SETTINGS
+from racelog.study import METHODS, SCALES, VALIDATION_SEED_OFFSET, Study
+
+SMOKE = SCALES["smoke"]
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """One smoke-scale study on barto-big and its report."""
+    root = tmp_path_factory.mktemp("study")
+    t0 = time.perf_counter()
+    rc = main(["study", "--scale", "smoke", "--root", str(root), "--name", "s", "--jobs", "2"])
+    took = time.perf_counter() - t0
+    assert rc == 0
+    assert took < 120, f"smoke study took {took:.0f} s"
+    out = root / "report"
+    assert main(["report", "s", "--root", str(root), "--out", str(out)]) == 0
+    return root, Study.load(root, "s"), out
+
+
+def _episodes(root: Path, run_id: str) -> dict[str, np.ndarray]:
+    """A run's episode table read with pyarrow, not DuckDB."""
+    table = pq.ParquetDataset(sorted((root / run_id / "episodes").glob("*.parquet"))).read()
+    return {c: np.asarray(table.column(c).to_pylist()) for c in table.column_names}
+
+
+def _goal_rates(root: Path, run_id: str) -> dict[tuple[str, str], float]:
+    ep = _episodes(root, run_id)
+    out = {}
+    for a in np.unique(ep["agent"]):
+        for s in np.unique(ep["setting"]):
+            mine = (ep["agent"] == a) & (ep["setting"] == s)
+            out[a, s] = float(np.mean(ep["outcome"][mine] == "goal"))
+    return out
+
+
+def test_every_job_recorded_a_finished_run(smoke):
+    root, study, _ = smoke
+    m = study.manifest
+    assert m["status"] == "finished" and m["config"]["scale"] == "smoke"
+    jobs = m["jobs"]
+    # 6 data sets, 4 DQN modes, 4 imitation learners x 6 data sets, validation, evaluation
+    assert len(jobs) == 6 + 4 + 24 + 2
+    assert all(j["status"] == "finished" for j in jobs.values())
+    for j in jobs.values():
+        if j["run_id"]:
+            run = json.loads((root / j["run_id"] / "run.json").read_text())
+            assert run["status"] == "finished" and run["seed"] in (0, VALIDATION_SEED_OFFSET)
+        else:
+            assert Path(j["output"]).is_file()
+    dqn = json.loads((root / "s-dqn-RS-N" / "run.json").read_text())
+    assert dqn["counts"]["episodes"] == SMOKE.dqn_episodes
+
+
+def test_final_evaluation_covers_every_method_and_setting(smoke):
+    root, study, _ = smoke
+    ep = _episodes(root, study.manifest["eval_run"])
+    agents = set(np.unique(ep["agent"]))
+    assert agents == {*METHODS, "expert", "optimal"}
+    for a in agents:
+        for s in EVAL_SETTINGS:
+            mine = ep["episode"][(ep["agent"] == a) & (ep["setting"] == s)]
+            assert sorted(mine) == list(range(SMOKE.eval_episodes))
+    # shared initial states: episode i of a setting starts alike for every agent
+    key = ["start_x", "start_y", "start_vx", "start_vy"]
+    for s in EVAL_SETTINGS:
+        starts = {
+            a: np.stack([ep[k][(ep["agent"] == a) & (ep["setting"] == s)] for k in key])
+            for a in agents
+        }
+        ref = starts["optimal"]
+        assert all(np.array_equal(v, ref) for v in starts.values())
+
+
+def test_picks_are_the_best_candidates_on_validation(smoke):
+    root, study, _ = smoke
+    rates = _goal_rates(root, study.manifest["validation_run"])
+    mean = {}
+    for (a, _s), r in rates.items():
+        mean.setdefault(a, []).append(r)
+    mean = {a: float(np.mean(v)) for a, v in mean.items()}
+    assert len(mean) == 4 * 2 + 4 * 6  # DQN best+final per mode, each imitation run's best
+    for method, pick in study.manifest["picks"].items():
+        mine = {a: v for a, v in mean.items() if a.split(".")[0] == method}
+        assert pick["validation_goal_rate"] == pytest.approx(max(mine.values()))
+        assert mine[pick["candidate"]] == pytest.approx(max(mine.values()))
+        run_id, _, name = pick["agent"].partition(":")
+        assert (root / run_id / "agents" / f"{name}.json").is_file()
+
+
+def test_report_numbers_are_the_queries_numbers(smoke):
+    root, study, out = smoke
+    report = json.loads((out / "report.json").read_text())
+    cols, rows = run_query("success_rate", root, [study.manifest["eval_run"]])
+    from_sql = {(r[cols.index("agent")], r[cols.index("setting")]): r for r in rows}
+    independent = _goal_rates(root, study.manifest["eval_run"])
+    assert len(report["success"]) == len(from_sql) == 7 * 6
+    md = (out / "report.md").read_text()
+    for row in report["success"]:
+        key = (row["agent"], row["setting"])
+        assert row["goal_rate"] == from_sql[key][cols.index("goal_rate")]
+        assert row["goal_rate"] == pytest.approx(independent[key], abs=5e-5)
+        assert row["crash_rate"] == from_sql[key][cols.index("crash_rate")]
+    # the markdown table carries the same rows
+    for row in report["success"]:
+        line = f"| {row['setting']} | {row['agent']} | {row['n']} |"
+        assert line in md
+    # the ceiling: optimal's exact goal probability is at least what any agent reached,
+    # up to sampling noise, and 1 where the deterministic start is solvable
+    for c in report["ceiling"]:
+        assert 0 <= c["optimal_goal_probability"] <= 1
+        if c["agent"] == "expert" and c["setting"].endswith("-D"):
+            assert c["goal_rate"] == pytest.approx(c["optimal_goal_probability"], abs=1e-4)
+
+
+def test_findings_follow_from_the_numbers(smoke):
+    root, study, out = smoke
+    report = json.loads((out / "report.json").read_text())
+    rates = _goal_rates(root, study.manifest["eval_run"])
+    by_claim = {f["claim"]: f["verdict"] for f in report["findings"]}
+    assert len(by_claim) == 6
+    others = [a for a in LEARNERS if a != "dqn"]
+    wins = sum(all(rates["dqn", s] >= rates[a, s] for a in others) for s in EVAL_SETTINGS)
+    verdict = by_claim["DQN reaches the goal most often of the learned agents in every setting"]
+    expected = {6: "confirmed", 0: "not confirmed"}.get(wins, f"partly confirmed ({wins} of 6)")
+    assert verdict == expected
+    g, h = rates["dqn", "NS-ZV-N"], rates["dagger", "NS-ZV-N"]
+    ratio_claim = "DQN reaches the goal more than 1.5 times as often as DAgger in NS-ZV-N"
+    wanted = "confirmed" if g > 0 and (h == 0 or g / h > 1.5) else "not confirmed"
+    assert by_claim[ratio_claim] == wanted
+
+
+def test_figures_are_real_images(smoke):
+    _, _, out = smoke
+    names = [
+        "fig1_success.png",
+        "fig2_return_steps.png",
+        "fig3_action_quality.png",
+        "fig4_traces.png",
+        "fig5_training.png",
+        "fig6_start_cells.png",
+    ]
+    md = (out / "report.md").read_text()
+    for name in names:
+        img = mpimg.imread(out / name)
+        assert img.shape[0] > 300 and img.shape[1] > 300, name
+        rgb = img[..., :3].reshape(-1, 3)
+        assert rgb.std() > 0.05, name
+        assert len(np.unique((rgb * 255).astype(np.uint8), axis=0)) > 20, name
+        assert f"]({name})" in md
+
+
+def test_resume_after_sigkill_reruns_only_what_is_missing(tmp_path):
+    cmd = [sys.executable, "-m", "racelog.cli", "study", "--scale", "smoke", "--map"]
+    cmd += ["barto-small", "--root", str(tmp_path), "--name", "k", "--jobs", "2"]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    manifest = tmp_path / "studies" / "k" / "study.json"
+    deadline = time.time() + 90
+    finished = []
+    while time.time() < deadline:
+        if manifest.is_file():
+            try:
+                jobs = json.loads(manifest.read_text())["jobs"]
+            except json.JSONDecodeError:
+                continue
+            finished = [n for n, j in jobs.items() if j.get("status") == "finished"]
+            midway = [
+                j
+                for j in jobs.values()
+                if j.get("status") == "running"
+                and j.get("run_id")
+                and (tmp_path / j["run_id"] / "run.json").is_file()
+            ]
+            if len(finished) >= 3 and midway:  # some jobs done, one run half recorded
+                break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 3 <= len(finished) < 36, "kill came too late to test a resume"
+    before = json.loads(manifest.read_text())
+    kept = {
+        n: (tmp_path / j["run_id"] / "run.json").stat().st_mtime_ns
+        for n, j in before["jobs"].items()
+        if j.get("status") == "finished" and j.get("run_id")
+    }
+    cut = [
+        j["run_id"]
+        for j in before["jobs"].values()
+        if j.get("status") == "running" and j.get("run_id") and (tmp_path / j["run_id"]).exists()
+    ]
+    assert cut
+    assert main(["study", "--resume", "k", "--root", str(tmp_path), "--jobs", "2"]) == 0
+    after = Study.load(tmp_path, "k").manifest
+    assert after["status"] == "finished" and len(after["resumed_at"]) == 1
+    assert all(j["status"] == "finished" for j in after["jobs"].values())
+    for n, mtime in kept.items():  # finished runs were not run again
+        assert (tmp_path / after["jobs"][n]["run_id"] / "run.json").stat().st_mtime_ns == mtime
+    # runs the kill cut short were kept aside, not deleted, and recorded again
+    stale = tmp_path / "studies" / "k" / "stale"
+    for run_id in cut:
+        assert (stale / f"{run_id}.0" / "run.json").is_file()
+        assert json.loads((tmp_path / run_id / "run.json").read_text())["status"] == "finished"
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["study", "--scale", "huge"], "unknown scale 'huge'"),
+        (["study", "--map", "nowhere"], "nowhere"),
+        (["study", "--resume", "nope"], "no study 'nope'"),
+        (["report", "nope", "--out", "x"], "no study 'nope'"),
+    ],
+)
+def test_bad_study_input_is_one_line(tmp_path, capsys, argv, words):
+    assert main([*argv, "--root", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0]
+    assert not (tmp_path / "studies").exists() or not any((tmp_path / "studies").iterdir())
+
+
+def test_report_of_an_unfinished_study_says_so(tmp_path, capsys):
+    from racelog.study import StudyConfig
+
+    study = Study.create(StudyConfig(scale="smoke", root=str(tmp_path)), [], "u")
+    study.finish("interrupted")
+    assert main(["report", "u", "--root", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "is interrupted, not finished" in err and "--resume u" in err
+
+
+def _two_jobs(root: Path) -> list:
+    from racelog.study import Job
+
+    data = root / "datasets" / "d.parquet"
+    common = ["--map", "barto-small", "--seed", "3", "--root", str(root)]
+    return [
+        Job(
+            "dataset",
+            ["dataset", "RS-RV", "--size", "800", "--out", str(data), *common],
+            output=str(data),
+        ),
+        Job(
+            "lda",
+            [
+                "record",
+                "lda",
+                "--dataset",
+                str(data),
+                "--eval-episodes",
+                "0",
+                "--name",
+                "lda",
+                *common,
+            ],
+            run_id="lda",
+            needs=["dataset"],
+        ),
+    ]
+
+
+def test_ray_backend_runs_the_same_jobs_as_local(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")  # installed by the README's test command (racelog[ray])
+    from racelog.study import LocalBackend, RayBackend, StudyConfig
+
+    monkeypatch.setenv("HOME", str(tmp_path))  # ray writes its session files there
+    results = {}
+    for name in ("local", "ray"):
+        root = tmp_path / name
+        study = Study.create(StudyConfig(scale="smoke", root=str(root)), [], name)
+        backend = LocalBackend(2) if name == "local" else RayBackend(2, None)
+        try:
+            assert study.run_jobs(_two_jobs(root), backend) == []
+        finally:
+            backend.close()
+        assert all(j["status"] == "finished" for j in study.manifest["jobs"].values())
+        with np.load(root / "lda" / "agents" / "final.npz") as z:
+            results[name] = {k: z[k] for k in z.files}
+    assert not ray.is_initialized()
+    for k, v in results["local"].items():
+        np.testing.assert_array_equal(v, results["ray"][k])
