@@ -155,38 +155,81 @@ def ceiling(root: Path, study: Study, data: ReportData) -> list[dict]:
 # --- findings ------------------------------------------------------------------------
 
 
-def _verdict(ok: int, total: int) -> str:
+def _verdict(ok: int, total: int, close: int = 0) -> str:
+    """confirmed / partly confirmed (ok of total) / not confirmed; ``close`` counts the
+    settings that go against the claim by less than the 95% intervals can tell apart."""
     if total == 0:
         return "not testable (agents missing)"
     if ok == total:
         return "confirmed"
-    return f"partly confirmed ({ok} of {total})" if ok else "not confirmed"
+    if not close:
+        note = ""
+    elif close == total - ok:
+        note = "; the rest within the 95% intervals"
+    else:
+        note = f"; {close} more within the 95% intervals"
+    return f"partly confirmed ({ok} of {total}{note})" if ok else f"not confirmed{note}"
+
+
+def _overlap(d: ReportData, a: str, b: str, s: str, rate: str) -> bool:
+    """Do the 95% Wilson intervals of two agents' rates in one setting overlap?"""
+    lo, hi = rate.replace("_rate", "_lo"), rate.replace("_rate", "_hi")
+    a_lo, a_hi = d.value("success", a, s, lo), d.value("success", a, s, hi)
+    b_lo, b_hi = d.value("success", b, s, lo), d.value("success", b, s, hi)
+    return a_lo <= b_hi and b_lo <= a_hi
+
+
+def _leads(
+    d: ReportData,
+    agent: str,
+    rivals: list[str],
+    rate: str,
+    claim: str,
+    higher: bool = True,
+    strict: bool = False,
+) -> dict:
+    """A claim that `agent` has the highest (or lowest) rate of `rivals` in every setting."""
+    settings = d.settings()
+    ok, close, evidence = 0, 0, []
+    for s in settings:
+        mine = d.value("success", agent, s, rate)
+        vals = {a: d.value("success", a, s, rate) for a in rivals}
+        best = (max if higher else min)(vals, key=vals.get)
+        if higher:
+            wins = mine > vals[best] if strict else mine >= vals[best]
+        else:
+            wins = mine < vals[best] if strict else mine <= vals[best]
+        near = not wins and _overlap(d, agent, best, s, rate)
+        ok, close = ok + wins, close + near
+        evidence.append(
+            f"{s}: {agent} {mine:.4f} vs {best} {vals[best]:.4f}"
+            + (" (within the 95% intervals)" if near else "")
+        )
+    return {
+        "claim": claim,
+        "evidence": "; ".join(evidence),
+        "verdict": _verdict(ok, len(settings), close),
+    }
 
 
 def findings(d: ReportData) -> list[dict]:
-    """The paper's findings, tested on this study's numbers."""
+    """The paper's findings (section 5), tested on this study's numbers."""
     out = []
     agents, settings = set(d.agents()), d.settings()
-    goal = {(a, s): d.value("success", a, s, "goal_rate") for a in agents for s in settings}
-    crash = {(a, s): d.value("success", a, s, "crash_rate") for a in agents for s in settings}
     others = [a for a in LEARNERS if a in agents and a != "dqn"]
-
     if "dqn" in agents and others:
-        wins = [s for s in settings if all(goal["dqn", s] >= goal[a, s] for a in others)]
         out.append(
-            {
-                "claim": "DQN reaches the goal most often of the learned agents in every setting",
-                "evidence": "; ".join(
-                    f"{s}: DQN {goal['dqn', s]:.4f} vs best other "
-                    f"{max(goal[a, s] for a in others):.4f} "
-                    f"({max(others, key=lambda a: goal[a, s])})"
-                    for s in settings
-                ),
-                "verdict": _verdict(len(wins), len(settings)),
-            }
+            _leads(
+                d,
+                "dqn",
+                others,
+                "goal_rate",
+                "DQN reaches the goal most often of the learned agents in every setting",
+            )
         )
     if {"dqn", "dagger"} <= agents and "NS-ZV-N" in settings:
-        g, h = goal["dqn", "NS-ZV-N"], goal["dagger", "NS-ZV-N"]
+        g = d.value("success", "dqn", "NS-ZV-N", "goal_rate")
+        h = d.value("success", "dagger", "NS-ZV-N", "goal_rate")
         ratio = g / h if h > 0 else math.inf
         out.append(
             {
@@ -197,31 +240,32 @@ def findings(d: ReportData) -> list[dict]:
         )
     passive = [a for a in PASSIVE if a in agents]
     if "dagger" in agents and passive:
-        wins = [s for s in settings if all(goal["dagger", s] > goal[a, s] for a in passive)]
         out.append(
-            {
-                "claim": "DAgger reaches the goal more often than passive imitation (LR, LDA, MLP)",
-                "evidence": "; ".join(
-                    f"{s}: DAgger {goal['dagger', s]:.4f} vs best passive "
-                    f"{max(goal[a, s] for a in passive):.4f}"
-                    for s in settings
-                ),
-                "verdict": _verdict(len(wins), len(settings)),
-            }
+            _leads(
+                d,
+                "dagger",
+                passive,
+                "goal_rate",
+                "DAgger reaches the goal more often than passive imitation (LR, LDA, MLP)",
+                strict=True,
+            )
         )
-    learners = [a for a in LEARNERS if a in agents]
     q_settings = [s for s in QUALITY_SETTINGS if s in settings]
-    if "mlp" in agents and len(learners) > 1 and q_settings:
+    rivals = [a for a in ("dagger", "dqn") if a in agents]
+    if "mlp" in agents and rivals and q_settings:
         opt = {
-            (a, s): d.value("action_quality", a, s, "optimal") for a in learners for s in q_settings
+            (a, s): d.value("action_quality", a, s, "optimal")
+            for a in ["mlp", *rivals]
+            for s in q_settings
         }
-        wins = [s for s in q_settings if all(opt["mlp", s] >= opt[a, s] for a in learners)]
+        wins = [s for s in q_settings if all(opt["mlp", s] > opt[a, s] for a in rivals)]
         out.append(
             {
-                "claim": "passive MLP imitation picks optimal actions most often of the learners",
+                "claim": "passive MLP imitation picks optimal actions more often than DAgger "
+                "and DQN",
                 "evidence": "; ".join(
                     f"{s}: MLP {opt['mlp', s]:.4f} vs "
-                    + ", ".join(f"{a} {opt[a, s]:.4f}" for a in learners if a != "mlp")
+                    + ", ".join(f"{a} {opt[a, s]:.4f}" for a in rivals)
                     for s in q_settings
                 ),
                 "verdict": _verdict(len(wins), len(q_settings)),
@@ -247,17 +291,15 @@ def findings(d: ReportData) -> list[dict]:
             }
         )
     if "dqn" in agents and others:
-        safest = [s for s in settings if all(crash["dqn", s] <= crash[a, s] for a in others)]
         out.append(
-            {
-                "claim": "DQN crashes least often of the learned agents (RL drives more safely)",
-                "evidence": "; ".join(
-                    f"{s}: DQN {crash['dqn', s]:.4f} vs lowest other "
-                    f"{min(crash[a, s] for a in others):.4f}"
-                    for s in settings
-                ),
-                "verdict": _verdict(len(safest), len(settings)),
-            }
+            _leads(
+                d,
+                "dqn",
+                others,
+                "crash_rate",
+                "DQN crashes least often of the learned agents (RL drives more safely)",
+                higher=False,
+            )
         )
     return out
 
@@ -340,7 +382,7 @@ def fig_return_steps(d: ReportData, path: Path) -> None:
     a1.set_title("Mean discounted return (gamma 0.99), all episodes")
     _grouped_bars(a2, d, "steps_to_goal", "mean_steps", agents, settings)
     a2.set_title("Mean steps of the episodes that reached the goal")
-    a2.legend(fontsize=8, ncol=2)
+    a2.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -395,12 +437,15 @@ def fig_traces(d: ReportData, track: Track, path: Path) -> None:
     for ax, s in zip(axes[:, 0], settings, strict=False):
         _draw_map(ax, track)
         rows = [r for r in d.traces if r["setting"] == s]
-        for a in [a for a in d.agents() if a != "optimal"][::-1]:
+        drawn = [a for a in d.agents() if a != "optimal"][::-1]
+        for i, a in enumerate(drawn):
             mine = [r for r in rows if r["agent"] == a]
             if not mine:
                 continue
-            xs = [mine[0]["x"]] + [r["next_x"] for r in mine]
-            ys = [mine[0]["y"]] + [r["next_y"] for r in mine]
+            # a small offset per agent keeps identical paths apart (the expert's is exact)
+            off = 0.0 if a == "expert" else 0.1 * (i - len(drawn) / 2)
+            xs = np.array([mine[0]["x"]] + [r["next_x"] for r in mine]) + off
+            ys = np.array([mine[0]["y"]] + [r["next_y"] for r in mine]) + off
             end = mine[-1]["outcome"]
             lw = 3.0 if a == "expert" else 1.8
             ax.plot(
@@ -420,7 +465,7 @@ def fig_traces(d: ReportData, track: Track, path: Path) -> None:
         episode = rows[0]["episode"] if rows else "-"
         ax.set_title(f"{s}, evaluation episode {episode} (same initial state for every agent)")
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
-    fig.suptitle("Traces; black: the A* expert's optimal trajectory")
+    fig.suptitle("Traces; black: the A* expert's optimal trajectory (others offset by < 0.3 cell)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -458,6 +503,17 @@ def fig_training(d: ReportData, path: Path) -> None:
         ax.set_ylabel("reward (+100 goal, -50 crash)")
         ax2.set_ylabel("goal rate")
         ax.set_ylim(-55, 105)
+        if mode == modes[0]:
+            ax.legend(
+                *[
+                    sum(z, [])
+                    for z in zip(
+                        ax.get_legend_handles_labels(), ax2.get_legend_handles_labels(), strict=True
+                    )
+                ],
+                fontsize=8,
+                loc="lower right",
+            )
     for ax in axes.flat[len(modes) :]:
         ax.axis("off")
     fig.tight_layout()

@@ -54,7 +54,7 @@ SCALES = {
     # the paper's budgets (section 4): 1e5 DQN episodes, 1e5-entry data sets, 1e4 eval episodes
     "paper": Scale("paper", 100_000, 100_000, 10_000, 1_000, 20, 20, 5_000),
     # the same pipeline in at most 20 minutes on 2 cores
-    "small": Scale("small", 12_000, 20_000, 2_000, 300, 10, 10, 2_000),
+    "small": Scale("small", 30_000, 50_000, 5_000, 500, 20, 20, 2_500),
     # the same pipeline in at most 2 minutes: what the tests run
     "smoke": Scale("smoke", 150, 2_000, 100, 40, 2, 2, 300),
 }
