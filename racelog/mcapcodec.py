@@ -14,22 +14,23 @@ from google.protobuf import descriptor_pb2
 PACKAGE = "racelog"
 F = descriptor_pb2.FieldDescriptorProto
 
-# (name, kind) in field-number order; kind: str, i32 (sfixed32), f32, f64, or an enum name.
+# (name, kind) in field-number order; kind: str, s32 (sint32: zigzag varint, 1 byte for
+# |v| < 64), u32 (uint32 varint), f32, f64, or an enum name.
 STEP_FIELDS = [
     ("run_id", "str"), ("phase", "str"), ("agent", "str"), ("setting", "str"),
-    ("episode", "i32"), ("step", "i32"), ("x", "i32"), ("y", "i32"), ("vx", "i32"), ("vy", "i32"),
-    ("action", "i32"), ("ax", "i32"), ("ay", "i32"), ("applied_ax", "i32"), ("applied_ay", "i32"),
-    ("next_x", "i32"), ("next_y", "i32"), ("next_vx", "i32"), ("next_vy", "i32"),
+    ("episode", "u32"), ("step", "u32"), ("x", "s32"), ("y", "s32"), ("vx", "s32"), ("vy", "s32"),
+    ("action", "u32"), ("ax", "s32"), ("ay", "s32"), ("applied_ax", "s32"), ("applied_ay", "s32"),
+    ("next_x", "s32"), ("next_y", "s32"), ("next_vx", "s32"), ("next_vy", "s32"),
     ("reward", "f32"), ("outcome", "MoveOutcome"), ("action_class", "ActionClass"),
 ]  # fmt: skip
 EPISODE_FIELDS = [
     ("run_id", "str"), ("phase", "str"), ("agent", "str"), ("setting", "str"),
-    ("episode", "i32"), ("start_x", "i32"), ("start_y", "i32"), ("start_vx", "i32"),
-    ("start_vy", "i32"), ("outcome", "EpisodeOutcome"), ("steps", "i32"),
+    ("episode", "u32"), ("start_x", "s32"), ("start_y", "s32"), ("start_vx", "s32"),
+    ("start_vy", "s32"), ("outcome", "EpisodeOutcome"), ("steps", "u32"),
     ("total_reward", "f64"), ("discounted_return", "f64"),
 ]  # fmt: skip
 METRIC_FIELDS = [
-    ("run_id", "str"), ("agent", "str"), ("metric", "str"), ("index", "i32"), ("value", "f64"),
+    ("run_id", "str"), ("agent", "str"), ("metric", "str"), ("index", "s32"), ("value", "f64"),
 ]  # fmt: skip
 ENUMS = {
     "MoveOutcome": ["MOVE_RUNNING", "MOVE_GOAL", "MOVE_CRASH"],
@@ -58,7 +59,12 @@ def file_descriptor_set() -> bytes:
             if kind in ENUMS:
                 f.type, f.type_name = F.TYPE_ENUM, f".{PACKAGE}.{kind}"
             else:
-                f.type = {"i32": F.TYPE_SFIXED32, "f32": F.TYPE_FLOAT, "f64": F.TYPE_DOUBLE}[kind]
+                f.type = {
+                    "s32": F.TYPE_SINT32,
+                    "u32": F.TYPE_UINT32,
+                    "f32": F.TYPE_FLOAT,
+                    "f64": F.TYPE_DOUBLE,
+                }[kind]
     return descriptor_pb2.FileDescriptorSet(file=[fdp]).SerializeToString()
 
 
@@ -78,7 +84,30 @@ def _length_delimited(number: int, payload: bytes) -> bytes:
     return _varint(number << 3 | 2) + _varint(len(payload)) + payload
 
 
-_DTYPES = {"i32": "<i4", "f32": "<f4", "f64": "<f8"}
+_DTYPES = {"f32": "<f4", "f64": "<f8"}
+
+
+def varints(values: np.ndarray) -> bytes:
+    """Protobuf varints of non-negative integers (< 2**35), all at once."""
+    u = np.asarray(values).astype(np.uint64, copy=False)
+    if len(u) == 0:
+        return b""
+    top = int(u.max())
+    if top < 0x80:
+        return u.astype(np.uint8).tobytes()
+    n = (top.bit_length() + 6) // 7
+    shifted = [u >> np.uint64(7 * j) for j in range(n + 1)]
+    groups = np.stack([(shifted[j] & np.uint64(0x7F)).astype(np.uint8) for j in range(n)], axis=1)
+    more = np.stack([shifted[j + 1] > 0 for j in range(n)], axis=1)
+    groups |= more.astype(np.uint8) << 7
+    keep = np.concatenate([np.ones((len(u), 1), dtype=bool), more[:, :-1]], axis=1)
+    return groups[keep].tobytes()
+
+
+def zigzag(values: np.ndarray) -> np.ndarray:
+    """sint32's zigzag map: 0, -1, 1, -2, ... -> 0, 1, 2, 3, ..."""
+    v = np.asarray(values).astype(np.int64)
+    return ((v << 1) ^ (v >> 63)).astype(np.uint64)
 
 
 def encode(message: str, values: dict) -> bytes:
@@ -98,6 +127,10 @@ def encode(message: str, values: dict) -> bytes:
         if kind in ENUMS:
             # Packed enums are varints; every code is < 128, so one byte each.
             payload = arr.astype(np.uint8).tobytes()
+        elif kind == "u32":
+            payload = varints(arr)
+        elif kind == "s32":
+            payload = varints(zigzag(arr))
         else:
             payload = np.ascontiguousarray(arr, dtype=_DTYPES[kind]).tobytes()
         parts.append(_length_delimited(number, payload))

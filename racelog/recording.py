@@ -78,6 +78,9 @@ TABLES = {"steps": STEP_SCHEMA, "metrics": METRIC_SCHEMA, "episodes": EPISODE_SC
 MCAP_MESSAGE = {"steps": "StepBatch", "episodes": "EpisodeBatch", "metrics": "MetricBatch"}
 CODED = {"outcome", "action_class"}  # int code columns stored as strings in Parquet
 MAX_MESSAGE_ROWS = 65_536
+# Row-group min/max only where queries filter (DuckDB skips parts by them); the rest cost
+# a quarter of the Parquet write and filter nothing.
+STATISTICS = ["run_id", "phase", "agent", "setting", "episode", "metric"]
 
 
 def now_iso() -> str:
@@ -153,20 +156,34 @@ def _constant(value: str, n: int) -> pa.Array:
     return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value]))
 
 
-def _merge_runs(chunks):
-    """Concatenate consecutive chunks that share constants and columns (order kept)."""
+def _merge_runs(chunks, schema: pa.Schema):
+    """Concatenate consecutive chunks that share constants and columns (order kept),
+    straight into each column's stored dtype: one copy, and Arrow then takes it as is."""
     merged = []
     for constants, cols in chunks:
         if merged and merged[-1][0] == constants and merged[-1][1][0].keys() == cols.keys():
             merged[-1][1].append(cols)
         else:
             merged.append((constants, [cols]))
-    return [
-        (c, {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]})
-        if len(parts) > 1
-        else (c, parts[0])
-        for c, parts in merged
-    ]
+    out = []
+    for constants, parts in merged:
+        sizes = [len(next(iter(p.values()))) for p in parts]
+        ends = np.cumsum(sizes)
+        cols = {}
+        for name in parts[0]:
+            column = np.empty(int(ends[-1]), dtype=_stored_dtype(schema, name))
+            for part, end, size in zip(parts, ends, sizes, strict=True):
+                column[end - size : end] = part[name]
+            cols[name] = column
+        out.append((constants, cols))
+    return out
+
+
+def _stored_dtype(schema: pa.Schema, name: str) -> np.dtype:
+    """The numpy dtype a buffered column is stored with (int8 codes for coded strings)."""
+    if name in CODED:
+        return np.dtype(np.int8)
+    return np.dtype(schema.field(name).type.to_pandas_dtype())
 
 
 @dataclass
@@ -194,7 +211,7 @@ class Recorder:
         track=None,
         name: str | None = None,
         flush_seconds: float = 2.0,
-        max_rows: int = 500_000,
+        max_rows: int = 131_072,
         argv: list[str] | None = None,
     ):
         self.root = Path(root)
@@ -354,7 +371,7 @@ class Recorder:
         for table, buf in buffers.items():
             if not buf.rows:
                 continue
-            chunks = _merge_runs(buf.chunks)
+            chunks = _merge_runs(buf.chunks, TABLES[table])
             arrow = pa.concat_tables([self._arrow(table, c, cols) for c, cols in chunks])
             staged.append(self._write_parquet(table, arrow, part, commit=False))
             messages += self._messages(table, chunks)
@@ -398,7 +415,9 @@ class Recorder:
         path = self.path / table / f"part-{part:06d}.parquet"
         tmp = path.with_name(f".{path.name}.tmp")
         strings = [f.name for f in arrow.schema if pa.types.is_dictionary(f.type)]
-        pq.write_table(arrow, tmp, compression="lz4", use_dictionary=strings)
+        pq.write_table(
+            arrow, tmp, compression="lz4", use_dictionary=strings, write_statistics=STATISTICS
+        )
         if commit:
             os.replace(tmp, path)
         return tmp, path

@@ -10,6 +10,8 @@ from pathlib import Path
 import duckdb
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -296,3 +298,18 @@ def test_run_names_are_validated_and_unique(tmp_path):
         Recorder(tmp_path, "eval", {}, 0, name="same")
     assert json.loads((tmp_path / "same" / "run.json").read_text())["status"] == "finished"
     assert os.path.isdir(tmp_path / "same" / "agents")
+
+
+@given(
+    st.lists(st.integers(-(2**31), 2**31 - 1), max_size=50),
+    st.lists(st.integers(0, 2**32 - 1), max_size=50),
+)
+def test_numpy_varints_match_protobuf_own_encoder(signed, unsigned):
+    from google.protobuf.internal import encoder, wire_format
+
+    from racelog.mcapcodec import varints, zigzag
+
+    want_u = b"".join(encoder._VarintBytes(v) for v in unsigned)
+    assert varints(np.array(unsigned, dtype=np.uint64)) == want_u
+    want_s = b"".join(encoder._VarintBytes(wire_format.ZigZagEncode(v)) for v in signed)
+    assert varints(zigzag(np.array(signed, dtype=np.int64))) == want_s
