@@ -561,11 +561,12 @@ def cmd_study(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from racelog import study as st
+    from racelog.recording import now_iso
 
     if args.resume:
         study = st.Study.load(args.root, args.resume)
         study.manifest["status"] = "running"
-        study.manifest.setdefault("resumed_at", []).append(st._now())
+        study.manifest.setdefault("resumed_at", []).append(now_iso())
     else:
         cfg = st.StudyConfig(args.map, args.scale, args.seed, args.root)
         load_map(cfg.map)  # a bad map fails here, before any job starts
@@ -863,8 +864,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="the paper's whole study: every method trained, picked, evaluated",
         description=cmd_study.__doc__,
         epilog="scales: paper = the paper's budgets (1e5 DQN episodes, 1e5-row data sets, "
-        "1e4 evaluation episodes; about 2 hours here), small = the same pipeline in at most "
-        "20 minutes, smoke = in at most 2 minutes",
+        "1e4 evaluation episodes; 22 minutes on 2 cores here), small = the same pipeline with "
+        "smaller budgets (5 minutes), smoke = a check of the pipeline (15 s). Then: "
+        "racelog report STUDY_ID --out DIR",
     )
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
     p.add_argument("--scale", default="small", help="paper, small or smoke (small)")

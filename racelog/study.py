@@ -27,7 +27,7 @@ from typing import Any
 
 from racelog.datasets import RECIPES, default_path
 from racelog.errors import RacelogError
-from racelog.recording import read_manifest, validate_name, versions
+from racelog.recording import now_iso, read_manifest, validate_name, versions
 from racelog.track import Track
 
 DQN_MODES = ("NS-D", "NS-N", "RS-D", "RS-N")
@@ -267,7 +267,7 @@ class Study:
             "config": asdict(cfg) | {"budgets": asdict(cfg.budgets())},
             "seed": cfg.seed,
             "versions": versions(),
-            "started_at": _now(),
+            "started_at": now_iso(),
             "finished_at": None,
             "jobs": {},
             "picks": {},
@@ -351,7 +351,7 @@ class Study:
                     del todo[job.name]
                 for job in sorted(ready, key=lambda j: -j.cost)[: backend.slots - len(running)]:
                     entry = state[job.name]
-                    entry.update(status="running", started_at=_now())
+                    entry.update(status="running", started_at=now_iso())
                     running[backend.submit(job.argv, entry["log"])] = job
                     del todo[job.name]
                 self.save()
@@ -366,7 +366,7 @@ class Study:
                     except Exception as exc:  # a worker that died
                         rc, secs = -1, 0.0
                         entry["error"] = f"{type(exc).__name__}: {exc}"
-                    entry.update(exit_code=rc, seconds=round(secs, 2), finished_at=_now())
+                    entry.update(exit_code=rc, seconds=round(secs, 2), finished_at=now_iso())
                     entry["status"] = "finished" if rc == 0 and self.is_done(job) else "failed"
                     if entry["status"] == "failed":
                         failed.append(job.name)
@@ -382,7 +382,7 @@ class Study:
         return failed
 
     def finish(self, status: str) -> None:
-        self.manifest.update(status=status, finished_at=_now())
+        self.manifest.update(status=status, finished_at=now_iso())
         self.save()
 
 
@@ -392,10 +392,6 @@ def _done(state: dict, name: str) -> bool:
 
 def _failed(state: dict, name: str) -> bool:
     return state.get(name, {}).get("status") in ("failed", "skipped")
-
-
-def _now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def run_study(study: Study, backend, progress=None, log=print) -> None:
