@@ -9,11 +9,12 @@ episodes; `best` = highest mean return over the last 100 training episodes,
 What it leaves open is chosen here (DQNConfig), after the authors' own DQN
 library defaults (Adam lr 5e-4, batch 64, soft target update tau 1e-3, one
 learning step per 10 transitions) with one change measured here: batch 256
-every 40 transitions replays as many samples per transition (6.4) at 2.8x
-less cost on this CPU. Learning starts after 1,000 stored transitions;
-training episodes are capped at 200 steps (a capped episode is truncated, not
-terminal; evaluation keeps 1000). The "return" of `best` is the discounted
-return (gamma 0.99) of an episode. To use the batched
+every 20 transitions (12.8 replayed samples per transition, twice theirs;
+every 40 cost 2.8x less than batch 64 every 10 on this CPU, so this is about
+1.4x less); on barto-big RS-N it lifted NS-ZV-N from 0.92 (every 40) to 0.97.
+Learning starts after 1,000 stored transitions; training episodes are capped
+at 200 steps (truncated, not terminal; evaluation keeps 1000 steps). The "return" of `best` is the
+discounted return (gamma 0.99) of an episode. To use the batched
 simulator, `num_envs` episodes run side by side (as with vectorised envs in
 CleanRL / SB3); epsilon still decays once per finished episode.
 """
@@ -47,12 +48,14 @@ class DQNConfig:
     learning_rate: float = 5e-4
     gamma: float = GAMMA
     tau: float = 1e-3  # soft target update after every learning step
-    train_every: int = 40  # transitions per learning step
+    train_every: int = 20  # transitions per learning step
     learning_starts: int = 1_000  # transitions stored before learning begins
     eps_start: float = 1.0
     eps_decay: float = 0.999  # per finished episode
     eps_end: float = 1e-4
     max_steps: int = 200  # step cap of a training episode (evaluation keeps 1000)
+    max_idle: int | None = None  # if set, a training episode also ends after this many steps
+    # at rest on one cell (cheaper NS training; measured to cost RS-N quality, so off)
     best_window: int = 100
     q_init: float = 0.0  # initial bias of the output layer (optimistic if > 0)
     noise_prob: float = NOISE_PROB
@@ -179,6 +182,7 @@ class DQNTrainer:
         starts = states.copy()
         episode = np.arange(n_envs)
         steps = np.zeros(n_envs, dtype=np.int64)
+        idle = np.zeros(n_envs, dtype=np.int64)  # consecutive steps at rest on one cell
         active = np.ones(n_envs, dtype=bool)
         launched, done_count, transitions, pending = n_envs, 0, 0, 0
         eps = cfg.eps_start
@@ -222,7 +226,11 @@ class DQNTrainer:
                     pending -= cfg.train_every
                 if len(self.buffer) < cfg.learning_starts:
                     pending = 0
+                at_rest = (nxt == s).all(axis=1) & (nxt[:, 2] == 0) & (nxt[:, 3] == 0)
+                idle[idx] = np.where(at_rest, idle[idx] + 1, 0)
                 finished = terminal | (steps[idx] >= cfg.max_steps)
+                if cfg.max_idle is not None:
+                    finished |= idle[idx] >= cfg.max_idle
                 if not finished.any():
                     continue
                 fin = idx[finished]
@@ -281,6 +289,7 @@ class DQNTrainer:
                     states[reuse], starts[reuse] = fresh, fresh
                     episode[reuse] = launched + np.arange(k)
                     steps[reuse] = 0
+                    idle[reuse] = 0
                     launched += k
                 active[stop] = False
         except KeyboardInterrupt:

@@ -244,3 +244,24 @@ def test_hand_written_gradient_matches_autograd():
     assert got == pytest.approx(loss.item(), rel=1e-5)
     for p, g in zip(params, expected, strict=True):
         assert torch.allclose(p.grad, g, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("max_idle, max_steps, want", [(7, 50, 7), (100, 30, 30)])
+def test_a_car_at_rest_ends_its_training_episode(tmp_path, max_idle, max_steps, want):
+    """A policy that always idles from zero velocity: episodes end after max_idle steps at
+    rest (or at the step cap, whichever comes first), as timeouts, never terminal."""
+    torch.set_num_threads(1)
+    cfg = DQNConfig(
+        mode="NS-N", episodes=40, num_envs=8, eps_start=0.0, eps_end=0.0,
+        learning_starts=10**9, max_idle=max_idle, max_steps=max_steps,
+    )  # fmt: skip
+    trainer = DQNTrainer(load_map("barto-small"), cfg)
+    with torch.no_grad():
+        trainer.q.net[-1].bias[4] = 1e6  # action 4 = (0, 0)
+    with Recorder(tmp_path, "dqn", {}, 0, load_map("barto-small"), name="idle") as rec:
+        res = trainer.train(rec)
+    assert res.transitions == 40 * want
+    rows = run_query("SELECT DISTINCT steps, outcome FROM episodes", tmp_path)[1]
+    assert rows == [(want, "timeout")]
+    moved = run_query("SELECT count(*) FROM steps WHERE x != next_x OR y != next_y", tmp_path)
+    assert moved[1] == [(0,)]
