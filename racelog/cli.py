@@ -864,8 +864,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="the paper's whole study: every method trained, picked, evaluated",
         description=cmd_study.__doc__,
         epilog="scales: paper = the paper's budgets (1e5 DQN episodes, 1e5-row data sets, "
-        "1e4 evaluation episodes; 22 minutes on 2 cores here), small = the same pipeline with "
-        "smaller budgets (5 minutes), smoke = a check of the pipeline (15 s). Then: "
+        "1e4 evaluation episodes; 33 minutes on 2 cores here), small = the same pipeline with "
+        "smaller budgets (12 minutes), smoke = a check of the pipeline (15 s). Then: "
         "racelog report STUDY_ID --out DIR",
     )
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
