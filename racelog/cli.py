@@ -563,6 +563,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     from racelog import study as st
     from racelog.recording import now_iso
 
+    if args.jobs is not None and args.jobs < 1:
+        raise RacelogError(f"--jobs must be positive, got {args.jobs}")
     if args.resume:
         study = st.Study.load(args.root, args.resume)
         study.manifest["status"] = "running"
@@ -572,8 +574,6 @@ def cmd_study(args: argparse.Namespace) -> int:
         load_map(cfg.map)  # a bad map fails here, before any job starts
         study = st.Study.create(cfg, args.argv, args.name)
     cfg = study.config
-    if args.jobs is not None and args.jobs < 1:
-        raise RacelogError(f"--jobs must be positive, got {args.jobs}")
     study.manifest["backend"] = args.backend
     study.save()
     print(

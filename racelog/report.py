@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 
 from racelog.errors import RacelogError
+from racelog.physics import NOISE_PROB
 from racelog.queries import format_table, run_query
-from racelog.settings import EVAL_SETTINGS, parse_setting
+from racelog.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
 from racelog.study import Study
 from racelog.track import GOAL, START, WALL, Track, load_map
 
@@ -118,7 +119,7 @@ def ceiling(root: Path, study: Study, data: ReportData) -> list[dict]:
     from racelog.planning import UNREACHABLE
 
     track = load_map(study.config.map)
-    oracle = oracle_for(track, 5, 0.1)
+    oracle = oracle_for(track, DEFAULT_SPEED_BOUND, NOISE_PROB)
     _, rows = run_query(
         "SELECT setting, start_x, start_y, start_vx, start_vy FROM episodes "
         "WHERE phase = 'eval' AND agent = 'optimal' ORDER BY setting, episode",
@@ -402,7 +403,7 @@ def fig_action_quality(d: ReportData, path: Path) -> None:
             vals = np.nan_to_num([d.value("action_quality", a, s, col) for a in agents])
             ax.bar(x, vals, bottom=bottom, color=color, label=col)
             bottom += vals
-        ax.set_xticks(x, [a for a in agents], fontsize=8, rotation=30)
+        ax.set_xticks(x, agents, fontsize=8, rotation=30)
         ax.set_title(f"{s[:5]} (decisions in {s})")
         ax.set_ylim(0, 1)
     axes[0][0].set_ylabel("fraction of decisions")
@@ -537,7 +538,7 @@ def exact_start_grid(track: Track) -> np.ndarray:
     xs, ys = track.spawn_cells[:, 0], track.spawn_cells[:, 1]
     grid = np.full(track.grid.shape, np.nan)
     states = np.stack([xs, ys, np.zeros_like(xs), np.zeros_like(xs)], axis=1)
-    grid[ys, xs] = oracle_for(track, 5, 0.1).goal_probability(states)
+    grid[ys, xs] = oracle_for(track, DEFAULT_SPEED_BOUND, NOISE_PROB).goal_probability(states)
     return grid
 
 

@@ -302,9 +302,6 @@ class Study:
         tmp.write_text(json.dumps(self.manifest, indent=2, default=str))
         tmp.replace(self.dir / "study.json")
 
-    def run_ids(self) -> list[str]:
-        return [j["run_id"] for j in self.manifest["jobs"].values() if j.get("run_id")]
-
     def is_done(self, job: Job) -> bool:
         """A job is done when its run finished (or its output file exists)."""
         if job.output:
@@ -330,7 +327,6 @@ class Study:
             entry = state.setdefault(job.name, {})
             entry.update(argv=job.argv, run_id=job.run_id, output=job.output)
             if self.is_done(job):
-                entry.setdefault("status", "finished")
                 entry["status"] = "finished"
                 if progress:
                     progress(job.name, entry)
