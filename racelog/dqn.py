@@ -17,11 +17,18 @@ at 200 steps (truncated, not terminal; evaluation keeps 1000 steps). The "return
 discounted return (gamma 0.99) of an episode. To use the batched
 simulator, `num_envs` episodes run side by side (as with vectorised envs in
 CleanRL / SB3); epsilon still decays once per finished episode.
+
+The learning step is the textbook one (Adam on the MSE against the target
+network, soft update) written out for speed on a CPU: gradients by hand, Adam
+on one flat parameter vector, replay rows gathered in one go
+(benchmarks/bench_dqn.py times it against the textbook step); tests check it
+against autograd and torch.optim.Adam.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
@@ -65,62 +72,111 @@ class DQNConfig:
         return asdict(self)
 
 
-def mlp_forward(params: list[torch.Tensor], scale: float, x: torch.Tensor):
-    """Q-values of the 15x64x64x9 ReLU MLP from its parameter list; also the activations."""
-    w1, b1, w2, b2, w3, b3 = params
-    x = x / scale
-    h1 = torch.relu(torch.addmm(b1, x, w1.t()))
-    h2 = torch.relu(torch.addmm(b2, h1, w2.t()))
-    return torch.addmm(b3, h2, w3.t()), (x, h1, h2)
+def flatten_parameters(module: torch.nn.Module) -> torch.Tensor:
+    """Move a module's parameters into one flat vector and make them views of it.
+
+    One vector lets the optimizer and the soft target update work in a few
+    tensor operations however many layers the network has."""
+    params = list(module.parameters())
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    for p, view in zip(params, views_like(flat, [p.shape for p in params]), strict=True):
+        p.data = view
+    return flat
 
 
-def mlp_mse_grads(params, scale: float, obs, act, target) -> float:
-    """Set ``p.grad`` to the gradient of mean((Q(obs)[act] - target)^2); return the loss."""
-    w1, b1, w2, b2, w3, b3 = params
-    q, (x, h1, h2) = mlp_forward(params, scale, obs)
-    rows = torch.arange(len(act))
-    err = q[rows, act] - target
-    dq = torch.zeros_like(q)
-    dq[rows, act] = err * (2.0 / len(act))
-    dh2 = (dq @ w3) * (h2 > 0)
-    dh1 = (dh2 @ w2) * (h1 > 0)
-    grads = (dh1.t() @ x, dh1.sum(0), dh2.t() @ h1, dh2.sum(0), dq.t() @ h2, dq.sum(0))
-    for p, g in zip(params, grads, strict=True):
-        p.grad = g
-    return float((err * err).mean())
+def views_like(flat: torch.Tensor, shapes: list[torch.Size]) -> list[torch.Tensor]:
+    """Views of ``flat`` with the given shapes, back to back (as in flatten_parameters)."""
+    out, offset = [], 0
+    for shape in shapes:
+        n = int(np.prod(shape))
+        out.append(flat[offset : offset + n].view(shape))
+        offset += n
+    return out
+
+
+class FlatAdam:
+    """torch.optim.Adam (no weight decay, no amsgrad) on one flat parameter vector.
+
+    The same arithmetic as torch's single-tensor Adam; written out because
+    torch.optim's per-step Python overhead is about a third of a whole
+    learning step of this small network. ``grad`` is filled by the caller."""
+
+    def __init__(self, params: torch.Tensor, lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, self.betas, self.eps = params, lr, betas, eps
+        self.grad = torch.zeros_like(params)
+        self.exp_avg = torch.zeros_like(params)
+        self.exp_avg_sq = torch.zeros_like(params)
+        self.steps = 0
+
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        self.steps += 1
+        self.exp_avg.lerp_(self.grad, 1 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(self.grad, self.grad, value=1 - beta2)
+        bias2_sqrt = math.sqrt(1 - beta2**self.steps)
+        denom = (self.exp_avg_sq.sqrt() / bias2_sqrt).add_(self.eps)
+        self.params.addcdiv_(self.exp_avg, denom, value=-self.lr / (1 - beta1**self.steps))
+
+
+def mlp_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], x: torch.Tensor):
+    """Q-values of a ReLU MLP on inputs already divided by the input scale, and the hidden
+    activations. ``weights`` are transposed, (in, out), as x @ W."""
+    hidden = []
+    for w, b in zip(weights[:-1], biases[:-1], strict=True):
+        x = torch.relu_(torch.addmm(b, x, w))
+        hidden.append(x)
+    return torch.addmm(biases[-1], x, weights[-1]), hidden
+
+
+def mlp_mse_grads(weights, biases, obs, act, target, grads) -> torch.Tensor:
+    """Write into ``grads`` (W1, b1, W2, b2, ...; W as in the network, (out, in)) the
+    gradient of mean((Q(obs)[act] - target)^2); return the errors Q(obs)[act] - target.
+
+    Written out by hand (a few matmuls): autograd's and nn.Module's per-call
+    overhead cost several times the arithmetic of this tiny MLP on a CPU;
+    ``test_dqn`` checks it against autograd."""
+    q, hidden = mlp_forward(weights, biases, obs)
+    col = act.view(-1, 1)
+    err = q.gather(1, col).squeeze_(1).sub_(target)
+    dq = torch.zeros_like(q).scatter_(1, col, (err * (2.0 / len(err))).unsqueeze_(1))
+    inputs = [obs, *hidden]
+    d = dq
+    for layer in range(len(weights) - 1, -1, -1):
+        torch.mm(d.t(), inputs[layer], out=grads[2 * layer])
+        torch.sum(d, 0, out=grads[2 * layer + 1])
+        if layer:
+            d = torch.ops.aten.threshold_backward(torch.mm(d, weights[layer].t()), inputs[layer], 0)
+    return err
 
 
 class ReplayBuffer:
-    """Fixed-size circular buffer of transitions in numpy arrays."""
+    """Fixed-size circular buffer of transitions, one float32 row each:
+    obs | next_obs | action | reward | discount (gamma, 0 after a terminal move).
 
-    def __init__(self, size: int):
+    One row per transition makes a batch one gather; observations are stored
+    as the network sees them (already divided by its input scale)."""
+
+    def __init__(self, size: int, n_features: int = N_FEATURES):
         self.size, self.pos, self.full = size, 0, False
-        self.obs = np.zeros((size, N_FEATURES), dtype=np.float32)
-        self.next_obs = np.zeros((size, N_FEATURES), dtype=np.float32)
-        self.action = np.zeros(size, dtype=np.int64)
-        self.reward = np.zeros(size, dtype=np.float32)
-        self.terminal = np.zeros(size, dtype=np.float32)
+        f = n_features
+        self.rows = np.zeros((size, 2 * f + 3), dtype=np.float32)
+        self.obs, self.next_obs = self.rows[:, :f], self.rows[:, f : 2 * f]
+        self.action, self.reward, self.discount = (self.rows[:, 2 * f + i] for i in range(3))
 
     def __len__(self) -> int:
         return self.size if self.full else self.pos
 
-    def add(self, obs, action, reward, next_obs, terminal) -> None:
+    def add(self, obs, action, reward, next_obs, discount) -> None:
         n = len(obs)
         idx = (self.pos + np.arange(n)) % self.size
         self.obs[idx], self.action[idx], self.reward[idx] = obs, action, reward
-        self.next_obs[idx], self.terminal[idx] = next_obs, terminal
+        self.next_obs[idx], self.discount[idx] = next_obs, discount
         self.full = self.full or self.pos + n >= self.size
         self.pos = (self.pos + n) % self.size
 
-    def sample(self, rng: np.random.Generator, batch: int):
-        idx = rng.integers(0, len(self), batch)
-        return (
-            torch.from_numpy(self.obs[idx]),
-            torch.from_numpy(self.action[idx]),
-            torch.from_numpy(self.reward[idx]),
-            torch.from_numpy(self.next_obs[idx]),
-            torch.from_numpy(self.terminal[idx]),
-        )
+    def sample(self, rng: np.random.Generator, batch: int) -> torch.Tensor:
+        """(batch, row) tensor of transitions drawn uniformly with replacement."""
+        return torch.from_numpy(self.rows.take(rng.integers(0, len(self), batch), axis=0))
 
 
 @dataclass
@@ -150,32 +206,35 @@ class DQNTrainer:
         with torch.no_grad():
             self.q.net[-1].bias.fill_(cfg.q_init)
         self.target = copy.deepcopy(self.q)
-        self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.learning_rate, fused=True)
-        self._params = list(self.q.parameters())  # W1, b1, W2, b2, W3, b3
-        self._target_params = list(self.target.parameters())
+        self.opt = FlatAdam(flatten_parameters(self.q), lr=cfg.learning_rate)
+        self._target_flat = flatten_parameters(self.target)
         self._scale = float(self.q.input_scale)
+        self._layers = _layers(self.q), _layers(self.target)
+        self._grads = views_like(self.opt.grad, [p.shape for p in self.q.parameters()])
         self.buffer = ReplayBuffer(cfg.buffer_size)
         self.loss_sum, self.loss_n, self.learning_steps = 0.0, 0, 0
 
     def learn(self) -> None:
-        """One MSE step on a replay batch against the target network, then a soft update.
-
-        The gradient of this tiny MLP is written out by hand (a few matmuls):
-        on these CPUs autograd's and nn.Module's per-call overhead cost several
-        times the arithmetic. ``test_dqn`` checks it against autograd.
-        """
-        obs, act, rew, nxt, term = self.buffer.sample(self.rng, self.cfg.batch_size)
+        """One MSE step on a replay batch against the target network, then a soft update."""
+        f = N_FEATURES
+        rows = self.buffer.sample(self.rng, self.cfg.batch_size)
+        obs, nxt = rows[:, :f], rows[:, f : 2 * f]
+        act, rew, discount = rows[:, 2 * f].long(), rows[:, 2 * f + 1], rows[:, 2 * f + 2]
+        (weights, biases), (target_w, target_b) = self._layers
         with torch.no_grad():
-            q_next, _ = mlp_forward(self._target_params, self._scale, nxt)
-            target = rew + self.cfg.gamma * (1.0 - term) * q_next.max(dim=1).values
-            loss = mlp_mse_grads(self._params, self._scale, obs, act, target)
+            q_next, _ = mlp_forward(target_w, target_b, nxt)
+            target = torch.addcmul(rew, discount, q_next.amax(dim=1))
+            err = mlp_mse_grads(weights, biases, obs, act, target, self._grads)
             self.opt.step()
-            torch._foreach_lerp_(self._target_params, self._params, self.cfg.tau)
-        self.loss_sum += loss
+            self._target_flat.lerp_(self.opt.params, self.cfg.tau)
+        self.loss_sum += torch.dot(err, err).item() / len(err)
         self.loss_n += 1
         self.learning_steps += 1
 
     def train(self, recorder=None, progress=None, agent_name: str = "dqn") -> DQNResult:
+        # Process-wide: once an agent settles (NS modes stand still), its gradients and Adam's
+        # moments decay into subnormal floats, which made each step up to 8x slower on this CPU.
+        torch.set_flush_denormal(True)
         cfg, track, rng = self.cfg, self.track, self.rng
         n_envs = min(cfg.num_envs, cfg.episodes)
         states = self.setting.sample(track, n_envs, rng)
@@ -194,16 +253,23 @@ class DQNTrainer:
             while active.any():
                 idx = np.flatnonzero(active)
                 s = states[idx]
-                obs = self.features.of_states(s)
+                obs = self.features.of_states(s) / self._scale  # as the network sees them
                 with torch.no_grad():
-                    greedy = self.q(torch.from_numpy(obs)).argmax(dim=1).numpy()
+                    q, _ = mlp_forward(*self._layers[0], torch.from_numpy(obs))
+                    greedy = q.argmax(dim=1).numpy()
                 explore = rng.random(len(idx)) < eps
                 actions = np.where(explore, rng.integers(0, 9, len(idx)), greedy)
                 applied = apply_noise(actions, rng.random(len(idx)), self.setting.noise)
                 res = self.sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], applied)
                 nxt = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
                 terminal = res.outcome != RUNNING
-                self.buffer.add(obs, actions, res.reward, self.features.of_states(nxt), terminal)
+                self.buffer.add(
+                    obs,
+                    actions,
+                    res.reward,
+                    self.features.of_states(nxt) / self._scale,
+                    np.where(terminal, 0.0, cfg.gamma),
+                )
                 if recorder is not None:
                     recorder.moves(
                         "train",
@@ -307,3 +373,9 @@ class DQNTrainer:
             time.perf_counter() - t_start,
             interrupted,
         )
+
+
+def _layers(net: QNetwork) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Live transposed weight views (in, out) and biases of a QNetwork's linear layers."""
+    linears = [m for m in net.net if isinstance(m, torch.nn.Linear)]
+    return [m.weight.t() for m in linears], [m.bias for m in linears]

@@ -68,8 +68,8 @@ class FeatureTable:
 
     def __call__(self, x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
         """(N, 15) float32 features. Off-map positions (after a crash) use the nearest cell."""
-        cx = np.clip(x, 0, self.track.width - 1)
-        cy = np.clip(y, 0, self.track.height - 1)
+        cx = np.minimum(np.maximum(x, 0), self.track.width - 1)  # np.clip costs 5x more
+        cy = np.minimum(np.maximum(y, 0), self.track.height - 1)
         out = np.empty((len(x), N_FEATURES), dtype=np.float32)
         out[:, 0], out[:, 1], out[:, 2], out[:, 3] = x, y, vx, vy
         out[:, 4:] = self.cell[cy, cx]

@@ -228,7 +228,7 @@ def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
 
 
 def test_hand_written_gradient_matches_autograd():
-    from racelog.dqn import mlp_mse_grads
+    from racelog.dqn import _layers, mlp_mse_grads
 
     torch.manual_seed(0)
     net = QNetwork(33.0)
@@ -239,11 +239,38 @@ def test_hand_written_gradient_matches_autograd():
     q = net(obs).gather(1, act[:, None])[:, 0]
     loss = torch.nn.functional.mse_loss(q, target)
     expected = torch.autograd.grad(loss, params)
+    grads = [torch.full_like(p, float("nan")) for p in params]
     with torch.no_grad():
-        got = mlp_mse_grads(params, 33.0, obs, act, target)
-    assert got == pytest.approx(loss.item(), rel=1e-5)
-    for p, g in zip(params, expected, strict=True):
-        assert torch.allclose(p.grad, g, atol=1e-6, rtol=1e-4)
+        err = mlp_mse_grads(*_layers(net), obs / 33.0, act, target, grads)
+    assert float((err * err).mean()) == pytest.approx(loss.item(), rel=1e-5)
+    for g, want in zip(grads, expected, strict=True):
+        assert torch.allclose(g, want, atol=1e-6, rtol=1e-4)
+
+
+def test_flat_adam_matches_torch_adam():
+    """FlatAdam on flattened parameters follows torch.optim.Adam step for step."""
+    from racelog.dqn import FlatAdam, flatten_parameters, views_like
+
+    torch.manual_seed(1)
+    ours, ref = QNetwork(33.0), QNetwork(33.0)
+    ref.load_state_dict(ours.state_dict())
+    start = [p.detach().clone() for p in ours.parameters()]
+    opt = FlatAdam(flatten_parameters(ours), lr=1e-2)
+    grads = views_like(opt.grad, [p.shape for p in ours.parameters()])
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2, foreach=False)
+    for _ in range(5):
+        gs = [torch.randn_like(p) for p in ref.parameters()]
+        for view, p, g in zip(grads, ref.parameters(), gs, strict=True):
+            view.copy_(g)
+            p.grad = g.clone()
+        opt.step()
+        ref_opt.step()
+    for a, b in zip(ours.parameters(), ref.parameters(), strict=True):
+        assert torch.allclose(a, b, atol=1e-7, rtol=1e-6)
+    moved = [
+        float((a.detach() - b).abs().max()) for a, b in zip(ours.parameters(), start, strict=True)
+    ]
+    assert min(moved) > 1e-3  # five steps of lr 1e-2 moved every parameter tensor
 
 
 @pytest.mark.parametrize("max_idle, max_steps, want", [(7, 50, 7), (100, 30, 30)])
