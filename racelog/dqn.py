@@ -232,8 +232,9 @@ class DQNTrainer:
         self.learning_steps += 1
 
     def train(self, recorder=None, progress=None, agent_name: str = "dqn") -> DQNResult:
-        # Process-wide: once an agent settles (NS modes stand still), its gradients and Adam's
-        # moments decay into subnormal floats, which made each step up to 8x slower on this CPU.
+        # Adam's moments of parameters whose gradient has stopped (dead units) decay
+        # geometrically into subnormal floats; an Adam step on subnormals measured 8x slower
+        # here (282 vs 33 us), so this thread flushes them to zero (torch's CPU flag).
         torch.set_flush_denormal(True)
         cfg, track, rng = self.cfg, self.track, self.rng
         n_envs = min(cfg.num_envs, cfg.episodes)
