@@ -313,3 +313,24 @@ def test_numpy_varints_match_protobuf_own_encoder(signed, unsigned):
     assert varints(np.array(unsigned, dtype=np.uint64)) == want_u
     want_s = b"".join(encoder._VarintBytes(wire_format.ZigZagEncode(v)) for v in signed)
     assert varints(zigzag(np.array(signed, dtype=np.int64))) == want_s
+
+
+@given(st.lists(st.integers(-(2**15), 2**15 - 1), min_size=1, max_size=40), st.integers(0, 9999))
+def test_step_batch_encoding_matches_protobuf_serialization(coords, first_episode):
+    """A StepBatch from racelog's encoder equals protobuf's own serialization of it."""
+    from google.protobuf import descriptor_pool, message_factory
+    from google.protobuf.descriptor_pb2 import FileDescriptorSet
+
+    from racelog import mcapcodec
+
+    pool = descriptor_pool.DescriptorPool()
+    for fd in FileDescriptorSet.FromString(mcapcodec.file_descriptor_set()).file:
+        pool.Add(fd)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName("racelog.StepBatch"))
+    n = len(coords)
+    cols = {name: np.array(coords) for name in ("x", "y", "vx", "vy", "next_x", "next_y")}
+    cols |= {"episode": first_episode + np.arange(n), "step": np.arange(n) % 1000}
+    cols |= {"action": np.arange(n) % 9, "ax": np.arange(n) % 3 - 1, "reward": np.ones(n)}
+    values = {"run_id": "r", "phase": "eval", **cols}
+    want = cls(**{k: (v if isinstance(v, str) else v.tolist()) for k, v in values.items()})
+    assert mcapcodec.encode("StepBatch", values) == want.SerializeToString()
