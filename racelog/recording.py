@@ -39,7 +39,7 @@ import pyarrow.parquet as pq
 
 from racelog import __version__, mcapcodec
 from racelog.errors import RacelogError
-from racelog.physics import GAMMA
+from racelog.physics import ACTIONS, GAMMA
 from racelog.physics import OUTCOMES as MOVE_OUTCOMES
 from racelog.planning import ACTION_CLASSES  # code 3 (or -1) = not computed
 
@@ -185,15 +185,30 @@ def _merge_runs(chunks, schema: pa.Schema):
             for part, end, size in zip(parts, ends, sizes, strict=True):
                 column[end - size : end] = part[name]
             cols[name] = column
-        out.append((constants, cols))
+        out.append((constants, _with_accelerations(cols)))
     return out
 
 
 def _stored_dtype(schema: pa.Schema, name: str) -> np.dtype:
-    """The numpy dtype a buffered column is stored with (int8 codes for coded strings)."""
-    if name in CODED:
+    """The numpy dtype a buffered column is stored with (int8 codes for coded strings
+    and for the applied action index that ``Recorder.moves`` buffers)."""
+    if name in CODED or name == "applied_action":
         return np.dtype(np.int8)
     return np.dtype(schema.field(name).type.to_pandas_dtype())
+
+
+_AX, _AY = ACTIONS[:, 0].astype(np.int8), ACTIONS[:, 1].astype(np.int8)
+
+
+def _with_accelerations(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """ax, ay, applied_ax, applied_ay from the action indices that ``moves`` buffered."""
+    if "applied_action" not in cols:
+        return cols
+    cols = dict(cols)
+    applied, chosen = cols.pop("applied_action"), cols["action"]
+    cols["ax"], cols["ay"] = _AX[chosen], _AY[chosen]
+    cols["applied_ax"], cols["applied_ay"] = _AX[applied], _AY[applied]
+    return cols
 
 
 @dataclass
@@ -298,10 +313,8 @@ class Recorder:
         action_class=None,
     ) -> None:
         """Step rows for one batched move: states (N, 4), chosen and applied action indices,
-        the simulator's StepBatch, and optionally action class codes."""
-        from racelog.physics import ACTIONS
-
-        acc, app = ACTIONS[actions], ACTIONS[applied]
+        the simulator's StepBatch, and optionally action class codes. The accelerations
+        (ax, ay, applied_ax, applied_ay) are looked up by the writer thread."""
         extra = {} if action_class is None else {"action_class": action_class}
         self.steps(
             phase,
@@ -314,10 +327,7 @@ class Recorder:
             vx=states[:, 2],
             vy=states[:, 3],
             action=actions,
-            ax=acc[:, 0],
-            ay=acc[:, 1],
-            applied_ax=app[:, 0],
-            applied_ay=app[:, 1],
+            applied_action=applied,
             next_x=result.x,
             next_y=result.y,
             next_vx=result.vx,

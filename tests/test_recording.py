@@ -102,6 +102,35 @@ def test_steps_table_is_consistent_with_episodes(recorded):
             assert final == {0: "running", 1: "goal", 2: "crash"}[int(ep["outcome"][i])]
 
 
+def test_step_rows_follow_the_model(recorded):
+    """Chosen and applied accelerations are the action's, next velocity = v + applied
+    acceleration and next position = p + next velocity on every row; noise only ever
+    replaces an action by (0, 0), and only in noisy settings."""
+    from racelog.physics import ACTIONS
+
+    root, rec, _ = recorded
+    rows = (
+        duckdb.connect()
+        .execute(
+            f"SELECT setting, action, ax, ay, applied_ax, applied_ay, x, y, vx, vy, next_x, "
+            f"next_y, next_vx, next_vy FROM read_parquet('{rec.path}/steps/*.parquet')"
+        )
+        .fetchnumpy()
+    )
+    act = rows["action"].astype(int)
+    assert np.array_equal(rows["ax"], ACTIONS[act, 0]) and np.array_equal(
+        rows["ay"], ACTIONS[act, 1]
+    )
+    assert np.array_equal(rows["next_vx"], rows["vx"] + rows["applied_ax"])
+    assert np.array_equal(rows["next_vy"], rows["vy"] + rows["applied_ay"])
+    assert np.array_equal(rows["next_x"], rows["x"] + rows["next_vx"])
+    assert np.array_equal(rows["next_y"], rows["y"] + rows["next_vy"])
+    changed = (rows["applied_ax"] != rows["ax"]) | (rows["applied_ay"] != rows["ay"])
+    assert not (rows["applied_ax"][changed].any() or rows["applied_ay"][changed].any())
+    noisy = np.char.endswith(rows["setting"].astype(str), "-N")
+    assert changed[noisy].any() and not changed[~noisy].any()
+
+
 def test_action_classes_only_in_deterministic_settings(recorded):
     root, _, _ = recorded
     cols, rows = run_query("action_quality", root)
