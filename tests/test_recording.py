@@ -363,3 +363,23 @@ def test_step_batch_encoding_matches_protobuf_serialization(coords, first_episod
     values = {"run_id": "r", "phase": "eval", **cols}
     want = cls(**{k: (v if isinstance(v, str) else v.tolist()) for k, v in values.items()})
     assert mcapcodec.encode("StepBatch", values) == want.SerializeToString()
+
+
+def test_parts_from_older_nullable_schema_read_together(tmp_path, recorded):
+    """Runs recorded before columns were declared required still query with new ones."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root, rec, _ = recorded
+    shutil.copytree(rec.path, tmp_path / rec.run_id)
+    steps = tmp_path / rec.run_id / "steps"
+    part = sorted(p for p in steps.glob("part-*.parquet") if pq.read_metadata(p).num_rows)[0]
+    table = pq.read_table(part)
+    old = table.cast(pa.schema([f.with_nullable(True) for f in table.schema]))
+    pq.write_table(old, steps / "part-999999.parquet")
+    assert not pq.read_schema(part).field("x").nullable
+    n = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
+    assert n == rec.counts["steps"] + table.num_rows
+    assert run_query("success_rate", tmp_path)[1]
