@@ -226,7 +226,8 @@ class RayBackend:
         except ImportError:
             raise RacelogError("--backend ray needs Ray: pip install 'racelog[ray]'") from None
         self.ray = ray
-        if not ray.is_initialized():
+        self.owns_ray = not ray.is_initialized()  # a caller's own Ray session is left running
+        if self.owns_ray:
             ray.init(address=address, include_dashboard=False, log_to_driver=False)
         self.slots = jobs or max(1, int(ray.cluster_resources().get("CPU", 1)))
         self.task = ray.remote(num_cpus=1, max_retries=0)(run_job)
@@ -235,7 +236,8 @@ class RayBackend:
         return self.task.remote(argv, log).future()
 
     def close(self, cancel: bool = False) -> None:
-        self.ray.shutdown()
+        if self.owns_ray:
+            self.ray.shutdown()
 
 
 # --- the study ------------------------------------------------------------------------

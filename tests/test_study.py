@@ -290,6 +290,11 @@ def test_ray_backend_runs_the_same_jobs_as_local(tmp_path, monkeypatch):
         backend = LocalBackend(2) if name == "local" else RayBackend(2, None)
         try:
             assert study.run_jobs(_two_jobs(root), backend) == []
+            if name == "ray":  # a second backend joins the running session, leaves it up
+                guest = RayBackend(None, None)
+                assert backend.owns_ray and not guest.owns_ray
+                guest.close()
+                assert ray.is_initialized()
         finally:
             backend.close()
         assert all(j["status"] == "finished" for j in study.manifest["jobs"].values())
