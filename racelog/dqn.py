@@ -158,7 +158,7 @@ class ReplayBuffer:
 
     def __init__(self, size: int, n_features: int = N_FEATURES):
         self.size, self.pos, self.full = size, 0, False
-        f = n_features
+        self.n_features = f = n_features
         self.rows = np.zeros((size, 2 * f + 3), dtype=np.float32)
         self.obs, self.next_obs = self.rows[:, :f], self.rows[:, f : 2 * f]
         self.action, self.reward, self.discount = (self.rows[:, 2 * f + i] for i in range(3))
@@ -174,9 +174,18 @@ class ReplayBuffer:
         self.full = self.full or self.pos + n >= self.size
         self.pos = (self.pos + n) % self.size
 
-    def sample(self, rng: np.random.Generator, batch: int) -> torch.Tensor:
-        """(batch, row) tensor of transitions drawn uniformly with replacement."""
-        return torch.from_numpy(self.rows.take(rng.integers(0, len(self), batch), axis=0))
+    def sample(self, rng: np.random.Generator, batch: int):
+        """obs, next_obs, action, reward, discount of ``batch`` transitions drawn uniformly
+        with replacement: views of one gathered (batch, row) tensor."""
+        f = self.n_features
+        rows = torch.from_numpy(self.rows.take(rng.integers(0, len(self), batch), axis=0))
+        return (
+            rows[:, :f],
+            rows[:, f : 2 * f],
+            rows[:, 2 * f].long(),
+            rows[:, 2 * f + 1],
+            rows[:, 2 * f + 2],
+        )
 
 
 @dataclass
@@ -216,10 +225,7 @@ class DQNTrainer:
 
     def learn(self) -> None:
         """One MSE step on a replay batch against the target network, then a soft update."""
-        f = N_FEATURES
-        rows = self.buffer.sample(self.rng, self.cfg.batch_size)
-        obs, nxt = rows[:, :f], rows[:, f : 2 * f]
-        act, rew, discount = rows[:, 2 * f].long(), rows[:, 2 * f + 1], rows[:, 2 * f + 2]
+        obs, nxt, act, rew, discount = self.buffer.sample(self.rng, self.cfg.batch_size)
         (weights, biases), (target_w, target_b) = self._layers
         with torch.no_grad():
             q_next, _ = mlp_forward(target_w, target_b, nxt)
@@ -231,6 +237,10 @@ class DQNTrainer:
         self.loss_n += 1
         self.learning_steps += 1
 
+    def _observe(self, states: np.ndarray) -> np.ndarray:
+        """The 15 features of (N, 4) states divided by the input scale."""
+        return self.features.of_states(states) / self._scale
+
     def train(self, recorder=None, progress=None, agent_name: str = "dqn") -> DQNResult:
         # Adam's moments of parameters whose gradient has stopped (dead units) decay
         # geometrically into subnormal floats; an Adam step on subnormals measured 8x slower
@@ -240,6 +250,7 @@ class DQNTrainer:
         n_envs = min(cfg.num_envs, cfg.episodes)
         states = self.setting.sample(track, n_envs, rng)
         starts = states.copy()
+        observed = self._observe(states)  # each slot's features, as the network sees them
         episode = np.arange(n_envs)
         steps = np.zeros(n_envs, dtype=np.int64)
         idle = np.zeros(n_envs, dtype=np.int64)  # consecutive steps at rest on one cell
@@ -254,7 +265,7 @@ class DQNTrainer:
             while active.any():
                 idx = np.flatnonzero(active)
                 s = states[idx]
-                obs = self.features.of_states(s) / self._scale  # as the network sees them
+                obs = observed[idx]
                 with torch.no_grad():
                     q, _ = mlp_forward(*self._layers[0], torch.from_numpy(obs))
                     greedy = q.argmax(dim=1).numpy()
@@ -264,12 +275,9 @@ class DQNTrainer:
                 res = self.sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], applied)
                 nxt = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
                 terminal = res.outcome != RUNNING
+                observed[idx] = self._observe(nxt)
                 self.buffer.add(
-                    obs,
-                    actions,
-                    res.reward,
-                    self.features.of_states(nxt) / self._scale,
-                    np.where(terminal, 0.0, cfg.gamma),
+                    obs, actions, res.reward, observed[idx], np.where(terminal, 0.0, cfg.gamma)
                 )
                 if recorder is not None:
                     recorder.moves(
@@ -293,7 +301,7 @@ class DQNTrainer:
                     pending -= cfg.train_every
                 if len(self.buffer) < cfg.learning_starts:
                     pending = 0
-                at_rest = (nxt == s).all(axis=1) & (nxt[:, 2] == 0) & (nxt[:, 3] == 0)
+                at_rest = (nxt == s).all(axis=1)  # p' = p + v': the same cell means v' = 0
                 idle[idx] = np.where(at_rest, idle[idx] + 1, 0)
                 finished = terminal | (steps[idx] >= cfg.max_steps)
                 if cfg.max_idle is not None:
@@ -354,6 +362,7 @@ class DQNTrainer:
                 if k:
                     fresh = self.setting.sample(track, k, rng)
                     states[reuse], starts[reuse] = fresh, fresh
+                    observed[reuse] = self._observe(fresh)
                     episode[reuse] = launched + np.arange(k)
                     steps[reuse] = 0
                     idle[reuse] = 0
