@@ -239,8 +239,10 @@ def test_sigkill_keeps_earlier_data_readable(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     run = tmp_path / "victim"
-    n_steps = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
-    n_eps = run_query("SELECT count(*) FROM episodes", tmp_path)[1][0][0]
+    # The writer process may still commit parts it was handed: count in one statement.
+    [(n_steps, n_eps)] = run_query(
+        "SELECT (SELECT count(*) FROM steps), (SELECT count(*) FROM episodes)", tmp_path
+    )[1]
     assert n_eps > 0 and n_steps >= 5000 * n_eps  # whole parts only
     # every visible episode has all its steps (steps parts are committed first)
     partial = run_query(
@@ -383,3 +385,62 @@ def test_parts_from_older_nullable_schema_read_together(tmp_path, recorded):
     n = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
     assert n == rec.counts["steps"] + table.num_rows
     assert run_query("success_rate", tmp_path)[1]
+
+
+def _zeros_steps(rec: Recorder, n: int, episode: int = 0) -> None:
+    z = np.zeros(n, dtype=np.int64)
+    rec.steps("eval", "a", "NS-ZV-D", episode=np.full(n, episode), step=np.arange(n), x=z, y=z,
+              vx=z, vy=z, action=z, ax=z, ay=z, applied_ax=z, applied_ay=z, next_x=z, next_y=z,
+              next_vx=z, next_vy=z, reward=np.zeros(n), outcome=z)  # fmt: skip
+
+
+def test_writer_process_death_is_a_clear_error_and_a_failed_run(tmp_path):
+    exited = pytest.raises(RacelogError, match="writing run dies failed: the writer process exited")
+    with exited, Recorder(tmp_path, "eval", {}, 0, name="dies", max_rows=1000) as rec:
+        _zeros_steps(rec, 1000)
+        rec.flush()  # the first part is on disk
+        rec._process.kill()
+        for i in range(1, 5):
+            _zeros_steps(rec, 1000, i)
+        rec.flush()
+    m = json.loads((tmp_path / "dies" / "run.json").read_text())
+    assert m["status"] == "failed" and "writer process exited" in m["error"]
+    n = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
+    assert n >= 1000 and n % 1000 == 0  # what was written stays readable, in whole parts
+
+
+def test_runs_share_idle_writer_processes_and_leave_no_hidden_files(tmp_path):
+    from racelog import recording
+
+    with Recorder(tmp_path, "eval", {}, 0, name="first", max_rows=500) as first:
+        with Recorder(tmp_path, "eval", {}, 0, name="second", max_rows=500) as second:
+            assert first._process.pid != second._process.pid  # open together: one each
+            for i in range(4):
+                _zeros_steps(first, 300, i)
+                _zeros_steps(second, 200, i)
+        pid = first._process.pid
+    with Recorder(tmp_path, "eval", {}, 0, name="third") as third:
+        assert third._process.pid in (pid, second._process.pid)  # an idle one, reused
+        _zeros_steps(third, 10)
+    counts = dict(run_query("SELECT run_id, count(*) FROM steps GROUP BY run_id", tmp_path)[1])
+    assert counts == {"first": 1200, "second": 800, "third": 10}
+    for run in ("first", "second", "third"):
+        assert not list((tmp_path / run).glob(".*")), "hand-over or temporary files left"
+    assert all(p.poll() is None for p in recording._IDLE_WRITERS)
+
+
+def test_a_forked_process_never_uses_its_parents_writers(tmp_path):
+    from racelog import recording
+
+    Recorder(tmp_path, "eval", {}, 0).close()
+    assert recording._IDLE_WRITERS
+    pid = os.fork()
+    if pid == 0:  # child: the inherited pipes belong to the parent's runs
+        os._exit(0 if not recording._IDLE_WRITERS else 1)
+    assert os.waitpid(pid, 0)[1] == 0
+
+
+def test_unknown_column_is_a_clear_error(tmp_path):
+    unknown = pytest.raises(RacelogError, match="unknown column 'speed' for table steps")
+    with unknown, Recorder(tmp_path, "eval", {}, 0) as rec:
+        rec.steps("eval", "a", "NS-ZV-D", episode=np.zeros(3), speed=np.zeros(3))
