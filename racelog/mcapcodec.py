@@ -89,15 +89,17 @@ _DTYPES = {"f32": "<f4", "f64": "<f8"}
 
 def varints(values: np.ndarray) -> bytes:
     """Protobuf varints of non-negative integers (< 2**35), all at once."""
-    u = np.asarray(values).astype(np.uint64, copy=False)
+    u = np.asarray(values)
     if len(u) == 0:
         return b""
     top = int(u.max())
     if top < 0x80:
         return u.astype(np.uint8).tobytes()
+    kind = np.uint32 if top < 2**32 else np.uint64  # narrower arithmetic where it fits
+    u = u.astype(kind, copy=False)
     n = (top.bit_length() + 6) // 7
-    shifted = [u >> np.uint64(7 * j) for j in range(n + 1)]
-    groups = np.stack([(shifted[j] & np.uint64(0x7F)).astype(np.uint8) for j in range(n)], axis=1)
+    shifted = [u >> kind(7 * j) for j in range(n + 1)]
+    groups = np.stack([(shifted[j] & kind(0x7F)).astype(np.uint8) for j in range(n)], axis=1)
     more = np.stack([shifted[j + 1] > 0 for j in range(n)], axis=1)
     groups |= more.astype(np.uint8) << 7
     keep = np.concatenate([np.ones((len(u), 1), dtype=bool), more[:, :-1]], axis=1)
@@ -106,7 +108,11 @@ def varints(values: np.ndarray) -> bytes:
 
 def zigzag(values: np.ndarray) -> np.ndarray:
     """sint32's zigzag map: 0, -1, 1, -2, ... -> 0, 1, 2, 3, ..."""
-    v = np.asarray(values).astype(np.int64)
+    v = np.asarray(values)
+    if v.dtype.kind in "iu" and v.dtype.itemsize <= 2:  # int8/int16 columns: 32-bit is exact
+        v = v.astype(np.int32)
+        return ((v << 1) ^ (v >> 31)).astype(np.uint32)
+    v = v.astype(np.int64)
     return ((v << 1) ^ (v >> 63)).astype(np.uint64)
 
 

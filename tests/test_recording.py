@@ -344,6 +344,26 @@ def test_numpy_varints_match_protobuf_own_encoder(signed, unsigned):
     assert varints(np.array(unsigned, dtype=np.uint64)) == want_u
     want_s = b"".join(encoder._VarintBytes(wire_format.ZigZagEncode(v)) for v in signed)
     assert varints(zigzag(np.array(signed, dtype=np.int64))) == want_s
+    wide = [v + 2**32 for v in unsigned]  # the 64-bit path (values up to 2**33 here)
+    assert varints(np.array(wide, dtype=np.uint64)) == b"".join(map(encoder._VarintBytes, wide))
+
+
+@given(st.lists(st.integers(-(2**15), 2**15 - 1), max_size=50))
+def test_narrow_columns_zigzag_like_protobuf(values):
+    """int16 and int8 columns take a 32-bit zigzag path; it must agree with protobuf's."""
+    from google.protobuf.internal import encoder, wire_format
+
+    from racelog.mcapcodec import varints, zigzag
+
+    for dtype in (np.int16, np.int8):
+        vals = [int(v) for v in np.array(values, dtype=np.int64).clip(*_range(dtype))]
+        want = b"".join(encoder._VarintBytes(wire_format.ZigZagEncode(v)) for v in vals)
+        assert varints(zigzag(np.array(vals, dtype=dtype))) == want
+
+
+def _range(dtype) -> tuple[int, int]:
+    info = np.iinfo(dtype)
+    return int(info.min), int(info.max)
 
 
 @given(st.lists(st.integers(-(2**15), 2**15 - 1), min_size=1, max_size=40), st.integers(0, 9999))
