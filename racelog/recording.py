@@ -11,7 +11,8 @@ Layout of a run (the data contract; see README "Data contract"):
 
 Every file is written under a hidden temporary name and renamed into place, so
 a run killed at any moment leaves only complete files: it loses at most what
-was buffered since the last flush (``flush_seconds``).
+was buffered since the last flush (``flush_seconds``). Parts are encoded by a
+writer process beside the recording one (see "the writer process" below).
 """
 
 from __future__ import annotations
