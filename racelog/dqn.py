@@ -64,6 +64,9 @@ class DQNConfig:
     max_idle: int | None = None  # if set, a training episode also ends after this many steps
     # at rest on one cell (cheaper NS training; measured to cost RS-N quality, so off)
     best_window: int = 100
+    # "discounted": `best` by the mean discounted return of the window; "total": by the
+    # mean undiscounted return (+100 / -50 / 0, a success score), ties by the discounted.
+    best_by: str = "discounted"
     q_init: float = 0.0  # initial bias of the output layer (optimistic if > 0)
     noise_prob: float = NOISE_PROB
     speed_bound: int = DEFAULT_SPEED_BOUND
@@ -188,6 +191,43 @@ class ReplayBuffer:
         )
 
 
+class BestWindow:
+    """The rule for `best`: the highest mean return over the last ``size`` episodes.
+
+    ``by="discounted"`` ranks windows by the mean discounted return; ``by="total"`` by
+    the mean undiscounted return (+100 / -50 / 0: a success score that does not
+    depend on how far from the goal the episodes started), ties by the discounted
+    mean. A later window replaces the best only if strictly better.
+    """
+
+    def __init__(self, size: int, by: str = "discounted"):
+        if by not in ("discounted", "total"):
+            raise ValueError(f"best_by must be 'discounted' or 'total', not {by!r}")
+        self.size, self.by = size, by
+        self._discounted: deque[float] = deque(maxlen=size)
+        self._total: deque[float] = deque(maxlen=size)
+        self.best: tuple[float, ...] = (-np.inf,)
+
+    @property
+    def mean(self) -> float:
+        """Mean discounted return of the window (the training curve's metric)."""
+        return float(np.mean(self._discounted))
+
+    def add(self, discounted: float, total: float) -> bool:
+        """One finished episode; True if the window is now the best one."""
+        self._discounted.append(discounted)
+        self._total.append(total)
+        if len(self._discounted) < self.size:
+            return False
+        key = (self.mean,)
+        if self.by == "total":
+            key = (float(np.mean(self._total)), self.mean)
+        if key > self.best:
+            self.best = key
+            return True
+        return False
+
+
 @dataclass
 class DQNResult:
     final: QNetwork
@@ -257,8 +297,8 @@ class DQNTrainer:
         active = np.ones(n_envs, dtype=bool)
         launched, done_count, transitions, pending = n_envs, 0, 0, 0
         eps = cfg.eps_start
-        window: deque[float] = deque(maxlen=cfg.best_window)
-        best_mean, best_episode, best_state = -np.inf, -1, copy.deepcopy(self.q.state_dict())
+        window = BestWindow(cfg.best_window, cfg.best_by)
+        best_episode, best_state = -1, copy.deepcopy(self.q.state_dict())
         t_start, t_rate, n_rate = time.perf_counter(), time.perf_counter(), 0
         interrupted = False
         try:
@@ -328,15 +368,14 @@ class DQNTrainer:
                         discounted_return=disc,
                     )
                 means, epsilons = [], []
-                for g in disc:  # in finishing order, as if sequential
-                    window.append(float(g))
+                for g, total in zip(disc, reward_end, strict=True):  # as if sequential
                     done_count += 1
                     eps = max(eps * cfg.eps_decay, cfg.eps_end)
-                    means.append(float(np.mean(window)))
                     epsilons.append(eps)
-                    if len(window) == cfg.best_window and means[-1] > best_mean:
-                        best_mean, best_episode = means[-1], done_count
+                    if window.add(float(g), float(total)):
+                        best_episode = done_count
                         best_state = copy.deepcopy(self.q.state_dict())
+                    means.append(window.mean)
                 if recorder is not None:
                     index = np.arange(done_count - len(disc) + 1, done_count + 1)
                     recorder.metrics(
@@ -375,7 +414,7 @@ class DQNTrainer:
         return DQNResult(
             self.q,
             best,
-            float(best_mean),
+            window.best[0],
             best_episode,
             done_count,
             transitions,
