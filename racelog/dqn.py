@@ -64,9 +64,6 @@ class DQNConfig:
     max_idle: int | None = None  # if set, a training episode also ends after this many steps
     # at rest on one cell (cheaper NS training; measured to cost RS-N quality, so off)
     best_window: int = 100
-    # "discounted": `best` by the mean discounted return of the window; "total": by the
-    # mean undiscounted return (+100 / -50 / 0, a success score), ties by the discounted.
-    best_by: str = "discounted"
     q_init: float = 0.0  # initial bias of the output layer (optimistic if > 0)
     noise_prob: float = NOISE_PROB
     speed_bound: int = DEFAULT_SPEED_BOUND
@@ -192,40 +189,30 @@ class ReplayBuffer:
 
 
 class BestWindow:
-    """The rule for `best`: the highest mean return over the last ``size`` episodes.
+    """The rule for `best`: the highest mean discounted return over the last ``size``
+    training episodes (a later window replaces the best only if strictly better).
 
-    ``by="discounted"`` ranks windows by the mean discounted return; ``by="total"`` by
-    the mean undiscounted return (+100 / -50 / 0: a success score that does not
-    depend on how far from the goal the episodes started), ties by the discounted
-    mean. A later window replaces the best only if strictly better.
+    Ranking windows by the undiscounted return instead (a success score, ties by the
+    discounted mean) picked the same snapshots in four RS-N seeds (README, Learners).
     """
 
-    def __init__(self, size: int, by: str = "discounted"):
-        if by not in ("discounted", "total"):
-            raise ValueError(f"best_by must be 'discounted' or 'total', not {by!r}")
-        self.size, self.by = size, by
-        self._discounted: deque[float] = deque(maxlen=size)
-        self._total: deque[float] = deque(maxlen=size)
-        self.best: tuple[float, ...] = (-np.inf,)
+    def __init__(self, size: int):
+        self.size = size
+        self._returns: deque[float] = deque(maxlen=size)
+        self.best = -np.inf
 
     @property
     def mean(self) -> float:
-        """Mean discounted return of the window (the training curve's metric)."""
-        return float(np.mean(self._discounted))
+        """Mean discounted return of the window so far (the training curve's metric)."""
+        return float(np.mean(self._returns))
 
-    def add(self, discounted: float, total: float) -> bool:
-        """One finished episode; True if the window is now the best one."""
-        self._discounted.append(discounted)
-        self._total.append(total)
-        if len(self._discounted) < self.size:
+    def add(self, discounted: float) -> bool:
+        """One finished episode; True if the window is full and now the best one."""
+        self._returns.append(discounted)
+        if len(self._returns) < self.size or self.mean <= self.best:
             return False
-        key = (self.mean,)
-        if self.by == "total":
-            key = (float(np.mean(self._total)), self.mean)
-        if key > self.best:
-            self.best = key
-            return True
-        return False
+        self.best = self.mean
+        return True
 
 
 @dataclass
@@ -297,7 +284,7 @@ class DQNTrainer:
         active = np.ones(n_envs, dtype=bool)
         launched, done_count, transitions, pending = n_envs, 0, 0, 0
         eps = cfg.eps_start
-        window = BestWindow(cfg.best_window, cfg.best_by)
+        window = BestWindow(cfg.best_window)
         best_episode, best_state = -1, copy.deepcopy(self.q.state_dict())
         t_start, t_rate, n_rate = time.perf_counter(), time.perf_counter(), 0
         interrupted = False
@@ -368,11 +355,11 @@ class DQNTrainer:
                         discounted_return=disc,
                     )
                 means, epsilons = [], []
-                for g, total in zip(disc, reward_end, strict=True):  # as if sequential
+                for g in disc:  # in finishing order, as if sequential
                     done_count += 1
                     eps = max(eps * cfg.eps_decay, cfg.eps_end)
                     epsilons.append(eps)
-                    if window.add(float(g), float(total)):
+                    if window.add(float(g)):
                         best_episode = done_count
                         best_state = copy.deepcopy(self.q.state_dict())
                     means.append(window.mean)
@@ -414,7 +401,7 @@ class DQNTrainer:
         return DQNResult(
             self.q,
             best,
-            window.best[0],
+            window.best,
             best_episode,
             done_count,
             transitions,

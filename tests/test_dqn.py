@@ -62,22 +62,15 @@ def test_best_is_the_highest_running_mean(tmp_path):
     assert np.isfinite(res.best_mean_return)
 
 
-def test_best_window_rules_by_hand():
+def test_best_window_by_hand():
     """Window of 3: three goals from far away, then goal, crash, goal from near by."""
-    episodes = [(30, 100)] * 3 + [(99, 100), (-10, -50), (99, 100)]
-    # discounted means (from the third on): 30, 53, 39.7, 62.7; totals 100, 100, 50, 50
-    by_discounted = BestWindow(3, "discounted")
-    assert [by_discounted.add(*e) for e in episodes] == [False, False, True, True, False, True]
-    assert by_discounted.best == pytest.approx((188 / 3,))  # a window with a crash
-    by_total = BestWindow(3, "total")
-    assert [by_total.add(*e) for e in episodes] == [False, False, True, True, False, False]
-    assert by_total.best == pytest.approx((100.0, 159 / 3))
-    assert not by_total.add(99, 100)  # (-10, 99, 99): total 50
-    assert by_total.add(99, 100)  # (99, 99, 99): total 100, discounted 99 beats 53
-    assert not by_total.add(30, 100)  # (99, 99, 30): total 100, but discounted 76 < 99
-    assert by_total.best == pytest.approx((100.0, 99.0))
-    with pytest.raises(ValueError, match="best_by"):
-        BestWindow(3, "median")
+    window = BestWindow(3)
+    returns = [30, 30, 30, 99, -10, 99, 99, 99, 30]
+    # window means from the third on: 30, 53, 39.7, 62.7, 62.7, 99, 76
+    got = [window.add(g) for g in returns]
+    assert got == [False, False, True, True, False, True, False, True, False]
+    assert window.best == pytest.approx(99.0)
+    assert window.mean == pytest.approx(76.0)
 
 
 def test_replay_buffer_wraps():
