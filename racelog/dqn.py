@@ -193,7 +193,7 @@ class BestWindow:
     training episodes (a later window replaces the best only if strictly better).
 
     Ranking windows by the undiscounted return instead (a success score, ties by the
-    discounted mean) picked the same snapshots in four RS-N seeds (README, Learners).
+    discounted mean) made no difference in four RS-N seeds (README, Learners).
     """
 
     def __init__(self, size: int):
