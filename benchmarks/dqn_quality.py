@@ -54,7 +54,7 @@ def main() -> None:
     )
     cfg = EvalConfig(settings=SETTINGS, episodes=args.episodes)
     for name, net in (("best", res.best), ("final", res.final)):
-        agent = Agent(name, SavedAgent(name, net, {}).policy())
+        agent = Agent(name, SavedAgent(name, net, {}).policy(track))
         out = evaluate(track, [agent], cfg)
         rates = {s: round(float(np.mean(v["outcome"] == 1)), 4) for (_, s), v in out.items()}
         print(f"  {name:5s} goal rates {rates}")

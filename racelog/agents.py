@@ -56,19 +56,64 @@ class SavedAgent:
     network: QNetwork
     meta: dict[str, Any]
 
-    def policy(self):
-        return net_policy(self.network)
+    def policy(self, track: Track | None = None):
+        return net_policy(self.network, track)
 
 
-def net_policy(net: QNetwork):
-    """Greedy policy of a Q-network (or of the imitation MLP): argmax over its 9 outputs."""
+class ActionMemo:
+    """Actions of a fixed policy remembered per state of one map.
+
+    A frozen network's greedy action is a function of the state alone, so cars that
+    revisit states (an agent idling to the step limit visits the same few states for
+    1000 steps) need the network once per distinct state (NS-ZV-N, 10,000 such cars on
+    barto-big: 6.4 s -> 2.5 s). Keys cover every position of the map and velocities up
+    to the map's larger side (a car still on the map after a move moved less than that).
+    """
+
+    def __init__(self, track: Track):
+        self.width, self.height = track.width, track.height
+        self.vmax = max(track.width, track.height)
+        self.span = 2 * self.vmax + 1
+        self.actions = np.full(self.width * self.height * self.span**2, -1, dtype=np.int8)
+
+    def keys(self, states: np.ndarray) -> np.ndarray | None:
+        """Table index of each state, or None if some state lies outside the table."""
+        x, y, vx, vy = (states[:, i].astype(np.int64) for i in range(4))
+        inside = (x >= 0) & (x < self.width) & (y >= 0) & (y < self.height)
+        inside &= (np.abs(vx) <= self.vmax) & (np.abs(vy) <= self.vmax)
+        if not inside.all():
+            return None
+        return ((y * self.width + x) * self.span + vx + self.vmax) * self.span + vy + self.vmax
+
+    def act(self, policy, features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
+        """``policy``'s actions, computed only for states not seen before."""
+        key = self.keys(states)
+        if key is None:
+            return np.asarray(policy(features, states, t))
+        actions = self.actions[key]
+        miss = actions < 0
+        if miss.any():
+            actions[miss] = policy(features[miss], states[miss], t)
+            self.actions[key[miss]] = actions[miss]
+        return actions.astype(np.int64)
+
+
+def net_policy(net: QNetwork, track: Track | None = None):
+    """Greedy policy of a Q-network (or of the imitation MLP): argmax over its 9 outputs.
+
+    With ``track`` given, actions are remembered per state (``ActionMemo``): only for a
+    network that no longer changes.
+    """
     net = net.eval()
 
-    def act(features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
+    def greedy(features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
         with torch.inference_mode():
             return net(torch.from_numpy(features)).argmax(dim=1).numpy()
 
-    return act
+    if track is None:
+        return greedy
+    memo = ActionMemo(track)
+    return lambda features, states, t: memo.act(greedy, features, states, t)
 
 
 @dataclass
@@ -173,7 +218,7 @@ class SavedLinear:
     linear: LinearPolicy
     meta: dict[str, Any]
 
-    def policy(self):
+    def policy(self, track: Track | None = None):
         return self.linear.act
 
 
@@ -225,4 +270,4 @@ def resolve_agent(
         raise RacelogError(
             f"agent {spec!r} was trained on map {trained_on.get('name')!r}, not {track.name!r}"
         )
-    return Agent(label, saved.policy())
+    return Agent(label, saved.policy(track))

@@ -478,7 +478,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
                     if learner == "mlp":
                         name = f"epoch-{e:02d}"
                         save_agent(agents_dir / name, bc.net, track, name=name, **meta)
-                        snapshots.append((name, net_policy(_copy_net(bc.net))))
+                        snapshots.append((name, net_policy(_copy_net(bc.net), track)))
                     bar.update(1)
                     bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
             if learner == "dagger":
@@ -508,7 +508,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
                         )
                         name = f"iter-{it:02d}"
                         save_agent(agents_dir / name, bc.net, track, name=name, **meta)
-                        snapshots.append((name, net_policy(_copy_net(bc.net))))
+                        snapshots.append((name, net_policy(_copy_net(bc.net), track)))
                         bar.update(1)
                         bar.set_postfix(agree=f"{agree:.3f}", data=len(acts), refresh=False)
         best, scores = _select_snapshot(track, snapshots, args, eval_cfg)

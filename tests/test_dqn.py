@@ -303,3 +303,39 @@ def test_a_car_at_rest_ends_its_training_episode(tmp_path, max_idle, max_steps, 
     assert rows == [(want, "timeout")]
     moved = run_query("SELECT count(*) FROM steps WHERE x != next_x OR y != next_y", tmp_path)
     assert moved[1] == [(0,)]
+
+
+def test_action_memo_gives_the_networks_own_actions():
+    """A frozen network's evaluation is the same with actions remembered per state."""
+    from racelog.agents import input_scale, net_policy
+    from racelog.evaluation import Agent, EvalConfig, evaluate
+
+    torch.manual_seed(3)
+    track = load_map("barto-small")
+    net = QNetwork(input_scale(track))
+    cfg = EvalConfig(settings=("NS-ZV-D", "RS-RV-N"), episodes=300, max_steps=60)
+    plain = evaluate(track, [Agent("a", net_policy(net))], cfg)
+    memo = evaluate(track, [Agent("a", net_policy(net, track))], cfg)
+    for key, cols in plain.items():
+        for name, values in cols.items():
+            assert np.array_equal(values, memo[key][name]), (key, name)
+
+
+def test_action_memo_runs_the_policy_once_per_new_state():
+    from racelog.agents import ActionMemo
+
+    track = load_map("barto-small")
+    asked = []
+
+    def policy(features, states, t):
+        asked.append(len(states))
+        return states[:, 0] % 9  # any function of the state
+
+    memo = ActionMemo(track)
+    states = np.array([[1, 2, 0, 0], [3, 2, 1, -1], [1, 2, 0, 0]])
+    feats = np.zeros((3, 15), dtype=np.float32)
+    assert memo.act(policy, feats, states, 0).tolist() == [1, 3, 1]
+    assert memo.act(policy, feats, states[::-1], 1).tolist() == [1, 3, 1]  # all remembered
+    assert asked == [3]  # once, for the first call's states (duplicates included)
+    fast = np.array([[1, 2, 99, 0]])  # a velocity beyond the table: asked directly
+    assert memo.act(policy, feats[:1], fast, 2).tolist() == [1] and asked == [3, 1]
