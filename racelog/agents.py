@@ -70,11 +70,19 @@ class ActionMemo:
     to the map's larger side (a car still on the map after a move moved less than that).
     """
 
+    MAX_ENTRIES = 1 << 26  # 64 MB of int8; a larger map is evaluated without the memo
+
     def __init__(self, track: Track):
         self.width, self.height = track.width, track.height
         self.vmax = max(track.width, track.height)
         self.span = 2 * self.vmax + 1
-        self.actions = np.full(self.width * self.height * self.span**2, -1, dtype=np.int8)
+        self.actions = np.full(self.entries(track), -1, dtype=np.int8)
+
+    @staticmethod
+    def entries(track: Track) -> int:
+        """Table size: every position times every velocity up to the map's larger side."""
+        span = 2 * max(track.width, track.height) + 1
+        return track.width * track.height * span**2
 
     def keys(self, states: np.ndarray) -> np.ndarray | None:
         """Table index of each state, or None if some state lies outside the table."""
@@ -110,7 +118,7 @@ def net_policy(net: QNetwork, track: Track | None = None):
         with torch.inference_mode():
             return net(torch.from_numpy(features)).argmax(dim=1).numpy()
 
-    if track is None:
+    if track is None or ActionMemo.entries(track) > ActionMemo.MAX_ENTRIES:
         return greedy
     memo = ActionMemo(track)
     return lambda features, states, t: memo.act(greedy, features, states, t)
