@@ -200,15 +200,12 @@ class BestWindow:
         self.size = size
         self._returns: deque[float] = deque(maxlen=size)
         self.best = -np.inf
-
-    @property
-    def mean(self) -> float:
-        """Mean discounted return of the window so far (the training curve's metric)."""
-        return float(np.mean(self._returns))
+        self.mean = np.nan  # mean discounted return of the window so far (training curve)
 
     def add(self, discounted: float) -> bool:
         """One finished episode; True if the window is full and now the best one."""
         self._returns.append(discounted)
+        self.mean = float(np.mean(self._returns))
         if len(self._returns) < self.size or self.mean <= self.best:
             return False
         self.best = self.mean
