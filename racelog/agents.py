@@ -86,7 +86,7 @@ class ActionMemo:
 
     def keys(self, states: np.ndarray) -> np.ndarray | None:
         """Table index of each state, or None if some state lies outside the table."""
-        x, y, vx, vy = (states[:, i].astype(np.int64) for i in range(4))
+        x, y, vx, vy = (states[:, i].astype(np.int64, copy=False) for i in range(4))
         inside = (x >= 0) & (x < self.width) & (y >= 0) & (y < self.height)
         inside &= (np.abs(vx) <= self.vmax) & (np.abs(vy) <= self.vmax)
         if not inside.all():

@@ -346,7 +346,7 @@ class PartWriter:
         out = []
         for constants, cols in chunks:
             n = len(next(iter(cols.values())))
-            if "action_class" in (f for f, _ in mcapcodec.MESSAGES[msg]) and table == "steps":
+            if table == "steps":  # the only message with action classes; 3 = not computed
                 ac = np.asarray(cols.get("action_class", np.full(n, -1)))
                 cols = {**cols, "action_class": np.where(ac < 0, 3, ac)}
             for lo in range(0, n, MAX_MESSAGE_ROWS):
