@@ -8,10 +8,11 @@ episodes; `best` = highest mean return over the last 100 training episodes,
 
 What it leaves open is chosen here (DQNConfig), after the authors' own DQN
 library defaults (Adam lr 5e-4, batch 64, soft target update tau 1e-3, one
-learning step per 10 transitions) with one change measured here: batch 256
-every 20 transitions (12.8 replayed samples per transition, twice theirs;
-every 40 cost 2.8x less than batch 64 every 10 on this CPU, so this is about
-1.4x less); on barto-big RS-N it lifted NS-ZV-N from 0.92 (every 40) to 0.97.
+learning step per 10 transitions) with two changes measured here: one
+learning step every 20 transitions (on barto-big RS-N it lifted NS-ZV-N from
+0.92 at every 40 to 0.97) and batch 512 (25.6 replayed samples per
+transition; at seeds 0-3 `best` reached NS-ZV-N 0.95-0.97 where batch 256
+gave 0.93 at three of them; a step costs 1.35x batch 256's).
 Learning starts after 1,000 stored transitions; training episodes are capped
 at 200 steps (truncated, not terminal; evaluation keeps 1000 steps). The "return" of `best` is the
 discounted return (gamma 0.99) of an episode. To use the batched
@@ -51,7 +52,7 @@ class DQNConfig:
     seed: int = 0
     num_envs: int = 32  # episodes stepped together
     buffer_size: int = 100_000
-    batch_size: int = 256
+    batch_size: int = 512
     learning_rate: float = 5e-4
     gamma: float = GAMMA
     tau: float = 1e-3  # soft target update after every learning step
