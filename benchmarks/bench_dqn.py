@@ -5,7 +5,8 @@ forward, gather, F.mse_loss, autograd, torch.optim.Adam (fused), a soft
 update over the parameter list, five arrays gathered from the replay buffer.
 racelog's step (DQNTrainer.learn) does the same arithmetic with gradients by
 hand and Adam on one flat vector. Both sample from a full 1e5 buffer with
-the default batch (DQNConfig.batch_size); they run `--repeats` times side by side, medians and ratio printed.
+the default batch (DQNConfig.batch_size); they run `--repeats` times side by
+side, medians and ratio printed.
 
 The loop part times `DQNTrainer.train` per transition in the regime that
 dominates NS-N training on barto-big: every car at rest on the start line
