@@ -229,14 +229,21 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
                 "seconds": round(result.seconds, 2),
                 "best_mean_return_100": result.best_mean_return,
                 "best_at_episode": result.best_episode,
+                "goal_episodes": result.goals,
             }
         )
         print(
             f"trained {result.episodes_done:,} episodes ({result.transitions:,} transitions, "
             f"{result.learning_steps:,} learning steps) in {result.seconds:.0f} s; "
-            f"best mean return {result.best_mean_return:.2f} "
-            f"at episode {result.best_episode}"
+            f"{result.goals:,} reached the goal; best mean return "
+            f"{result.best_mean_return:.2f} at episode {result.best_episode}"
         )
+        if result.goals == 0 and result.episodes_done:
+            print(
+                "note: no training episode reached the goal, so the agents never met its "
+                "reward; from the start line (NS modes) of a large map DQN learns to stand "
+                "still (README, Learners: 'What we saw')"
+            )
         print(f"agents saved in {rec.path / 'agents'} (best, final)")
         if result.interrupted:
             raise KeyboardInterrupt

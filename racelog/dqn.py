@@ -39,7 +39,7 @@ import torch
 
 from racelog.agents import QNetwork, input_scale
 from racelog.features import N_FEATURES, FeatureTable
-from racelog.physics import GAMMA, NOISE_PROB, RUNNING, Simulator, apply_noise
+from racelog.physics import GAMMA, GOAL_REACHED, NOISE_PROB, RUNNING, Simulator, apply_noise
 from racelog.recording import discounted_return
 from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
 from racelog.track import Track
@@ -224,6 +224,7 @@ class DQNResult:
     learning_steps: int
     seconds: float
     interrupted: bool = False
+    goals: int = 0  # training episodes that reached the goal
 
 
 class DQNTrainer:
@@ -280,7 +281,7 @@ class DQNTrainer:
         steps = np.zeros(n_envs, dtype=np.int64)
         idle = np.zeros(n_envs, dtype=np.int64)  # consecutive steps at rest on one cell
         active = np.ones(n_envs, dtype=bool)
-        launched, done_count, transitions, pending = n_envs, 0, 0, 0
+        launched, done_count, transitions, pending, goals = n_envs, 0, 0, 0, 0
         eps = cfg.eps_start
         window = BestWindow(cfg.best_window)
         best_episode, best_state = -1, copy.deepcopy(self.q.state_dict())
@@ -335,6 +336,7 @@ class DQNTrainer:
                     continue
                 fin = idx[finished]
                 outcome = np.where(terminal[finished], res.outcome[finished], 0)
+                goals += int(np.count_nonzero(outcome == GOAL_REACHED))
                 reward_end = np.where(terminal[finished], res.reward[finished], 0.0)
                 disc = discounted_return(reward_end, steps[fin])
                 if recorder is not None:
@@ -406,6 +408,7 @@ class DQNTrainer:
             self.learning_steps,
             time.perf_counter() - t_start,
             interrupted,
+            goals,
         )
 
 

@@ -20,7 +20,7 @@ TINY = dict(episodes=150, num_envs=8, learning_starts=50, max_steps=50)
 
 def _train(seed, recorder=None, **kw):
     torch.set_num_threads(1)
-    cfg = DQNConfig(mode="NS-N", seed=seed, **{**TINY, **kw})
+    cfg = DQNConfig(**{"mode": "NS-N", "seed": seed, **TINY, **kw})
     return DQNTrainer(load_map("barto-small"), cfg).train(recorder)
 
 
@@ -33,10 +33,11 @@ def test_same_seed_same_run_and_different_seed_differs():
     assert any(not torch.equal(x, y) for x, y in pairs)
 
 
-def test_training_is_recorded(tmp_path):
+@pytest.mark.parametrize("mode", ["NS-N", "RS-D"])
+def test_training_is_recorded(tmp_path, mode):
     track = load_map("barto-small")
     with Recorder(tmp_path, "dqn", {}, 0, track, name="t") as rec:
-        res = _train(0, rec)
+        res = _train(0, rec, mode=mode)
     assert res.episodes_done == TINY["episodes"]
     cols, rows = run_query(
         "SELECT count(*), count(DISTINCT episode), max(episode) FROM episodes "
@@ -46,6 +47,9 @@ def test_training_is_recorded(tmp_path):
     assert rows == [(150, 150, 149)]
     assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(res.transitions,)]
     assert run_query("SELECT sum(steps) FROM episodes", tmp_path)[1] == [(res.transitions,)]
+    goals = "SELECT count(*) FROM episodes WHERE phase = 'train' AND outcome = 'goal'"
+    assert run_query(goals, tmp_path)[1] == [(res.goals,)]
+    assert (res.goals > 0) == (mode == "RS-D")  # random starts next to the goal line
     names = {r[0] for r in run_query("SELECT DISTINCT metric FROM metrics", tmp_path)[1]}
     assert {"epsilon", "mean_return_100"} <= names
     eps = run_query("SELECT value FROM metrics WHERE metric = 'epsilon' ORDER BY index", tmp_path)[
@@ -136,6 +140,12 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
     assert "goal_rate" in p.stdout and "recorded run e2e" in p.stdout
     m = json.loads((tmp_path / "e2e" / "run.json").read_text())
     assert m["status"] == "finished" and m["training"]["episodes"] == 200
+    goals = "SELECT count(*) FROM episodes WHERE phase = 'train' AND outcome = 'goal'"
+    assert run_query(goals, tmp_path)[1] == [(m["training"]["goal_episodes"],)]
+    assert f"{m['training']['goal_episodes']:,} reached the goal" in p.stdout
+    assert ("no training episode reached the goal" in p.stdout) == (
+        m["training"]["goal_episodes"] == 0
+    )
     assert (tmp_path / "e2e" / "agents" / "best.pt").is_file()
     agents = {
         r[0]
