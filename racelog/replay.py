@@ -290,13 +290,12 @@ def _log_episode(
                 positions=pos[-1:], colors=[marker], radii=[0.6], labels=[ep.outcome]
             ),
         )
-    speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"])).astype(np.float64)
     rec.send_columns(
         f"plots/{ep.label}/reward",
         t_moves,
         rr.Scalars.columns(scalars=c["reward"].astype(np.float64)),
     )
-    rec.send_columns(f"plots/{ep.label}/speed", t_moves, rr.Scalars.columns(scalars=speed))
+    _log_speed(rec, ep, f"plots/{ep.label}/speed")
     code = {"optimal": 0.0, "secure": 1.0, "fatal": 2.0}
     if any(c["action_class"]):
         vals = np.array([code.get(v, np.nan) for v in c["action_class"]])
@@ -313,6 +312,14 @@ def _facts(ep: Episode) -> str:
         f"({int(ep.cols['vx'][0])}, {int(ep.cols['vy'][0])})\n"
         "- action class plot: 0 optimal, 1 secure, 2 fatal\n"
     )
+
+
+def _log_speed(rec: rr.RecordingStream, ep: Episode, path: str) -> None:
+    """The speed max(|vx'|, |vy'|) after each move, on the `step` timeline."""
+    c = ep.cols
+    speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"])).astype(np.float64)
+    t_moves = [rr.TimeColumn("step", sequence=np.arange(1, len(speed) + 1))]
+    rec.send_columns(path, t_moves, rr.Scalars.columns(scalars=speed))
 
 
 def _new_recording() -> rr.RecordingStream:
@@ -401,12 +408,16 @@ def write_compare(
     """Several agents' episodes from one initial state overlaid; the expert's in black."""
     rec = _new_recording()
     tmp = path.with_name(f".{path.name}.tmp")
-    rec.save(tmp, default_blueprint=_blueprint([f"plots/{e.label}/**" for e in episodes]))
+    rec.save(tmp, default_blueprint=_blueprint(["plots/speed/**"]))
     _log_map(rec, track)
     lines = ["### traces from one initial state\n"]
     for i, ep in enumerate(episodes):
         color = AGENT_COLORS[i % len(AGENT_COLORS)]
         _log_episode(rec, ep, track, f"episodes/{ep.label}", color, trail_only=True)
+        # each agent's speed in its trace colour, so the per-step panel compares them
+        series = f"plots/speed/{ep.label}"
+        rec.log(series, rr.SeriesLines(colors=[color], names=[f"{ep.agent} speed"]), static=True)
+        _log_speed(rec, ep, series)
         lines.append(
             f"- {ep.agent} ({COLOR_NAMES[i % len(COLOR_NAMES)]}): {ep.outcome} in {ep.steps} "
             f"steps, return {ep.discounted_return:.3f}"

@@ -161,6 +161,13 @@ def test_many_episodes_and_compare(run, tmp_path):
         "/episodes/eval-optimal-RS-ZV-D-ep2/trail",
         "/episodes/eval-random-RS-ZV-D-ep2/trail",
     } <= paths
+    # the per-step panel compares the agents' speeds: one series per agent, a value per move
+    root, results = run
+    chunks = _chunks(out)
+    for agent in ("optimal", "random"):
+        series = chunks[f"/plots/speed/eval-{agent}-RS-ZV-D-ep2"]
+        values = [v for ch in series for v in ch.get("Scalars:scalars", []) if v is not None]
+        assert len(values) == int(results[agent, "RS-ZV-D"]["steps"][2]) > 0
 
 
 @pytest.mark.parametrize("args, message", [
