@@ -55,7 +55,7 @@ def main() -> None:
     snapshots: dict[int, dict] = {}
     done, due = 0, args.snapshots_from
 
-    def keep_snapshots(finished: int, eps: float, mean: float) -> None:
+    def keep_snapshots(finished: int, eps: float, mean: float, goal_rate: float) -> None:
         nonlocal done, due
         done += finished
         if args.snapshot_every and done >= due:

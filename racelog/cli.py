@@ -206,9 +206,11 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
         trainer = DQNTrainer(track, cfg)
         bar = tqdm(total=cfg.episodes, desc=f"dqn {cfg.mode}", unit="ep")
 
-        def progress(k: int, eps: float, mean: float) -> None:
+        def progress(k: int, eps: float, mean: float, goal_rate: float) -> None:
             bar.update(k)
-            bar.set_postfix(eps=f"{eps:.4f}", ret100=f"{mean:.1f}", refresh=False)
+            bar.set_postfix(
+                eps=f"{eps:.4f}", ret100=f"{mean:.1f}", goal100=f"{goal_rate:.2f}", refresh=False
+            )
 
         with bar:
             result = trainer.train(rec, progress)
@@ -235,7 +237,7 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
         print(
             f"trained {result.episodes_done:,} episodes ({result.transitions:,} transitions, "
             f"{result.learning_steps:,} learning steps) in {result.seconds:.0f} s; "
-            f"{result.goals:,} reached the goal; best mean return "
+            f"{result.goals:,} of them reached the goal; best mean return "
             f"{result.best_mean_return:.2f} at episode {result.best_episode}"
         )
         if result.goals == 0 and result.episodes_done:

@@ -268,6 +268,9 @@ class DQNTrainer:
         return self.features.of_states(states) / self._scale
 
     def train(self, recorder=None, progress=None, agent_name: str = "dqn") -> DQNResult:
+        """Runs cfg.episodes training episodes; ``progress(k, eps, mean, goal_rate)`` is
+        called after every batch of k finished episodes with epsilon and the mean return
+        and goal rate of the last ``best_window`` episodes."""
         # Adam's moments of parameters whose gradient has stopped (dead units) decay
         # geometrically into subnormal floats; an Adam step on subnormals measured 8x slower
         # here (282 vs 33 us), so this thread flushes them to zero (torch's CPU flag).
@@ -284,6 +287,7 @@ class DQNTrainer:
         launched, done_count, transitions, pending, goals = n_envs, 0, 0, 0, 0
         eps = cfg.eps_start
         window = BestWindow(cfg.best_window)
+        recent_goals: deque[bool] = deque(maxlen=cfg.best_window)  # for the progress report
         best_episode, best_state = -1, copy.deepcopy(self.q.state_dict())
         t_start, t_rate, n_rate = time.perf_counter(), time.perf_counter(), 0
         interrupted = False
@@ -336,7 +340,9 @@ class DQNTrainer:
                     continue
                 fin = idx[finished]
                 outcome = np.where(terminal[finished], res.outcome[finished], 0)
-                goals += int(np.count_nonzero(outcome == GOAL_REACHED))
+                reached = outcome == GOAL_REACHED
+                goals += int(np.count_nonzero(reached))
+                recent_goals.extend(reached.tolist())
                 reward_end = np.where(terminal[finished], res.reward[finished], 0.0)
                 disc = discounted_return(reward_end, steps[fin])
                 if recorder is not None:
@@ -381,7 +387,7 @@ class DQNTrainer:
                         recorder.metrics(agent_name, done_count, steps_per_second=rate, **extra)
                         t_rate, n_rate = now, 0
                 if progress is not None:
-                    progress(len(fin), eps, means[-1])
+                    progress(len(fin), eps, means[-1], sum(recent_goals) / len(recent_goals))
                 # Start new episodes in the freed slots while the budget lasts.
                 k = min(len(fin), cfg.episodes - launched)
                 reuse, stop = fin[:k], fin[k:]

@@ -60,6 +60,15 @@ def test_training_is_recorded(tmp_path, mode):
     assert len(curve) == 150
 
 
+def test_progress_reports_the_goal_rate_of_the_window():
+    calls = []
+    cfg = DQNConfig(mode="RS-D", seed=0, best_window=1000, **TINY)  # the window holds every episode
+    res = DQNTrainer(load_map("barto-small"), cfg).train(progress=lambda *a: calls.append(a))
+    assert sum(c[0] for c in calls) == res.episodes_done == 150
+    assert res.goals > 0 and calls[-1][3] == pytest.approx(res.goals / 150)
+    assert calls[-1][1] == pytest.approx(0.999**150)
+
+
 def test_best_is_the_highest_running_mean(tmp_path):
     res = _train(1, best_window=20)
     assert res.best_episode >= 20
@@ -142,7 +151,7 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
     assert m["status"] == "finished" and m["training"]["episodes"] == 200
     goals = "SELECT count(*) FROM episodes WHERE phase = 'train' AND outcome = 'goal'"
     assert run_query(goals, tmp_path)[1] == [(m["training"]["goal_episodes"],)]
-    assert f"{m['training']['goal_episodes']:,} reached the goal" in p.stdout
+    assert f"{m['training']['goal_episodes']:,} of them reached the goal" in p.stdout
     assert ("no training episode reached the goal" in p.stdout) == (
         m["training"]["goal_episodes"] == 0
     )
