@@ -790,7 +790,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = rsub.add_parser(
         "dqn", help="deep Q-learning as in the paper", description=cmd_record_dqn.__doc__
     )
-    p.add_argument("--mode", default="NS-N", help="training mode NS-D, NS-N, RS-D, RS-N (NS-N)")
+    p.add_argument(
+        "--mode",
+        default="NS-N",
+        help="training mode NS-D, NS-N, RS-D, RS-N (NS-N); on barto-big only the RS modes "
+        "(random starts) meet the goal in training, the NS ones learn to stand still",
+    )
     p.add_argument("--episodes", type=int, default=100_000, help="training episodes (100000)")
     p.add_argument("--num-envs", type=int, default=32, help="episodes stepped together (32)")
     _record_args(p)
