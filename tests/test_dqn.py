@@ -16,6 +16,7 @@ from racelog.recording import Recorder
 from racelog.track import load_map
 
 TINY = dict(episodes=150, num_envs=8, learning_starts=50, max_steps=50)
+TRAIN_GOALS = "SELECT count(*) FROM episodes WHERE phase = 'train' AND outcome = 'goal'"
 
 
 def _train(seed, recorder=None, **kw):
@@ -47,8 +48,7 @@ def test_training_is_recorded(tmp_path, mode):
     assert rows == [(150, 150, 149)]
     assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(res.transitions,)]
     assert run_query("SELECT sum(steps) FROM episodes", tmp_path)[1] == [(res.transitions,)]
-    goals = "SELECT count(*) FROM episodes WHERE phase = 'train' AND outcome = 'goal'"
-    assert run_query(goals, tmp_path)[1] == [(res.goals,)]
+    assert run_query(TRAIN_GOALS, tmp_path)[1] == [(res.goals,)]
     assert (res.goals > 0) == (mode == "RS-D")  # random starts next to the goal line
     names = {r[0] for r in run_query("SELECT DISTINCT metric FROM metrics", tmp_path)[1]}
     assert {"epsilon", "mean_return_100"} <= names
@@ -149,8 +149,7 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
     assert "goal_rate" in p.stdout and "recorded run e2e" in p.stdout
     m = json.loads((tmp_path / "e2e" / "run.json").read_text())
     assert m["status"] == "finished" and m["training"]["episodes"] == 200
-    goals = "SELECT count(*) FROM episodes WHERE phase = 'train' AND outcome = 'goal'"
-    assert run_query(goals, tmp_path)[1] == [(m["training"]["goal_episodes"],)]
+    assert run_query(TRAIN_GOALS, tmp_path)[1] == [(m["training"]["goal_episodes"],)]
     assert f"{m['training']['goal_episodes']:,} of them reached the goal" in p.stdout
     assert ("no training episode reached the goal" in p.stdout) == (
         m["training"]["goal_episodes"] == 0

@@ -117,7 +117,7 @@ def test_goal_marker_sits_on_a_goal_cell_and_trail_follows_model(run, tmp_path):
 
 
 def test_many_episodes_and_compare(run, tmp_path):
-    root, _ = run
+    root, results = run
     p = _cli(
         "replay",
         "r",
@@ -162,7 +162,6 @@ def test_many_episodes_and_compare(run, tmp_path):
         "/episodes/eval-random-RS-ZV-D-ep2/trail",
     } <= paths
     # the per-step panel compares the agents' speeds: one series per agent, a value per move
-    root, results = run
     chunks = _chunks(out)
     for agent in ("optimal", "random"):
         series = chunks[f"/plots/speed/eval-{agent}-RS-ZV-D-ep2"]
