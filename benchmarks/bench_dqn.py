@@ -30,11 +30,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from racelog.agents import QNetwork  # noqa: E402
-from racelog.dqn import DQNConfig, DQNTrainer  # noqa: E402
-from racelog.physics import NOOP  # noqa: E402
-from racelog.recording import Recorder  # noqa: E402
-from racelog.track import load_map  # noqa: E402
+from racelog.agents.networks import QNetwork  # noqa: E402
+from racelog.learners.dqn import DQNConfig, DQNTrainer  # noqa: E402
+from racelog.model.physics import NOOP  # noqa: E402
+from racelog.model.track import load_map  # noqa: E402
+from racelog.store.recorder import Recorder  # noqa: E402
 
 
 class TextbookStep:

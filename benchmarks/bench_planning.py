@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from racelog.planning import AStarExpert, Oracle
-from racelog.settings import parse_setting
-from racelog.track import load_map
+from racelog.model.planning import AStarExpert, Oracle
+from racelog.model.settings import parse_setting
+from racelog.model.track import load_map
 
 
 def main() -> None:

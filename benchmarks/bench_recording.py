@@ -16,9 +16,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from racelog.evaluation import EvalConfig, builtin_agent, evaluate, oracle_for
-from racelog.recording import Recorder
-from racelog.track import load_map
+from racelog.agents.evaluation import EvalConfig, evaluate
+from racelog.agents.policy import builtin_agent
+from racelog.model.oracles import oracle_for
+from racelog.model.track import load_map
+from racelog.store.recorder import Recorder
 
 
 def main() -> None:

@@ -18,9 +18,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from racelog.physics import ACTIONS, NOISE_PROB, RUNNING, Simulator, apply_noise, step_single  # noqa: E402
-from racelog.settings import parse_setting  # noqa: E402
-from racelog.track import load_map  # noqa: E402
+from racelog.model.physics import ACTIONS, NOISE_PROB, RUNNING, Simulator, apply_noise, step_single  # noqa: E402
+from racelog.model.settings import parse_setting  # noqa: E402
+from racelog.model.track import load_map  # noqa: E402
 
 
 def batched(track, n_cars: int, steps: int, seed: int) -> float:
@@ -28,17 +28,15 @@ def batched(track, n_cars: int, steps: int, seed: int) -> float:
     setting = parse_setting("RS-ZV-N")
     sim = Simulator(track)
     s = setting.sample(track, n_cars, rng)
-    x, y, vx, vy = (s[:, i].copy() for i in range(4))
     t0 = time.perf_counter()
     for _ in range(steps):
         act = apply_noise(rng.integers(0, 9, n_cars), rng.random(n_cars), NOISE_PROB)
-        r = sim.step(x, y, vx, vy, act)
-        x, y, vx, vy = r.x, r.y, r.vx, r.vy
+        r = sim.step(s, act)
+        s = r.states
         done = r.outcome != RUNNING
         k = int(done.sum())
         if k:
-            fresh = setting.sample(track, k, rng)
-            x[done], y[done], vx[done], vy[done] = fresh.T
+            s[done] = setting.sample(track, k, rng)
     return n_cars * steps / (time.perf_counter() - t0)
 
 

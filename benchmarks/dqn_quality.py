@@ -22,10 +22,12 @@ import time
 import numpy as np
 import torch
 
-from racelog.agents import QNetwork, SavedAgent, input_scale
-from racelog.dqn import DQNConfig, DQNTrainer
-from racelog.evaluation import Agent, EvalConfig, evaluate
-from racelog.track import load_map
+from racelog.agents.evaluation import EvalConfig, evaluate
+from racelog.agents.networks import QNetwork, input_scale
+from racelog.agents.policy import Agent
+from racelog.agents.saved import SavedAgent
+from racelog.learners.dqn import DQNConfig, DQNTrainer
+from racelog.model.track import load_map
 
 SETTINGS = ("NS-ZV-N", "NS-ZV-D", "RS-ZV-N")
 

@@ -16,8 +16,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from racelog.datasets import RECIPES
-from racelog.queries import format_table, run_query
+from racelog.learners.datasets import RECIPES
+from racelog.store.queries import format_table, run_query
 
 
 def main() -> None:

@@ -19,10 +19,10 @@ import argparse
 
 import numpy as np
 
-from racelog.physics import CRASH, GOAL_REACHED, Simulator
-from racelog.planning import FATAL, Oracle
-from racelog.settings import parse_setting
-from racelog.track import load_map
+from racelog.model.physics import CRASH, GOAL_REACHED, Simulator
+from racelog.model.planning import FATAL, Oracle
+from racelog.model.settings import parse_setting
+from racelog.model.track import load_map
 
 
 def drive(
@@ -51,8 +51,8 @@ def drive(
             actions = (rng.random((len(idx), 9)) * allowed).argmax(axis=1)
             explore = rng.random(len(idx)) < eps
             actions[explore] = rng.integers(0, 9, int(explore.sum()))
-        res = sim.step(cur[:, 0], cur[:, 1], cur[:, 2], cur[:, 3], actions)
-        s[idx] = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
+        res = sim.step(cur, actions)
+        s[idx] = res.states
         ended = res.outcome != 0
         outcome[idx[ended]] = res.outcome[ended]
         alive[idx[ended]] = False

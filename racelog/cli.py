@@ -11,9 +11,9 @@ import numpy as np
 
 from racelog import __version__
 from racelog.errors import RacelogError
-from racelog.physics import NOISE_PROB
-from racelog.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
-from racelog.track import load_map, shipped_maps
+from racelog.model.physics import NOISE_PROB
+from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
+from racelog.model.track import load_map, shipped_maps
 
 
 def cmd_maps(args: argparse.Namespace) -> int:
@@ -30,7 +30,7 @@ def cmd_maps(args: argparse.Namespace) -> int:
 
 def cmd_map(args: argparse.Namespace) -> int:
     """Show a map and what the exact oracle says about it."""
-    from racelog.planning import UNREACHABLE, Oracle
+    from racelog.model.planning import UNREACHABLE, Oracle
 
     track = load_map(args.map)
     setting = parse_setting(args.setting, args.speed_bound, args.noise)
@@ -71,7 +71,7 @@ def _eval_config(
     args: argparse.Namespace, episodes: int, flag: str = "--episodes", allow_zero: bool = False
 ):
     """The evaluation protocol's config from a command's options (0 episodes: no evaluation)."""
-    from racelog.evaluation import EvalConfig
+    from racelog.agents.evaluation import EvalConfig
 
     if episodes < (0 if allow_zero else 1):
         raise RacelogError(f"{flag} must be {'>= 0' if allow_zero else 'positive'}, got {episodes}")
@@ -88,8 +88,8 @@ def _evaluate_and_print(track, agents, cfg, rec) -> None:
     """The evaluation protocol on the given agents into ``rec``, then the success table."""
     from tqdm import tqdm
 
-    from racelog.evaluation import evaluate
-    from racelog.queries import format_table, run_query
+    from racelog.agents.evaluation import evaluate
+    from racelog.store.queries import format_table, run_query
 
     with tqdm(total=len(cfg.settings) * len(agents), desc="eval", unit="agent-setting") as bar:
         evaluate(track, agents, cfg, rec, progress=bar.update)
@@ -107,7 +107,7 @@ def _evaluate_run_agents(rec, track, args, eval_cfg, names: list[str]) -> None:
 
     With --eval-episodes 0 the run ends untested (a study evaluates its agents together).
     """
-    from racelog.agents import resolve_agent
+    from racelog.agents.saved import resolve_agent
 
     if args.eval_episodes == 0:
         print("no evaluation (--eval-episodes 0)")
@@ -122,7 +122,7 @@ def _evaluate_run_agents(rec, track, args, eval_cfg, names: list[str]) -> None:
 
 def _write_replays(rec, track, k: int) -> None:
     """Replays of the first k evaluation episodes per agent and setting into RUN/replays."""
-    from racelog import replay
+    from racelog.views import replay
 
     if k <= 0:
         return
@@ -135,15 +135,15 @@ def _write_replays(rec, track, k: int) -> None:
 
 
 def _query_text(name: str) -> str:
-    from racelog.queries import QUERIES_DIR
+    from racelog.store.queries import QUERIES_DIR
 
     return (QUERIES_DIR / f"{name}.sql").read_text()
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate agents on the paper's settings with shared initial states and noise, recorded."""
-    from racelog.agents import resolve_agent
-    from racelog.recording import Recorder
+    from racelog.agents.saved import resolve_agent
+    from racelog.store.recorder import Recorder
 
     track = load_map(args.map)
     cfg = _eval_config(args, args.episodes)
@@ -172,9 +172,9 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from racelog.agents import save_agent
-    from racelog.dqn import DQNConfig, DQNTrainer
-    from racelog.recording import Recorder
+    from racelog.agents.saved import save_agent
+    from racelog.learners.dqn import DQNConfig, DQNTrainer
+    from racelog.store.recorder import Recorder
 
     torch.set_num_threads(1)
     if args.episodes < 1:
@@ -258,8 +258,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Render recorded episodes of a run to rerun .rrd files (open them with `rerun FILE.rrd`)."""
     from pathlib import Path
 
-    from racelog import replay
-    from racelog.recording import find_run, read_manifest
+    from racelog.store.runs import find_run, read_manifest
+    from racelog.views import replay
 
     if args.compare:
         return _replay_compare(args)
@@ -310,8 +310,8 @@ def _replay_compare(args: argparse.Namespace) -> int:
     """Overlay one evaluation episode of several runs or agents, the expert's in black."""
     from pathlib import Path
 
-    from racelog import replay
-    from racelog.recording import find_run, read_manifest
+    from racelog.store.runs import find_run, read_manifest
+    from racelog.views import replay
 
     if not args.setting or not args.episode or len(args.episode) != 1:
         raise RacelogError("--compare needs --setting S and exactly one --episode N")
@@ -343,7 +343,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from racelog import datasets
+    from racelog.learners import datasets
 
     recipe = datasets.parse_recipe(args.recipe)
     track = load_map(args.map)
@@ -379,7 +379,7 @@ def _resolve_dataset(spec: str, track, args):
     """A data set file, or a recipe name generated on the fly (once) under ROOT/datasets."""
     from pathlib import Path
 
-    from racelog import datasets
+    from racelog.learners import datasets
 
     path = Path(spec)
     if not path.exists() and spec.upper() in datasets.RECIPES:
@@ -420,8 +420,8 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from racelog.agents import save_agent, save_linear
-    from racelog.imitation import (
+    from racelog.agents.saved import save_agent, save_linear
+    from racelog.learners.imitation import (
         BCConfig,
         BCTrainer,
         DAggerConfig,
@@ -429,7 +429,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
         net_policy,
         train_linear,
     )
-    from racelog.recording import Recorder
+    from racelog.store.recorder import Recorder
 
     torch.set_num_threads(1)
     learner = args.learner
@@ -549,7 +549,8 @@ def _select_snapshot(track, snapshots, args, eval_cfg):
     """Mean goal rate of each snapshot on the validation seed (not recorded); the best name."""
     from dataclasses import replace
 
-    from racelog.evaluation import Agent, evaluate
+    from racelog.agents.evaluation import evaluate
+    from racelog.agents.policy import Agent
 
     if len(snapshots) == 1:
         return snapshots[0][0], {snapshots[0][0]: float("nan")}
@@ -569,8 +570,8 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from racelog import study as st
-    from racelog.recording import now_iso
+    from racelog.experiment import study as st
+    from racelog.store.runs import now_iso
 
     if args.jobs is not None and args.jobs < 1:
         raise RacelogError(f"--jobs must be positive, got {args.jobs}")
@@ -611,7 +612,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def _print_study(study) -> None:
-    from racelog.queries import format_table, run_query
+    from racelog.store.queries import format_table, run_query
 
     rows = [
         (m, p["candidate"], round(p["validation_goal_rate"], 4))
@@ -638,7 +639,7 @@ def _print_study(study) -> None:
 def cmd_report(args: argparse.Namespace) -> int:
     """Write a finished study's report: report.md, report.json and PNG figures, every number
     from the SQL in queries/ over its recorded runs."""
-    from racelog.report import print_summary, write_report
+    from racelog.views.report import print_summary, write_report
 
     path = write_report(args.root, args.study, args.out)
     print_summary(path)
@@ -650,7 +651,7 @@ def cmd_runs(args: argparse.Namespace) -> int:
     """List the runs under a recordings root."""
     from datetime import datetime
 
-    from racelog.recording import list_runs
+    from racelog.store.runs import list_runs
 
     runs = list_runs(args.root)
     if not runs:
@@ -676,7 +677,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     import csv
     import json
 
-    from racelog.queries import format_table, run_query
+    from racelog.store.queries import format_table, run_query
 
     columns, rows = run_query(args.name, args.root, args.run)
     if args.format == "csv":

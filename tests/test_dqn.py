@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from racelog.agents import QNetwork, load_agent, resolve_agent, save_agent
-from racelog.dqn import BestWindow, DQNConfig, DQNTrainer, ReplayBuffer
+from racelog.agents.networks import QNetwork
+from racelog.agents.saved import load_agent, resolve_agent, save_agent
 from racelog.errors import RacelogError
-from racelog.queries import run_query
-from racelog.recording import Recorder
-from racelog.track import load_map
+from racelog.learners.dqn import BestWindow, DQNConfig, DQNTrainer, ReplayBuffer
+from racelog.model.track import load_map
+from racelog.store.queries import run_query
+from racelog.store.recorder import Recorder
 
 TINY = dict(episodes=150, num_envs=8, learning_starts=50, max_steps=50)
 TRAIN_GOALS = "SELECT count(*) FROM episodes WHERE phase = 'train' AND outcome = 'goal'"
@@ -257,7 +258,7 @@ def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
 
 
 def test_hand_written_gradient_matches_autograd():
-    from racelog.dqn import _layers, mlp_mse_grads
+    from racelog.learners.dqn import _layers, mlp_mse_grads
 
     torch.manual_seed(0)
     net = QNetwork(33.0)
@@ -278,7 +279,7 @@ def test_hand_written_gradient_matches_autograd():
 
 def test_flat_adam_matches_torch_adam():
     """FlatAdam on flattened parameters follows torch.optim.Adam step for step."""
-    from racelog.dqn import FlatAdam, flatten_parameters, views_like
+    from racelog.learners.dqn import FlatAdam, flatten_parameters, views_like
 
     torch.manual_seed(1)
     ours, ref = QNetwork(33.0), QNetwork(33.0)
@@ -325,8 +326,9 @@ def test_a_car_at_rest_ends_its_training_episode(tmp_path, max_idle, max_steps, 
 
 def test_action_memo_gives_the_networks_own_actions():
     """A frozen network's evaluation is the same with actions remembered per state."""
-    from racelog.agents import input_scale, net_policy
-    from racelog.evaluation import Agent, EvalConfig, evaluate
+    from racelog.agents.evaluation import EvalConfig, evaluate
+    from racelog.agents.networks import input_scale, net_policy
+    from racelog.agents.policy import Agent
 
     torch.manual_seed(3)
     track = load_map("barto-small")
@@ -340,7 +342,7 @@ def test_action_memo_gives_the_networks_own_actions():
 
 
 def test_action_memo_runs_the_policy_once_per_new_state():
-    from racelog.agents import ActionMemo
+    from racelog.agents.networks import ActionMemo
 
     track = load_map("barto-small")
     asked = []

@@ -2,10 +2,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils.env_checker import check_env
 
-from racelog.env import ENV_ID, RacetrackEnv, RacetrackVectorEnv
-from racelog.features import FeatureTable
-from racelog.physics import ACTIONS, NOOP, step_single
-from racelog.track import load_map
+from racelog.model.env import ENV_ID, RacetrackEnv, RacetrackVectorEnv
+from racelog.model.features import FeatureTable
+from racelog.model.physics import ACTIONS, NOOP, step_single
+from racelog.model.track import load_map
 
 
 def test_env_passes_gymnasium_checker():

@@ -2,8 +2,8 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from racelog.features import FEATURE_NAMES, FeatureTable
-from racelog.track import load_map, parse_map
+from racelog.model.features import FEATURE_NAMES, FeatureTable
+from racelog.model.track import load_map, parse_map
 
 DIRS = {"n": (0, -1), "ne": (1, -1), "e": (1, 0), "se": (1, 1),
         "s": (0, 1), "sw": (-1, 1), "w": (-1, 0), "nw": (-1, -1)}  # fmt: skip

@@ -5,15 +5,15 @@ import sys
 import numpy as np
 import pytest
 
-from racelog import datasets
-from racelog.agents import resolve_agent, save_linear
+from racelog.agents.saved import resolve_agent, save_linear
 from racelog.errors import RacelogError
-from racelog.evaluation import oracle_for
-from racelog.features import FEATURE_NAMES
-from racelog.imitation import train_linear
-from racelog.physics import GOAL_REACHED, RUNNING, Simulator
-from racelog.planning import OPTIMAL
-from racelog.track import load_map
+from racelog.learners import datasets
+from racelog.learners.imitation import train_linear
+from racelog.model.features import FEATURE_NAMES
+from racelog.model.oracles import oracle_for
+from racelog.model.physics import GOAL_REACHED, RUNNING, Simulator
+from racelog.model.planning import OPTIMAL
+from racelog.model.track import load_map
 
 TRACK = load_map("barto-big")
 
@@ -58,10 +58,9 @@ def test_trajectories_follow_the_model_to_the_goal(recipe):
         rows = np.flatnonzero(cols["sample"] == s)
         assert cols["t"][rows].tolist() == list(range(len(rows)))
         st, a = states[rows], cols["action"][rows].astype(np.int64)
-        r = sim.step(st[:, 0], st[:, 1], st[:, 2], st[:, 3], a)
-        nxt = np.stack([r.x, r.y, r.vx, r.vy], axis=1)
+        r = sim.step(st, a)
         assert (r.outcome[:-1] == RUNNING).all() and r.outcome[-1] == GOAL_REACHED
-        assert (nxt[:-1] == st[1:]).all()
+        assert (r.states[:-1] == st[1:]).all()
 
 
 def test_dataset_files_and_bad_input(tmp_path):

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from racelog.physics import (
+from racelog.model.physics import (
     ACTIONS,
     CRASH,
     GOAL_REACHED,
@@ -15,7 +15,7 @@ from racelog.physics import (
     line_points,
     step_single,
 )
-from racelog.track import load_map, shipped_maps
+from racelog.model.track import load_map, shipped_maps
 
 MAPS = {name: load_map(name) for name in shipped_maps()}
 SIMS = {name: Simulator(t) for name, t in MAPS.items()}
@@ -85,7 +85,7 @@ def test_zero_velocity_visits_only_start():
 
 def _batched(sim, states, actions):
     s = np.asarray(states, dtype=np.int64).reshape(-1, 4)
-    return sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], np.asarray(actions, dtype=np.int64))
+    return sim.step(s, np.asarray(actions, dtype=np.int64))
 
 
 @st.composite

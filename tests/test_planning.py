@@ -3,8 +3,8 @@ from collections import deque
 import numpy as np
 import pytest
 
-from racelog.physics import ACTIONS, CRASH, GOAL_REACHED, NOOP, action_index, step_single
-from racelog.planning import (
+from racelog.model.physics import ACTIONS, CRASH, GOAL_REACHED, NOOP, action_index, step_single
+from racelog.model.planning import (
     FATAL,
     NEXT_CRASH,
     NEXT_GOAL,
@@ -14,8 +14,8 @@ from racelog.planning import (
     AStarExpert,
     Oracle,
 )
-from racelog.settings import parse_setting
-from racelog.track import load_map
+from racelog.model.settings import parse_setting
+from racelog.model.track import load_map
 
 
 @pytest.fixture(scope="module")

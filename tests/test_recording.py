@@ -15,11 +15,13 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from racelog.agents.evaluation import EvalConfig, evaluate
+from racelog.agents.policy import builtin_agent
 from racelog.errors import RacelogError
-from racelog.evaluation import EvalConfig, builtin_agent, evaluate
-from racelog.queries import run_query
-from racelog.recording import Recorder, list_runs
-from racelog.track import load_map
+from racelog.model.track import load_map
+from racelog.store.queries import run_query
+from racelog.store.recorder import Recorder
+from racelog.store.runs import list_runs
 
 SETTINGS = ("NS-ZV-D", "NS-ZV-N", "RS-RV-D", "RS-RV-N")
 
@@ -106,7 +108,7 @@ def test_step_rows_follow_the_model(recorded):
     """Chosen and applied accelerations are the action's, next velocity = v + applied
     acceleration and next position = p + next velocity on every row; noise only ever
     replaces an action by (0, 0), and only in noisy settings."""
-    from racelog.physics import ACTIONS
+    from racelog.model.physics import ACTIONS
 
     root, rec, _ = recorded
     rows = (
@@ -207,7 +209,7 @@ def test_mcap_matches_parquet_message_for_message(recorded):
 
 WRITER = textwrap.dedent("""
     import sys, numpy as np
-    from racelog.recording import Recorder
+    from racelog.store.recorder import Recorder
     rec = Recorder(sys.argv[1], "stress", {}, 0, name="victim", flush_seconds=0.2)
     i = 0
     with rec:
@@ -338,7 +340,7 @@ def test_run_names_are_validated_and_unique(tmp_path):
 def test_numpy_varints_match_protobuf_own_encoder(signed, unsigned):
     from google.protobuf.internal import encoder, wire_format
 
-    from racelog.mcapcodec import varints, zigzag
+    from racelog.store.mcapcodec import varints, zigzag
 
     want_u = b"".join(encoder._VarintBytes(v) for v in unsigned)
     assert varints(np.array(unsigned, dtype=np.uint64)) == want_u
@@ -353,7 +355,7 @@ def test_narrow_columns_zigzag_like_protobuf(values):
     """int16 and int8 columns take a 32-bit zigzag path; it must agree with protobuf's."""
     from google.protobuf.internal import encoder, wire_format
 
-    from racelog.mcapcodec import varints, zigzag
+    from racelog.store.mcapcodec import varints, zigzag
 
     for dtype in (np.int16, np.int8):
         vals = [int(v) for v in np.array(values, dtype=np.int64).clip(*_range(dtype))]
@@ -372,7 +374,7 @@ def test_step_batch_encoding_matches_protobuf_serialization(coords, first_episod
     from google.protobuf import descriptor_pool, message_factory
     from google.protobuf.descriptor_pb2 import FileDescriptorSet
 
-    from racelog import mcapcodec
+    from racelog.store import mcapcodec
 
     pool = descriptor_pool.DescriptorPool()
     for fd in FileDescriptorSet.FromString(mcapcodec.file_descriptor_set()).file:
@@ -430,7 +432,7 @@ def test_writer_process_death_is_a_clear_error_and_a_failed_run(tmp_path):
 
 
 def test_runs_share_idle_writer_processes_and_leave_no_hidden_files(tmp_path):
-    from racelog import recording
+    from racelog.store import writer as recording
 
     with Recorder(tmp_path, "eval", {}, 0, name="first", max_rows=500) as first:
         with Recorder(tmp_path, "eval", {}, 0, name="second", max_rows=500) as second:
@@ -450,7 +452,7 @@ def test_runs_share_idle_writer_processes_and_leave_no_hidden_files(tmp_path):
 
 
 def test_a_forked_process_never_uses_its_parents_writers(tmp_path):
-    from racelog import recording
+    from racelog.store import writer as recording
 
     Recorder(tmp_path, "eval", {}, 0).close()
     assert recording._IDLE_WRITERS

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import rerun.chunk as rrc
 
-from racelog.evaluation import EvalConfig, builtin_agent, evaluate
-from racelog.physics import step_single
-from racelog.recording import Recorder
-from racelog.track import GOAL, WALL, load_map
+from racelog.agents.evaluation import EvalConfig, evaluate
+from racelog.agents.policy import builtin_agent
+from racelog.model.physics import step_single
+from racelog.model.track import GOAL, WALL, load_map
+from racelog.store.recorder import Recorder
 
 RERUN = Path(sys.executable).with_name("rerun")
 

@@ -13,11 +13,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.cli import main
-from racelog.queries import run_query
-from racelog.report import LEARNERS
-from racelog.settings import EVAL_SETTINGS
-from racelog.study import METHODS, SCALES, VALIDATION_SEED_OFFSET, Study
+from racelog.experiment.study import METHODS, SCALES, Study
+from racelog.model.settings import EVAL_SETTINGS
+from racelog.store.queries import run_query
+from racelog.views.report import LEARNERS
 
 SMOKE = SCALES["smoke"]
 
@@ -239,7 +240,7 @@ def test_bad_study_input_is_one_line(tmp_path, capsys, argv, words):
 
 
 def test_report_of_an_unfinished_study_says_so(tmp_path, capsys):
-    from racelog.study import StudyConfig
+    from racelog.experiment.study import StudyConfig
 
     study = Study.create(StudyConfig(scale="smoke", root=str(tmp_path)), [], "u")
     study.finish("interrupted")
@@ -249,7 +250,7 @@ def test_report_of_an_unfinished_study_says_so(tmp_path, capsys):
 
 
 def _two_jobs(root: Path) -> list:
-    from racelog.study import Job
+    from racelog.experiment.study import Job
 
     data = root / "datasets" / "d.parquet"
     common = ["--map", "barto-small", "--seed", "3", "--root", str(root)]
@@ -280,7 +281,7 @@ def _two_jobs(root: Path) -> list:
 
 def test_ray_backend_runs_the_same_jobs_as_local(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")  # installed by the README's test command (racelog[ray])
-    from racelog.study import LocalBackend, RayBackend, StudyConfig
+    from racelog.experiment.study import LocalBackend, RayBackend, StudyConfig
 
     monkeypatch.setenv("HOME", str(tmp_path))  # ray writes its session files there
     results = {}

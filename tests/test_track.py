@@ -4,7 +4,7 @@ import sys
 import numpy as np
 import pytest
 
-from racelog.track import GOAL, START, WALL, MapError, load_map, parse_map, shipped_maps
+from racelog.model.track import GOAL, START, WALL, MapError, load_map, parse_map, shipped_maps
 
 
 def test_shipped_maps_load_by_name():

@@ -9,8 +9,7 @@ from pathlib import Path
 import duckdb
 
 from racelog.errors import RacelogError
-
-QUERIES_DIR = Path(__file__).resolve().parent.parent / "queries"
+from racelog.resources import QUERIES_DIR  # noqa: E402
 
 
 def available() -> list[str]:

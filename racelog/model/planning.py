@@ -21,7 +21,7 @@ from functools import cached_property
 
 import numpy as np
 
-from racelog.physics import (
+from racelog.model.physics import (
     ACTIONS,
     CRASH,
     GAMMA,
@@ -32,7 +32,7 @@ from racelog.physics import (
     Simulator,
     step_single,
 )
-from racelog.track import GOAL, WALL, Track
+from racelog.model.track import GOAL, WALL, Track
 
 NEXT_GOAL, NEXT_CRASH = -1, -2  # entries of Oracle.next
 UNREACHABLE = np.iinfo(np.int64).max // 4  # steps to goal where none is possible
@@ -210,7 +210,7 @@ def _expand(sim: Simulator, states: np.ndarray):
     """All 9 successors of each state: (repeated states, actions, StepBatch)."""
     rep = np.repeat(states, 9, axis=0)
     acts = np.tile(np.arange(9), len(states))
-    return rep, acts, sim.step(rep[:, 0], rep[:, 1], rep[:, 2], rep[:, 3], acts)
+    return rep, acts, sim.step(rep, acts)
 
 
 def _reachable(sim: Simulator, index: StateIndex, initial: np.ndarray):
@@ -219,7 +219,7 @@ def _reachable(sim: Simulator, index: StateIndex, initial: np.ndarray):
     while len(frontier):
         _, _, res = _expand(sim, index.decode(frontier))
         run = res.outcome == RUNNING
-        succ = np.stack([res.x[run], res.y[run], res.vx[run], res.vy[run]], axis=1)
+        succ = res.states[run]
         new = np.setdiff1d(np.unique(index.encode(succ)), keys, assume_unique=True)
         keys = np.union1d(keys, new)
         frontier = new
@@ -228,7 +228,7 @@ def _reachable(sim: Simulator, index: StateIndex, initial: np.ndarray):
 
 def _transitions(sim: Simulator, index: StateIndex, keys: np.ndarray, states: np.ndarray):
     _, _, res = _expand(sim, states)
-    succ = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
+    succ = res.states
     run = res.outcome == RUNNING
     nxt = np.where(res.outcome == GOAL_REACHED, NEXT_GOAL, NEXT_CRASH).astype(np.int64)
     nxt[run] = np.searchsorted(keys, index.encode(succ[run]))

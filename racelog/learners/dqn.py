@@ -37,12 +37,19 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from racelog.agents import QNetwork, input_scale
-from racelog.features import N_FEATURES, FeatureTable
-from racelog.physics import GAMMA, GOAL_REACHED, NOISE_PROB, RUNNING, Simulator, apply_noise
-from racelog.recording import discounted_return
-from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
-from racelog.track import Track
+from racelog.agents.networks import QNetwork, input_scale
+from racelog.model.features import N_FEATURES, FeatureTable
+from racelog.model.physics import (
+    GAMMA,
+    GOAL_REACHED,
+    NOISE_PROB,
+    RUNNING,
+    Simulator,
+    apply_noise,
+    discounted_return,
+)
+from racelog.model.settings import DEFAULT_SPEED_BOUND, parse_setting
+from racelog.model.track import Track
 
 
 @dataclass
@@ -302,8 +309,8 @@ class DQNTrainer:
                 explore = rng.random(len(idx)) < eps
                 actions = np.where(explore, rng.integers(0, 9, len(idx)), greedy)
                 applied = apply_noise(actions, rng.random(len(idx)), self.setting.noise)
-                res = self.sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], applied)
-                nxt = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
+                res = self.sim.step(s, applied)
+                nxt = res.states
                 terminal = res.outcome != RUNNING
                 observed[idx] = self._observe(nxt)
                 self.buffer.add(

@@ -23,13 +23,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from racelog import __version__
+from racelog.agents.policy import expert_policy
+from racelog.agents.rollout import rollout
 from racelog.errors import RacelogError
-from racelog.evaluation import oracle_for
-from racelog.features import FEATURE_NAMES, FeatureTable
-from racelog.physics import MAX_STEPS, NOISE_PROB, RUNNING, Simulator
-from racelog.planning import OPTIMAL, UNREACHABLE
-from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
-from racelog.track import Track
+from racelog.model.features import FEATURE_NAMES, FeatureTable
+from racelog.model.oracles import oracle_for
+from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
+from racelog.model.planning import OPTIMAL, UNREACHABLE
+from racelog.model.settings import DEFAULT_SPEED_BOUND, parse_setting
+from racelog.model.track import Track
 
 RECIPES = ("RS-RV", "NS-ZV-T", "RS-ZV-T", "RS-RV-T", "RS-RV-E", "RS-RV-U")
 FORMAT = "racelog-dataset-1"
@@ -107,24 +109,11 @@ def generate(
 
 def _trajectories(sim: Simulator, oracle, states: np.ndarray, ids: np.ndarray):
     """Every state on the expert's trajectory from each state to the goal, batched."""
-    out_s, out_a, out_id, out_t = [], [], [], []
-    cur, cur_id = states, ids
-    for t in range(MAX_STEPS):
-        if len(cur) == 0:
-            break
-        acts = oracle.expert_actions(cur)
-        out_s.append(cur)
-        out_a.append(acts)
-        out_id.append(cur_id)
-        out_t.append(np.full(len(cur), t))
-        res = sim.step(cur[:, 0], cur[:, 1], cur[:, 2], cur[:, 3], acts)
-        run = res.outcome == RUNNING
-        cur = np.stack([res.x, res.y, res.vx, res.vy], axis=1)[run]
-        cur_id = cur_id[run]
+    run = rollout(sim, None, expert_policy(oracle), states, MAX_STEPS, episode_ids=ids, keep=True)
+    tr = run.trajectory
     # Order rows sample by sample, so a size cut keeps whole trajectories first.
-    s, a, i, t = (np.concatenate(v) for v in (out_s, out_a, out_id, out_t))
-    order = np.lexsort((t, i))
-    return s[order], a[order], i[order], t[order]
+    order = np.lexsort((tr.t, tr.episode))
+    return tr.states[order], tr.actions[order], tr.episode[order], tr.t[order]
 
 
 def write(path: Path, cols: dict[str, np.ndarray], meta: dict) -> Path:

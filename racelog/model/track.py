@@ -22,7 +22,8 @@ from racelog.errors import RacelogError
 FREE, WALL, START, GOAL = 0, 1, 2, 3
 CHARS = {".": FREE, "x": WALL, "s": START, "g": GOAL}
 
-MAPS_DIR = Path(__file__).resolve().parent.parent / "maps"
+from racelog.resources import MAPS_DIR  # noqa: E402
+
 MAP_SUFFIX = ".track"
 
 

@@ -19,9 +19,14 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from racelog.agents.evaluation import EvalConfig
+from racelog.agents.policy import expert_policy
+from racelog.agents.rollout import rollout
 from racelog.errors import RacelogError
-from racelog.physics import step_single
-from racelog.track import FREE, GOAL, START, WALL, Track
+from racelog.model.oracles import oracle_for
+from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, Simulator, step_single
+from racelog.model.track import FREE, GOAL, START, WALL, Track
+from racelog.store.schema import EPISODE_OUTCOMES
 
 CELL_COLORS = {
     WALL: (60, 60, 60),
@@ -344,42 +349,27 @@ def expert_episode(
     track: Track, start: tuple[int, int, int, int], setting: str, episode: int
 ) -> Episode:
     """The expert's deterministic optimal trajectory from a state, as an Episode."""
-    from racelog.evaluation import EvalConfig, oracle_for
-    from racelog.physics import ACTIONS, OUTCOMES, RUNNING, Simulator
-
     cfg = EvalConfig()
-    oracle = oracle_for(track, cfg.speed_bound, cfg.noise_prob)
-    sim, state, rows = Simulator(track), np.array([start], dtype=np.int64), []
-    for t in range(cfg.max_steps):
-        a = oracle.expert_actions(state)
-        r = sim.step(state[:, 0], state[:, 1], state[:, 2], state[:, 3], a)
-        ax, ay = (int(v) for v in ACTIONS[a[0]])
-        rows.append(
-            (
-                t,
-                *state[0],
-                ax,
-                ay,
-                ax,
-                ay,
-                r.x[0],
-                r.y[0],
-                r.vx[0],
-                r.vy[0],
-                r.reward[0],
-                OUTCOMES[r.outcome[0]],
-                "",
-            )
-        )
-        state = np.stack([r.x, r.y, r.vx, r.vy], axis=1)
-        if r.outcome[0] != RUNNING:
-            break
-    cols = {c: np.array([row[i] for row in rows]) for i, c in enumerate(STEP_COLUMNS)}
-    last = rows[-1][14]
-    outcome = "timeout" if last == "running" else last
-    return Episode(
-        "-", "eval", "expert", setting, episode, outcome, len(rows), float(rows[-1][13]), 0.0, cols
-    )
+    policy = expert_policy(oracle_for(track, cfg.speed_bound, cfg.noise_prob))
+    start_state = np.array([start], dtype=np.int64)
+    run = rollout(Simulator(track), None, policy, start_state, cfg.max_steps, keep=True)
+    tr, ep = run.trajectory, run.episodes
+    acc = ACTIONS[tr.actions]
+    cols = {
+        "step": tr.t,
+        **{c: tr.states[:, i] for i, c in enumerate(("x", "y", "vx", "vy"))},
+        "ax": acc[:, 0],
+        "ay": acc[:, 1],
+        "applied_ax": acc[:, 0],
+        "applied_ay": acc[:, 1],
+        **{f"next_{c}": tr.next_states[:, i] for i, c in enumerate(("x", "y", "vx", "vy"))},
+        "reward": REWARDS[tr.outcome],
+        "outcome": np.array(OUTCOMES)[tr.outcome],
+        "action_class": np.full(len(tr.t), ""),
+    }
+    outcome = EPISODE_OUTCOMES[int(ep["outcome"][0])]
+    total = float(ep["total_reward"][0])
+    return Episode("-", "eval", "expert", setting, episode, outcome, len(tr.t), total, 0.0, cols)
 
 
 def write_episodes(track: Track, jobs: list[tuple[Path, Episode]], workers: int = 2) -> None:

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from racelog.errors import RacelogError
-from racelog.physics import NOISE_PROB
-from racelog.track import Track
+from racelog.model.physics import NOISE_PROB
+from racelog.model.track import Track
 
 EVAL_SETTINGS = ("NS-ZV-D", "NS-ZV-N", "RS-ZV-D", "RS-ZV-N", "RS-RV-D", "RS-RV-N")
 TRAIN_MODES = ("NS-D", "NS-N", "RS-D", "RS-N")

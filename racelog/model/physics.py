@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from racelog.track import GOAL, WALL, Track
+from racelog.model.track import GOAL, WALL, Track
 
 # Outcome codes of a move.
 RUNNING, GOAL_REACHED, CRASH = 0, 1, 2
@@ -85,6 +85,11 @@ def step_single(track: Track, x: int, y: int, vx: int, vy: int, ax: int, ay: int
     return Move(x + nvx, y + nvy, nvx, nvy, outcome, tuple(visited))
 
 
+def discounted_return(rewards_at_end: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Discounted return (GAMMA) of episodes whose only non-zero reward comes at the last step."""
+    return rewards_at_end * GAMMA ** (np.asarray(steps) - 1)
+
+
 def apply_noise(actions: np.ndarray, uniforms: np.ndarray, noise_prob: float) -> np.ndarray:
     """Applied action indices: NOOP where the uniform draw is below noise_prob."""
     return np.where(uniforms < noise_prob, NOOP, actions)
@@ -92,13 +97,26 @@ def apply_noise(actions: np.ndarray, uniforms: np.ndarray, noise_prob: float) ->
 
 @dataclass
 class StepBatch:
-    """Result of one batched move; every field is an array over cars."""
+    """Result of one batched move: the next states (N, 4) = (p + v', v') and outcome codes."""
 
-    x: np.ndarray
-    y: np.ndarray
-    vx: np.ndarray
-    vy: np.ndarray
+    states: np.ndarray
     outcome: np.ndarray
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.states[:, 0]
+
+    @property
+    def y(self) -> np.ndarray:
+        return self.states[:, 1]
+
+    @property
+    def vx(self) -> np.ndarray:
+        return self.states[:, 2]
+
+    @property
+    def vy(self) -> np.ndarray:
+        return self.states[:, 3]
 
     @property
     def reward(self) -> np.ndarray:
@@ -142,14 +160,13 @@ class Simulator:
         dy = round_half_up_div(i * vy, nn)
         return (dy * row + dx).astype(np.int64)
 
-    def step(
-        self, x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray, actions: np.ndarray
-    ) -> StepBatch:
-        """Move every car by its (applied) action index. Positions must lie on the map."""
-        acc = ACTIONS[actions]
-        nvx = vx + acc[:, 0]
-        nvy = vy + acc[:, 1]
-        return StepBatch(x + nvx, y + nvy, nvx, nvy, self.outcomes(x, y, nvx, nvy))
+    def step(self, states: np.ndarray, actions: np.ndarray) -> StepBatch:
+        """Move every car of an (N, 4) state array by its (applied) action index.
+        Positions must lie on the map."""
+        nxt = np.empty_like(states)
+        nxt[:, 2:] = states[:, 2:] + ACTIONS[actions]
+        nxt[:, :2] = states[:, :2] + nxt[:, 2:]
+        return StepBatch(nxt, self.outcomes(states[:, 0], states[:, 1], nxt[:, 2], nxt[:, 3]))
 
     def outcomes(
         self, x: np.ndarray, y: np.ndarray, nvx: np.ndarray, nvy: np.ndarray

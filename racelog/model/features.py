@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from racelog.track import WALL, Track
+from racelog.model.track import WALL, Track
 
 FEATURE_NAMES = (
     "x", "y", "vx", "vy",

@@ -1,6 +1,6 @@
 """Gymnasium environments: one car (``RacetrackEnv``) and many at once (``RacetrackVectorEnv``).
 
-Observations are the paper's 15 features (racelog.features), actions the 9
+Observations are the paper's 15 features (racelog.model.features), actions the 9
 accelerations. Rewards +100 goal, -50 crash, 0 otherwise; an episode
 terminates on goal or crash and is truncated after ``max_steps`` moves.
 """
@@ -15,8 +15,8 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from racelog.features import N_FEATURES, FeatureTable
-from racelog.physics import (
+from racelog.model.features import N_FEATURES, FeatureTable
+from racelog.model.physics import (
     ACTIONS,
     MAX_STEPS,
     NOISE_PROB,
@@ -26,8 +26,8 @@ from racelog.physics import (
     apply_noise,
     step_single,
 )
-from racelog.settings import DEFAULT_SPEED_BOUND, parse_setting
-from racelog.track import Track, load_map
+from racelog.model.settings import DEFAULT_SPEED_BOUND, parse_setting
+from racelog.model.track import Track, load_map
 
 ENV_ID = "racelog/Racetrack-v0"
 _BOUND = 1e6
@@ -152,8 +152,8 @@ class RacetrackVectorEnv(VectorEnv):
         actions = np.asarray(actions, dtype=np.int64)
         applied = apply_noise(actions, self._np_random.random(self.num_envs), self.setting.noise)
         s = self.states
-        res = self.sim.step(s[:, 0], s[:, 1], s[:, 2], s[:, 3], applied)
-        self.states = np.stack([res.x, res.y, res.vx, res.vy], axis=1)
+        res = self.sim.step(s, applied)
+        self.states = res.states
         self.steps += 1
         terminated = res.outcome != RUNNING
         truncated = ~terminated & (self.steps >= self.max_steps)
@@ -175,8 +175,8 @@ def register() -> None:
     if ENV_ID not in gym.registry:
         gym.register(
             id=ENV_ID,
-            entry_point="racelog.env:RacetrackEnv",
-            vector_entry_point="racelog.env:RacetrackVectorEnv",
+            entry_point="racelog.model.env:RacetrackEnv",
+            vector_entry_point="racelog.model.env:RacetrackVectorEnv",
         )
 
 

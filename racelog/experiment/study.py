@@ -25,10 +25,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from racelog.datasets import RECIPES, default_path
 from racelog.errors import RacelogError
-from racelog.recording import now_iso, read_manifest, validate_name, versions
-from racelog.track import Track
+from racelog.learners.datasets import RECIPES, default_path
+from racelog.model.track import Track
+from racelog.store.runs import now_iso, read_manifest, validate_name, versions
 
 DQN_MODES = ("NS-D", "NS-N", "RS-D", "RS-N")
 IMITATION = ("lr", "lda", "mlp", "dagger")
@@ -159,7 +159,7 @@ def method_of(label: str) -> str:
 
 def pick_agents(root: str | os.PathLike, validation_run: str) -> dict[str, dict[str, Any]]:
     """Per method, the candidate with the highest mean goal rate over the validation settings."""
-    from racelog.queries import run_query
+    from racelog.store.queries import run_query
 
     _, rows = run_query(
         "SELECT agent, avg(goal_rate) AS mean_goal_rate FROM ("
@@ -394,7 +394,7 @@ def _failed(state: dict, name: str) -> bool:
 
 def run_study(study: Study, backend, progress=None, log=print) -> None:
     """Training jobs, then validation and the pick per method, then the shared evaluation."""
-    from racelog.track import load_map
+    from racelog.model.track import load_map
 
     cfg = study.config
     b = cfg.budgets()

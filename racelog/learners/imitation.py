@@ -23,13 +23,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from racelog.agents import LinearPolicy, QNetwork, input_scale, net_policy
-from racelog.evaluation import oracle_for, rollout
-from racelog.features import FeatureTable
-from racelog.physics import ACTIONS, MAX_STEPS, Simulator
-from racelog.planning import OPTIMAL, UNREACHABLE
-from racelog.settings import parse_setting
-from racelog.track import Track
+from racelog.agents.networks import LinearPolicy, QNetwork, input_scale, net_policy
+from racelog.agents.rollout import rollout
+from racelog.model.features import FeatureTable
+from racelog.model.oracles import oracle_for
+from racelog.model.physics import ACTIONS, MAX_STEPS, Simulator
+from racelog.model.planning import OPTIMAL, UNREACHABLE
+from racelog.model.settings import parse_setting
+from racelog.model.track import Track
 
 
 def train_linear(kind: str, features: np.ndarray, actions: np.ndarray, seed: int) -> LinearPolicy:
@@ -159,10 +160,10 @@ class DAggerTrainer:
             recorder=recorder,
             tag=("train", agent, self.setting.name),
             episode_ids=self.episodes + np.arange(n),
-            keep_states=True,
+            keep=True,
         )
         self.episodes += n
-        return run.visited
+        return run.trajectory.states
 
     def label(self, states: np.ndarray) -> np.ndarray:
         return self.oracle.expert_actions(states)

@@ -1,0 +1,118 @@
+"""The paper's evaluation protocol, batched over all episodes of a setting, recorded.
+
+For setting k and seed s, episode i starts in the same initial state for every
+agent, and at step t meets the same noise draw (common random numbers): the
+draws come from generators keyed by (s, k) and (s, k, t), never from the agent.
+Every active car steps together through the batched simulator; in
+deterministic settings each decision gets its action class from the oracle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from racelog.agents.policy import Agent
+from racelog.agents.rollout import rollout
+from racelog.model.features import FeatureTable
+from racelog.model.oracles import oracle_for
+from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
+from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, Setting, parse_setting
+from racelog.model.track import Track
+
+GOAL = 1  # episode outcome code of a goal
+VALIDATION_SEED_OFFSET = 1_000_003  # snapshots and study candidates are picked on seed + this
+
+
+@dataclass
+class EvalConfig:
+    settings: Sequence[str] = EVAL_SETTINGS
+    episodes: int = 10_000
+    seed: int = 0
+    max_steps: int = MAX_STEPS
+    speed_bound: int = DEFAULT_SPEED_BOUND
+    noise_prob: float = NOISE_PROB
+
+    def validation(self, episodes: int) -> EvalConfig:
+        """The same protocol on the validation seed, with ``episodes`` per setting."""
+        return replace(self, episodes=episodes, seed=self.seed + VALIDATION_SEED_OFFSET)
+
+
+def initial_states(track: Track, setting: Setting, k: int, n: int, seed: int) -> np.ndarray:
+    """Initial states of setting number k: the same for every agent under one seed."""
+    return setting.sample(track, n, np.random.default_rng([seed, k]))
+
+
+def noise_draws(k: int, t: int, n: int, seed: int) -> np.ndarray:
+    """Uniforms deciding noise at step t of setting number k, one per episode."""
+    return np.random.default_rng([seed, k, t + 1]).random(n)
+
+
+def run_setting(
+    track: Track,
+    agent: Agent,
+    setting: Setting,
+    k: int,
+    cfg: EvalConfig,
+    recorder=None,
+    sim: Simulator | None = None,
+    features: FeatureTable | None = None,
+    phase: str = "eval",
+) -> dict[str, np.ndarray]:
+    """Evaluate one agent on one setting; returns the episode columns (also recorded)."""
+    oracle = None if setting.noisy else oracle_for(track, cfg.speed_bound, cfg.noise_prob)
+    n = cfg.episodes
+    return rollout(
+        sim or Simulator(track),
+        features or FeatureTable(track),
+        agent.policy,
+        initial_states(track, setting, k, n, cfg.seed),
+        cfg.max_steps,
+        noise=(lambda t: noise_draws(k, t, n, cfg.seed)) if setting.noisy else None,
+        noise_prob=setting.noise,
+        oracle=oracle,
+        recorder=recorder,
+        tag=(phase, agent.name, setting.name),
+    ).episodes
+
+
+def evaluate(
+    track: Track, agents: Sequence[Agent], cfg: EvalConfig, recorder=None, progress=None
+) -> dict[tuple[str, str], dict[str, np.ndarray]]:
+    """Every agent on every setting; results keyed by (agent, setting)."""
+    sim, features = Simulator(track), FeatureTable(track)
+    out = {}
+    for name in cfg.settings:
+        setting = parse_setting(name, cfg.speed_bound, cfg.noise_prob)
+        for agent in agents:
+            out[agent.name, setting.name] = run_setting(
+                track,
+                agent,
+                setting,
+                EVAL_SETTINGS.index(setting.name),
+                cfg,
+                recorder,
+                sim,
+                features,
+            )
+            if progress is not None:
+                progress(1)
+    return out
+
+
+def mean_goal_rate(results: dict[tuple[str, str], dict[str, np.ndarray]]) -> float:
+    """The mean over settings of the goal rate: how snapshots and candidates are ranked."""
+    return float(np.mean([np.mean(r["outcome"] == GOAL) for r in results.values()]))
+
+
+def pick_best(
+    track: Track, agents: Sequence[Agent], cfg: EvalConfig
+) -> tuple[str, dict[str, float]]:
+    """The agent with the highest mean goal rate under ``cfg`` (ties: the later name), and
+    every agent's score; a lone agent is picked unevaluated (score NaN)."""
+    if len(agents) == 1:
+        return agents[0].name, {agents[0].name: float("nan")}
+    scores = {a.name: mean_goal_rate(evaluate(track, [a], cfg)) for a in agents}
+    return max(scores, key=lambda k: (scores[k], k)), scores

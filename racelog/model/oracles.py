@@ -1,0 +1,35 @@
+"""The exact oracle of a map over every evaluation start, built once per process and map.
+
+Evaluation (action classes, ``expert``, ``optimal``), data sets, DAgger's labels,
+replays and reports all ask for the same oracle; cached by the map's text
+(sha256), so jobs in one worker process that load the same map again share it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from racelog.model.planning import Oracle
+from racelog.model.settings import Setting, parse_setting
+from racelog.model.track import Track
+
+_ORACLES: dict[tuple[str, int, float], Oracle] = {}
+_MAX_CACHED = 8
+
+
+def oracle_for(track: Track, speed_bound: int, noise_prob: float) -> Oracle:
+    """The oracle over every state reachable from all evaluation starts of a map."""
+    key = (track.sha256, speed_bound, noise_prob)
+    if key not in _ORACLES:
+        if len(_ORACLES) >= _MAX_CACHED:
+            _ORACLES.pop(next(iter(_ORACLES)))
+        _ORACLES[key] = _build_oracle(track, speed_bound, noise_prob)
+    return _ORACLES[key]
+
+
+def _build_oracle(track: Track, speed_bound: int, noise_prob: float) -> Oracle:
+    setting = Setting(True, True, False, speed_bound, noise_prob)
+    initial = np.concatenate(
+        [setting.initial_states(track), parse_setting("NS-ZV-D").initial_states(track)]
+    )
+    return Oracle.build(track, initial, noise_prob=noise_prob)

@@ -1,0 +1,342 @@
+"""A run being recorded: its folder, its manifest and buffered writers for its three tables.
+
+Layout of a run (the data contract; see README "Data contract"):
+
+    <root>/<run_id>/run.json              manifest (status running/finished/failed/interrupted)
+    <root>/<run_id>/run-000001.mcap ...   MCAP parts, one per flush, each a complete file
+    <root>/<run_id>/episodes/*.parquet    one row per episode
+    <root>/<run_id>/steps/*.parquet       one row per step
+    <root>/<run_id>/metrics/*.parquet     training metrics (long format)
+    <root>/<run_id>/agents/  replays/
+
+Every file is written under a hidden temporary name and renamed into place, so
+a run killed at any moment leaves only complete files: it loses at most what
+was buffered since the last flush (``flush_seconds``). Parts are encoded by a
+writer process beside the recording one (racelog.store.writer).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from racelog.errors import RacelogError
+from racelog.store.runs import (
+    json_default,
+    new_run_id,
+    now_iso,
+    validate_name,
+    versions,
+    write_atomic,
+)
+from racelog.store.schema import TABLES
+from racelog.store.writer import Arena, PartWriter, release_writer, take_writer, unpack
+
+
+class Recorder:
+    """One run: its folder, its manifest and buffered writers for its three tables.
+
+    Use as a context manager: leaving normally marks the run finished, Ctrl-C
+    interrupted, an exception failed; data buffered so far is flushed in all
+    three cases.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        kind: str,
+        config: dict[str, Any],
+        seed: int | None,
+        track=None,
+        name: str | None = None,
+        flush_seconds: float = 2.0,
+        max_rows: int = 131_072,
+        argv: list[str] | None = None,
+    ):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.run_id = validate_name(name) if name else new_run_id(kind)
+        self.path = self.root / self.run_id
+        try:
+            self.path.mkdir()  # atomic: two runs never share a folder
+        except FileExistsError:
+            raise RacelogError(f"run {self.run_id!r} already exists in {self.root}") from None
+        for sub in (*TABLES, "agents", "replays"):
+            (self.path / sub).mkdir()
+        self.flush_seconds = flush_seconds
+        self.max_rows = max_rows
+        self._arenas: dict[str, Arena] = {}
+        self.parts = 0
+        self.counts = {t: 0 for t in TABLES}
+        self._last_flush = time.monotonic()
+        self.manifest: dict[str, Any] = {
+            "run_id": self.run_id,
+            "kind": kind,
+            "status": "running",
+            "argv": list(sys.argv if argv is None else argv),
+            "config": config,
+            "seed": seed,
+            "map": None if track is None else {"name": track.name, "sha256": track.sha256},
+            "versions": versions(),
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "started_at": now_iso(),
+            "finished_at": None,
+            "heartbeat_at": now_iso(),
+            "counts": self.counts,
+            "flush_seconds": flush_seconds,
+        }
+        self._manifest_lock = threading.Lock()
+        self._files = PartWriter(self.path)
+        for table, schema in TABLES.items():  # empty parts: SQL over the run binds from the start
+            self._files.write_parquet(table, schema.empty_table(), 0)
+        self._write_manifest()
+        self._writer_error: str | None = None
+        self._pending = 0  # frames sent to the writer process and not yet acknowledged
+        self._acked = threading.Condition()
+        self._process = take_writer()
+        self._acks = threading.Thread(
+            target=self._read_acks, name=f"racelog-acks-{self.run_id}", daemon=True
+        )
+        self._acks.start()
+        self._send({"path": str(self.path)})
+
+    # -- writing ---------------------------------------------------------------------------
+    def add(self, table: str, constants: dict[str, str], columns: dict[str, Any]) -> None:
+        """Record rows of a table: ``constants`` are strings shared by the rows."""
+        n = len(next(iter(columns.values())))
+        if n == 0:
+            return
+        arena = self._arenas.get(table)
+        if arena is not None and arena.rows + n > arena.capacity:
+            self._enqueue()
+        if arena is None or n > arena.capacity:
+            arena = self._arenas[table] = Arena(table, max(self.max_rows, n))
+        arena.append({"run_id": self.run_id, **constants}, columns, n)
+        if time.monotonic() - self._last_flush >= self.flush_seconds:
+            self._enqueue()
+
+    def steps(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
+        self.add("steps", {"phase": phase, "agent": agent, "setting": setting}, columns)
+
+    def moves(
+        self,
+        phase: str,
+        agent: str,
+        setting: str,
+        episode,
+        step,
+        states: np.ndarray,
+        actions: np.ndarray,
+        applied: np.ndarray,
+        result,
+        action_class=None,
+    ) -> None:
+        """Step rows for one batched move: states (N, 4), chosen and applied action indices,
+        the simulator's StepBatch, and optionally action class codes. The accelerations
+        (ax, ay, applied_ax, applied_ay) are looked up by the writer process."""
+        extra = {} if action_class is None else {"action_class": action_class}
+        self.steps(
+            phase,
+            agent,
+            setting,
+            episode=episode,
+            step=np.broadcast_to(step, len(states)),
+            x=states[:, 0],
+            y=states[:, 1],
+            vx=states[:, 2],
+            vy=states[:, 3],
+            action=actions,
+            applied_action=applied,
+            next_x=result.x,
+            next_y=result.y,
+            next_vx=result.vx,
+            next_vy=result.vy,
+            reward=result.reward,
+            outcome=result.outcome,
+            **extra,
+        )
+
+    def episodes(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
+        self.add("episodes", {"phase": phase, "agent": agent, "setting": setting}, columns)
+
+    def metrics(self, agent: str, index, **values) -> None:
+        """One or more metrics at progress index/indices (episode or iteration)."""
+        idx = np.atleast_1d(np.asarray(index, dtype=np.int64))
+        for metric, value in values.items():
+            vals = np.broadcast_to(np.asarray(value, dtype=np.float64), idx.shape)
+            self.add("metrics", {"agent": agent, "metric": metric}, {"index": idx, "value": vals})
+
+    def flush(self) -> None:
+        """Write everything recorded and wait until it is on disk.
+
+        The last part is written by this thread while the writer process finishes what
+        it was handed: waiting for it would leave this core idle.
+        """
+        self._raise_writer_error()
+        layout, rows = self._hand_over()
+        if layout:
+            self._files.write_part(self.parts, unpack(layout))
+            self._count(rows)
+        self._sync()
+        self._heartbeat()
+
+    def _count(self, rows: dict[str, int]) -> None:
+        with self._acked:
+            for table, n in rows.items():
+                self.counts[table] += n
+
+    def _hand_over(self) -> tuple[dict[str, dict], dict[str, int]]:
+        """Close the current part: its layout and row counts (empty if it has no rows)."""
+        tables = [t for t, arena in self._arenas.items() if arena.rows]
+        if not tables:
+            return {}, {}
+        paths = {t: self.path / f".columns-{self.parts + 1:06d}-{t}" for t in tables}
+        try:
+            layout = {t: self._arenas[t].write_to(paths[t]) for t in tables}
+        except BaseException:  # Ctrl-C or a full disk: the rows stay for the next try
+            for path in paths.values():
+                path.unlink(missing_ok=True)
+            raise
+        self.parts += 1
+        rows = {t: self._arenas[t].rows for t in tables}
+        for t in tables:
+            self._arenas[t].clear()
+        return layout, rows
+
+    def _enqueue(self) -> None:
+        """Hand the current part to the writer process (a heartbeat if there is none)."""
+        self._last_flush = time.monotonic()
+        self._raise_writer_error()
+        layout, rows = self._hand_over()
+        if not layout:
+            self._send({"beat": True})
+            return
+        try:
+            self._send({"part": self.parts, "layout": layout, "rows": rows})
+        except RacelogError:
+            for arena in layout.values():
+                Path(arena["path"]).unlink(missing_ok=True)
+            raise
+
+    def _send(self, header: dict[str, Any]) -> None:
+        """One request to the writer process; at most two wait there (bounded memory)."""
+        line = json.dumps(header).encode() + b"\n"
+        with self._acked:
+            while self._pending >= 2 and self._writer_error is None:
+                self._acked.wait()
+            self._raise_writer_error()
+        try:
+            self._process.stdin.write(line)
+            self._process.stdin.flush()
+        except OSError as exc:  # the writer died; its own report, if any, comes first
+            self._acks.join(timeout=5)
+            self._raise_writer_error()
+            raise RacelogError(f"writing run {self.run_id} failed: {exc}") from None
+        with self._acked:  # counted once sent: Ctrl-C before this never leaves a wait behind
+            self._pending += 1
+
+    def _sync(self) -> None:
+        with self._acked:
+            while self._pending > 0 and self._writer_error is None:
+                self._acked.wait()
+        self._raise_writer_error()
+
+    def _raise_writer_error(self) -> None:
+        if self._writer_error is not None:
+            raise RacelogError(f"writing run {self.run_id} failed: {self._writer_error}")
+
+    def _read_acks(self) -> None:
+        """Acknowledgements from the writer process: counts, heartbeats, errors."""
+        for line in self._process.stdout:
+            ack = json.loads(line)
+            if ack.get("closed"):
+                with self._acked:
+                    self._pending -= 1
+                    self._acked.notify_all()
+                return
+            if "error" in ack:
+                error = ack["error"]
+            else:
+                error = None
+                self._count(ack.get("rows", {}))
+                self._heartbeat()
+            with self._acked:
+                self._writer_error = self._writer_error or error
+                self._pending -= 1
+                self._acked.notify_all()
+        with self._acked:  # end of the process: nothing more will be acknowledged
+            if self._writer_error is None:
+                self._writer_error = f"the writer process exited ({self._process.wait()})"
+            self._pending = 0
+            self._acked.notify_all()
+
+    # -- manifest --------------------------------------------------------------------------
+    def _write_manifest(self) -> None:
+        with self._manifest_lock:
+            data = json.dumps(self.manifest, indent=2, default=json_default).encode()
+            write_atomic(self.path / "run.json", data)
+
+    def _heartbeat(self) -> None:
+        self.manifest["heartbeat_at"] = now_iso()
+        self._write_manifest()
+
+    def note(self, **entries: Any) -> None:
+        """Add top-level facts to the manifest (e.g. chosen agents)."""
+        with self._manifest_lock:  # the acknowledgement thread writes it too
+            self.manifest.update(entries)
+        self._write_manifest()
+
+    def close(self, status: str = "finished", error: str | None = None) -> None:
+        """Write what is buffered, end the writer's part of the run, finish the manifest
+        (``failed`` if the last data could not be written)."""
+        try:
+            self.flush()
+        except Exception as exc:
+            status, error = "failed", error or f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self._release_writer()
+            self.manifest["status"] = status
+            self.manifest["finished_at"] = now_iso()
+            if error:
+                self.manifest["error"] = error
+            self._write_manifest()
+
+    def _release_writer(self) -> None:
+        """End this run in the writer process; keep the process for the next run if healthy."""
+        healthy = self._writer_error is None
+        if healthy:
+            try:
+                self._send({"close": True})
+                self._sync()
+            except RacelogError:
+                healthy = False
+        if healthy and self._process.poll() is None:
+            self._acks.join()
+            release_writer(self._process)
+            return
+        with contextlib.suppress(OSError):  # end of input: the writer process exits
+            self._process.stdin.close()
+        self._process.wait()
+        self._acks.join()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close("finished")
+        elif issubclass(exc_type, KeyboardInterrupt):
+            self.close("interrupted")
+        else:
+            self.close("failed", error=f"{exc_type.__name__}: {exc}")

@@ -1,0 +1,147 @@
+"""Runs on disk: run ids, the manifest (run.json) with config, seed and versions, and
+finding and listing the runs of a recordings root."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import secrets
+import socket
+import subprocess
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from racelog import __version__
+from racelog.errors import RacelogError
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def new_run_id(kind: str) -> str:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return f"{kind}-{stamp}-{secrets.token_hex(3)}"
+
+
+def validate_name(name: str) -> str:
+    if not NAME_RE.match(name):
+        raise RacelogError(
+            f"invalid run name {name!r}: use 1-80 letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit"
+        )
+    return name
+
+
+def versions() -> dict[str, str | None]:
+    def version(pkg: str) -> str | None:
+        try:
+            return metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "racelog": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": version("torch"),
+        "pyarrow": pa.__version__,
+        "duckdb": version("duckdb"),
+        "mcap": version("mcap"),
+        "git_commit": git_commit(),
+    }
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot store {type(obj).__name__} in run.json")
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RacelogError(f"{path}: unreadable run manifest ({exc})") from None
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> str:
+    """A 'running' run whose process is gone (same host) or silent too long is interrupted."""
+    status = manifest.get("status", "running")
+    if status != "running":
+        return status
+    if manifest.get("host") == socket.gethostname():
+        return "running" if _pid_alive(int(manifest.get("pid", -1))) else "interrupted"
+    beat = manifest.get("heartbeat_at")
+    if beat:
+        age = (datetime.now(UTC) - datetime.fromisoformat(beat)).total_seconds()
+        limit = max(stale_after, 10 * float(manifest.get("flush_seconds", 2.0)))
+        if age > limit:
+            return "interrupted"
+    return "running"
+
+
+def list_runs(root: str | os.PathLike, repair: bool = True) -> list[dict[str, Any]]:
+    """Manifests of all runs under root, oldest first; stale 'running' runs marked interrupted."""
+    root = Path(root)
+    runs = []
+    for path in sorted(root.glob("*/run.json")):
+        m = read_manifest(path)
+        status = effective_status(m)
+        if repair and status != m.get("status"):
+            m["status"] = status
+            write_atomic(path, json.dumps(m, indent=2).encode())
+        runs.append(m)
+    return sorted(runs, key=lambda m: (m.get("started_at") or "", m["run_id"]))
+
+
+def find_run(root: str | os.PathLike, run_id: str) -> Path:
+    path = Path(root) / run_id
+    if not (path / "run.json").is_file():
+        raise RacelogError(f"no run {run_id!r} under {root} (see 'racelog runs --root {root}')")
+    return path

@@ -1,0 +1,73 @@
+"""The data contract's tables: Arrow schemas of steps, episodes and metrics, and how they are
+buffered, coded and sent as MCAP messages (README, "Data contract")."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+EPISODE_OUTCOMES = ("timeout", "goal", "crash")  # code = outcome of the last move
+_STR = pa.dictionary(pa.int32(), pa.string())
+STEP_SCHEMA = pa.schema(
+    [("run_id", _STR), ("phase", _STR), ("agent", _STR), ("setting", _STR)]
+    + [("episode", pa.int32()), ("step", pa.int32())]
+    + [(c, pa.int16()) for c in ("x", "y", "vx", "vy")]
+    + [(c, pa.int8()) for c in ("action", "ax", "ay", "applied_ax", "applied_ay")]
+    + [(c, pa.int16()) for c in ("next_x", "next_y", "next_vx", "next_vy")]
+    + [("reward", pa.float32()), ("outcome", _STR), ("action_class", _STR)]
+)
+EPISODE_SCHEMA = pa.schema(
+    [("run_id", _STR), ("phase", _STR), ("agent", _STR), ("setting", _STR)]
+    + [(c, pa.int32()) for c in ("episode", "start_x", "start_y", "start_vx", "start_vy")]
+    + [
+        ("outcome", _STR),
+        ("steps", pa.int32()),
+        ("total_reward", pa.float64()),
+        ("discounted_return", pa.float64()),
+    ]
+)
+METRIC_SCHEMA = pa.schema(
+    [
+        ("run_id", _STR),
+        ("agent", _STR),
+        ("metric", _STR),
+        ("index", pa.int64()),
+        ("value", pa.float64()),
+    ]
+)
+
+
+def _required(schema: pa.Schema, nullable: tuple[str, ...] = ()) -> pa.Schema:
+    """Columns never null are declared so: Parquet then skips their definition levels
+    (measured 20% less Parquet encoding time for the step table)."""
+    return pa.schema([f.with_nullable(f.name in nullable) for f in schema])
+
+
+STEP_SCHEMA = _required(STEP_SCHEMA, nullable=("action_class",))
+EPISODE_SCHEMA, METRIC_SCHEMA = _required(EPISODE_SCHEMA), _required(METRIC_SCHEMA)
+TABLES = {"steps": STEP_SCHEMA, "metrics": METRIC_SCHEMA, "episodes": EPISODE_SCHEMA}
+CONSTANTS = {  # string columns given once per batch of rows
+    "steps": ("run_id", "phase", "agent", "setting"),
+    "episodes": ("run_id", "phase", "agent", "setting"),
+    "metrics": ("run_id", "agent", "metric"),
+}
+# Columns buffered per row; steps also take the applied action index (see Recorder.moves).
+BUFFERED = {
+    t: [f.name for f in schema if f.name not in CONSTANTS[t]]
+    + (["applied_action"] if t == "steps" else [])
+    for t, schema in TABLES.items()
+}
+MCAP_MESSAGE = {"steps": "StepBatch", "episodes": "EpisodeBatch", "metrics": "MetricBatch"}
+CODED = {"outcome", "action_class"}  # int code columns stored as strings in Parquet
+MAX_MESSAGE_ROWS = 65_536
+# Row-group min/max only where queries filter (DuckDB skips parts by them); the rest cost
+# a quarter of the Parquet write and filter nothing.
+STATISTICS = ["run_id", "phase", "agent", "setting", "episode", "metric"]
+
+
+def stored_dtype(schema: pa.Schema, name: str) -> np.dtype:
+    """The numpy dtype a buffered column is stored with (int8 codes for coded strings
+    and for the applied action index that ``Recorder.moves`` buffers)."""
+    if name in CODED or name == "applied_action":
+        return np.dtype(np.int8)
+    return np.dtype(schema.field(name).type.to_pandas_dtype())

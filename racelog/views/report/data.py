@@ -1,0 +1,142 @@
+"""The report's numbers: every one from a named query of queries/ over the study's runs,
+and the ceiling (the exact goal probability of ``optimal``) from the oracle."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from racelog.errors import RacelogError
+from racelog.model.oracles import oracle_for
+from racelog.model.physics import NOISE_PROB
+from racelog.model.planning import UNREACHABLE
+from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
+from racelog.model.track import load_map
+from racelog.store.queries import run_query
+from racelog.store.studies import Study
+
+ORDER = ("dqn", "dagger", "mlp", "lr", "lda", "expert", "optimal")
+LEARNERS = ("dqn", "dagger", "mlp", "lr", "lda")
+PASSIVE = ("mlp", "lr", "lda")
+LABELS = {
+    "dqn": "DQN (deep RL)",
+    "dagger": "DAgger (active IL)",
+    "mlp": "MLP (passive IL)",
+    "lr": "LR (passive IL)",
+    "lda": "LDA (passive IL)",
+    "expert": "expert (A*, optimal)",
+    "optimal": "optimal (max goal prob.)",
+}
+COLORS = {
+    "dqn": "#1f77b4",
+    "dagger": "#ff7f0e",
+    "mlp": "#2ca02c",
+    "lr": "#d62728",
+    "lda": "#9467bd",
+    "expert": "#000000",
+    "optimal": "#7f7f7f",
+}
+QUALITY_SETTINGS = ("NS-ZV-D", "RS-ZV-D", "RS-RV-D")
+TRACE_SETTINGS = ("NS-ZV-D", "RS-ZV-D")
+HEATMAP_SETTING = "RS-ZV-N"
+
+
+def query(name: str, root: Path, runs: list[str]) -> list[dict[str, Any]]:
+    """A named query of queries/ as a list of rows (dicts)."""
+    cols, rows = run_query(name, root, runs)
+    return [dict(zip(cols, r, strict=True)) for r in rows]
+
+
+@dataclass
+class ReportData:
+    """Everything the report shows, as taken from the queries."""
+
+    study: dict[str, Any]
+    success: list[dict] = field(default_factory=list)
+    returns: list[dict] = field(default_factory=list)
+    steps_to_goal: list[dict] = field(default_factory=list)
+    action_quality: list[dict] = field(default_factory=list)
+    start_cells: list[dict] = field(default_factory=list)
+    traces: list[dict] = field(default_factory=list)
+    training_curve: dict[str, list[dict]] = field(default_factory=dict)
+    ceiling: list[dict] = field(default_factory=list)
+    findings: list[dict] = field(default_factory=list)
+
+    def agents(self) -> list[str]:
+        have = {r["agent"] for r in self.success}
+        return [a for a in ORDER if a in have] + sorted(have - set(ORDER))
+
+    def settings(self) -> list[str]:
+        have = {r["setting"] for r in self.success}
+        return [s for s in EVAL_SETTINGS if s in have]
+
+    def value(self, table: str, agent: str, setting: str, column: str) -> float:
+        for row in getattr(self, table):
+            if row["agent"] == agent and row["setting"] == setting:
+                v = row[column]
+                return float("nan") if v is None else float(v)
+        return float("nan")
+
+
+def collect(root: Path, study: Study) -> ReportData:
+    """Run the queries over the study's runs."""
+    m = study.manifest
+    if m.get("status") != "finished" or not m.get("eval_run"):
+        raise RacelogError(
+            f"study {study.study_id} is {m.get('status')}, not finished: "
+            f"finish it with: racelog study --resume {study.study_id} --root {root}"
+        )
+    run = [m["eval_run"]]
+    data = ReportData(study=m)
+    data.success = [r for r in query("success_rate", root, run) if r["phase"] == "eval"]
+    data.returns = query("returns", root, run)
+    data.steps_to_goal = query("steps_to_goal", root, run)
+    data.action_quality = query("action_quality", root, run)
+    data.start_cells = query("start_cells", root, run)
+    data.traces = query("traces", root, run)
+    for name, job in sorted(m["jobs"].items()):
+        if name.startswith("dqn-") and job.get("run_id"):
+            data.training_curve[name[4:]] = query("training_curve", root, [job["run_id"]])
+    data.ceiling = ceiling(root, study, data)
+    return data
+
+
+def ceiling(root: Path, study: Study, data: ReportData) -> list[dict]:
+    """Per setting: the exact goal probability of `optimal` over the evaluated starts, and
+    the expert's mean steps; each agent's goal rate and steps beside them."""
+    track = load_map(study.config.map)
+    oracle = oracle_for(track, DEFAULT_SPEED_BOUND, NOISE_PROB)
+    _, rows = run_query(
+        "SELECT setting, start_x, start_y, start_vx, start_vy FROM episodes "
+        "WHERE phase = 'eval' AND agent = 'optimal' ORDER BY setting, episode",
+        root,
+        [study.manifest["eval_run"]],
+    )
+    out = []
+    for setting in data.settings():
+        starts = np.array([r[1:] for r in rows if r[0] == setting], dtype=np.int64)
+        if len(starts) == 0:
+            continue
+        if parse_setting(setting).noisy:
+            exact = float(oracle.goal_probability(starts).mean())
+        else:
+            exact = float((oracle.steps_to_goal(starts) < UNREACHABLE).mean())
+        expert_steps = data.value("steps_to_goal", "expert", setting, "mean_steps")
+        for agent in data.agents():
+            goal = data.value("success", agent, setting, "goal_rate")
+            steps = data.value("steps_to_goal", agent, setting, "mean_steps")
+            out.append(
+                {
+                    "setting": setting,
+                    "agent": agent,
+                    "goal_rate": goal,
+                    "optimal_goal_probability": round(exact, 4),
+                    "share_of_ceiling": round(goal / exact, 4) if exact > 0 else None,
+                    "mean_steps": steps,
+                    "expert_mean_steps": expert_steps,
+                }
+            )
+    return out

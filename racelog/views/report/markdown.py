@@ -1,0 +1,191 @@
+"""report.md: the study's tables, figures and findings as GitHub markdown."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from racelog.model.settings import EVAL_SETTINGS
+from racelog.views.report.data import HEATMAP_SETTING, ReportData
+from racelog.views.report.figures import FIGURES
+
+
+def _table(rows: list[dict], columns: list[str]) -> str:
+    """A GitHub markdown table."""
+
+    def cell(v):
+        if isinstance(v, float):
+            return "" if math.isnan(v) else f"{v:.4f}".rstrip("0").rstrip(".") if v != 0 else "0"
+        return "" if v is None else str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _sorted(d: ReportData, rows: list[dict]) -> list[dict]:
+    order = {a: i for i, a in enumerate(d.agents())}
+    sorder = {s: i for i, s in enumerate(EVAL_SETTINGS)}
+    return sorted(rows, key=lambda r: (sorder.get(r["setting"], 99), order.get(r["agent"], 99)))
+
+
+def markdown(d: ReportData, root: Path) -> str:
+    m = d.study
+    b = m["config"]["budgets"]
+    lines = [
+        f"# racelog study report: {m['study_id']}",
+        "",
+        f"Map **{m['config']['map']}**, scale **{m['config']['scale']}**, seed {m['seed']}: "
+        f"DQN {b['dqn_episodes']:,} training episodes per mode, data sets of "
+        f"{b['dataset_size']:,} rows, MLP {b['epochs']} epochs, DAgger {b['dagger_iterations']} "
+        f"iterations x {b['dagger_states']:,} states, validation {b['val_episodes']:,} and "
+        f"evaluation {b['eval_episodes']:,} episodes per setting (1000-step limit, shared "
+        "initial states and common noise for all agents).",
+        f"Started {m['started_at']}, finished {m['finished_at']}; racelog "
+        f"{m['versions'].get('racelog')}, git {str(m['versions'].get('git_commit'))[:10]}, "
+        f"torch {m['versions'].get('torch')}. Recordings root: `{root}`; evaluation run "
+        f"`{m['eval_run']}`, validation run `{m['validation_run']}`.",
+        "",
+        "Every number below comes from the SQL in `queries/` over the recorded runs "
+        "(`racelog query NAME --root ROOT --run RUN`), except the ceiling, which is the exact "
+        "oracle's maximal goal probability.",
+        "",
+        "## Agents (one per method, picked on the validation seed)",
+        "",
+        _table(
+            [
+                {
+                    "method": k,
+                    "picked": p["candidate"],
+                    "agent": p["agent"],
+                    "validation mean goal rate": p["validation_goal_rate"],
+                    "candidates": len(p["candidates"]),
+                }
+                for k, p in m["picks"].items()
+            ],
+            ["method", "picked", "agent", "validation mean goal rate", "candidates"],
+        ),
+        "",
+        "## Findings of the paper, tested",
+        "",
+    ]
+    for f in d.findings:
+        lines.append(f"- **{f['claim']}**: {f['verdict']}. {f['evidence']}.")
+    cols = [
+        "setting",
+        "agent",
+        "n",
+        "goal_rate",
+        "goal_lo",
+        "goal_hi",
+        "crash_rate",
+        "timeout_rate",
+    ]
+    lines += [
+        "",
+        "## 1. Success rate",
+        "",
+        f"![{FIGURES['fig1_success.png']}](fig1_success.png)",
+        "",
+        "Query `success_rate` (95% Wilson intervals):",
+        "",
+        _table(_sorted(d, d.success), cols),
+        "",
+        "## 2. Return and steps to goal",
+        "",
+        f"![{FIGURES['fig2_return_steps.png']}](fig2_return_steps.png)",
+        "",
+        "Queries `returns` and `steps_to_goal`:",
+        "",
+        _table(
+            _sorted(d, _merge(d.returns, d.steps_to_goal)),
+            [
+                "setting",
+                "agent",
+                "n",
+                "mean_discounted_return",
+                "stderr",
+                "n_goal",
+                "mean_steps",
+                "min_steps",
+                "max_steps",
+            ],
+        ),
+        "",
+        "## 3. Action quality",
+        "",
+        f"![{FIGURES['fig3_action_quality.png']}](fig3_action_quality.png)",
+        "",
+        "Query `action_quality` (every decision of the deterministic settings, classed by the "
+        "exact oracle):",
+        "",
+        _table(
+            _sorted(d, d.action_quality), ["setting", "agent", "n", "optimal", "secure", "fatal"]
+        ),
+        "",
+        "## 4. Traces",
+        "",
+        f"![{FIGURES['fig4_traces.png']}](fig4_traces.png)",
+        "",
+        "Query `traces`: per deterministic setting, the first evaluation episode whose optimal "
+        "race is longer than 3 in 4 of the expert's; every agent starts it in the same state. "
+        "The same overlay opens in rerun with "
+        "`racelog replay RUN --compare ...`.",
+        "",
+        "## 5. DQN training",
+        "",
+        f"![{FIGURES['fig5_training.png']}](fig5_training.png)",
+        "",
+        "Query `training_curve` over the four DQN runs (mean over the last 100 training episodes).",
+        "",
+        "## 6. Where agents lose: goal rate by start cell",
+        "",
+        f"![{FIGURES['fig6_start_cells.png']}](fig6_start_cells.png)",
+        "",
+        f"Query `start_cells` ({HEATMAP_SETTING}); the first panel is the exact maximal goal "
+        "probability from each cell (zero velocity) under noise 0.1.",
+        "",
+        "## 7. Against the ceiling",
+        "",
+        "Goal rate beside the exact maximal goal probability over the same initial states "
+        "(`optimal`'s expected rate), and mean steps to goal beside the expert's:",
+        "",
+        _table(
+            _sorted(d, d.ceiling),
+            [
+                "setting",
+                "agent",
+                "goal_rate",
+                "optimal_goal_probability",
+                "share_of_ceiling",
+                "mean_steps",
+                "expert_mean_steps",
+            ],
+        ),
+        "",
+        "## Runs",
+        "",
+        _table(
+            [
+                {
+                    "job": k,
+                    "run": j.get("run_id") or j.get("output"),
+                    "status": j.get("status"),
+                    "seconds": j.get("seconds"),
+                }
+                for k, j in m["jobs"].items()
+            ],
+            ["job", "run", "status", "seconds"],
+        ),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _merge(a: list[dict], b: list[dict]) -> list[dict]:
+    """Rows of a with the columns of b's row of the same agent and setting."""
+    by = {(r["agent"], r["setting"]): r for r in b}
+    return [
+        r | {k: v for k, v in by.get((r["agent"], r["setting"]), {}).items() if k not in r}
+        for r in a
+    ]
