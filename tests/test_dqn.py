@@ -207,11 +207,11 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
     [
         (["record", "dqn", "--mode", "XX-N"], "unknown setting 'XX-N'"),
         (["record", "dqn", "--mode", "NS-ZV-N"], "unknown mode 'NS-ZV-N'"),
-        (["record", "dqn", "--episodes", "-5"], "--episodes must be positive"),
+        (["record", "dqn", "--episodes", "-5"], "episodes must be positive"),
         (["record", "dqn", "--map", "nowhere"], "nowhere: no such map"),
         (["eval", "--agent", "nobody"], "unknown agent 'nobody'"),
         (["eval", "--agent", "expert", "--settings", "NS-ZV-Q"], "unknown setting 'NS-ZV-Q'"),
-        (["eval", "--agent", "expert", "--episodes", "0"], "--episodes must be positive"),
+        (["eval", "--agent", "expert", "--episodes", "0"], "episodes must be positive"),
     ],
 )
 def test_bad_input_is_one_line_and_leaves_no_run(tmp_path, args, message):

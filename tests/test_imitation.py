@@ -94,7 +94,7 @@ def test_dataset_files_and_bad_input(tmp_path):
         datasets.load(tmp_path / "junk.parquet", TRACK)
     for args, msg in (
         (["dataset", "XX-YY"], "unknown data set recipe 'XX-YY'"),
-        (["dataset", "RS-RV", "--size", "0"], "--size must be positive"),
+        (["dataset", "RS-RV", "--size", "0"], "size must be positive"),
         (
             ["record", "lr", "--dataset", str(tmp_path / "d.parquet")],
             "made on map 'barto-small', not 'barto-big'",
@@ -180,5 +180,5 @@ def test_record_imitation_end_to_end(tmp_path, learner):
 @pytest.mark.parametrize("flag", ["--epochs", "--iterations", "--val-episodes", "--size"])
 def test_non_positive_counts_fail_before_any_work(tmp_path, flag):
     p = _cli("record", "dagger", "--dataset", "RS-RV", flag, "0", "--root", str(tmp_path))
-    assert p.returncode == 2 and f"{flag} must be positive, got 0" in p.stderr
+    assert p.returncode == 2 and f"{flag[2:].replace('-', '_')} must be positive, got 0" in p.stderr
     assert not any(tmp_path.iterdir())  # no data set generated, no run folder

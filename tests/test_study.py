@@ -13,9 +13,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+import racelog
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.cli import main
-from racelog.experiment.study import METHODS, SCALES, Study
+from racelog.experiment.study import METHODS, SCALES, Job, command_line, run_jobs
+from racelog.store.studies import Study
 from racelog.model.settings import EVAL_SETTINGS
 from racelog.store.queries import run_query
 from racelog.views.report import LEARNERS
@@ -28,12 +30,13 @@ def smoke(tmp_path_factory):
     """One smoke-scale study on barto-big and its report."""
     root = tmp_path_factory.mktemp("study")
     t0 = time.perf_counter()
-    rc = main(["study", "--scale", "smoke", "--root", str(root), "--name", "s", "--jobs", "2"])
+    result = racelog.study(scale="smoke", root=root, name="s", jobs=2, progress=False)
     took = time.perf_counter() - t0
-    assert rc == 0
+    assert result.study_id == "s" and set(result.picks) == set(METHODS)
     assert took < 120, f"smoke study took {took:.0f} s"
     out = root / "report"
-    assert main(["report", "s", "--root", str(root), "--out", str(out)]) == 0
+    report = racelog.report("s", root=root, out=out)
+    assert report.path == out / "report.md" and report.findings
     return root, Study.load(root, "s"), out
 
 
@@ -240,57 +243,57 @@ def test_bad_study_input_is_one_line(tmp_path, capsys, argv, words):
 
 
 def test_report_of_an_unfinished_study_says_so(tmp_path, capsys):
-    from racelog.experiment.study import StudyConfig
-
-    study = Study.create(StudyConfig(scale="smoke", root=str(tmp_path)), [], "u")
+    study = Study.create(tmp_path, {"map": "barto-big", "scale": "smoke", "seed": 0}, 0, [], "u")
     study.finish("interrupted")
     assert main(["report", "u", "--root", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "is interrupted, not finished" in err and "--resume u" in err
 
 
-def _two_jobs(root: Path) -> list:
-    from racelog.experiment.study import Job
-
-    data = root / "datasets" / "d.parquet"
-    common = ["--map", "barto-small", "--seed", "3", "--root", str(root)]
+def _two_jobs(root: Path) -> list[Job]:
+    data = str(root / "datasets" / "d.parquet")
+    common = {"map": "barto-small", "seed": 3, "root": str(root)}
+    make = {"recipe": "RS-RV", "size": 800, "out": data, **common}
+    lda = {"learner": "lda", "dataset": data, "eval_episodes": 0, "name": "lda", **common}
     return [
-        Job(
-            "dataset",
-            ["dataset", "RS-RV", "--size", "800", "--out", str(data), *common],
-            output=str(data),
-        ),
-        Job(
-            "lda",
-            [
-                "record",
-                "lda",
-                "--dataset",
-                str(data),
-                "--eval-episodes",
-                "0",
-                "--name",
-                "lda",
-                *common,
-            ],
-            run_id="lda",
-            needs=["dataset"],
-        ),
+        Job("dataset", "make_dataset", make, output=data),
+        Job("lda", "record_imitation", lda | {"progress": False}, run_id="lda", needs=["dataset"]),
+    ]
+
+
+def test_a_jobs_command_line_is_the_same_call(tmp_path):
+    """The command line a study keeps for each job parses back to the job's call."""
+    from racelog.cli import build_parser
+
+    parser = build_parser()
+    for job in _two_jobs(tmp_path):
+        args = parser.parse_args(job.argv)
+        for key, value in job.kwargs.items():
+            if key != "progress":
+                assert getattr(args, key) == value, (job.name, key)
+    assert command_line("evaluate", {"agents": ["a=x:best", "expert"], "episodes": 5}) == [
+        "eval",
+        "--agent",
+        "a=x:best",
+        "--agent",
+        "expert",
+        "--episodes",
+        "5",
     ]
 
 
 def test_ray_backend_runs_the_same_jobs_as_local(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")  # installed by the README's test command (racelog[ray])
-    from racelog.experiment.study import LocalBackend, RayBackend, StudyConfig
+    from racelog.experiment.study import LocalBackend, RayBackend
 
     monkeypatch.setenv("HOME", str(tmp_path))  # ray writes its session files there
     results = {}
     for name in ("local", "ray"):
         root = tmp_path / name
-        study = Study.create(StudyConfig(scale="smoke", root=str(root)), [], name)
+        study = Study.create(root, {"map": "barto-small", "scale": "smoke", "seed": 3}, 3, [], name)
         backend = LocalBackend(2) if name == "local" else RayBackend(2, None)
         try:
-            assert study.run_jobs(_two_jobs(root), backend) == []
+            assert run_jobs(study, _two_jobs(root), backend) == []
             if name == "ray":  # a second backend joins the running session, leaves it up
                 guest = RayBackend(None, None)
                 assert backend.owns_ray and not guest.owns_ray

@@ -15,6 +15,8 @@ columns ``sample`` and ``t``) with a JSON sidecar ``FILE.json``.
 from __future__ import annotations
 
 import json
+import os
+import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +34,7 @@ from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
 from racelog.model.planning import OPTIMAL, UNREACHABLE
 from racelog.model.settings import DEFAULT_SPEED_BOUND, parse_setting
 from racelog.model.track import Track
+from racelog.store.runs import write_atomic
 
 RECIPES = ("RS-RV", "NS-ZV-T", "RS-ZV-T", "RS-RV-T", "RS-RV-E", "RS-RV-U")
 FORMAT = "racelog-dataset-1"
@@ -116,14 +119,40 @@ def _trajectories(sim: Simulator, oracle, states: np.ndarray, ids: np.ndarray):
     return tr.states[order], tr.actions[order], tr.episode[order], tr.t[order]
 
 
+def make(
+    track: Track,
+    recipe: Recipe,
+    size: int,
+    seed: int,
+    out: Path,
+    speed_bound: int = DEFAULT_SPEED_BOUND,
+    noise_prob: float = NOISE_PROB,
+) -> dict[str, int]:
+    """Generate a recipe's rows and write them to ``out`` with their sidecar; the counts."""
+    cols, counts = generate(track, recipe, size, seed, speed_bound, noise_prob)
+    meta = {
+        "recipe": recipe.name,
+        "map": {"name": track.name, "sha256": track.sha256},
+        "seed": seed,
+        "size": size,
+        "speed_bound": speed_bound,
+        "counts": counts,
+    }
+    write(out, cols, meta)
+    return counts
+
+
 def write(path: Path, cols: dict[str, np.ndarray], meta: dict) -> Path:
+    """The Parquet file and its JSON sidecar, each written whole under a temporary name."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(pa.table(cols), tmp, compression="zstd")
-    tmp.replace(path)
-    sidecar(path).write_text(
-        json.dumps({"format": FORMAT, "racelog": __version__, **meta}, indent=2)
-    )
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(3)}.tmp")
+    try:
+        pq.write_table(pa.table(cols), tmp, compression="zstd")
+        side = json.dumps({"format": FORMAT, "racelog": __version__, **meta}, indent=2).encode()
+        write_atomic(sidecar(path), side)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 

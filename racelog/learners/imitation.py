@@ -32,6 +32,11 @@ from racelog.model.planning import OPTIMAL, UNREACHABLE
 from racelog.model.settings import parse_setting
 from racelog.model.track import Track
 
+# snapshot(name, net): called with the network at each snapshot point (epoch, iteration)
+Snapshot = Callable[[str, QNetwork], None]
+# progress(stage, done, total, info): called after each epoch or iteration
+Progress = Callable[[str, int, int, dict], None]
+
 
 def train_linear(kind: str, features: np.ndarray, actions: np.ndarray, seed: int) -> LinearPolicy:
     """Fit scikit-learn's LogisticRegression or LDA on standardised features."""
@@ -96,6 +101,27 @@ class BCTrainer:
             self.opt.step()
             total += loss.detach().item() * len(idx)
         return total / len(order)
+
+    def train(
+        self,
+        features: np.ndarray,
+        actions: np.ndarray,
+        recorder=None,
+        agent: str = "mlp",
+        snapshot: Snapshot | None = None,
+        progress: Progress | None = None,
+    ) -> None:
+        """``cfg.epochs`` epochs; after each its metrics go to ``recorder`` and, if given,
+        ``snapshot("epoch-EE", net)`` is called."""
+        for e in range(1, self.cfg.epochs + 1):
+            loss = self.epoch(features, actions)
+            if recorder is not None:
+                agreement = self.agreement(features, actions)
+                recorder.metrics(agent, e, loss=loss, agreement=agreement, data_size=len(actions))
+            if snapshot is not None:
+                snapshot(f"epoch-{e:02d}", self.net)
+            if progress is not None:
+                progress("epoch", e, self.cfg.epochs, {"loss": f"{loss:.4f}"})
 
     def agreement(self, features: np.ndarray, actions: np.ndarray) -> float:
         with torch.inference_mode():
@@ -167,3 +193,39 @@ class DAggerTrainer:
 
     def label(self, states: np.ndarray) -> np.ndarray:
         return self.oracle.expert_actions(states)
+
+    def train(
+        self,
+        features: np.ndarray,
+        actions: np.ndarray,
+        recorder=None,
+        agent: str = "dagger",
+        snapshot: Snapshot | None = None,
+        progress: Progress | None = None,
+    ) -> None:
+        """Pre-train on the data set, then ``cfg.iterations`` rounds of collecting with the
+        current policy, labelling and retraining on the aggregate; after each round its
+        metrics go to ``recorder`` and ``snapshot("iter-II", net)`` is called."""
+        self.bc.train(features, actions, recorder, agent, progress=progress)
+        cfg = self.cfg
+        for it in range(1, cfg.iterations + 1):
+            states, agree, skipped = self.collect(recorder, agent)
+            features = np.concatenate([features, self.features.of_states(states)])
+            actions = np.concatenate([actions, self.label(states)])
+            for _ in range(cfg.epochs_per_iteration):
+                loss = self.bc.epoch(features, actions)
+            if recorder is not None:
+                recorder.metrics(
+                    agent,
+                    it,
+                    iteration_loss=loss,
+                    rollout_agreement=agree,
+                    iteration_data_size=len(actions),
+                    unsolvable_left_out=skipped,
+                )
+            if snapshot is not None:
+                snapshot(f"iter-{it:02d}", self.bc.net)
+            if progress is not None:
+                progress(
+                    "iteration", it, cfg.iterations, {"agree": f"{agree:.3f}", "data": len(actions)}
+                )

@@ -33,3 +33,38 @@ def _build_oracle(track: Track, speed_bound: int, noise_prob: float) -> Oracle:
         [setting.initial_states(track), parse_setting("NS-ZV-D").initial_states(track)]
     )
     return Oracle.build(track, initial, noise_prob=noise_prob)
+
+
+def map_facts(track: Track, setting_name: str, speed_bound: int, noise_prob: float) -> dict:
+    """What the exact oracle says about a map from a setting's initial states."""
+    import time
+
+    from racelog.model.planning import UNREACHABLE
+
+    setting = parse_setting(setting_name, speed_bound, noise_prob)
+    t0 = time.perf_counter()
+    initial = setting.initial_states(track)
+    oracle = Oracle.build(track, initial, noise_prob=noise_prob)
+    seconds = time.perf_counter() - t0
+    steps = oracle.steps_to_goal(initial)
+    solvable = steps < UNREACHABLE
+    prob = oracle.goal_probability(initial)
+    facts = {
+        "setting": setting.name,
+        "seconds": seconds,
+        "reachable_states": oracle.n_states,
+        "dead_states": int(oracle.dead.sum()),
+        "initial_states": len(initial),
+        "solvable_initial_states": int(solvable.sum()),
+        "goal_probability_mean": float(prob.mean()),
+        "goal_probability_min": float(prob.min()),
+        "noise_prob": noise_prob,
+    }
+    if solvable.any():
+        s = steps[solvable]
+        facts |= {
+            "steps_min": int(s.min()),
+            "steps_mean": float(s.mean()),
+            "steps_max": int(s.max()),
+        }
+    return facts

@@ -1,19 +1,42 @@
-"""The SQL in queries/ run with DuckDB over a recordings root."""
+"""The one door to DuckDB: the SQL in queries/ run over a recordings root.
+
+``queries/views.sql`` defines the views ``runs``, ``episodes``, ``steps`` and
+``metrics``; every other file there is one query. Names starting with ``_`` are
+racelog's own (replays, studies, reports) and may take ``$name`` parameters or a
+``{where}`` condition; the rest are the queries users run with ``racelog query``.
+"""
 
 from __future__ import annotations
 
 import os
 import re
 from pathlib import Path
+from typing import Any
 
 import duckdb
 
 from racelog.errors import RacelogError
-from racelog.resources import QUERIES_DIR  # noqa: E402
+from racelog.resources import QUERIES_DIR
+
+_NAME = re.compile(r"[A-Za-z0-9_]+")
 
 
 def available() -> list[str]:
-    return sorted(p.stem for p in QUERIES_DIR.glob("*.sql") if p.stem != "views")
+    """The names of the queries users run (``racelog query NAME``)."""
+    return sorted(
+        p.stem
+        for p in QUERIES_DIR.glob("*.sql")
+        if p.stem != "views" and not p.stem.startswith("_")
+    )
+
+
+def sql_text(name: str, where: str | None = None) -> str:
+    """The SQL of ``queries/NAME.sql``; ``where`` fills its ``{where}`` condition."""
+    path = QUERIES_DIR / f"{name}.sql"
+    if not _NAME.fullmatch(name) or not path.is_file():
+        raise RacelogError(f"unknown query {name!r}: available: {', '.join(available())}")
+    text = path.read_text()
+    return text.replace("{where}", f"({where})" if where else "true")
 
 
 def connect(root: str | os.PathLike, runs: list[str] | None = None) -> duckdb.DuckDBPyConnection:
@@ -28,38 +51,83 @@ def connect(root: str | os.PathLike, runs: list[str] | None = None) -> duckdb.Du
     try:
         con.execute("SET file_search_path = ?", [str(root.resolve())])
         con.execute("SET VARIABLE racelog_runs = ?", [list(runs) if runs else ["*"]])
-        con.execute((QUERIES_DIR / "views.sql").read_text())
+        con.execute(sql_text("views"))
     except duckdb.Error as exc:
         con.close()
-        raise RacelogError(f"cannot read the runs under {root}: {_first_line(exc)}") from None
+        raise RacelogError(f"cannot read the runs under {root}: {first_line(exc)}") from None
     return con
 
 
 def run_query(
-    name_or_sql: str, root: str | os.PathLike, runs: list[str] | None = None
+    name_or_sql: str,
+    root: str | os.PathLike,
+    runs: list[str] | None = None,
+    params: dict[str, Any] | None = None,
+    where: str | None = None,
 ) -> tuple[list[str], list[tuple]]:
     """Run a named query (queries/NAME.sql) or SQL text; returns (columns, rows)."""
-    if re.fullmatch(r"[A-Za-z0-9_]+", name_or_sql):
-        path = QUERIES_DIR / f"{name_or_sql}.sql"
-        if not path.is_file():
-            raise RacelogError(
-                f"unknown query {name_or_sql!r}: available: {', '.join(available())}"
-            )
-        sql = path.read_text()
-    else:
-        sql = name_or_sql
+    sql = sql_text(name_or_sql, where) if _NAME.fullmatch(name_or_sql) else name_or_sql
     con = connect(root, runs)
     try:
-        rel = con.execute(sql)
+        rel = con.execute(sql, params) if params else con.execute(sql)
         columns = [d[0] for d in rel.description] if rel.description else []
         return columns, rel.fetchall()
     except duckdb.Error as exc:
-        raise RacelogError(f"query failed: {_first_line(exc)}") from None
+        raise RacelogError(f"query failed: {first_line(exc)}") from None
     finally:
         con.close()
 
 
-def _first_line(exc: Exception) -> str:
+def query_rows(
+    name_or_sql: str,
+    root: str | os.PathLike,
+    runs: list[str] | None = None,
+    params: dict[str, Any] | None = None,
+    where: str | None = None,
+) -> list[dict[str, Any]]:
+    """A query's rows as dicts keyed by column."""
+    cols, rows = run_query(name_or_sql, root, runs, params, where)
+    return [dict(zip(cols, r, strict=True)) for r in rows]
+
+
+def query_numpy(
+    name: str,
+    root: str | os.PathLike,
+    runs: list[str] | None = None,
+    params: dict[str, Any] | None = None,
+    where: str | None = None,
+) -> dict[str, Any]:
+    """A named query's columns as numpy arrays (for many rows)."""
+    con = connect(root, runs)
+    try:
+        sql = sql_text(name, where)
+        rel = con.execute(sql, params) if params else con.execute(sql)
+        return rel.fetchnumpy()
+    except duckdb.Error as exc:
+        raise RacelogError(f"query failed: {first_line(exc)}") from None
+    finally:
+        con.close()
+
+
+def query_arrow(
+    name_or_sql: str,
+    root: str | os.PathLike,
+    runs: list[str] | None = None,
+    params: dict[str, Any] | None = None,
+):
+    """A query's result as a pyarrow Table."""
+    sql = sql_text(name_or_sql) if _NAME.fullmatch(name_or_sql) else name_or_sql
+    con = connect(root, runs)
+    try:
+        rel = con.execute(sql, params) if params else con.execute(sql)
+        return rel.fetch_arrow_table()
+    except duckdb.Error as exc:
+        raise RacelogError(f"query failed: {first_line(exc)}") from None
+    finally:
+        con.close()
+
+
+def first_line(exc: Exception) -> str:
     lines = [ln for ln in str(exc).strip().splitlines() if ln.strip()]
     return lines[0] if lines else type(exc).__name__
 

@@ -20,6 +20,7 @@ import pyarrow as pa
 
 from racelog import __version__
 from racelog.errors import RacelogError
+from racelog.model.track import load_map
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
 
@@ -77,7 +78,8 @@ def git_commit() -> str | None:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
+    """Write a file whole or not at all (a temporary name of this process, then a rename)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(3)}.tmp")
     with open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()
@@ -145,3 +147,15 @@ def find_run(root: str | os.PathLike, run_id: str) -> Path:
     if not (path / "run.json").is_file():
         raise RacelogError(f"no run {run_id!r} under {root} (see 'racelog runs --root {root}')")
     return path
+
+
+def run_track(manifest: dict[str, Any]):
+    """The map a run was recorded on, checked against its sha256."""
+    info = manifest.get("map") or {}
+    track = load_map(info.get("name", "barto-big"))
+    if info.get("sha256") and info["sha256"] != track.sha256:
+        raise RacelogError(
+            f"run {manifest['run_id']} used a map {info['name']!r} whose text differs from "
+            f"the one found now (sha256 {info['sha256'][:12]})"
+        )
+    return track

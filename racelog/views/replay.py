@@ -10,6 +10,7 @@ down, as in the map file), one cell = one unit.
 
 from __future__ import annotations
 
+import os
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,8 @@ from racelog.errors import RacelogError
 from racelog.model.oracles import oracle_for
 from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, Simulator, step_single
 from racelog.model.track import FREE, GOAL, START, WALL, Track
+from racelog.store import queries
+from racelog.store.runs import find_run, read_manifest, run_track
 from racelog.store.schema import EPISODE_OUTCOMES
 
 CELL_COLORS = {
@@ -104,7 +107,8 @@ class Episode:
 
 
 def select_episodes(
-    run: Path,
+    root: str | os.PathLike,
+    run_id: str,
     phase: str | None = None,
     agent: str | None = None,
     setting: str | None = None,
@@ -112,48 +116,25 @@ def select_episodes(
     where: str | None = None,
     limit: int | None = None,
 ) -> list[Episode]:
-    """Episodes of one run matching the filters, with their steps, via DuckDB."""
-    conds, params = [], []
-    for col, val in (("phase", phase), ("agent", agent), ("setting", setting)):
-        if val is not None:
-            conds.append(f"{col} = ?")
-            params.append(val)
-    if episodes:
-        conds.append(f"episode IN ({', '.join('?' * len(episodes))})")
-        params += list(episodes)
-    if where:
-        conds.append(f"({where})")
-    cond = " AND ".join(conds) or "true"
-    con = duckdb.connect()
-    ep_glob, st_glob = str(run / "episodes" / "*.parquet"), str(run / "steps" / "*.parquet")
+    """Episodes of one run matching the filters, with their steps."""
+    params = {
+        "phase": phase,
+        "agent": agent,
+        "setting": setting,
+        "episodes": list(episodes) if episodes else None,
+        "limit": None if limit is None else int(limit),
+    }
+    con = queries.connect(root, [run_id])
     try:
-        con.execute(f"CREATE VIEW episodes AS SELECT * FROM read_parquet('{ep_glob}')")
-        con.execute(f"CREATE VIEW steps AS SELECT * FROM read_parquet('{st_glob}')")
-        sql = (
-            f"SELECT run_id, phase, agent, setting, episode, outcome, steps, total_reward, "
-            f"discounted_return FROM episodes WHERE {cond} "
-            f"ORDER BY phase, agent, setting, episode"
-        )
-        if limit is not None:
-            sql += f" LIMIT {int(limit)}"
-        rows = con.execute(sql, params).fetchall()
-        if not rows:
-            return []
-        con.execute(
-            "CREATE TEMP TABLE chosen (phase VARCHAR, agent VARCHAR, setting VARCHAR, "
-            "episode INTEGER)"
-        )
-        con.executemany("INSERT INTO chosen VALUES (?, ?, ?, ?)", [r[1:5] for r in rows])
-        steps = con.execute(
-            "SELECT s.phase, s.agent, s.setting, s.episode, "
-            + ", ".join(f"s.{c}" for c in STEP_COLUMNS)
-            + " FROM steps s JOIN chosen c USING (phase, agent, setting, episode) "
-            "ORDER BY s.phase, s.agent, s.setting, s.episode, s.step"
-        ).fetchnumpy()
+        con.execute(queries.sql_text("_replay_episodes", where), params)
+        rows = con.execute("SELECT * FROM chosen").fetchall()
+        steps = con.execute(queries.sql_text("_replay_steps")).fetchnumpy() if rows else {}
     except duckdb.Error as exc:
-        raise RacelogError(f"cannot select episodes: {str(exc).splitlines()[0]}") from None
+        raise RacelogError(f"cannot select episodes: {queries.first_line(exc)}") from None
     finally:
         con.close()
+    if not rows:
+        return []
     keys = list(
         zip(steps["phase"], steps["agent"], steps["setting"], steps["episode"], strict=True)
     )
@@ -178,19 +159,11 @@ def select_episodes(
     return out
 
 
-def episode_range(run: Path, phase=None, agent=None, setting=None) -> str:
+def episode_range(root, run_id: str, phase=None, agent=None, setting=None) -> str:
     """'lo..hi' of the episode numbers matching the filters, or 'none'."""
-    conds, params = [], []
-    for col, val in (("phase", phase), ("agent", agent), ("setting", setting)):
-        if val is not None:
-            conds.append(f"{col} = ?")
-            params.append(val)
-    sql = (
-        f"SELECT min(episode), max(episode), count(*) FROM "
-        f"read_parquet('{run}/episodes/*.parquet') WHERE {' AND '.join(conds) or 'true'}"
-    )
-    lo, hi, n = duckdb.connect().execute(sql, params).fetchone()
-    return f"{lo}..{hi}" if n else "none"
+    params = {"phase": phase, "agent": agent, "setting": setting}
+    row = queries.query_rows("_episode_range", root, [run_id], params)[0]
+    return f"{row['lo']}..{row['hi']}" if row["n"] else "none"
 
 
 def _log_map(rec: rr.RecordingStream, track: Track) -> None:
@@ -334,7 +307,7 @@ def _new_recording() -> rr.RecordingStream:
 def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
     rec = _new_recording()
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = _tmp_path(path)
     rec.save(tmp, default_blueprint=_blueprint([f"plots/{ep.label}/**"]))
     _log_map(rec, track)
     rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
@@ -397,7 +370,7 @@ def write_compare(
 ) -> Path:
     """Several agents' episodes from one initial state overlaid; the expert's in black."""
     rec = _new_recording()
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = _tmp_path(path)
     rec.save(tmp, default_blueprint=_blueprint(["plots/speed/**"]))
     _log_map(rec, track)
     lines = ["### traces from one initial state\n"]
@@ -424,24 +397,13 @@ def write_compare(
     return path
 
 
-def write_training(path: Path, run: Path) -> Path:
+def write_training(path: Path, root: str | os.PathLike, run_id: str) -> Path:
     """A run's training metrics as time series on an `episode` timeline."""
-    con = duckdb.connect()
-    try:
-        rows = con.execute(
-            f"SELECT agent, metric, index, value FROM read_parquet('{run}/metrics/*.parquet') "
-            "ORDER BY agent, metric, index"
-        ).fetchnumpy()
-    except duckdb.Error as exc:
-        raise RacelogError(
-            f"cannot read metrics of {run.name}: {str(exc).splitlines()[0]}"
-        ) from None
-    finally:
-        con.close()
+    rows = queries.query_numpy("_training_metrics", root, [run_id])
     if len(rows["index"]) == 0:
-        raise RacelogError(f"run {run.name} has no training metrics")
+        raise RacelogError(f"run {run_id} has no training metrics")
     rec = _new_recording()
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = _tmp_path(path)
     rec.save(
         tmp,
         default_blueprint=rrb.Blueprint(rrb.TimeSeriesView(name="training", origin="/training")),
@@ -461,3 +423,98 @@ def write_training(path: Path, run: Path) -> Path:
     rec.disconnect()
     tmp.replace(path)
     return path
+
+
+def _tmp_path(path: Path) -> Path:
+    """A temporary name beside ``path`` that no other process uses."""
+    return path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:6]}.tmp")
+
+
+# --- what `racelog replay` does ----------------------------------------------------------
+
+
+@dataclass
+class ReplayResult:
+    """The .rrd files written."""
+
+    paths: list[Path]
+    what: str  # "episodes", "training" or "compare"
+
+    def text(self) -> str:
+        if self.what == "episodes":
+            where = self.paths[0] if len(self.paths) == 1 else self.paths[0].parent
+            return (
+                f"wrote {len(self.paths)} replay file(s) to {where}  "
+                f"(open with: rerun {self.paths[0]})"
+            )
+        return f"wrote {self.paths[0]}  (open with: rerun {self.paths[0]})"
+
+
+def replay(
+    run: str,
+    *,
+    root: str | os.PathLike = "recordings",
+    phase: str = "eval",
+    agent: str | None = None,
+    setting: str | None = None,
+    episode: int | list[int] | None = None,
+    where: str | None = None,
+    limit: int | None = None,
+    out: str | os.PathLike | None = None,
+    compare: list[str] | None = None,
+    training: bool = False,
+) -> ReplayResult:
+    """Render recorded episodes of a run to .rrd files (default ``RUN/replays/``); with
+    ``training`` its training curves, with ``compare`` one episode of several runs or
+    agents overlaid with the expert's optimal trajectory."""
+    episodes = [episode] if isinstance(episode, int) else list(episode or [])
+    if compare:
+        return _replay_compare(run, compare, root, setting, episodes, out)
+    path = find_run(root, run)
+    track = run_track(read_manifest(path / "run.json"))
+    if training:
+        target = Path(out) if out else path / "replays" / "training.rrd"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        return ReplayResult([write_training(target, root, run)], "training")
+    chosen = select_episodes(root, run, phase, agent, setting, episodes, where, limit)
+    if not chosen:
+        if episodes:
+            have = episode_range(root, run, phase, agent, setting)
+            raise RacelogError(
+                f"no episode {', '.join(map(str, episodes))} of run {run} matches the "
+                f"filters (episodes there: {have})"
+            )
+        raise RacelogError(f"no episode of run {run} matches the filters")
+    if out and len(chosen) == 1 and str(out).endswith(".rrd"):
+        paths = [Path(out)]
+    else:
+        folder = Path(out) if out else path / "replays"
+        paths = [folder / f"{ep.label}.rrd" for ep in chosen]
+    for folder in {p.parent for p in paths}:
+        folder.mkdir(parents=True, exist_ok=True)
+    write_episodes(track, list(zip(paths, chosen, strict=True)))
+    return ReplayResult(paths, "episodes")
+
+
+def _replay_compare(run, compare, root, setting, episodes, out) -> ReplayResult:
+    """Overlay one evaluation episode of several runs or agents, the expert's in black."""
+    if not setting or len(episodes) != 1:
+        raise RacelogError("--compare needs --setting S and exactly one --episode N")
+    chosen, track = [], None
+    for spec in [run, *compare]:
+        run_id, _, agent = spec.partition(":")
+        path = find_run(root, run_id)
+        track = track or run_track(read_manifest(path / "run.json"))
+        for ep in select_episodes(root, run_id, "eval", None, setting, episodes):
+            wanted = not agent or ep.agent in (agent, f"{run_id}:{agent}")
+            if wanted and all((e.run_id, e.agent) != (ep.run_id, ep.agent) for e in chosen):
+                chosen.append(ep)
+    if not chosen:
+        raise RacelogError(f"no eval episode {episodes[0]} in setting {setting} there")
+    start = tuple(int(chosen[0].cols[c][0]) for c in ("x", "y", "vx", "vy"))
+    expert = expert_episode(track, start, setting, episodes[0])
+    default = find_run(root, run.partition(":")[0]) / "replays"
+    target = Path(out) if out else default / f"compare-{setting}-ep{episodes[0]}.rrd"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    write_compare(target, track, chosen, expert)
+    return ReplayResult([target], "compare")

@@ -15,14 +15,13 @@ import os
 from pathlib import Path
 
 from racelog.model.track import load_map
-from racelog.store.queries import format_table
 from racelog.store.studies import Study
 from racelog.views.report import figures
 from racelog.views.report.data import LEARNERS, ReportData, collect
 from racelog.views.report.findings import findings
 from racelog.views.report.markdown import markdown
 
-__all__ = ["LEARNERS", "ReportData", "build", "print_summary", "write_report"]
+__all__ = ["LEARNERS", "ReportData", "build", "write_report"]
 
 
 def build(root: str | os.PathLike, study_id: str) -> ReportData:
@@ -33,8 +32,11 @@ def build(root: str | os.PathLike, study_id: str) -> ReportData:
     return data
 
 
-def write_report(root: str | os.PathLike, study_id: str, out: str | os.PathLike) -> Path:
-    """report.md, report.json and the PNG figures of a finished study into out/."""
+def write_report(
+    root: str | os.PathLike, study_id: str, out: str | os.PathLike
+) -> tuple[Path, ReportData]:
+    """report.md, report.json and the PNG figures of a finished study into out/; the path of
+    report.md and the numbers."""
     root, out = Path(root), Path(out)
     data = build(root, study_id)
     track = load_map(data.study["config"]["map"])
@@ -50,10 +52,4 @@ def write_report(root: str | os.PathLike, study_id: str, out: str | os.PathLike)
     }
     (out / "report.json").write_text(json.dumps(numbers, indent=1, default=str))
     (out / "report.md").write_text(markdown(data, root))
-    return out / "report.md"
-
-
-def print_summary(path: Path) -> None:
-    data = json.loads((path.parent / "report.json").read_text())
-    rows = [(f["verdict"], f["claim"]) for f in data["findings"]]
-    print(format_table(["verdict", "finding"], rows))
+    return out / "report.md", data

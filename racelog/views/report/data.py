@@ -107,14 +107,9 @@ def collect(root: Path, study: Study) -> ReportData:
 def ceiling(root: Path, study: Study, data: ReportData) -> list[dict]:
     """Per setting: the exact goal probability of `optimal` over the evaluated starts, and
     the expert's mean steps; each agent's goal rate and steps beside them."""
-    track = load_map(study.config.map)
+    track = load_map(study.manifest["config"]["map"])
     oracle = oracle_for(track, DEFAULT_SPEED_BOUND, NOISE_PROB)
-    _, rows = run_query(
-        "SELECT setting, start_x, start_y, start_vx, start_vy FROM episodes "
-        "WHERE phase = 'eval' AND agent = 'optimal' ORDER BY setting, episode",
-        root,
-        [study.manifest["eval_run"]],
-    )
+    _, rows = run_query("_eval_starts", root, [study.manifest["eval_run"]])
     out = []
     for setting in data.settings():
         starts = np.array([r[1:] for r in rows if r[0] == setting], dtype=np.int64)

@@ -1,0 +1,13 @@
+-- racelog's own: the episodes of the runs in view that `racelog replay` renders, kept in a
+-- temporary table `chosen` for _replay_steps.sql. Parameters may be NULL (no filter);
+-- {where} is the user's extra condition (--where).
+CREATE OR REPLACE TEMP TABLE chosen AS
+SELECT run_id, phase, agent, setting, episode, outcome, steps, total_reward, discounted_return
+FROM episodes
+WHERE ($phase::VARCHAR IS NULL OR phase = $phase)
+  AND ($agent::VARCHAR IS NULL OR agent = $agent)
+  AND ($setting::VARCHAR IS NULL OR setting = $setting)
+  AND ($episodes::INTEGER[] IS NULL OR list_contains($episodes::INTEGER[], episode))
+  AND {where}
+ORDER BY phase, agent, setting, episode
+LIMIT $limit;

@@ -1,0 +1,168 @@
+"""racelog's Python API: one function per thing racelog does, each a keyword call with the
+command line's defaults that returns a result object (also re-exported from ``racelog``).
+
+    import racelog
+    r = racelog.record_dqn(map="barto-small", mode="RS-N", episodes=300, root="R")
+    run = racelog.open_run(r.run_id, root="R")
+    run.sql("SELECT agent, avg(steps) FROM episodes GROUP BY agent")
+
+The command line (``racelog.cli``) parses arguments, calls these and prints
+``result.text()``; a study job calls the same functions by name.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from racelog.agents.policy import Agent
+from racelog.agents.saved import resolve_agent
+from racelog.experiment.protocols import (
+    DatasetResult,
+    RunResult,
+    evaluate,
+    make_dataset,
+    record_dqn,
+    record_imitation,
+)
+from racelog.experiment.study import StudyResult, study
+from racelog.model.oracles import map_facts
+from racelog.model.physics import NOISE_PROB
+from racelog.model.settings import DEFAULT_SPEED_BOUND
+from racelog.model.track import load_map, shipped_maps
+from racelog.store.queries import query_arrow
+from racelog.store.runs import find_run, list_runs, read_manifest, run_track
+from racelog.views.replay import ReplayResult, replay
+
+__all__ = [
+    "DatasetResult",
+    "ReplayResult",
+    "ReportResult",
+    "Run",
+    "RunResult",
+    "StudyResult",
+    "evaluate",
+    "make_dataset",
+    "map_facts",
+    "maps",
+    "open_run",
+    "record_dqn",
+    "record_imitation",
+    "replay",
+    "report",
+    "runs",
+    "study",
+]
+
+
+@dataclass
+class Run:
+    """A recorded run: its manifest, config and agents, and SQL over its rows."""
+
+    run_id: str
+    root: Path
+    path: Path
+    manifest: dict[str, Any]
+
+    @property
+    def kind(self) -> str:
+        return self.manifest.get("kind", "")
+
+    @property
+    def status(self) -> str:
+        return self.manifest.get("status", "")
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.manifest.get("config", {})
+
+    @property
+    def seed(self) -> int | None:
+        return self.manifest.get("seed")
+
+    @property
+    def agents(self) -> list[str]:
+        """Names of the agents saved in the run (``best``, ``final``, ``epoch-03``, ...)."""
+        return sorted(p.stem for p in (self.path / "agents").glob("*.json"))
+
+    def agent(self, name: str) -> Agent:
+        """A saved agent of the run, ready to evaluate."""
+        track = run_track(self.manifest)
+        cfg = self.config.get("dqn") or {}
+        speed_bound = cfg.get("speed_bound", DEFAULT_SPEED_BOUND)
+        noise = cfg.get("noise_prob", NOISE_PROB)
+        return resolve_agent(f"{self.run_id}:{name}", track, self.root, speed_bound, noise, 0)
+
+    def sql(self, query: str, params: dict[str, Any] | None = None):
+        """A named query of queries/ or SQL text over this run's views (runs, episodes,
+        steps, metrics), as a pyarrow Table."""
+        return query_arrow(query, self.root, [self.run_id], params)
+
+    def episodes(self):
+        """One row per episode (pyarrow Table)."""
+        return self.sql("SELECT * FROM episodes")
+
+    def steps(self):
+        """One row per step (pyarrow Table)."""
+        return self.sql("SELECT * FROM steps")
+
+    def metrics(self):
+        """Training metrics in long format (pyarrow Table)."""
+        return self.sql("SELECT * FROM metrics")
+
+
+def open_run(run_id: str, root: str | os.PathLike = "recordings") -> Run:
+    """A recorded run by id; one clear error if there is none."""
+    path = find_run(root, run_id)
+    return Run(run_id, Path(root), path, read_manifest(path / "run.json"))
+
+
+def runs(root: str | os.PathLike = "recordings") -> list[dict[str, Any]]:
+    """The manifests of every run under ``root``, oldest first."""
+    return list_runs(root)
+
+
+def maps() -> list[dict[str, Any]]:
+    """The shipped maps with their sizes and cell counts."""
+    out = []
+    for name in shipped_maps():
+        t = load_map(name)
+        out.append(
+            {
+                "name": name,
+                "height": t.height,
+                "width": t.width,
+                "start": len(t.start_cells),
+                "goal": len(t.goal_cells),
+                "free": len(t.spawn_cells),
+            }
+        )
+    return out
+
+
+@dataclass
+class ReportResult:
+    """A study's report: report.md, report.json and the figures beside it."""
+
+    path: Path
+    findings: list[dict[str, Any]]
+
+    def text(self) -> str:
+        from racelog.store.queries import format_table
+
+        rows = [(f["verdict"], f["claim"]) for f in self.findings]
+        table = format_table(["verdict", "finding"], rows)
+        return f"{table}\nwrote {self.path} and its figures in {self.path.parent}"
+
+
+def report(
+    study_id: str, *, root: str | os.PathLike = "recordings", out: str | os.PathLike = "report"
+) -> ReportResult:
+    """Write a finished study's report (report.md, report.json, PNG figures) into ``out``;
+    every number comes from the SQL in queries/ over its recorded runs."""
+    from racelog.views.report import write_report
+
+    path, data = write_report(root, study_id, out)
+    return ReportResult(path, data.findings)

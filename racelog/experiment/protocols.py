@@ -1,0 +1,525 @@
+"""The run protocols: what one racelog run does, from its keyword arguments to its result.
+
+Each function records one run (or writes one data set) and returns a result
+object: the run id and folder, the summary as data (the evaluation's success
+rows, training and selection facts) and notes for people. ``text()`` of a
+result is what the command line prints. Defaults are the paper's budgets.
+
+- ``record_dqn``: train DQN in a mode, save `best` and `final`, evaluate them
+  beside `expert` and `optimal`;
+- ``record_imitation``: LR / LDA / MLP / DAgger on an expert data set, every
+  snapshot scored on the validation seed, the best one evaluated;
+- ``evaluate``: any agents on the evaluation settings, recorded;
+- ``make_dataset``: one of the paper's expert data sets as Parquet.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from racelog.agents.evaluation import EvalConfig, pick_best
+from racelog.agents.evaluation import evaluate as run_evaluation
+from racelog.agents.networks import net_policy
+from racelog.agents.policy import Agent
+from racelog.agents.saved import resolve_agent, save_agent, save_linear
+from racelog.errors import RacelogError
+from racelog.learners import datasets
+from racelog.model.physics import NOISE_PROB
+from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, TRAIN_MODES, parse_setting
+from racelog.model.track import Track, load_map
+from racelog.store.queries import format_table, query_rows
+from racelog.store.recorder import Recorder
+from racelog.views import replay
+
+SUCCESS_COLUMNS = ["agent", "setting", "n", "goal_rate", "crash_rate", "timeout_rate"]
+IMITATION_LEARNERS = ("lr", "lda", "mlp", "dagger")
+
+
+@dataclass
+class RunResult:
+    """A recorded run: where it is and what it showed."""
+
+    run_id: str
+    path: Path
+    kind: str
+    success: list[dict[str, Any]] = field(default_factory=list)  # eval rows of success_rate
+    training: dict[str, Any] | None = None
+    selection: dict[str, Any] | None = None
+    replays: list[Path] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def goal_rate(self, agent: str, setting: str) -> float:
+        """The evaluation goal rate of one agent in one setting."""
+        for row in self.success:
+            if row["agent"] == agent and row["setting"] == setting:
+                return float(row["goal_rate"])
+        raise KeyError(f"no evaluation of {agent!r} in {setting!r} in run {self.run_id}")
+
+    def text(self) -> str:
+        """The run's summary as the command line prints it."""
+        lines = list(self.notes)
+        if self.success:
+            rows = [tuple(r[c] for c in SUCCESS_COLUMNS) for r in self.success]
+            lines.append(format_table(SUCCESS_COLUMNS, rows))
+        elif self.kind != "eval":
+            lines.append("no evaluation (eval_episodes 0)")
+        if self.replays:
+            folder = self.replays[0].parent
+            lines.append(
+                f"wrote {len(self.replays)} replays to {folder} (open with: rerun FILE.rrd)"
+            )
+        lines.append(f"recorded run {self.run_id} in {self.path}")
+        return "\n".join(lines)
+
+
+@dataclass
+class DatasetResult:
+    """An expert data set written to ``path`` (with its ``.json`` sidecar)."""
+
+    path: Path
+    recipe: str
+    map: str
+    counts: dict[str, int]
+    seconds: float
+
+    def text(self) -> str:
+        c = self.counts
+        unique = f", {c['not_unique_skipped']:,} not unique" if c["not_unique_skipped"] else ""
+        return (
+            f"wrote {c['rows']:,} rows of {self.recipe} on {self.map} to {self.path} in {self.seconds:.1f} s "
+            f"(sampled {c['sampled']:,}, left out {c['unsolvable_skipped']:,} with no path to "
+            f"the goal{unique})"
+        )
+
+
+# --- checks shared by the protocols ---------------------------------------------------
+
+
+def _positive(name: str, value: int, allow_zero: bool = False) -> None:
+    if value < (0 if allow_zero else 1):
+        raise RacelogError(f"{name} must be {'>= 0' if allow_zero else 'positive'}, got {value}")
+
+
+def eval_settings(settings: str | Sequence[str]) -> list[str]:
+    """Evaluation setting names from "NS-ZV-D,RS-RV-N" or a list; unknown names fail."""
+    names = settings.split(",") if isinstance(settings, str) else list(settings)
+    names = [n.strip() for n in names if n.strip()]
+    for name in names:
+        parse_setting(name)  # raises a one-line error for unknown names
+    if not names or any(len(n.split("-")) != 3 for n in names):
+        raise RacelogError(f"settings takes evaluation settings like NS-ZV-D, got {settings!r}")
+    return [parse_setting(n).name for n in names]
+
+
+def _eval_config(
+    settings, episodes: int, seed: int, speed_bound: int, noise: float, flag: str, zero: bool
+) -> EvalConfig:
+    _positive(flag, episodes, allow_zero=zero)
+    return EvalConfig(
+        settings=eval_settings(settings),
+        episodes=max(episodes, 1),
+        seed=seed,
+        speed_bound=speed_bound,
+        noise_prob=noise,
+    )
+
+
+def _bar(total: int, desc: str, unit: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
+
+
+# --- evaluation -----------------------------------------------------------------------
+
+
+def _evaluate_into(
+    rec: Recorder, track: Track, agents: list[Agent], cfg: EvalConfig, progress: bool
+) -> list[dict[str, Any]]:
+    """The evaluation protocol on ``agents`` into ``rec``; the success rows of the run."""
+    with _bar(len(cfg.settings) * len(agents), "eval", "agent-setting", progress) as bar:
+        run_evaluation(track, agents, cfg, rec, progress=bar.update)
+    rec.flush()
+    rows = query_rows("success_rate", rec.root, [rec.run_id])
+    return [{c: r[c] for c in SUCCESS_COLUMNS} for r in rows if r["phase"] == "eval"]
+
+
+def _write_replays(rec: Recorder, track: Track, k: int) -> list[Path]:
+    """Replays of the first k evaluation episodes per agent and setting into RUN/replays."""
+    if k <= 0:
+        return []
+    rec.flush()
+    episodes = replay.select_episodes(rec.root, rec.run_id, "eval", where=f"episode < {int(k)}")
+    jobs = [(rec.path / "replays" / f"{ep.label}.rrd", ep) for ep in episodes]
+    replay.write_episodes(track, jobs)
+    return [path for path, _ in jobs]
+
+
+def _finish_run(
+    rec: Recorder,
+    track: Track,
+    result: RunResult,
+    names: list[str],
+    cfg: EvalConfig,
+    eval_episodes: int,
+    replays: int,
+    progress: bool,
+) -> None:
+    """How every training run ends: its agents beside expert and optimal, then replays.
+    With eval_episodes 0 the run ends untested (a study evaluates its agents together)."""
+    if eval_episodes == 0:
+        return
+    specs = [f"{rec.run_id}:{n}" for n in names] + ["expert", "optimal"]
+    agents = [
+        resolve_agent(a, track, rec.root, cfg.speed_bound, cfg.noise_prob, cfg.seed) for a in specs
+    ]
+    result.success = _evaluate_into(rec, track, agents, cfg, progress)
+    result.replays = _write_replays(rec, track, replays)
+
+
+def evaluate(
+    agents: Sequence[str],
+    *,
+    map: str = "barto-big",
+    episodes: int = 10_000,
+    settings: str | Sequence[str] = EVAL_SETTINGS,
+    seed: int = 0,
+    speed_bound: int = DEFAULT_SPEED_BOUND,
+    noise: float = NOISE_PROB,
+    replays: int = 0,
+    root: str | Path = "recordings",
+    name: str | None = None,
+    progress: bool = True,
+) -> RunResult:
+    """Evaluate agents (``random``, ``expert``, ``optimal``, ``RUN_ID:NAME``, a path, or
+    ``LABEL=AGENT``) on the settings with shared initial states and noise, recorded."""
+    if isinstance(agents, str):
+        agents = [agents]
+    if not agents:
+        raise RacelogError("evaluate needs at least one agent")
+    track = load_map(map)
+    cfg = _eval_config(settings, episodes, seed, speed_bound, noise, "episodes", False)
+    resolved = [resolve_agent(a, track, Path(root), speed_bound, noise, seed) for a in agents]
+    config = {
+        "map": track.name,
+        "agents": list(agents),
+        "settings": list(cfg.settings),
+        "episodes": episodes,
+        "max_steps": cfg.max_steps,
+        "speed_bound": speed_bound,
+        "noise_prob": noise,
+    }
+    with Recorder(root, "eval", config, seed, track, name=name) as rec:
+        result = RunResult(rec.run_id, rec.path, "eval")
+        result.success = _evaluate_into(rec, track, resolved, cfg, progress)
+        result.replays = _write_replays(rec, track, replays)
+    return result
+
+
+# --- DQN ------------------------------------------------------------------------------
+
+
+def record_dqn(
+    *,
+    map: str = "barto-big",
+    mode: str = "NS-N",
+    episodes: int = 100_000,
+    num_envs: int = 32,
+    seed: int = 0,
+    settings: str | Sequence[str] = EVAL_SETTINGS,
+    eval_episodes: int = 10_000,
+    replays: int = 0,
+    speed_bound: int = DEFAULT_SPEED_BOUND,
+    noise: float = NOISE_PROB,
+    root: str | Path = "recordings",
+    name: str | None = None,
+    progress: bool = True,
+) -> RunResult:
+    """Train DQN as in the paper, record every episode, save `best` and `final`, and
+    evaluate them beside `expert` and `optimal` (``eval_episodes`` per setting; 0: none)."""
+    import torch
+
+    from racelog.learners.dqn import DQNConfig, DQNTrainer
+
+    torch.set_num_threads(1)
+    _positive("episodes", episodes)
+    _positive("num_envs", num_envs)
+    setting = parse_setting(mode)
+    if setting.random_velocity or len(mode.split("-")) != 2:
+        raise RacelogError(f"unknown mode {mode!r}: use {', '.join(TRAIN_MODES)}")
+    track = load_map(map)
+    cfg = DQNConfig(
+        mode=setting.name.replace("-ZV", ""),
+        episodes=episodes,
+        seed=seed,
+        num_envs=num_envs,
+        noise_prob=noise,
+        speed_bound=speed_bound,
+    )
+    eval_cfg = _eval_config(
+        settings, eval_episodes, seed, speed_bound, noise, "eval_episodes", True
+    )
+    config = {
+        "map": track.name,
+        "dqn": cfg.as_dict(),
+        "eval": {
+            "settings": list(eval_cfg.settings),
+            "episodes": eval_episodes,
+            "max_steps": eval_cfg.max_steps,
+            "agents": ["best", "final", "expert", "optimal"],
+        },
+    }
+    with Recorder(root, "dqn", config, seed, track, name=name) as rec:
+        trainer = DQNTrainer(track, cfg)
+        with _bar(cfg.episodes, f"dqn {cfg.mode}", "ep", progress) as bar:
+
+            def report(k: int, eps: float, mean: float, goal_rate: float) -> None:
+                bar.update(k)
+                bar.set_postfix(
+                    eps=f"{eps:.4f}",
+                    ret100=f"{mean:.1f}",
+                    goal100=f"{goal_rate:.2f}",
+                    refresh=False,
+                )
+
+            trained = trainer.train(rec, report)
+        for agent_name, net in (("best", trained.best), ("final", trained.final)):
+            save_agent(
+                rec.path / "agents" / agent_name,
+                net,
+                track,
+                run_id=rec.run_id,
+                name=agent_name,
+                trained_episodes=trained.episodes_done,
+            )
+        training = {
+            "episodes": trained.episodes_done,
+            "transitions": trained.transitions,
+            "learning_steps": trained.learning_steps,
+            "seconds": round(trained.seconds, 2),
+            "best_mean_return_100": trained.best_mean_return,
+            "best_at_episode": trained.best_episode,
+            "goal_episodes": trained.goals,
+        }
+        rec.note(training=training)
+        result = RunResult(rec.run_id, rec.path, "dqn", training=training)
+        result.notes.append(
+            f"trained {trained.episodes_done:,} episodes ({trained.transitions:,} transitions, "
+            f"{trained.learning_steps:,} learning steps) in {trained.seconds:.0f} s; "
+            f"{trained.goals:,} of them reached the goal; best mean return "
+            f"{trained.best_mean_return:.2f} at episode {trained.best_episode}"
+        )
+        if trained.goals == 0 and trained.episodes_done:
+            result.notes.append(
+                "note: no training episode reached the goal, so the agents never met its "
+                "reward; from the start line (NS modes) of a large map DQN learns to stand "
+                "still (README, Learners)"
+            )
+        result.notes.append(f"agents saved in {rec.path / 'agents'} (best, final)")
+        if trained.interrupted:
+            raise KeyboardInterrupt
+        _finish_run(
+            rec, track, result, ["best", "final"], eval_cfg, eval_episodes, replays, progress
+        )
+    return result
+
+
+# --- imitation ------------------------------------------------------------------------
+
+
+def make_dataset(
+    recipe: str,
+    *,
+    map: str = "barto-big",
+    size: int = 100_000,
+    seed: int = 0,
+    speed_bound: int = DEFAULT_SPEED_BOUND,
+    noise: float = NOISE_PROB,
+    root: str | Path = "recordings",
+    out: str | Path | None = None,
+) -> DatasetResult:
+    """One of the paper's expert data sets (Table 2) as Parquet plus a JSON sidecar, by
+    default under ``root/datasets/``."""
+    parsed = datasets.parse_recipe(recipe)
+    _positive("size", size)
+    track = load_map(map)
+    path = Path(out) if out else datasets.default_path(Path(root), track, parsed.name, size, seed)
+    t0 = time.perf_counter()
+    counts = datasets.make(track, parsed, size, seed, path, speed_bound, noise)
+    return DatasetResult(path, parsed.name, track.name, counts, time.perf_counter() - t0)
+
+
+def _dataset(spec: str, track: Track, size: int, seed: int, speed_bound, noise, root, notes):
+    """A data set file, or a recipe name generated on the fly (once) under ROOT/datasets."""
+    path = Path(spec)
+    if not path.exists() and spec.upper() in datasets.RECIPES:
+        path = datasets.default_path(Path(root), track, spec.upper(), size, seed)
+        if not path.is_file():
+            recipe = datasets.parse_recipe(spec)
+            datasets.make(track, recipe, size, seed, path, speed_bound, noise)
+            notes.append(f"generated data set {path}")
+    elif not path.exists():
+        raise RacelogError(
+            f"unknown data set {spec!r}: give a file or a recipe ({', '.join(datasets.RECIPES)})"
+        )
+    return datasets.load(path, track)
+
+
+def record_imitation(
+    learner: str,
+    dataset: str | Path,
+    *,
+    map: str = "barto-big",
+    size: int = 100_000,
+    epochs: int = 20,
+    iterations: int = 20,
+    dagger_states: int = 5_000,
+    val_episodes: int = 1000,
+    seed: int = 0,
+    settings: str | Sequence[str] = EVAL_SETTINGS,
+    eval_episodes: int = 10_000,
+    replays: int = 0,
+    speed_bound: int = DEFAULT_SPEED_BOUND,
+    noise: float = NOISE_PROB,
+    root: str | Path = "recordings",
+    name: str | None = None,
+    progress: bool = True,
+) -> RunResult:
+    """Train an imitation learner (lr, lda, mlp, dagger) on an expert data set (a file or a
+    recipe), record it, pick its best snapshot on the validation seed, evaluate it."""
+    import torch
+
+    from racelog.learners.imitation import (
+        BCConfig,
+        BCTrainer,
+        DAggerConfig,
+        DAggerTrainer,
+        train_linear,
+    )
+
+    torch.set_num_threads(1)
+    if learner not in IMITATION_LEARNERS:
+        raise RacelogError(f"unknown learner {learner!r}: use {', '.join(IMITATION_LEARNERS)}")
+    for flag, value in (
+        ("val_episodes", val_episodes),
+        ("epochs", epochs),
+        ("iterations", iterations),
+        ("dagger_states", dagger_states),
+        ("size", size),
+    ):
+        _positive(flag, value)
+    track = load_map(map)
+    eval_cfg = _eval_config(
+        settings, eval_episodes, seed, speed_bound, noise, "eval_episodes", True
+    )
+    notes: list[str] = []
+    data = _dataset(str(dataset), track, size, seed, speed_bound, noise, root, notes)
+    bc_cfg = BCConfig(epochs=epochs, seed=seed)
+    dagger_cfg = DAggerConfig(iterations=iterations, states_per_iteration=dagger_states)
+    val_cfg = eval_cfg.validation(val_episodes)
+    config = {
+        "map": track.name,
+        "learner": learner,
+        "dataset": str(data.path),
+        "dataset_meta": data.meta,
+        "bc": bc_cfg.as_dict(),
+        "dagger": asdict(dagger_cfg) if learner == "dagger" else None,
+        "validation": {"episodes": val_episodes, "seed": val_cfg.seed},
+        "eval": {"settings": list(eval_cfg.settings), "episodes": eval_episodes},
+    }
+    with Recorder(root, learner, config, seed, track, name=name) as rec:
+        result = RunResult(rec.run_id, rec.path, learner, notes=notes)
+        agents_dir = rec.path / "agents"
+        meta = {"run_id": rec.run_id, "learner": learner, "dataset": data.meta.get("recipe")}
+        snapshots: list[Agent] = []
+
+        def snapshot(snap: str, net) -> None:
+            save_agent(agents_dir / snap, net, track, name=snap, **meta)
+            snapshots.append(Agent(snap, net_policy(_frozen(net), track)))
+
+        if learner in ("lr", "lda"):
+            lin = train_linear(learner, data.features, data.actions, seed)
+            save_linear(agents_dir / "final", lin, track, name="final", **meta)
+            agree = float(np.mean(lin.act(data.features, None, 0) == data.actions))
+            rec.metrics(learner, 0, train_agreement=agree)
+            snapshots.append(Agent("final", lin.act))
+        else:
+            bc = BCTrainer(track, bc_cfg)
+            with _Bars(learner, progress) as bars:
+                if learner == "mlp":
+                    bc.train(data.features, data.actions, rec, learner, snapshot, bars.update)
+                else:
+                    start = data.meta.get("recipe", "RS-RV")[:5]
+                    dagger = DAggerTrainer(track, bc, dagger_cfg, start, speed_bound, noise, seed)
+                    dagger.train(data.features, data.actions, rec, learner, snapshot, bars.update)
+        best, scores = pick_best(track, snapshots, val_cfg)
+        for suffix in (".pt", ".npz", ".json"):
+            src = agents_dir / f"{best}{suffix}"
+            if src.is_file():
+                shutil.copyfile(src, agents_dir / f"best{suffix}")
+        result.selection = {
+            "chosen": best,
+            "by": "mean goal rate over the settings on the validation seed",
+            "validation_goal_rate": scores,
+        }
+        rec.note(selection=result.selection)
+        if len(scores) > 1:
+            notes.append(f"best snapshot on validation: {best} (mean goal rate {scores[best]:.4f})")
+        _finish_run(rec, track, result, ["best"], eval_cfg, eval_episodes, replays, progress)
+    return result
+
+
+def _frozen(net):
+    import copy
+
+    return copy.deepcopy(net).eval()
+
+
+class _Bars:
+    """One progress bar per stage of an imitation learner (pre-training, iterations)."""
+
+    NAMES = {("dagger", "epoch"): "dagger pre-train", ("dagger", "iteration"): "dagger"}
+
+    def __init__(self, learner: str, enabled: bool):
+        self.learner, self.enabled, self.bars = learner, enabled, {}
+
+    def update(self, stage: str, done: int, total: int, info: dict) -> None:
+        bar = self.bars.get(stage)
+        if bar is None:
+            for other in self.bars.values():
+                other.close()
+            desc = self.NAMES.get((self.learner, stage), self.learner)
+            bar = self.bars[stage] = _bar(
+                total, desc, stage[:5] if stage == "epoch" else "iter", self.enabled
+            )
+        bar.update(done - bar.n)
+        bar.set_postfix(info, refresh=False)
+
+    def __enter__(self) -> _Bars:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for bar in self.bars.values():
+            bar.close()
+
+
+PROTOCOLS = {
+    "record_dqn": record_dqn,
+    "record_imitation": record_imitation,
+    "evaluate": evaluate,
+    "make_dataset": make_dataset,
+}
+
+
+def call(function: str, kwargs: dict[str, Any]):
+    """Run a protocol by name (how a study job or a sweep trial runs one)."""
+    if function not in PROTOCOLS:
+        raise RacelogError(f"unknown protocol {function!r}: use {', '.join(PROTOCOLS)}")
+    return PROTOCOLS[function](**kwargs)

@@ -1,0 +1,105 @@
+"""Studies on disk: ``<root>/studies/<study_id>/study.json`` (config, budgets, versions,
+every job's call, command line, run, status and seconds, the picks) and ``logs/``."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from racelog.errors import RacelogError
+from racelog.store.runs import now_iso, read_manifest, validate_name, versions, write_atomic
+
+
+def new_study_id() -> str:
+    return f"study-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+
+
+def study_dir(root: str | os.PathLike, study_id: str) -> Path:
+    return Path(root) / "studies" / study_id
+
+
+class Study:
+    """A study's manifest and folder."""
+
+    def __init__(self, root: str | os.PathLike, study_id: str, manifest: dict[str, Any]) -> None:
+        self.root = Path(root)
+        self.study_id = study_id
+        self.dir = study_dir(root, study_id)
+        self.manifest = manifest
+
+    @classmethod
+    def create(
+        cls,
+        root: str | os.PathLike,
+        config: dict[str, Any],
+        seed: int,
+        argv: list[str],
+        name: str | None = None,
+    ) -> Study:
+        study_id = validate_name(name) if name else new_study_id()
+        path = study_dir(root, study_id)
+        if path.exists():
+            raise RacelogError(f"study {study_id!r} already exists in {path.parent}")
+        path.mkdir(parents=True)
+        (path / "logs").mkdir()
+        manifest = {
+            "study_id": study_id,
+            "kind": "study",
+            "status": "running",
+            "argv": argv,
+            "config": config,
+            "seed": seed,
+            "versions": versions(),
+            "started_at": now_iso(),
+            "finished_at": None,
+            "jobs": {},
+            "picks": {},
+            "validation_run": None,
+            "eval_run": None,
+        }
+        study = cls(root, study_id, manifest)
+        study.save()
+        return study
+
+    @classmethod
+    def load(cls, root: str | os.PathLike, study_id: str) -> Study:
+        path = study_dir(root, study_id) / "study.json"
+        if not path.is_file():
+            have = sorted(p.parent.name for p in Path(root).glob("studies/*/study.json"))
+            raise RacelogError(
+                f"no study {study_id!r} under {root} (studies there: {', '.join(have) or 'none'})"
+            )
+        try:
+            manifest = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise RacelogError(f"{path}: not a valid study manifest ({exc.msg})") from None
+        return cls(root, study_id, manifest)
+
+    def save(self) -> None:
+        write_atomic(
+            self.dir / "study.json", json.dumps(self.manifest, indent=2, default=str).encode()
+        )
+
+    def log_path(self, job: str) -> Path:
+        return self.dir / "logs" / f"{job}.log"
+
+    def run_finished(self, run_id: str) -> bool:
+        run = self.root / run_id / "run.json"
+        return run.is_file() and read_manifest(run).get("status") == "finished"
+
+    def set_aside(self, run_id: str) -> None:
+        """Move an unfinished run out of the root's way; it is kept, not deleted."""
+        if (self.root / run_id).exists():
+            stale = self.dir / "stale"
+            stale.mkdir(exist_ok=True)
+            k = len(list(stale.glob(f"{run_id}*")))
+            shutil.move(self.root / run_id, stale / f"{run_id}.{k}")
+
+    def finish(self, status: str) -> None:
+        self.manifest.update(status=status, finished_at=now_iso())
+        self.save()
