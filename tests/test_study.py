@@ -17,9 +17,9 @@ import racelog
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.cli import main
 from racelog.experiment.study import METHODS, SCALES, Job, command_line, run_jobs
-from racelog.store.studies import Study
 from racelog.model.settings import EVAL_SETTINGS
 from racelog.store.queries import run_query
+from racelog.store.studies import Study
 from racelog.views.report import LEARNERS
 
 SMOKE = SCALES["smoke"]

@@ -93,9 +93,9 @@ class DatasetResult:
         c = self.counts
         unique = f", {c['not_unique_skipped']:,} not unique" if c["not_unique_skipped"] else ""
         return (
-            f"wrote {c['rows']:,} rows of {self.recipe} on {self.map} to {self.path} in {self.seconds:.1f} s "
-            f"(sampled {c['sampled']:,}, left out {c['unsolvable_skipped']:,} with no path to "
-            f"the goal{unique})"
+            f"wrote {c['rows']:,} rows of {self.recipe} on {self.map} to {self.path} in "
+            f"{self.seconds:.1f} s (sampled {c['sampled']:,}, left out "
+            f"{c['unsolvable_skipped']:,} with no path to the goal{unique})"
         )
 
 
