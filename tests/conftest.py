@@ -1,7 +1,49 @@
 import os
+import subprocess
+import sys
+
+import pytest
 
 # Small, repeatable hypothesis runs; CI sets no profile of its own.
 from hypothesis import settings
 
+from racelog.agents.evaluation import EvalConfig, evaluate
+from racelog.agents.policy import builtin_agent
+from racelog.model.track import load_map
+from racelog.store.recorder import Recorder
+
 settings.register_profile("racelog", max_examples=200, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "racelog"))
+
+SETTINGS = ("NS-ZV-D", "NS-ZV-N", "RS-RV-D", "RS-RV-N")
+
+
+@pytest.fixture(scope="session")
+def recorded(tmp_path_factory):
+    """random, expert and optimal on barto-small, 300 episodes of four settings, recorded."""
+    root = tmp_path_factory.mktemp("rec")
+    track = load_map("barto-small")
+    cfg = EvalConfig(settings=SETTINGS, episodes=300, seed=4)
+    agents = [builtin_agent(a, track, 5, 0.1, 4) for a in ("random", "expert", "optimal")]
+    with Recorder(root, "eval", {"test": True}, 4, track, flush_seconds=0.05) as rec:
+        results = evaluate(track, agents, cfg, rec)
+    return root, rec, results
+
+
+RACELOG = [sys.executable, "-m", "racelog"]  # the command line, as a user types it
+
+
+def run_cli(*args, home=None, **kw) -> subprocess.CompletedProcess:
+    """``racelog ARGS...`` in a fresh process; ``home`` sets HOME (rerun writes there)."""
+    env = dict(kw.pop("env", None) or os.environ)
+    if home is not None:
+        env["HOME"] = str(home)
+    return subprocess.run(
+        [*RACELOG, *map(str, args)], capture_output=True, text=True, env=env, **kw
+    )
+
+
+@pytest.fixture
+def cli():
+    """Run racelog's command line as a shell would: ``cli("runs", "--root", path)``."""
+    return run_cli

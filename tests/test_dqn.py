@@ -9,8 +9,6 @@ import pytest
 import torch
 
 from racelog.agents.networks import QNetwork
-from racelog.agents.saved import load_agent, resolve_agent, save_agent
-from racelog.errors import RacelogError
 from racelog.learners.dqn import BestWindow, DQNConfig, DQNTrainer, ReplayBuffer
 from racelog.model.track import load_map
 from racelog.store.queries import run_query
@@ -97,40 +95,10 @@ def test_replay_buffer_wraps():
     assert buf.action.tolist() == [5, 6, 2, 3, 4]
 
 
-def test_agent_roundtrip_and_map_check(tmp_path):
-    track = load_map("barto-small")
-    net = QNetwork(35.0)
-    save_agent(tmp_path / "a", net, track, name="a")
-    meta = json.loads((tmp_path / "a.json").read_text())
-    assert meta["layers"] == [15, 64, 64, 9] and meta["map"]["sha256"] == track.sha256
-    loaded = load_agent(tmp_path / "a")
-    x = torch.randn(4, 15)
-    assert torch.equal(loaded.network(x), net(x))
-    agent = resolve_agent(str(tmp_path / "a.pt"), track, tmp_path, 5, 0.1, 0)
-    states = np.array([[0, 5, 0, 0]])
-    assert agent.policy(np.zeros((1, 15), np.float32), states, 0).shape == (1,)
-    with pytest.raises(RacelogError, match="trained on map 'barto-small', not 'barto-big'"):
-        resolve_agent(str(tmp_path / "a.pt"), load_map("barto-big"), tmp_path, 5, 0.1, 0)
-    (tmp_path / "bad.pt").write_bytes(b"not a torch file")
-    (tmp_path / "bad.json").write_text((tmp_path / "a.json").read_text())
-    with pytest.raises(RacelogError, match="cannot load agent weights"):
-        load_agent(tmp_path / "bad")
-    with pytest.raises(RacelogError, match="unknown agent 'nobody'"):
-        resolve_agent("nobody", track, tmp_path, 5, 0.1, 0)
-    with pytest.raises(RacelogError, match="no run 'missing'"):
-        resolve_agent("missing:best", track, tmp_path, 5, 0.1, 0)
-
-
-def _cli(*args, **kw):
-    return subprocess.run(
-        [sys.executable, "-m", "racelog.cli", *args], capture_output=True, text=True, **kw
-    )
-
-
 @pytest.mark.slow
-def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
+def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path, cli):
     root = str(tmp_path)
-    p = _cli(
+    p = cli(
         "record",
         "dqn",
         "--map",
@@ -161,7 +129,7 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
         for r in run_query("SELECT DISTINCT agent FROM episodes WHERE phase = 'eval'", tmp_path)[1]
     }
     assert agents == {"e2e:best", "e2e:final", "expert", "optimal"}
-    p = _cli("replay", "e2e", "--root", root, "--training")
+    p = cli("replay", "e2e", "--root", root, "--training")
     assert p.returncode == 0, p.stderr
     import rerun.chunk as rrc
 
@@ -169,7 +137,7 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
         c.entity_path for c in rrc.RrdReader(tmp_path / "e2e" / "replays" / "training.rrd").stream()
     }
     assert {"/training/dqn/mean_return_100", "/training/dqn/epsilon"} <= paths
-    p = _cli(
+    p = cli(
         "eval",
         "--agent",
         "e2e:best",
@@ -185,7 +153,7 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
         "again",
     )
     assert p.returncode == 0, p.stderr
-    p = _cli(
+    p = cli(
         "eval",
         "--agent",
         "e2e:best",
@@ -214,8 +182,8 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path):
         (["eval", "--agent", "expert", "--episodes", "0"], "episodes must be positive"),
     ],
 )
-def test_bad_input_is_one_line_and_leaves_no_run(tmp_path, args, message):
-    p = _cli(*args, "--root", str(tmp_path))
+def test_bad_input_is_one_line_and_leaves_no_run(tmp_path, args, message, cli):
+    p = cli(*args, "--root", str(tmp_path))
     assert p.returncode == 2, p.stderr
     assert p.stderr.strip().splitlines() == [p.stderr.strip()] and message in p.stderr
     assert not any(tmp_path.iterdir())
@@ -322,40 +290,3 @@ def test_a_car_at_rest_ends_its_training_episode(tmp_path, max_idle, max_steps, 
     assert rows == [(want, "timeout")]
     moved = run_query("SELECT count(*) FROM steps WHERE x != next_x OR y != next_y", tmp_path)
     assert moved[1] == [(0,)]
-
-
-def test_action_memo_gives_the_networks_own_actions():
-    """A frozen network's evaluation is the same with actions remembered per state."""
-    from racelog.agents.evaluation import EvalConfig, evaluate
-    from racelog.agents.networks import input_scale, net_policy
-    from racelog.agents.policy import Agent
-
-    torch.manual_seed(3)
-    track = load_map("barto-small")
-    net = QNetwork(input_scale(track))
-    cfg = EvalConfig(settings=("NS-ZV-D", "RS-RV-N"), episodes=300, max_steps=60)
-    plain = evaluate(track, [Agent("a", net_policy(net))], cfg)
-    memo = evaluate(track, [Agent("a", net_policy(net, track))], cfg)
-    for key, cols in plain.items():
-        for name, values in cols.items():
-            assert np.array_equal(values, memo[key][name]), (key, name)
-
-
-def test_action_memo_runs_the_policy_once_per_new_state():
-    from racelog.agents.networks import ActionMemo
-
-    track = load_map("barto-small")
-    asked = []
-
-    def policy(features, states, t):
-        asked.append(len(states))
-        return states[:, 0] % 9  # any function of the state
-
-    memo = ActionMemo(track)
-    states = np.array([[1, 2, 0, 0], [3, 2, 1, -1], [1, 2, 0, 0]])
-    feats = np.zeros((3, 15), dtype=np.float32)
-    assert memo.act(policy, feats, states, 0).tolist() == [1, 3, 1]
-    assert memo.act(policy, feats, states[::-1], 1).tolist() == [1, 3, 1]  # all remembered
-    assert asked == [3]  # once, for the first call's states (duplicates included)
-    fast = np.array([[1, 2, 99, 0]])  # a velocity beyond the table: asked directly
-    assert memo.act(policy, feats[:1], fast, 2).tolist() == [1] and asked == [3, 1]

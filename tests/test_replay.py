@@ -27,13 +27,6 @@ def run(tmp_path_factory):
     return root, results
 
 
-def _cli(*args, home):
-    env = {**os.environ, "HOME": str(home)}
-    return subprocess.run(
-        [sys.executable, "-m", "racelog.cli", *args], capture_output=True, text=True, env=env
-    )
-
-
 def _chunks(path):
     out = {}
     for chunk in rrc.RrdReader(path).stream():
@@ -41,12 +34,12 @@ def _chunks(path):
     return out
 
 
-def test_episode_replay_matches_recorded_episode(run, tmp_path):
+def test_episode_replay_matches_recorded_episode(run, tmp_path, cli):
     root, results = run
     ep = results["expert", "NS-ZV-N"]
     i = int(np.flatnonzero(ep["outcome"] == 2)[0])  # an expert crash under noise
     out = tmp_path / "one.rrd"
-    p = _cli(
+    p = cli(
         "replay",
         "r",
         "--root",
@@ -82,12 +75,12 @@ def test_episode_replay_matches_recorded_episode(run, tmp_path):
     assert car["Points2D:positions"][-1] == [[cx, cy]]  # the trail ends there too
 
 
-def test_goal_marker_sits_on_a_goal_cell_and_trail_follows_model(run, tmp_path):
+def test_goal_marker_sits_on_a_goal_cell_and_trail_follows_model(run, tmp_path, cli):
     root, results = run
     ep = results["optimal", "RS-ZV-D"]
     i = int(np.flatnonzero(ep["outcome"] == 1)[0])
     out = tmp_path / "goal.rrd"
-    p = _cli(
+    p = cli(
         "replay",
         "r",
         "--root",
@@ -117,9 +110,9 @@ def test_goal_marker_sits_on_a_goal_cell_and_trail_follows_model(run, tmp_path):
     assert step_single(track, int(pos[0][0]), int(pos[0][1]), 0, 0, 0, 0).outcome == 0
 
 
-def test_many_episodes_and_compare(run, tmp_path):
+def test_many_episodes_and_compare(run, tmp_path, cli):
     root, results = run
-    p = _cli(
+    p = cli(
         "replay",
         "r",
         "--root",
@@ -140,7 +133,7 @@ def test_many_episodes_and_compare(run, tmp_path):
     ids = {rrc.RrdReader(f).recordings()[0].recording_id for f in files}
     assert len(ids) == 5  # one recording id per file
     out = tmp_path / "cmp.rrd"
-    p = _cli(
+    p = cli(
         "replay",
         "r",
         "--root",
@@ -177,10 +170,10 @@ def test_many_episodes_and_compare(run, tmp_path):
      "(episodes there: 0..39)"),
     (["replay", "r", "--where", "no_such_column = 1"], "cannot select episodes"),
 ])  # fmt: skip
-def test_bad_replay_requests(run, tmp_path, args, message):
+def test_bad_replay_requests(run, tmp_path, args, message, cli):
     root, _ = run
     out = tmp_path / "x.rrd"
-    p = _cli(*args, "--root", str(root), "--out", str(out), home=tmp_path)
+    p = cli(*args, "--root", str(root), "--out", str(out), home=tmp_path)
     assert p.returncode == 2 and message in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
     assert not out.exists() and not list(tmp_path.glob("**/*.rrd"))
@@ -190,11 +183,11 @@ def test_bad_replay_requests(run, tmp_path, args, message):
     not list(Path("/usr/share/vulkan/icd.d").glob("lvp_icd*.json")),
     reason="needs Debian's mesa-vulkan-drivers (scripts/test.sh installs it)",
 )
-def test_real_viewer_screenshot_is_not_blank(run, tmp_path):
+def test_real_viewer_screenshot_is_not_blank(run, tmp_path, cli):
     root, results = run
     out = tmp_path / "shot.rrd"
     assert (
-        _cli(
+        cli(
             "replay",
             "r",
             "--root",

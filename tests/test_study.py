@@ -173,7 +173,7 @@ def test_figures_are_real_images(smoke):
 
 
 def test_resume_after_sigkill_reruns_only_what_is_missing(tmp_path):
-    cmd = [sys.executable, "-m", "racelog.cli", "study", "--scale", "smoke", "--map"]
+    cmd = [sys.executable, "-m", "racelog", "study", "--scale", "smoke", "--map"]
     cmd += ["barto-small", "--root", str(tmp_path), "--name", "k", "--jobs", "2"]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True

@@ -58,7 +58,7 @@ def test_cli_malformed_map_is_one_line_without_traceback(tmp_path):
     bad = tmp_path / "bad.track"
     bad.write_text("dim: 2 3\nxsg\n..\n")
     proc = subprocess.run(
-        [sys.executable, "-m", "racelog.cli", "map", str(bad)], capture_output=True, text=True
+        [sys.executable, "-m", "racelog", "map", str(bad)], capture_output=True, text=True
     )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [

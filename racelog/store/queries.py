@@ -119,8 +119,7 @@ def query_arrow(
     sql = sql_text(name_or_sql) if _NAME.fullmatch(name_or_sql) else name_or_sql
     con = connect(root, runs)
     try:
-        rel = con.execute(sql, params) if params else con.execute(sql)
-        return rel.fetch_arrow_table()
+        return con.sql(sql, params=params).to_arrow_table()
     except duckdb.Error as exc:
         raise RacelogError(f"query failed: {first_line(exc)}") from None
     finally:

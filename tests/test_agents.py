@@ -1,0 +1,97 @@
+"""Agents: saved networks and linear policies, specs turned into agents, remembered actions."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from racelog.agents.networks import ActionMemo, QNetwork, input_scale, net_policy
+from racelog.agents.saved import load_agent, resolve_agent, save_agent, save_linear
+from racelog.errors import RacelogError
+from racelog.learners import datasets
+from racelog.learners.imitation import train_linear
+from racelog.model.features import FEATURE_NAMES
+from racelog.model.track import load_map
+
+TRACK = load_map("barto-big")
+
+
+def test_agent_roundtrip_and_map_check(tmp_path):
+    track = load_map("barto-small")
+    net = QNetwork(35.0)
+    save_agent(tmp_path / "a", net, track, name="a")
+    meta = json.loads((tmp_path / "a.json").read_text())
+    assert meta["layers"] == [15, 64, 64, 9] and meta["map"]["sha256"] == track.sha256
+    loaded = load_agent(tmp_path / "a")
+    x = torch.randn(4, 15)
+    assert torch.equal(loaded.network(x), net(x))
+    agent = resolve_agent(str(tmp_path / "a.pt"), track, tmp_path, 5, 0.1, 0)
+    states = np.array([[0, 5, 0, 0]])
+    assert agent.policy(np.zeros((1, 15), np.float32), states, 0).shape == (1,)
+    with pytest.raises(RacelogError, match="trained on map 'barto-small', not 'barto-big'"):
+        resolve_agent(str(tmp_path / "a.pt"), load_map("barto-big"), tmp_path, 5, 0.1, 0)
+    (tmp_path / "bad.pt").write_bytes(b"not a torch file")
+    (tmp_path / "bad.json").write_text((tmp_path / "a.json").read_text())
+    with pytest.raises(RacelogError, match="cannot load agent weights"):
+        load_agent(tmp_path / "bad")
+    with pytest.raises(RacelogError, match="unknown agent 'nobody'"):
+        resolve_agent("nobody", track, tmp_path, 5, 0.1, 0)
+    with pytest.raises(RacelogError, match="no run 'missing'"):
+        resolve_agent("missing:best", track, tmp_path, 5, 0.1, 0)
+
+
+def test_action_memo_gives_the_networks_own_actions():
+    """A frozen network's evaluation is the same with actions remembered per state."""
+    from racelog.agents.evaluation import EvalConfig, evaluate
+    from racelog.agents.policy import Agent
+
+    torch.manual_seed(3)
+    track = load_map("barto-small")
+    net = QNetwork(input_scale(track))
+    cfg = EvalConfig(settings=("NS-ZV-D", "RS-RV-N"), episodes=300, max_steps=60)
+    plain = evaluate(track, [Agent("a", net_policy(net))], cfg)
+    memo = evaluate(track, [Agent("a", net_policy(net, track))], cfg)
+    for key, cols in plain.items():
+        for name, values in cols.items():
+            assert np.array_equal(values, memo[key][name]), (key, name)
+
+
+def test_action_memo_runs_the_policy_once_per_new_state():
+
+    track = load_map("barto-small")
+    asked = []
+
+    def policy(features, states, t):
+        asked.append(len(states))
+        return states[:, 0] % 9  # any function of the state
+
+    memo = ActionMemo(track)
+    states = np.array([[1, 2, 0, 0], [3, 2, 1, -1], [1, 2, 0, 0]])
+    feats = np.zeros((3, 15), dtype=np.float32)
+    assert memo.act(policy, feats, states, 0).tolist() == [1, 3, 1]
+    assert memo.act(policy, feats, states[::-1], 1).tolist() == [1, 3, 1]  # all remembered
+    assert asked == [3]  # once, for the first call's states (duplicates included)
+    fast = np.array([[1, 2, 99, 0]])  # a velocity beyond the table: asked directly
+    assert memo.act(policy, feats[:1], fast, 2).tolist() == [1] and asked == [3, 1]
+
+
+@pytest.mark.parametrize("kind", ["lr", "lda"])
+def test_linear_agents_match_scikit_learn_and_roundtrip(kind, tmp_path):
+    from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
+    from sklearn.linear_model import LogisticRegression
+
+    cols, _ = datasets.generate(TRACK, datasets.parse_recipe("RS-RV"), 4000, seed=2)
+    x = np.stack([cols[c] for c in FEATURE_NAMES], axis=1).astype(np.float32)
+    y = cols["action"].astype(np.int64)
+    lin = train_linear(kind, x, y, seed=0)
+    z = (x - x.mean(0)) / np.where(x.std(0) == 0, 1, x.std(0))
+    model = (
+        LogisticRegression(max_iter=1000, random_state=0)
+        if kind == "lr"
+        else LinearDiscriminantAnalysis()
+    ).fit(z, y)
+    assert np.mean(lin.act(x, None, 0) == model.predict(z)) > 0.999
+    save_linear(tmp_path / "a", lin, TRACK, name="a")
+    agent = resolve_agent(str(tmp_path / "a.npz"), TRACK, tmp_path, 5, 0.1, 0)
+    assert np.array_equal(agent.policy(x, None, 0), lin.act(x, None, 0))

@@ -1,0 +1,139 @@
+"""The Python API as a user calls it, and the house's import rules."""
+
+import ast
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import racelog
+
+REPO = Path(__file__).resolve().parent.parent
+PACKAGE = REPO / "racelog"
+# Each part of the package may import only parts at its own level or below.
+LAYERS = {
+    "racelog": 0,
+    "racelog.errors": 0,
+    "racelog.resources": 0,
+    "racelog.model": 1,
+    "racelog.store": 2,
+    "racelog.agents": 3,
+    "racelog.learners": 4,
+    "racelog.views": 5,
+    "racelog.experiment": 6,
+    "racelog.api": 7,
+    "racelog.cli": 8,
+    "racelog.__main__": 9,
+}
+
+
+def _layer(module: str) -> int:
+    parts = module.split(".")
+    for k in range(len(parts), 0, -1):
+        if ".".join(parts[:k]) in LAYERS:
+            return LAYERS[".".join(parts[:k])]
+    raise KeyError(module)
+
+
+def _imports(path: Path) -> set[str]:
+    """Every racelog module a file imports, at the top or inside a function."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("racelog")}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("racelog"):
+            out |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return {m for m in out if m.split(".")[0] == "racelog"}
+
+
+def _modules():
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(REPO).with_suffix("")
+        name = ".".join(p for p in rel.parts if p != "__init__")
+        yield name, path
+
+
+def test_imports_only_point_down_and_nothing_imports_the_cli():
+    wrong = []
+    for name, path in _modules():
+        if name == "racelog":  # __init__ re-exports the API lazily, on first use
+            continue
+        for imported in _imports(path):
+            if imported.startswith("racelog.cli") and name != "racelog.__main__":
+                wrong.append(f"{name} imports the CLI")
+            elif imported in LAYERS or imported.rsplit(".", 1)[0] in LAYERS or "." in imported:
+                try:
+                    if _layer(imported) > _layer(name):
+                        wrong.append(f"{name} imports {imported} (a level above it)")
+                except KeyError:
+                    pass
+    assert not wrong, "\n".join(wrong)
+
+
+def _readme_example() -> str:
+    text = (REPO / "README.md").read_text()
+    section = text[text.index("## Python API") :]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+@pytest.mark.slow
+def test_the_readme_example_runs_as_written(tmp_path, cli):
+    p = subprocess.run(
+        [sys.executable, "-c", _readme_example()],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stderr
+    listed = cli("runs", "--root", tmp_path / "R")
+    assert listed.returncode == 0
+    runs = [line.split()[0] for line in listed.stdout.splitlines()[1:]]
+    assert len(runs) == 2 and [r.split("-")[0] for r in runs] == ["dqn", "eval"]
+    assert all(r in p.stdout for r in runs)
+
+
+@pytest.mark.slow
+def test_api_results_are_data(tmp_path):
+    r = racelog.record_dqn(
+        map="barto-small",
+        mode="RS-N",
+        episodes=300,
+        eval_episodes=50,
+        root=tmp_path,
+        name="d",
+        settings="NS-ZV-D,RS-ZV-N",
+        progress=False,
+    )
+    assert r.run_id == "d" and r.path == tmp_path / "d" and r.kind == "dqn"
+    assert {(row["agent"], row["setting"]) for row in r.success} == {
+        (a, s) for a in ("d:best", "d:final", "expert", "optimal") for s in ("NS-ZV-D", "RS-ZV-N")
+    }
+    assert r.goal_rate("expert", "NS-ZV-D") == 1.0
+    assert r.training["episodes"] == 300 and r.training["transitions"] > 300
+    run = racelog.open_run("d", root=tmp_path)
+    assert run.status == "finished" and run.seed == 0 and run.agents == ["best", "final"]
+    assert run.config["dqn"]["episodes"] == 300
+    episodes = run.episodes()
+    assert episodes.num_rows == 300 + 4 * 2 * 50
+    per_phase = run.sql("SELECT phase, count(*) AS n FROM episodes GROUP BY phase ORDER BY phase")
+    assert per_phase.to_pydict() == {"phase": ["eval", "train"], "n": [400, 300]}
+    assert run.steps().num_rows == int(sum(episodes.column("steps").to_pylist()))
+    e = racelog.evaluate(
+        ["best=d:best", "random"],
+        map="barto-small",
+        episodes=20,
+        root=tmp_path,
+        settings=["NS-ZV-D"],
+        progress=False,
+        replays=1,
+    )
+    assert [row["agent"] for row in e.success] == ["best", "random"]
+    assert e.goal_rate("best", "NS-ZV-D") == r.goal_rate("d:best", "NS-ZV-D")
+    assert len(e.replays) == 2 and all(p.is_file() for p in e.replays)
+    shown = racelog.replay(e.run_id, root=tmp_path, agent="random", episode=[0, 1])
+    assert len(shown.paths) == 2 and all(p.suffix == ".rrd" for p in shown.paths)
+    with pytest.raises(racelog.errors.RacelogError, match="no run 'nope'"):
+        racelog.open_run("nope", root=tmp_path)

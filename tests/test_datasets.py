@@ -1,0 +1,89 @@
+"""The expert data sets of Table 2: labels, trajectories, files."""
+
+import json
+
+import numpy as np
+import pytest
+
+from racelog.errors import RacelogError
+from racelog.learners import datasets
+from racelog.model.features import FEATURE_NAMES
+from racelog.model.oracles import oracle_for
+from racelog.model.physics import GOAL_REACHED, RUNNING, Simulator
+from racelog.model.planning import OPTIMAL
+from racelog.model.track import load_map
+
+TRACK = load_map("barto-big")
+
+
+def _states(cols):
+    return np.stack([cols[c] for c in ("x", "y", "vx", "vy")], axis=1).astype(np.int64)
+
+
+@pytest.mark.parametrize("recipe", datasets.RECIPES)
+def test_every_label_is_an_optimal_action(recipe):
+    cols, counts = datasets.generate(TRACK, datasets.parse_recipe(recipe), 3000, seed=5)
+    assert counts["rows"] == 3000 and all(len(v) == 3000 for v in cols.values())
+    assert list(cols)[:15] == list(FEATURE_NAMES)
+    oracle = oracle_for(TRACK, 5, 0.1)
+    states = _states(cols)
+    idx = oracle.lookup(states)
+    assert (idx >= 0).all()
+    assert (oracle.classes[idx, cols["action"]] == OPTIMAL).all()
+    starts = states[cols["t"] == 0]
+    if recipe.startswith("NS"):
+        assert {tuple(s[:2]) for s in starts} <= {tuple(c) for c in TRACK.start_cells}
+    if "ZV" in recipe:
+        assert (starts[:, 2:] == 0).all()
+    if recipe.endswith("-U"):
+        assert ((oracle.classes[idx] == OPTIMAL).sum(axis=1) == 1).all()
+        assert counts["not_unique_skipped"] > 0
+    if recipe.endswith("-E"):
+        for s in np.unique(cols["sample"])[:-1][:200]:  # the last sample may be cut by size
+            rows = cols["sample"] == s
+            want = set(np.flatnonzero(oracle.classes[idx[rows][0]] == OPTIMAL))
+            assert set(cols["action"][rows]) == want
+    if "RV" in recipe:
+        assert counts["unsolvable_skipped"] > 0  # some random starts cannot be saved
+
+
+@pytest.mark.parametrize("recipe", ["NS-ZV-T", "RS-RV-T"])
+def test_trajectories_follow_the_model_to_the_goal(recipe):
+    cols, _ = datasets.generate(TRACK, datasets.parse_recipe(recipe), 2000, seed=1)
+    states, sim = _states(cols), Simulator(TRACK)
+    samples = np.unique(cols["sample"])[:-1]  # whole trajectories only
+    for s in samples[:100]:
+        rows = np.flatnonzero(cols["sample"] == s)
+        assert cols["t"][rows].tolist() == list(range(len(rows)))
+        st, a = states[rows], cols["action"][rows].astype(np.int64)
+        r = sim.step(st, a)
+        assert (r.outcome[:-1] == RUNNING).all() and r.outcome[-1] == GOAL_REACHED
+        assert (r.states[:-1] == st[1:]).all()
+
+
+def test_dataset_files_and_bad_input(tmp_path, cli):
+    out = tmp_path / "d.parquet"
+    p = cli("dataset", "RS-RV-U", "--size", "500", "--map", "barto-small", "--out", out)
+    assert p.returncode == 0, p.stderr
+    meta = json.loads((tmp_path / "d.parquet.json").read_text())
+    assert meta["recipe"] == "RS-RV-U" and meta["counts"]["rows"] == 500
+    assert meta["map"]["sha256"] == load_map("barto-small").sha256
+    data = datasets.load(tmp_path / "d.parquet", load_map("barto-small"))
+    assert data.features.shape == (500, 15)
+    with pytest.raises(RacelogError, match="made on map 'barto-small', not 'barto-big'"):
+        datasets.load(tmp_path / "d.parquet", TRACK)
+    (tmp_path / "junk.parquet").write_text("nope")
+    with pytest.raises(RacelogError, match="not a racelog data set"):
+        datasets.load(tmp_path / "junk.parquet", TRACK)
+    for args, msg in (
+        (["dataset", "XX-YY"], "unknown data set recipe 'XX-YY'"),
+        (["dataset", "RS-RV", "--size", "0"], "size must be positive"),
+        (
+            ["record", "lr", "--dataset", str(tmp_path / "d.parquet")],
+            "made on map 'barto-small', not 'barto-big'",
+        ),
+        (["record", "mlp", "--dataset", "nothing"], "unknown data set 'nothing'"),
+    ):
+        p = cli(*args, "--root", tmp_path / "root")
+        assert p.returncode == 2 and msg in p.stderr, p.stderr
+        assert len(p.stderr.strip().splitlines()) == 1

@@ -1,0 +1,103 @@
+"""The SQL in queries/ over recorded runs, checked against numbers computed in Python."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from racelog.errors import RacelogError
+from racelog.store.queries import run_query
+
+
+def test_success_rate_query_matches_python(recorded):
+    root, rec, results = recorded
+    cols, rows = run_query("success_rate", root)
+    got = {(r[cols.index("agent")], r[cols.index("setting")]): r for r in rows}
+    assert len(got) == len(results)
+    for (agent, setting), ep in results.items():
+        r = got[agent, setting]
+        n = len(ep["outcome"])
+        assert r[cols.index("n")] == n
+        for code, name in ((1, "goal"), (2, "crash"), (0, "timeout")):
+            p = np.mean(ep["outcome"] == code)
+            assert r[cols.index(f"{name}_rate")] == pytest.approx(p, abs=1e-4)
+            lo, hi = r[cols.index(f"{name}_lo")], r[cols.index(f"{name}_hi")]
+            assert lo <= p + 1e-4 and p - 1e-4 <= hi
+            if 0 < p < 1:  # Wilson interval, computed here independently
+                z = 1.96
+                centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+                half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+                assert (lo, hi) == pytest.approx((centre - half, centre + half), abs=1e-4)
+
+
+def test_returns_and_steps_queries_match_python(recorded):
+    root, _, results = recorded
+    cols, rows = run_query("returns", root)
+    ret = {(r[cols.index("agent")], r[cols.index("setting")]): r for r in rows}
+    cols2, rows2 = run_query("steps_to_goal", root)
+    stg = {(r[cols2.index("agent")], r[cols2.index("setting")]): r for r in rows2}
+    for key, ep in results.items():
+        reward = np.where(ep["outcome"] == 1, 100.0, np.where(ep["outcome"] == 2, -50.0, 0.0))
+        disc = reward * 0.99 ** (ep["steps"] - 1)
+        assert ret[key][cols.index("mean_discounted_return")] == pytest.approx(
+            disc.mean(), abs=1e-4
+        )
+        goal = ep["outcome"] == 1
+        if goal.any():
+            assert stg[key][cols2.index("mean_steps")] == pytest.approx(
+                ep["steps"][goal].mean(), abs=1e-4
+            )
+
+
+def test_truncated_parquet_is_a_clear_error(tmp_path, recorded, cli):
+    root, rec, _ = recorded
+
+    copy = tmp_path / "root"
+    shutil.copytree(root, copy)
+    part = sorted((copy / rec.run_id / "episodes").glob("part-*.parquet"))[-1]
+    data = part.read_bytes()
+    part.write_bytes(data[: len(data) // 2])
+    proc = cli("query", "success_rate", "--root", copy)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and part.name in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "query, message",
+    [
+        ("no_such_query", "unknown query 'no_such_query'"),
+        ("SELECT nope FROM episodes", "query failed"),
+    ],
+)
+def test_bad_queries_fail_in_one_line(recorded, query, message, cli):
+    root, _, _ = recorded
+    proc = cli("query", query, "--root", root)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith(f"racelog: error: {message}")
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_run_filter_and_unknown_run(recorded):
+    root, rec, _ = recorded
+    assert run_query("SELECT count(DISTINCT run_id) FROM episodes", root, [rec.run_id])[1] == [(1,)]
+    with pytest.raises(RacelogError, match="no run 'missing'"):
+        run_query("success_rate", root, ["missing"])
+
+
+def test_parts_from_older_nullable_schema_read_together(tmp_path, recorded):
+    """Runs recorded before columns were declared required still query with new ones."""
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root, rec, _ = recorded
+    shutil.copytree(rec.path, tmp_path / rec.run_id)
+    steps = tmp_path / rec.run_id / "steps"
+    part = sorted(p for p in steps.glob("part-*.parquet") if pq.read_metadata(p).num_rows)[0]
+    table = pq.read_table(part)
+    old = table.cast(pa.schema([f.with_nullable(True) for f in table.schema]))
+    pq.write_table(old, steps / "part-999999.parquet")
+    assert not pq.read_schema(part).field("x").nullable
+    n = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
+    assert n == rec.counts["steps"] + table.num_rows
+    assert run_query("success_rate", tmp_path)[1]
