@@ -6,7 +6,7 @@ agents on NS-ZV-N, NS-ZV-D and RS-ZV-N and prints goal rates. With
 `--snapshot-every K` it also keeps a copy of the network every K episodes from
 `--snapshots-from` on and prints each copy's NS-ZV-N goal rate: how steady
 late training is, which decides how much the `best` rule's pick matters.
-Used to compare learning-step choices across seeds (README, Learners).
+Used to compare learning-step choices across seeds (docs/benchmarks.md).
 
     .venv/bin/python benchmarks/dqn_quality.py --set mode=RS-N --set seed=0
     .venv/bin/python benchmarks/dqn_quality.py --set mode=RS-N --snapshot-every 5000

@@ -320,7 +320,7 @@ def record_dqn(
             result.notes.append(
                 "note: no training episode reached the goal, so the agents never met its "
                 "reward; from the start line (NS modes) of a large map DQN learns to stand "
-                "still (README, Learners)"
+                "still (README, 'The learners')"
             )
         result.notes.append(f"agents saved in {rec.path / 'agents'} (best, final)")
         if trained.interrupted:

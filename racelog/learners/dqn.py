@@ -7,12 +7,9 @@ episodes; `best` = highest mean return over the last 100 training episodes,
 `final` = the weights after the last episode.
 
 What it leaves open is chosen here (DQNConfig), after the authors' own DQN
-library defaults (Adam lr 5e-4, batch 64, soft target update tau 1e-3, one
-learning step per 10 transitions) with two changes measured here: one
-learning step every 20 transitions (on barto-big RS-N it lifted NS-ZV-N from
-0.92 at every 40 to 0.97) and batch 512 (25.6 replayed samples per
-transition; at seeds 0-3 `best` reached NS-ZV-N 0.95-0.97 where batch 256
-gave 0.93 at three of them; a step costs 1.35x batch 256's).
+library defaults (Adam lr 5e-4, soft target update tau 1e-3) with a learning
+step of batch 512 every 20 transitions (25.6 replayed samples per transition);
+the experiments behind these choices are in docs/benchmarks.md.
 Learning starts after 1,000 stored transitions; training episodes are capped
 at 200 steps (truncated, not terminal; evaluation keeps 1000 steps). The "return" of `best` is the
 discounted return (gamma 0.99) of an episode. To use the batched
@@ -200,8 +197,8 @@ class BestWindow:
     """The rule for `best`: the highest mean discounted return over the last ``size``
     training episodes (a later window replaces the best only if strictly better).
 
-    Ranking windows by the undiscounted return instead (a success score, ties by the
-    discounted mean) made no difference in four RS-N seeds (README, Learners).
+    Ranking windows by the undiscounted return instead chose the same snapshots
+    (docs/benchmarks.md).
     """
 
     def __init__(self, size: int):

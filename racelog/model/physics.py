@@ -31,6 +31,7 @@ NOISE_PROB = 0.1
 # ACTIONS[i] = (ax, ay) with i = 3*(ax+1) + (ay+1).
 ACTIONS = np.array([(ax, ay) for ax in (-1, 0, 1) for ay in (-1, 0, 1)], dtype=np.int64)
 NOOP = 4  # the action (0, 0)
+_AX, _AY = ACTIONS[:, 0].copy(), ACTIONS[:, 1].copy()
 
 
 def action_index(ax: int, ay: int) -> int:
@@ -163,10 +164,11 @@ class Simulator:
     def step(self, states: np.ndarray, actions: np.ndarray) -> StepBatch:
         """Move every car of an (N, 4) state array by its (applied) action index.
         Positions must lie on the map."""
-        nxt = np.empty_like(states)
-        nxt[:, 2:] = states[:, 2:] + ACTIONS[actions]
-        nxt[:, :2] = states[:, :2] + nxt[:, 2:]
-        return StepBatch(nxt, self.outcomes(states[:, 0], states[:, 1], nxt[:, 2], nxt[:, 3]))
+        x, y = states[:, 0], states[:, 1]
+        nvx = states[:, 2] + _AX[actions]  # contiguous columns: the outcome search is faster
+        nvy = states[:, 3] + _AY[actions]
+        outcome = self.outcomes(x, y, nvx, nvy)
+        return StepBatch(np.stack([x + nvx, y + nvy, nvx, nvy], axis=1), outcome)
 
     def outcomes(
         self, x: np.ndarray, y: np.ndarray, nvx: np.ndarray, nvy: np.ndarray

@@ -58,6 +58,18 @@ def connect(root: str | os.PathLike, runs: list[str] | None = None) -> duckdb.Du
     return con
 
 
+def _fetch(name_or_sql, root, runs, params, where, fetch):
+    """Run a named query or SQL text over the runs and ``fetch`` from its result."""
+    sql = sql_text(name_or_sql, where) if _NAME.fullmatch(name_or_sql) else name_or_sql
+    con = connect(root, runs)
+    try:
+        return fetch(con.sql(sql, params=params) if params else con.sql(sql))
+    except duckdb.Error as exc:
+        raise RacelogError(f"query failed: {first_line(exc)}") from None
+    finally:
+        con.close()
+
+
 def run_query(
     name_or_sql: str,
     root: str | os.PathLike,
@@ -66,16 +78,11 @@ def run_query(
     where: str | None = None,
 ) -> tuple[list[str], list[tuple]]:
     """Run a named query (queries/NAME.sql) or SQL text; returns (columns, rows)."""
-    sql = sql_text(name_or_sql, where) if _NAME.fullmatch(name_or_sql) else name_or_sql
-    con = connect(root, runs)
-    try:
-        rel = con.execute(sql, params) if params else con.execute(sql)
-        columns = [d[0] for d in rel.description] if rel.description else []
-        return columns, rel.fetchall()
-    except duckdb.Error as exc:
-        raise RacelogError(f"query failed: {first_line(exc)}") from None
-    finally:
-        con.close()
+
+    def rows(rel):
+        return ([] if rel is None else rel.columns), ([] if rel is None else rel.fetchall())
+
+    return _fetch(name_or_sql, root, runs, params, where, rows)
 
 
 def query_rows(
@@ -90,40 +97,14 @@ def query_rows(
     return [dict(zip(cols, r, strict=True)) for r in rows]
 
 
-def query_numpy(
-    name: str,
-    root: str | os.PathLike,
-    runs: list[str] | None = None,
-    params: dict[str, Any] | None = None,
-    where: str | None = None,
-) -> dict[str, Any]:
-    """A named query's columns as numpy arrays (for many rows)."""
-    con = connect(root, runs)
-    try:
-        sql = sql_text(name, where)
-        rel = con.execute(sql, params) if params else con.execute(sql)
-        return rel.fetchnumpy()
-    except duckdb.Error as exc:
-        raise RacelogError(f"query failed: {first_line(exc)}") from None
-    finally:
-        con.close()
+def query_numpy(name_or_sql: str, root, runs=None, params=None, where=None) -> dict[str, Any]:
+    """A query's columns as numpy arrays (for many rows)."""
+    return _fetch(name_or_sql, root, runs, params, where, lambda rel: rel.fetchnumpy())
 
 
-def query_arrow(
-    name_or_sql: str,
-    root: str | os.PathLike,
-    runs: list[str] | None = None,
-    params: dict[str, Any] | None = None,
-):
+def query_arrow(name_or_sql: str, root, runs=None, params=None, where=None):
     """A query's result as a pyarrow Table."""
-    sql = sql_text(name_or_sql) if _NAME.fullmatch(name_or_sql) else name_or_sql
-    con = connect(root, runs)
-    try:
-        return con.sql(sql, params=params).to_arrow_table()
-    except duckdb.Error as exc:
-        raise RacelogError(f"query failed: {first_line(exc)}") from None
-    finally:
-        con.close()
+    return _fetch(name_or_sql, root, runs, params, where, lambda rel: rel.to_arrow_table())
 
 
 def first_line(exc: Exception) -> str:

@@ -169,7 +169,7 @@ def markdown(d: ReportData, root: Path) -> str:
             [
                 {
                     "job": k,
-                    "run": j.get("run_id") or j.get("output"),
+                    "run": j.get("run_id") or _under(j.get("output"), root),
                     "status": j.get("status"),
                     "seconds": j.get("seconds"),
                 }
@@ -189,3 +189,13 @@ def _merge(a: list[dict], b: list[dict]) -> list[dict]:
         r | {k: v for k, v in by.get((r["agent"], r["setting"]), {}).items() if k not in r}
         for r in a
     ]
+
+
+def _under(path: str | None, root: Path) -> str | None:
+    """A job's output file named relative to the recordings root where it lies under it."""
+    if path is None:
+        return None
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return path
