@@ -350,3 +350,44 @@ def test_unknown_column_is_a_clear_error(tmp_path):
     unknown = pytest.raises(RacelogError, match="unknown column 'speed' for table steps")
     with unknown, Recorder(tmp_path, "eval", {}, 0) as rec:
         rec.steps("eval", "a", "NS-ZV-D", episode=np.zeros(3), speed=np.zeros(3))
+
+
+KILLED_WITH_PARTS_QUEUED = textwrap.dedent("""
+    import os, signal, sys
+    import numpy as np
+    from racelog.store.recorder import Recorder
+    rec = Recorder(sys.argv[1], "stress", {}, 0, name="queued", flush_seconds=1e9)
+    z = np.zeros(20000, dtype=np.int64)
+    for part in range(2):  # two parts handed over, neither acknowledged yet
+        rec.steps("eval", "a", "NS-ZV-D", episode=z + part, step=z, x=z, y=z, vx=z, vy=z,
+                  action=z, ax=z, ay=z, applied_ax=z, applied_ay=z, next_x=z, next_y=z,
+                  next_vx=z, next_vy=z, reward=np.zeros(len(z)), outcome=z)
+        rec._enqueue()
+    print(rec._process.pid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+""")
+
+
+def test_parts_handed_over_before_a_kill_are_all_written_and_counted(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-c", KILLED_WITH_PARTS_QUEUED, str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == -signal.SIGKILL
+    writer = int(proc.stdout.split()[0])
+    deadline = time.time() + 30
+    while time.time() < deadline:  # the writer process finishes on its own
+        try:
+            os.kill(writer, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        raise AssertionError("the writer process did not finish")
+    run = tmp_path / "queued"
+    assert not list(run.glob(".columns-*")), "a handed-over part was left unwritten"
+    assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(40_000,)]
+    assert len(list(run.glob("run-*.mcap"))) == 2
+    assert json.loads((run / "run.json").read_text())["counts"]["steps"] == 40_000
+    assert "Traceback" not in proc.stderr

@@ -33,6 +33,7 @@ from racelog.model.physics import ACTIONS
 from racelog.model.physics import OUTCOMES as MOVE_OUTCOMES
 from racelog.model.planning import ACTION_CLASSES  # code 3 (or -1) = not computed
 from racelog.store import mcapcodec
+from racelog.store.runs import write_atomic
 from racelog.store.schema import (
     BUFFERED,
     EPISODE_OUTCOMES,
@@ -272,9 +273,13 @@ def _taken(path: Path) -> mmap.mmap:
 
 
 def writer_main() -> None:
-    """Entry point of the writer process: requests from stdin, acknowledgements to stdout."""
+    """Entry point of the writer process: requests from stdin, acknowledgements to stdout.
+
+    If the recording process dies (its end of the pipes closes), every part it had
+    handed over is still written, and the run's manifest counts them."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    writer, failed = None, None
+    writer, failed, orphaned = None, None, False
+    unacked: dict[str, int] = {}  # rows written that the recording process never counted
     for line in sys.stdin:
         header = json.loads(line)
         if header.get("close"):  # the run is over; the process waits for the next one
@@ -292,5 +297,33 @@ def writer_main() -> None:
             except Exception as exc:  # reported to the recording process, which raises it
                 failed = failed or f"{type(exc).__name__}: {exc}"
                 ack = {"error": failed}
+        if not orphaned:
+            orphaned = not _acknowledge(ack)
+        if orphaned:
+            for table, n in ack.get("rows", {}).items():
+                unacked[table] = unacked.get(table, 0) + n
+    if orphaned and writer is not None and unacked:
+        _count_in_manifest(writer.path / "run.json", unacked)
+
+
+def _acknowledge(ack: dict[str, Any]) -> bool:
+    """Send one acknowledgement; False if the recording process is gone."""
+    try:
         sys.stdout.write(json.dumps(ack) + "\n")
         sys.stdout.flush()
+        return True
+    except OSError:  # a closed pipe: nothing more is sent, and nothing printed at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return False
+
+
+def _count_in_manifest(path: Path, rows: dict[str, int]) -> None:
+    """Add the rows written after the recording process died to its run's counts."""
+    try:
+        manifest = json.loads(path.read_text())
+        counts = manifest.setdefault("counts", {})
+        for table, n in rows.items():
+            counts[table] = counts.get(table, 0) + n
+        write_atomic(path, json.dumps(manifest, indent=2).encode())
+    except (OSError, ValueError):  # an unreadable manifest stays as it is
+        pass
