@@ -6,12 +6,14 @@ so importing a part of racelog (``racelog.model.track``) stays light.
 """
 
 import importlib
+import importlib.util
 
 __version__ = "0.1.0"
 
 
 def __getattr__(name: str):
-    if not name.startswith("_") and name != "api":
+    # A submodule not imported yet is not an API name: the import system loads it.
+    if not name.startswith("_") and importlib.util.find_spec(f"racelog.{name}") is None:
         api = importlib.import_module("racelog.api")
         if name in api.__all__:
             return getattr(api, name)

@@ -19,6 +19,7 @@ from typing import Any
 
 from racelog.agents.policy import Agent
 from racelog.agents.saved import resolve_agent
+from racelog.errors import RacelogError
 from racelog.experiment.protocols import (
     DatasetResult,
     RunResult,
@@ -43,6 +44,7 @@ __all__ = [
     "Run",
     "RunResult",
     "StudyResult",
+    "config_toml",
     "evaluate",
     "make_dataset",
     "map_facts",
@@ -166,3 +168,29 @@ def report(
 
     path, data = write_report(root, study_id, out)
     return ReportResult(path, data.findings)
+
+
+def config_sections(learner: str) -> dict[str, type]:
+    """The config sections of a learner's runs (the first is the learner's own)."""
+    from racelog.agents.evaluation import EvalOptions
+    from racelog.experiment.study import study_sections
+
+    if learner == "study":
+        return study_sections()
+    sections = study_sections()
+    if learner == "eval":
+        return {"eval": EvalOptions}
+    if learner not in ("dqn", "mlp", "dagger", "lr", "lda"):
+        raise RacelogError(
+            f"unknown learner {learner!r}: use dqn, mlp, dagger, lr, lda, eval or study"
+        )
+    keep = {"dqn": ("dqn",), "mlp": ("bc",), "dagger": ("dagger", "bc"), "lr": ("linear",)}
+    names = (*keep.get(learner, keep["lr"]), "eval")
+    return {name: sections[name] for name in names}
+
+
+def config_toml(learner: str) -> str:
+    """A learner's settable config with its defaults and a description of each field."""
+    from racelog import configs
+
+    return configs.to_toml(config_sections(learner))

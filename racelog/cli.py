@@ -16,7 +16,7 @@ from datetime import datetime
 from racelog import __version__
 from racelog.errors import RacelogError
 from racelog.model.physics import NOISE_PROB
-from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS
+from racelog.model.settings import DEFAULT_SPEED_BOUND
 
 
 def _api():
@@ -61,52 +61,58 @@ def cmd_map(args: argparse.Namespace) -> int:
     return 0
 
 
+def _given(**kwargs) -> dict:
+    """The keyword arguments the user gave (a flag left out is None: the config decides)."""
+    return {k: v for k, v in kwargs.items() if v is not None}
+
+
 def _run_kwargs(args: argparse.Namespace) -> dict:
     """The keyword arguments every recorded run takes."""
-    return {
-        "map": args.map,
-        "settings": args.settings,
-        "seed": args.seed,
-        "root": args.root,
-        "name": args.name,
-        "speed_bound": args.speed_bound,
-        "noise": args.noise,
-        "replays": args.replays,
-    }
+    return _given(
+        map=args.map,
+        settings=args.settings,
+        seed=args.seed,
+        root=args.root,
+        name=args.name,
+        speed_bound=args.speed_bound,
+        noise=args.noise,
+        replays=args.replays,
+        config=args.settings_,
+        config_file=args.config,
+    )
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate agents on the paper's settings with shared initial states and noise, recorded."""
-    print(_api().evaluate(args.agent, episodes=args.episodes, **_run_kwargs(args)).text())
+    kwargs = _run_kwargs(args) | _given(episodes=args.episodes)
+    print(_api().evaluate(args.agent, **kwargs).text())
     return 0
 
 
 def cmd_record_dqn(args: argparse.Namespace) -> int:
     """Train DQN as in the paper, record every episode, evaluate it beside expert and optimal."""
-    result = _api().record_dqn(
+    given = _given(
         mode=args.mode,
         episodes=args.episodes,
         num_envs=args.num_envs,
         eval_episodes=args.eval_episodes,
-        **_run_kwargs(args),
     )
+    result = _api().record_dqn(**given, **_run_kwargs(args))
     print(result.text())
     return 0
 
 
 def cmd_record_imitation(args: argparse.Namespace) -> int:
     """Train an imitation learner on an expert data set, record it, evaluate its best snapshot."""
-    result = _api().record_imitation(
-        args.learner,
-        args.dataset,
+    given = _given(
         size=args.size,
         epochs=args.epochs,
         iterations=args.iterations,
         dagger_states=args.dagger_states,
         val_episodes=args.val_episodes,
         eval_episodes=args.eval_episodes,
-        **_run_kwargs(args),
     )
+    result = _api().record_imitation(args.learner, args.dataset, **given, **_run_kwargs(args))
     print(result.text())
     return 0
 
@@ -159,9 +165,18 @@ def cmd_study(args: argparse.Namespace) -> int:
         backend=args.backend,
         ray_address=args.ray_address,
         resume=args.resume,
+        config=args.settings_,
+        config_file=args.config,
         argv=args.argv,
     )
     print(result.text())
+    return 0
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    """Print a learner's config (every settable field, its default and what it means) as
+    TOML: a starting point for --config FILE.toml, or the keys for --set KEY=VALUE."""
+    print(_api().config_toml(args.learner), end="")
     return 0
 
 
@@ -216,14 +231,14 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
     p.add_argument(
         "--settings",
-        default=",".join(EVAL_SETTINGS),
         help="comma-separated evaluation settings (all six)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the run (0)")
+    p.add_argument("--seed", type=int, help="seed of the run (0)")
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--name", help="run id to use instead of a generated one")
-    p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
-    p.add_argument("--noise", type=float, default=NOISE_PROB, help="noise probability (0.1)")
+    p.add_argument("--speed-bound", type=int, help=f"B of RV ({DEFAULT_SPEED_BOUND})")
+    p.add_argument("--noise", type=float, help=f"noise probability ({NOISE_PROB})")
+    _config_args(p)
     p.add_argument(
         "--replays",
         type=int,
@@ -233,13 +248,25 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _config_args(p: argparse.ArgumentParser) -> None:
+    """--set and --config: any field of the run's config (see 'racelog config')."""
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        dest="settings_",
+        help="set a config field, repeatable (e.g. learning_rate=1e-3, eval.max_steps=500; "
+        "'racelog config LEARNER' lists them); flags such as --episodes win over it",
+    )
+    p.add_argument("--config", metavar="FILE.toml", help="config fields from a TOML file")
+
+
 def _record_args(p: argparse.ArgumentParser) -> None:
     """Options of the record commands: the run's, plus its final evaluation size."""
     _run_args(p)
     p.add_argument(
         "--eval-episodes",
         type=int,
-        default=10_000,
         help="evaluation episodes per setting (10000; 0 = train only, no evaluation)",
     )
 
@@ -298,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
         "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt; "
         "LABEL=AGENT records it under the name LABEL (e.g. dqn=RUN_ID:best)",
     )
-    p.add_argument("--episodes", type=int, default=10_000, help="episodes per setting (10000)")
+    p.add_argument("--episodes", type=int, help="episodes per setting (10000)")
     _run_args(p)
     p.set_defaults(func=cmd_eval)
 
@@ -313,12 +340,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--mode",
-        default="NS-N",
         help="training mode NS-D, NS-N, RS-D, RS-N (NS-N); on barto-big only the RS modes "
         "(random starts) meet the goal in training, the NS ones learn to stand still",
     )
-    p.add_argument("--episodes", type=int, default=100_000, help="training episodes (100000)")
-    p.add_argument("--num-envs", type=int, default=32, help="episodes stepped together (32)")
+    p.add_argument("--episodes", type=int, help="training episodes (100000)")
+    p.add_argument("--num-envs", type=int, help="episodes stepped together (32)")
     _record_args(p)
     p.set_defaults(func=cmd_record_dqn)
 
@@ -337,20 +363,16 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--size", type=int, default=100_000, help="rows when generating a recipe (100000)"
         )
-        p.add_argument(
-            "--epochs", type=int, default=20, help="MLP epochs / DAgger pre-training (20)"
-        )
-        p.add_argument("--iterations", type=int, default=20, help="DAgger iterations (20)")
+        p.add_argument("--epochs", type=int, help="MLP epochs / DAgger pre-training (20)")
+        p.add_argument("--iterations", type=int, help="DAgger iterations (20)")
         p.add_argument(
             "--dagger-states",
             type=int,
-            default=5_000,
             help="states DAgger collects per iteration (5000)",
         )
         p.add_argument(
             "--val-episodes",
             type=int,
-            default=1000,
             help="validation episodes per setting for picking a snapshot (1000)",
         )
         _record_args(p)
@@ -412,7 +434,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="local or ray")
     p.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--resume", metavar="STUDY_ID", help="run the jobs a stopped study is missing")
+    _config_args(p)
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser(
+        "config", help="a learner's settable config as TOML", description=cmd_config.__doc__
+    )
+    p.add_argument("learner", help="dqn, mlp, dagger, lr, lda, eval or study")
+    p.set_defaults(func=cmd_config)
 
     p = sub.add_parser(
         "report", help="a study's report with the paper's figures", description=cmd_report.__doc__

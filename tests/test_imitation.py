@@ -52,8 +52,17 @@ def test_record_imitation_end_to_end(tmp_path, learner, cli):
     assert "goal_rate" in p.stdout
 
 
-@pytest.mark.parametrize("flag", ["--epochs", "--iterations", "--val-episodes", "--size"])
-def test_non_positive_counts_fail_before_any_work(tmp_path, flag, cli):
+@pytest.mark.parametrize(
+    "flag, key",
+    [
+        ("--epochs", "bc.epochs"),
+        ("--iterations", "dagger.iterations"),
+        ("--val-episodes", "eval.validation_episodes"),
+        ("--dagger-states", "dagger.states_per_iteration"),
+        ("--size", "size"),
+    ],
+)
+def test_non_positive_counts_fail_before_any_work(tmp_path, flag, key, cli):
     p = cli("record", "dagger", "--dataset", "RS-RV", flag, "0", "--root", str(tmp_path))
-    assert p.returncode == 2 and f"{flag[2:].replace('-', '_')} must be positive, got 0" in p.stderr
+    assert p.returncode == 2 and f"{key} must be positive, got 0" in p.stderr
     assert not any(tmp_path.iterdir())  # no data set generated, no run folder

@@ -16,6 +16,7 @@ import numpy as np
 
 from racelog.agents.policy import Agent
 from racelog.agents.rollout import rollout
+from racelog.configs import setting
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for
 from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
@@ -38,6 +39,18 @@ class EvalConfig:
     def validation(self, episodes: int) -> EvalConfig:
         """The same protocol on the validation seed, with ``episodes`` per setting."""
         return replace(self, episodes=episodes, seed=self.seed + VALIDATION_SEED_OFFSET)
+
+
+@dataclass
+class EvalOptions:
+    """What a run's evaluation covers (the settable part of the protocol)."""
+
+    episodes: int = setting(10_000, "evaluation episodes per setting (training runs: 0 = none)")
+    settings: tuple[str, ...] = setting(EVAL_SETTINGS, "evaluation settings")
+    max_steps: int = setting(MAX_STEPS, "step limit of an evaluation episode")
+    validation_episodes: int = setting(
+        1000, "episodes per setting that score each snapshot on the validation seed"
+    )
 
 
 def initial_states(track: Track, setting: Setting, k: int, n: int, seed: int) -> np.ndarray:

@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from racelog.agents.evaluation import EvalConfig, pick_best
+from racelog import configs
+from racelog.agents.evaluation import EvalConfig, EvalOptions, pick_best
 from racelog.agents.evaluation import evaluate as run_evaluation
 from racelog.agents.networks import net_policy
 from racelog.agents.policy import Agent
@@ -32,12 +33,14 @@ from racelog.agents.saved import resolve_agent, save_agent, save_linear
 from racelog.errors import RacelogError
 from racelog.learners import datasets
 from racelog.model.physics import NOISE_PROB
-from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, TRAIN_MODES, parse_setting
+from racelog.model.settings import DEFAULT_SPEED_BOUND, TRAIN_MODES, parse_setting
 from racelog.model.track import Track, load_map
 from racelog.store.queries import format_table, query_rows
 from racelog.store.recorder import Recorder
 from racelog.views import replay
 
+# settings of a run's config: {"learning_rate": 1e-3, "eval.episodes": 500} or ["key=value"]
+Config = dict[str, Any] | list[str] | None
 SUCCESS_COLUMNS = ["agent", "setting", "n", "goal_rate", "crash_rate", "timeout_rate"]
 IMITATION_LEARNERS = ("lr", "lda", "mlp", "dagger")
 
@@ -118,17 +121,25 @@ def eval_settings(settings: str | Sequence[str]) -> list[str]:
     return [parse_setting(n).name for n in names]
 
 
-def _eval_config(
-    settings, episodes: int, seed: int, speed_bound: int, noise: float, flag: str, zero: bool
-) -> EvalConfig:
-    _positive(flag, episodes, allow_zero=zero)
+def _eval_config(opts: EvalOptions, seed: int, speed_bound: int, noise: float, zero: bool):
+    """The evaluation protocol's config from a run's options (0 episodes: no evaluation)."""
+    _positive("eval.episodes", opts.episodes, allow_zero=zero)
+    _positive("eval.max_steps", opts.max_steps)
     return EvalConfig(
-        settings=eval_settings(settings),
-        episodes=max(episodes, 1),
+        settings=eval_settings(opts.settings),
+        episodes=max(opts.episodes, 1),
         seed=seed,
+        max_steps=opts.max_steps,
         speed_bound=speed_bound,
         noise_prob=noise,
     )
+
+
+def _configs(sections, given, config, config_file):
+    """The run's config sections from defaults, a TOML file, settings and arguments."""
+    file = configs.load_file(config_file) if config_file else None
+    settings = configs.parse_settings(config) if isinstance(config, list) else config
+    return configs.resolve(sections, given, file, settings)
 
 
 def _bar(total: int, desc: str, unit: str, enabled: bool):
@@ -188,35 +199,43 @@ def evaluate(
     agents: Sequence[str],
     *,
     map: str = "barto-big",
-    episodes: int = 10_000,
-    settings: str | Sequence[str] = EVAL_SETTINGS,
+    episodes: int | None = None,
+    settings: str | Sequence[str] | None = None,
     seed: int = 0,
     speed_bound: int = DEFAULT_SPEED_BOUND,
     noise: float = NOISE_PROB,
     replays: int = 0,
     root: str | Path = "recordings",
     name: str | None = None,
+    config: Config = None,
+    config_file: str | Path | None = None,
     progress: bool = True,
 ) -> RunResult:
     """Evaluate agents (``random``, ``expert``, ``optimal``, ``RUN_ID:NAME``, a path, or
-    ``LABEL=AGENT``) on the settings with shared initial states and noise, recorded."""
+    ``LABEL=AGENT``) on the settings with shared initial states and noise, recorded.
+    ``episodes`` and ``settings`` default to EvalOptions' (10,000, all six); ``config``
+    sets ``eval.*`` keys (a dict, or ``["key=value", ...]``)."""
     if isinstance(agents, str):
         agents = [agents]
     if not agents:
         raise RacelogError("evaluate needs at least one agent")
+    given = {"eval.episodes": episodes, "eval.settings": settings}
+    sections, sources = _configs({"eval": EvalOptions}, given, config, config_file)
+    opts = sections["eval"]
     track = load_map(map)
-    cfg = _eval_config(settings, episodes, seed, speed_bound, noise, "episodes", False)
+    cfg = _eval_config(opts, seed, speed_bound, noise, zero=False)
     resolved = [resolve_agent(a, track, Path(root), speed_bound, noise, seed) for a in agents]
-    config = {
+    run_config = {
         "map": track.name,
         "agents": list(agents),
         "settings": list(cfg.settings),
-        "episodes": episodes,
+        "episodes": opts.episodes,
         "max_steps": cfg.max_steps,
         "speed_bound": speed_bound,
         "noise_prob": noise,
     }
-    with Recorder(root, "eval", config, seed, track, name=name) as rec:
+    with Recorder(root, "eval", run_config, seed, track, name=name) as rec:
+        rec.note(config_sources=sources)
         result = RunResult(rec.run_id, rec.path, "eval")
         result.success = _evaluate_into(rec, track, resolved, cfg, progress)
         result.replays = _write_replays(rec, track, replays)
@@ -229,44 +248,57 @@ def evaluate(
 def record_dqn(
     *,
     map: str = "barto-big",
-    mode: str = "NS-N",
-    episodes: int = 100_000,
-    num_envs: int = 32,
-    seed: int = 0,
-    settings: str | Sequence[str] = EVAL_SETTINGS,
-    eval_episodes: int = 10_000,
+    mode: str | None = None,
+    episodes: int | None = None,
+    num_envs: int | None = None,
+    seed: int | None = None,
+    settings: str | Sequence[str] | None = None,
+    eval_episodes: int | None = None,
     replays: int = 0,
-    speed_bound: int = DEFAULT_SPEED_BOUND,
-    noise: float = NOISE_PROB,
+    speed_bound: int | None = None,
+    noise: float | None = None,
     root: str | Path = "recordings",
     name: str | None = None,
+    config: Config = None,
+    config_file: str | Path | None = None,
     progress: bool = True,
 ) -> RunResult:
     """Train DQN as in the paper, record every episode, save `best` and `final`, and
-    evaluate them beside `expert` and `optimal` (``eval_episodes`` per setting; 0: none)."""
+    evaluate them beside `expert` and `optimal` (``eval_episodes`` per setting; 0: none).
+
+    Every ``DQNConfig`` and ``EvalOptions`` field is settable: ``config`` (a dict, or
+    ``["learning_rate=1e-3", "eval.max_steps=500"]``) over a TOML ``config_file`` over the
+    defaults; the keyword arguments (None: not given) win over both."""
     import torch
 
     from racelog.learners.dqn import DQNConfig, DQNTrainer
 
     torch.set_num_threads(1)
-    _positive("episodes", episodes)
-    _positive("num_envs", num_envs)
-    setting = parse_setting(mode)
-    if setting.random_velocity or len(mode.split("-")) != 2:
-        raise RacelogError(f"unknown mode {mode!r}: use {', '.join(TRAIN_MODES)}")
+    given = {
+        "dqn.mode": mode,
+        "dqn.episodes": episodes,
+        "dqn.num_envs": num_envs,
+        "dqn.seed": seed,
+        "dqn.speed_bound": speed_bound,
+        "dqn.noise_prob": noise,
+        "eval.episodes": eval_episodes,
+        "eval.settings": settings,
+    }
+    sections, sources = _configs(
+        {"dqn": DQNConfig, "eval": EvalOptions}, given, config, config_file
+    )
+    cfg, opts = sections["dqn"], sections["eval"]
+    _positive("episodes", cfg.episodes)
+    _positive("num_envs", cfg.num_envs)
+    setting = parse_setting(cfg.mode)
+    if setting.random_velocity or len(cfg.mode.split("-")) != 2:
+        raise RacelogError(f"unknown mode {cfg.mode!r}: use {', '.join(TRAIN_MODES)}")
+    cfg.mode = setting.name.replace("-ZV", "")
     track = load_map(map)
-    cfg = DQNConfig(
-        mode=setting.name.replace("-ZV", ""),
-        episodes=episodes,
-        seed=seed,
-        num_envs=num_envs,
-        noise_prob=noise,
-        speed_bound=speed_bound,
-    )
-    eval_cfg = _eval_config(
-        settings, eval_episodes, seed, speed_bound, noise, "eval_episodes", True
-    )
-    config = {
+    seed = cfg.seed
+    eval_cfg = _eval_config(opts, seed, cfg.speed_bound, cfg.noise_prob, zero=True)
+    eval_episodes = opts.episodes
+    run_config = {
         "map": track.name,
         "dqn": cfg.as_dict(),
         "eval": {
@@ -276,7 +308,8 @@ def record_dqn(
             "agents": ["best", "final", "expert", "optimal"],
         },
     }
-    with Recorder(root, "dqn", config, seed, track, name=name) as rec:
+    with Recorder(root, "dqn", run_config, seed, track, name=name) as rec:
+        rec.note(config_sources=sources)
         trainer = DQNTrainer(track, cfg)
         with _bar(cfg.episodes, f"dqn {cfg.mode}", "ep", progress) as bar:
 
@@ -378,22 +411,28 @@ def record_imitation(
     *,
     map: str = "barto-big",
     size: int = 100_000,
-    epochs: int = 20,
-    iterations: int = 20,
-    dagger_states: int = 5_000,
-    val_episodes: int = 1000,
-    seed: int = 0,
-    settings: str | Sequence[str] = EVAL_SETTINGS,
-    eval_episodes: int = 10_000,
+    epochs: int | None = None,
+    iterations: int | None = None,
+    dagger_states: int | None = None,
+    val_episodes: int | None = None,
+    seed: int | None = None,
+    settings: str | Sequence[str] | None = None,
+    eval_episodes: int | None = None,
     replays: int = 0,
     speed_bound: int = DEFAULT_SPEED_BOUND,
     noise: float = NOISE_PROB,
     root: str | Path = "recordings",
     name: str | None = None,
+    config: Config = None,
+    config_file: str | Path | None = None,
     progress: bool = True,
 ) -> RunResult:
     """Train an imitation learner (lr, lda, mlp, dagger) on an expert data set (a file or a
-    recipe), record it, pick its best snapshot on the validation seed, evaluate it."""
+    recipe), record it, pick its best snapshot on the validation seed, evaluate it.
+
+    Every ``BCConfig``, ``DAggerConfig``, ``LinearConfig`` and ``EvalOptions`` field is
+    settable as in ``record_dqn`` (keys ``bc.*``, ``dagger.*``, ``linear.*``, ``eval.*``;
+    a bare key names the learner's own section)."""
     import torch
 
     from racelog.learners.imitation import (
@@ -401,40 +440,55 @@ def record_imitation(
         BCTrainer,
         DAggerConfig,
         DAggerTrainer,
+        LinearConfig,
         train_linear,
     )
 
     torch.set_num_threads(1)
     if learner not in IMITATION_LEARNERS:
         raise RacelogError(f"unknown learner {learner!r}: use {', '.join(IMITATION_LEARNERS)}")
+    own = {"lr": "linear", "lda": "linear", "mlp": "bc", "dagger": "dagger"}[learner]
+    kinds = {"bc": BCConfig, "dagger": DAggerConfig, "linear": LinearConfig, "eval": EvalOptions}
+    sections_of = {own: kinds[own]} | {k: v for k, v in kinds.items() if k != own}
+    given = {
+        "bc.epochs": epochs,
+        "bc.seed": seed,
+        "dagger.iterations": iterations,
+        "dagger.states_per_iteration": dagger_states,
+        "eval.validation_episodes": val_episodes,
+        "eval.episodes": eval_episodes,
+        "eval.settings": settings,
+    }
+    sections, sources = _configs(sections_of, given, config, config_file)
+    bc_cfg, dagger_cfg, opts = sections["bc"], sections["dagger"], sections["eval"]
+    seed = bc_cfg.seed
     for flag, value in (
-        ("val_episodes", val_episodes),
-        ("epochs", epochs),
-        ("iterations", iterations),
-        ("dagger_states", dagger_states),
+        ("eval.validation_episodes", opts.validation_episodes),
+        ("bc.epochs", bc_cfg.epochs),
+        ("dagger.iterations", dagger_cfg.iterations),
+        ("dagger.states_per_iteration", dagger_cfg.states_per_iteration),
         ("size", size),
     ):
         _positive(flag, value)
     track = load_map(map)
-    eval_cfg = _eval_config(
-        settings, eval_episodes, seed, speed_bound, noise, "eval_episodes", True
-    )
+    eval_cfg = _eval_config(opts, seed, speed_bound, noise, zero=True)
+    eval_episodes = opts.episodes
     notes: list[str] = []
     data = _dataset(str(dataset), track, size, seed, speed_bound, noise, root, notes)
-    bc_cfg = BCConfig(epochs=epochs, seed=seed)
-    dagger_cfg = DAggerConfig(iterations=iterations, states_per_iteration=dagger_states)
-    val_cfg = eval_cfg.validation(val_episodes)
-    config = {
+    val_cfg = eval_cfg.validation(opts.validation_episodes)
+    run_config = {
         "map": track.name,
         "learner": learner,
         "dataset": str(data.path),
         "dataset_meta": data.meta,
         "bc": bc_cfg.as_dict(),
         "dagger": asdict(dagger_cfg) if learner == "dagger" else None,
-        "validation": {"episodes": val_episodes, "seed": val_cfg.seed},
+        "linear": asdict(sections["linear"]) if learner in ("lr", "lda") else None,
+        "validation": {"episodes": opts.validation_episodes, "seed": val_cfg.seed},
         "eval": {"settings": list(eval_cfg.settings), "episodes": eval_episodes},
     }
-    with Recorder(root, learner, config, seed, track, name=name) as rec:
+    with Recorder(root, learner, run_config, seed, track, name=name) as rec:
+        rec.note(config_sources=sources)
         result = RunResult(rec.run_id, rec.path, learner, notes=notes)
         agents_dir = rec.path / "agents"
         meta = {"run_id": rec.run_id, "learner": learner, "dataset": data.meta.get("recipe")}
@@ -445,7 +499,9 @@ def record_imitation(
             snapshots.append(Agent(snap, net_policy(_frozen(net), track)))
 
         if learner in ("lr", "lda"):
-            lin = train_linear(learner, data.features, data.actions, seed)
+            lin = train_linear(
+                learner, data.features, data.actions, seed, **asdict(sections["linear"])
+            )
             save_linear(agents_dir / "final", lin, track, name="final", **meta)
             agree = float(np.mean(lin.act(data.features, None, 0) == data.actions))
             rec.metrics(learner, 0, train_agreement=agree)

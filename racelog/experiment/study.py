@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from racelog import configs
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.errors import RacelogError
 from racelog.learners.datasets import RECIPES, default_path
@@ -67,6 +68,7 @@ class StudyConfig:
     scale: str = "small"
     seed: int = 0
     root: str = "recordings"
+    settings: dict[str, Any] = field(default_factory=dict)  # config keys for every job
 
     def budgets(self) -> Scale:
         if self.scale not in SCALES:
@@ -76,7 +78,47 @@ class StudyConfig:
     @classmethod
     def of(cls, study: Study) -> StudyConfig:
         c = study.manifest["config"]
-        return cls(c["map"], c["scale"], c["seed"], str(study.root))
+        return cls(c["map"], c["scale"], c["seed"], str(study.root), c.get("settings", {}))
+
+    def settings_for(self, sections: tuple[str, ...]) -> dict[str, Any] | None:
+        """The study's config keys a job of these sections takes (None: none)."""
+        mine = {k: v for k, v in self.settings.items() if k.split(".", 1)[0] in sections}
+        return mine or None
+
+
+def study_sections() -> dict[str, type]:
+    """Every config section a study's jobs take; keys name their section (dqn.tau)."""
+    from racelog.agents.evaluation import EvalOptions
+    from racelog.learners.dqn import DQNConfig
+    from racelog.learners.imitation import BCConfig, DAggerConfig, LinearConfig
+
+    return {
+        "dqn": DQNConfig,
+        "bc": BCConfig,
+        "dagger": DAggerConfig,
+        "linear": LinearConfig,
+        "eval": EvalOptions,
+    }
+
+
+def study_settings(config, config_file) -> dict[str, Any]:
+    """A study's config keys from a TOML file and settings, checked against every section."""
+    file = configs.load_file(config_file) if config_file else {}
+    given = configs.parse_settings(config) if isinstance(config, list) else dict(config or {})
+    merged = {**file, **given}
+    bare = [k for k in merged if "." not in k]
+    if bare:
+        raise RacelogError(
+            f"a study's config keys name their section (dqn., bc., dagger., linear., eval.): "
+            f"got {', '.join(bare)}"
+        )
+    configs.resolve({"_": _Nothing, **study_sections()}, settings=merged)
+    return merged
+
+
+@dataclass
+class _Nothing:
+    """No bare keys in a study: they would mean a different section for each job."""
 
 
 # The command line of each protocol, for the manifest and the logs (people, --resume).
@@ -102,6 +144,9 @@ def command_line(function: str, kwargs: dict[str, Any]) -> list[str]:
         if key in REPEATED:
             for v in value:
                 argv += [REPEATED[key], v]
+        elif key == "config":
+            for k, v in value.items():
+                argv += ["--set", f"{k}={v}"]
         else:
             argv += [f"--{key.replace('_', '-')}", str(value)]
     return argv
@@ -138,6 +183,7 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
     for mode in DQN_MODES:
         run_id = f"{study_id}-dqn-{mode}"
         kwargs = {"mode": mode, "episodes": b.dqn_episodes, "eval_episodes": 0, "name": run_id}
+        kwargs["config"] = cfg.settings_for(("dqn", "eval"))
         # from NS starts the agent learns to stand still and episodes run to the cap
         cost = 40.0 if mode.startswith("NS") else 15.0
         jobs.append(Job(f"dqn-{mode}", "record_dqn", kwargs | common | quiet, run_id, cost=cost))
@@ -154,6 +200,7 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
                 "val_episodes": b.val_episodes,
                 "eval_episodes": 0,
                 "name": run_id,
+                "config": cfg.settings_for(("bc", "dagger", "linear", "eval")),
             }
             cost = {"lr": 1.0, "lda": 0.5, "mlp": 3.0, "dagger": 8.0}[learner]
             job = Job(f"{learner}-{recipe}", "record_imitation", kwargs | common | quiet, run_id)
@@ -185,6 +232,7 @@ def eval_job(
         "episodes": episodes,
         "root": str(Path(cfg.root).resolve()),
         "name": run_id,
+        "config": cfg.settings_for(("eval",)),
         "progress": False,
     }
     return Job(name, "evaluate", kwargs, run_id, cost=2.0)
@@ -439,12 +487,15 @@ def study(
     backend: str = "local",
     ray_address: str | None = None,
     resume: str | None = None,
+    config: dict[str, Any] | list[str] | None = None,
+    config_file: str | os.PathLike | None = None,
     argv: list[str] | None = None,
     progress: bool = True,
 ) -> StudyResult:
     """Run the paper's whole study on a map as parallel jobs (or ``resume`` a stopped one):
     train every method, pick one agent per method on a validation seed, evaluate the picks
-    beside expert and optimal."""
+    beside expert and optimal. ``config`` / ``config_file`` set config keys of every job
+    (``dqn.tau``, ``bc.batch_size``, ``eval.max_steps``, ...); the scale's budgets win."""
     from tqdm import tqdm
 
     if jobs is not None and jobs < 1:
@@ -456,12 +507,13 @@ def study(
         st.manifest["status"] = "running"
         st.manifest.setdefault("resumed_at", []).append(now_iso())
     else:
-        cfg = StudyConfig(map, scale, seed, str(root))
+        cfg = StudyConfig(map, scale, seed, str(root), study_settings(config, config_file))
         budgets = cfg.budgets()
         load_map(cfg.map)  # a bad map fails here, before any job starts
-        config = asdict(cfg) | {"budgets": asdict(budgets)}
+        manifest_config = asdict(cfg) | {"budgets": asdict(budgets)}
         call = {"map": map, "scale": scale, "seed": seed, "root": str(root), "name": name}
-        st = Study.create(root, config, seed, argv or command_line_of_study(call), name)
+        argv = argv or command_line_of_study(call, cfg.settings)
+        st = Study.create(root, manifest_config, seed, argv, name)
     cfg = StudyConfig.of(st)
     st.manifest["backend"] = backend
     st.save()
@@ -490,9 +542,11 @@ def study(
     return StudyResult(st.study_id, st.dir, st.root, st.manifest["picks"], table)
 
 
-def command_line_of_study(call: dict[str, Any]) -> list[str]:
+def command_line_of_study(call: dict[str, Any], settings: dict[str, Any]) -> list[str]:
     argv = ["study"]
     for key, value in call.items():
         if value is not None:
             argv += [f"--{key.replace('_', '-')}", str(value)]
+    for key, value in settings.items():
+        argv += ["--set", f"{key}={value}"]
     return argv

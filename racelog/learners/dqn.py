@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from racelog.agents.networks import QNetwork, input_scale
+from racelog.configs import setting
 from racelog.model.features import N_FEATURES, FeatureTable
 from racelog.model.physics import (
     GAMMA,
@@ -51,27 +52,30 @@ from racelog.model.track import Track
 
 @dataclass
 class DQNConfig:
-    mode: str = "NS-N"
-    episodes: int = 100_000
-    seed: int = 0
-    num_envs: int = 32  # episodes stepped together
-    buffer_size: int = 100_000
-    batch_size: int = 512
-    learning_rate: float = 5e-4
-    gamma: float = GAMMA
-    tau: float = 1e-3  # soft target update after every learning step
-    train_every: int = 20  # transitions per learning step
-    learning_starts: int = 1_000  # transitions stored before learning begins
-    eps_start: float = 1.0
-    eps_decay: float = 0.999  # per finished episode
-    eps_end: float = 1e-4
-    max_steps: int = 200  # step cap of a training episode (evaluation keeps 1000)
-    max_idle: int | None = None  # if set, a training episode also ends after this many steps
-    # at rest on one cell (cheaper NS training; measured to cost RS-N quality, so off)
-    best_window: int = 100
-    q_init: float = 0.0  # initial bias of the output layer (optimistic if > 0)
-    noise_prob: float = NOISE_PROB
-    speed_bound: int = DEFAULT_SPEED_BOUND
+    """DQN's settings: the paper's where it fixes them, racelog's choices where it does not."""
+
+    mode: str = setting("NS-N", "training mode: NS-D, NS-N, RS-D or RS-N")
+    episodes: int = setting(100_000, "training episodes")
+    seed: int = setting(0, "seed of the run (network init, exploration, starts, noise)")
+    num_envs: int = setting(32, "episodes stepped together through the batched simulator")
+    buffer_size: int = setting(100_000, "replay buffer size in transitions")
+    batch_size: int = setting(512, "replayed transitions per learning step")
+    learning_rate: float = setting(5e-4, "Adam learning rate")
+    gamma: float = setting(GAMMA, "discount factor")
+    tau: float = setting(1e-3, "soft target update rate after every learning step")
+    train_every: int = setting(20, "transitions per learning step")
+    learning_starts: int = setting(1_000, "transitions stored before learning begins")
+    eps_start: float = setting(1.0, "initial epsilon of epsilon-greedy exploration")
+    eps_decay: float = setting(0.999, "epsilon factor per finished episode")
+    eps_end: float = setting(1e-4, "lowest epsilon")
+    max_steps: int = setting(200, "step cap of a training episode (truncated, not terminal)")
+    max_idle: int | None = setting(
+        None, "if set, a training episode also ends after this many steps at rest on one cell"
+    )
+    best_window: int = setting(100, "training episodes in the window that picks `best`")
+    q_init: float = setting(0.0, "initial bias of the output layer (optimistic if > 0)")
+    noise_prob: float = setting(NOISE_PROB, "probability that the acceleration is not applied")
+    speed_bound: int = setting(DEFAULT_SPEED_BOUND, "B of random-velocity starts")
 
     def as_dict(self) -> dict:
         return asdict(self)

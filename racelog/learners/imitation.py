@@ -25,6 +25,7 @@ from torch import nn
 
 from racelog.agents.networks import LinearPolicy, QNetwork, input_scale, net_policy
 from racelog.agents.rollout import rollout
+from racelog.configs import setting
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for
 from racelog.model.physics import ACTIONS, MAX_STEPS, Simulator
@@ -38,7 +39,9 @@ Snapshot = Callable[[str, QNetwork], None]
 Progress = Callable[[str, int, int, dict], None]
 
 
-def train_linear(kind: str, features: np.ndarray, actions: np.ndarray, seed: int) -> LinearPolicy:
+def train_linear(
+    kind: str, features: np.ndarray, actions: np.ndarray, seed: int, max_iter: int = 1000
+) -> LinearPolicy:
     """Fit scikit-learn's LogisticRegression or LDA on standardised features."""
     from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
     from sklearn.linear_model import LogisticRegression
@@ -48,7 +51,7 @@ def train_linear(kind: str, features: np.ndarray, actions: np.ndarray, seed: int
     scale[scale == 0] = 1.0
     x = (features - mean) / scale
     if kind == "lr":
-        model = LogisticRegression(max_iter=1000, random_state=seed).fit(x, actions)
+        model = LogisticRegression(max_iter=max_iter, random_state=seed).fit(x, actions)
     elif kind == "lda":
         model = LinearDiscriminantAnalysis().fit(x, actions)
     else:
@@ -67,10 +70,12 @@ def train_linear(kind: str, features: np.ndarray, actions: np.ndarray, seed: int
 
 @dataclass
 class BCConfig:
-    epochs: int = 20
-    batch_size: int = 256
-    learning_rate: float = 1e-3
-    seed: int = 0
+    """The imitation MLP's training (passive imitation, and DAgger's learner)."""
+
+    epochs: int = setting(20, "epochs on the data set (DAgger: pre-training)")
+    batch_size: int = setting(256, "examples per Adam step")
+    learning_rate: float = setting(1e-3, "Adam learning rate")
+    seed: int = setting(0, "seed of the network init and the example order")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -131,10 +136,19 @@ class BCTrainer:
 
 @dataclass
 class DAggerConfig:
-    iterations: int = 20
-    states_per_iteration: int = 5_000
-    epochs_per_iteration: int = 8
-    max_steps: int = MAX_STEPS
+    """DAgger's rounds (beta 0: the current policy collects every state)."""
+
+    iterations: int = setting(20, "rounds of collect, label, retrain")
+    states_per_iteration: int = setting(5_000, "states the current policy visits per round")
+    epochs_per_iteration: int = setting(8, "epochs on the aggregate data after each round")
+    max_steps: int = setting(MAX_STEPS, "step cap of a collection episode")
+
+
+@dataclass
+class LinearConfig:
+    """LR and LDA (scikit-learn) on standardised features."""
+
+    max_iter: int = setting(1000, "LR: iterations of the solver")
 
 
 class DAggerTrainer:

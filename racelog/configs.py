@@ -1,0 +1,193 @@
+"""Settable configs: dataclasses whose fields each carry a one-line ``help``, filled from
+their defaults, a TOML file and ``key=value`` settings, checked, with where each value
+came from.
+
+A config is a set of named sections, each a dataclass (``dqn``, ``bc``, ``eval``, ...);
+keys are ``section.field``, and a bare ``field`` means the first (the learner's) section.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from racelog.errors import RacelogError
+
+DEFAULT, FILE, FLAG = "default", "file", "flag"
+
+
+def setting(default: Any, help: str) -> Any:  # noqa: A002 - the word users read
+    """A dataclass field with its one-line description."""
+    if isinstance(default, (list, dict, set)):
+        return dataclasses.field(
+            default_factory=lambda: type(default)(default), metadata={"help": help}
+        )
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+def describe(cls: type) -> list[tuple[str, Any, str, str]]:
+    """(name, default, type name, help) of every field of a config dataclass."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        default = f.default
+        out.append((f.name, default, _type_name(hints[f.name]), f.metadata.get("help", "")))
+    return out
+
+
+def to_toml(sections: Mapping[str, Any]) -> str:
+    """Sections (dataclass types or instances) as TOML, each field under its description."""
+    lines = []
+    for name, cfg in sections.items():
+        values = dataclasses.asdict(cfg) if not isinstance(cfg, type) else None
+        lines.append(f"[{name}]")
+        for field, default, kind, help in describe(cfg if isinstance(cfg, type) else type(cfg)):
+            value = default if values is None else values[field]
+            lines.append(f"# {help} ({kind})")
+            lines.append(
+                f"{field} = {_toml_value(value)}" if value is not None else f"# {field} = (unset)"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def parse_settings(items: list[str] | None) -> dict[str, str]:
+    """``["lr=1e-3", "eval.episodes=500"]`` as a dict; one clear error for a malformed one."""
+    out = {}
+    for item in items or []:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise RacelogError(f"--set takes KEY=VALUE, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def load_file(path: str | Path) -> dict[str, Any]:
+    """A TOML config file as dotted keys (``[dqn]`` ``lr = 1`` -> ``dqn.lr``)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise RacelogError(f"{path}: no such config file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RacelogError(f"{path}: cannot read the config file ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise RacelogError(f"{path}: not valid TOML ({exc})") from None
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out |= {f"{key}.{k}": v for k, v in value.items()}
+        else:
+            out[key] = value
+    return out
+
+
+def resolve(
+    sections: Mapping[str, type],
+    given: Mapping[str, Any] | None = None,
+    file: Mapping[str, Any] | None = None,
+    settings: Mapping[str, Any] | None = None,
+) -> tuple[dict[str, Any], dict[str, str]]:
+    """Each section's config from its defaults, then ``file``, then ``settings`` (strings
+    or values), then ``given`` (keyword arguments and dedicated flags; None = not given).
+    Returns the instances and, per ``section.field``, where its value came from."""
+    values: dict[str, dict[str, Any]] = {s: {} for s in sections}
+    sources: dict[str, str] = {}
+    for source, layer in ((FILE, file), (FLAG, settings), (FLAG, given)):
+        for key, raw in (layer or {}).items():
+            if raw is None and layer is given:
+                continue
+            section, field = _locate(sections, key)
+            values[section][field] = _coerce(sections[section], section, field, raw)
+            sources[f"{section}.{field}"] = source
+    out = {}
+    for section, cls in sections.items():
+        out[section] = cls(**values[section])
+        for f in dataclasses.fields(cls):
+            sources.setdefault(f"{section}.{f.name}", DEFAULT)
+    return out, dict(sorted(sources.items()))
+
+
+def _locate(sections: Mapping[str, type], key: str) -> tuple[str, str]:
+    section, dot, field = key.partition(".")
+    if not dot:
+        section, field = next(iter(sections)), key
+    cls = sections.get(section)
+    names = [f.name for f in dataclasses.fields(cls)] if cls else []
+    if field not in names:
+        valid = [f"{s}.{f.name}" for s, c in sections.items() for f in dataclasses.fields(c)]
+        raise RacelogError(f"unknown config key {key!r}: valid keys are {', '.join(valid)}")
+    return section, field
+
+
+def _coerce(cls: type, section: str, field: str, raw: Any) -> Any:
+    """``raw`` (a string from --set, or a TOML value) as the field's type."""
+    kind = typing.get_type_hints(cls)[field]
+    try:
+        return _as(kind, raw)
+    except (TypeError, ValueError):
+        raise RacelogError(
+            f"config key {section}.{field} takes {_type_name(kind)}, got {raw!r}"
+        ) from None
+
+
+def _as(kind: Any, raw: Any) -> Any:
+    args = typing.get_args(kind)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        empty = raw is None or (isinstance(raw, str) and raw.lower() in ("none", "null", ""))
+        if empty and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            return _as(arg, raw)
+    if kind is bool:
+        if isinstance(raw, bool):
+            return raw
+        if isinstance(raw, str) and raw.lower() in ("true", "yes", "1", "false", "no", "0"):
+            return raw.lower() in ("true", "yes", "1")
+        raise ValueError(raw)
+    if kind is int:
+        if isinstance(raw, bool) or (isinstance(raw, float) and not raw.is_integer()):
+            raise ValueError(raw)
+        if isinstance(raw, str):
+            value = float(raw.replace("_", "")) if any(c in raw for c in ".eE") else int(raw)
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(raw)
+            return int(value)
+        return int(raw)
+    if kind is float:
+        if isinstance(raw, bool):
+            raise ValueError(raw)
+        return float(raw)
+    if kind is str:
+        if not isinstance(raw, str):
+            raise ValueError(raw)
+        return raw
+    if typing.get_origin(kind) in (tuple, list):
+        items = raw.split(",") if isinstance(raw, str) else list(raw)
+        return tuple(str(i).strip() for i in items if str(i).strip())
+    raise TypeError(kind)
+
+
+def _type_name(kind: Any) -> str:
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(kind))
+    if typing.get_origin(kind) in (tuple, list):
+        return "a list of names"
+    return {int: "an integer", float: "a number", str: "text", bool: "true or false"}.get(
+        kind, "none" if kind is type(None) else str(kind)
+    )
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
