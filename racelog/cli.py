@@ -207,6 +207,9 @@ def cmd_runs(args: argparse.Namespace) -> int:
             f"{m['run_id']:<40} {m.get('kind', ''):<8} {m.get('status', ''):<12} "
             f"{episodes:>9} {(start or '')[:19]:<20} {dur}"
         )
+    for m in runs:
+        if m["status"] == "corrupt":
+            print(f"corrupt: {m['error']}")
     return 0
 
 
@@ -485,6 +488,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # the reader went away (racelog runs | head): not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as exc:  # a full or read-only disk, a missing folder: one line
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"racelog: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -180,9 +180,20 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path, cli):
         (["eval", "--agent", "nobody"], "unknown agent 'nobody'"),
         (["eval", "--agent", "expert", "--settings", "NS-ZV-Q"], "unknown setting 'NS-ZV-Q'"),
         (["eval", "--agent", "expert", "--episodes", "0"], "episodes must be positive"),
+        (["eval", "--agent", "expert", "--noise", "2"], "noise must be in [0, 1), got 2.0"),
+        (["record", "dqn", "--noise", "-0.1"], "noise must be in [0, 1), got -0.1"),
+        (["eval", "--agent", "expert", "--speed-bound", "1000"], "speed bound must be in [1, 33]"),
+        (["record", "dqn", "--speed-bound", "0"], "speed bound must be in [1, 33]"),
+        (["record", "dqn", "--map", "BIG"], "is too large: its move table would take 6.5 GiB"),
+        (["eval", "--agent", "random", "--map", "BIG"], "is too large"),
+        (["study", "--jobs", "1000"], "jobs must be in [1, "),
     ],
 )
 def test_bad_input_is_one_line_and_leaves_no_run(tmp_path, args, message, cli):
+    if "BIG" in args:  # a 600 x 600 map: 360 KB of text, a 6.5 GiB move table
+        big = tmp_path.parent / f"{tmp_path.name}-big.track"
+        big.write_text("dim: 600 600\n" + "s" + "." * 598 + "g\n" + ("." * 600 + "\n") * 599)
+        args = [str(big) if a == "BIG" else a for a in args]
     p = cli(*args, "--root", str(tmp_path))
     assert p.returncode == 2, p.stderr
     assert p.stderr.strip().splitlines() == [p.stderr.strip()] and message in p.stderr

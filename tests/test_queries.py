@@ -101,3 +101,25 @@ def test_parts_from_older_nullable_schema_read_together(tmp_path, recorded):
     n = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
     assert n == rec.counts["steps"] + table.num_rows
     assert run_query("success_rate", tmp_path)[1]
+
+
+def test_one_bad_run_never_blocks_the_others(tmp_path, recorded, cli):
+    root, rec, _ = recorded
+    copy = tmp_path / "root"
+    shutil.copytree(root, copy)
+    shutil.copytree(copy / rec.run_id, copy / "garbled")
+    (copy / "garbled" / "run.json").write_text('{"run_id": "garbled", "status": ')
+    shutil.copytree(copy / rec.run_id, copy / "no-manifest")
+    (copy / "no-manifest" / "run.json").unlink()
+    before = {p: p.stat().st_mtime_ns for p in copy.rglob("run.json")}
+    listed = cli("runs", "--root", copy)
+    assert listed.returncode == 0, listed.stderr
+    lines = listed.stdout.splitlines()
+    assert any(line.split()[:2] == ["garbled", "corrupt"] for line in lines)
+    assert any(line.startswith("corrupt: ") and "garbled" in line for line in lines)
+    assert not any(line.startswith("no-manifest") for line in lines)
+    assert {p: p.stat().st_mtime_ns for p in copy.rglob("run.json")} == before  # read only
+    # queries cover the readable runs only: the same numbers as the original root
+    assert run_query("success_rate", copy) == run_query("success_rate", root)
+    n = run_query("SELECT count(DISTINCT run_id) FROM episodes", copy)[1]
+    assert n == [(1,)]

@@ -391,3 +391,35 @@ def test_parts_handed_over_before_a_kill_are_all_written_and_counted(tmp_path):
     assert len(list(run.glob("run-*.mcap"))) == 2
     assert json.loads((run / "run.json").read_text())["counts"]["steps"] == 40_000
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="mounting a small tmpfs needs root")
+def test_a_full_disk_ends_the_run_within_seconds_with_one_line(tmp_path, cli):
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(disk)])
+    if mounted.returncode != 0:
+        pytest.skip("this machine does not let root mount a tmpfs")
+    try:
+        t0 = time.time()
+        p = cli(
+            "eval",
+            "--agent",
+            "expert",
+            "--episodes",
+            "10000",
+            "--root",
+            disk,
+            "--name",
+            "full",
+            timeout=120,
+        )
+        assert time.time() - t0 < 60
+        assert p.returncode != 0 and "Traceback" not in p.stderr
+        last = p.stderr.strip().splitlines()[-1]
+        assert last.startswith("racelog: error:") and "No space left on device" in last
+        manifest = json.loads((disk / "full" / "run.json").read_text())
+        assert manifest["status"] == "failed"
+        assert not list((disk / "full").rglob(".*tmp")), "a temporary file was left behind"
+    finally:
+        subprocess.run(["umount", "-l", str(disk)])

@@ -32,8 +32,13 @@ from racelog.agents.policy import Agent
 from racelog.agents.saved import resolve_agent, save_agent, save_linear
 from racelog.errors import RacelogError
 from racelog.learners import datasets
-from racelog.model.physics import NOISE_PROB
-from racelog.model.settings import DEFAULT_SPEED_BOUND, TRAIN_MODES, parse_setting
+from racelog.model.physics import NOISE_PROB, Simulator
+from racelog.model.settings import (
+    DEFAULT_SPEED_BOUND,
+    TRAIN_MODES,
+    check_speed_bound,
+    parse_setting,
+)
 from racelog.model.track import Track, load_map
 from racelog.store.queries import format_table, query_rows
 from racelog.store.recorder import Recorder
@@ -142,6 +147,13 @@ def _configs(sections, given, config, config_file):
     return configs.resolve(sections, given, file, settings)
 
 
+def _check_model(track: Track, speed_bound: int, noise: float) -> None:
+    """The model's parameters and the map's size, checked before any run folder exists."""
+    check_speed_bound(track, speed_bound)
+    parse_setting("RS-RV-N", speed_bound, noise)  # noise in [0, 1)
+    Simulator.check_size(track)
+
+
 def _bar(total: int, desc: str, unit: str, enabled: bool):
     from tqdm import tqdm
 
@@ -223,6 +235,7 @@ def evaluate(
     sections, sources = _configs({"eval": EvalOptions}, given, config, config_file)
     opts = sections["eval"]
     track = load_map(map)
+    _check_model(track, speed_bound, noise)
     cfg = _eval_config(opts, seed, speed_bound, noise, zero=False)
     resolved = [resolve_agent(a, track, Path(root), speed_bound, noise, seed) for a in agents]
     run_config = {
@@ -295,6 +308,7 @@ def record_dqn(
         raise RacelogError(f"unknown mode {cfg.mode!r}: use {', '.join(TRAIN_MODES)}")
     cfg.mode = setting.name.replace("-ZV", "")
     track = load_map(map)
+    _check_model(track, cfg.speed_bound, cfg.noise_prob)
     seed = cfg.seed
     eval_cfg = _eval_config(opts, seed, cfg.speed_bound, cfg.noise_prob, zero=True)
     eval_episodes = opts.episodes
@@ -383,6 +397,7 @@ def make_dataset(
     parsed = datasets.parse_recipe(recipe)
     _positive("size", size)
     track = load_map(map)
+    _check_model(track, speed_bound, noise)
     path = Path(out) if out else datasets.default_path(Path(root), track, parsed.name, size, seed)
     t0 = time.perf_counter()
     counts = datasets.make(track, parsed, size, seed, path, speed_bound, noise)
@@ -471,6 +486,7 @@ def record_imitation(
     ):
         _positive(flag, value)
     track = load_map(map)
+    _check_model(track, speed_bound, noise)
     eval_cfg = _eval_config(opts, seed, speed_bound, noise, zero=True)
     eval_episodes = opts.episodes
     notes: list[str] = []

@@ -498,8 +498,9 @@ def study(
     (``dqn.tau``, ``bc.batch_size``, ``eval.max_steps``, ...); the scale's budgets win."""
     from tqdm import tqdm
 
-    if jobs is not None and jobs < 1:
-        raise RacelogError(f"jobs must be positive, got {jobs}")
+    most = 4 * (os.cpu_count() or 1)
+    if jobs is not None and not 1 <= jobs <= most:
+        raise RacelogError(f"jobs must be in [1, {most}] (4 per CPU), got {jobs}")
     if backend not in ("local", "ray"):
         raise RacelogError(f"unknown backend {backend!r}: use local or ray")
     if resume:

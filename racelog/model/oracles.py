@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from racelog.model.planning import Oracle
-from racelog.model.settings import Setting, parse_setting
+from racelog.model.settings import Setting, check_speed_bound, parse_setting
 from racelog.model.track import Track
 
 _ORACLES: dict[tuple[str, int, float], Oracle] = {}
@@ -42,6 +42,7 @@ def map_facts(track: Track, setting_name: str, speed_bound: int, noise_prob: flo
     from racelog.model.planning import UNREACHABLE
 
     setting = parse_setting(setting_name, speed_bound, noise_prob)
+    check_speed_bound(track, speed_bound)
     t0 = time.perf_counter()
     initial = setting.initial_states(track)
     oracle = Oracle.build(track, initial, noise_prob=noise_prob)

@@ -12,10 +12,12 @@ the first wall or off-map point as CRASH; otherwise the car is RUNNING at p + v'
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
+from racelog.errors import RacelogError
 from racelog.model.track import GOAL, WALL, Track
 
 # Outcome codes of a move.
@@ -31,6 +33,8 @@ NOISE_PROB = 0.1
 # ACTIONS[i] = (ax, ay) with i = 3*(ax+1) + (ay+1).
 ACTIONS = np.array([(ax, ay) for ax in (-1, 0, 1) for ay in (-1, 0, 1)], dtype=np.int64)
 NOOP = 4  # the action (0, 0)
+# The batched simulator's move table grows with the cube of the map's larger side.
+MAX_TABLE_BYTES = int(float(os.environ.get("RACELOG_MAX_TABLE_GIB", "2")) * 2**30)
 _AX, _AY = ACTIONS[:, 0].copy(), ACTIONS[:, 1].copy()
 
 
@@ -137,6 +141,7 @@ class Simulator:
         self.track = track
         self.vmax = int(vmax if vmax is not None else max(track.height, track.width) + 1)
         v = self.vmax
+        self.check_size(track, v)
         self.pad = v
         # Cell code -> outcome of a move that hits it: free/start pass, goal, wall.
         hit = np.zeros(4, dtype=np.int8)
@@ -147,6 +152,18 @@ class Simulator:
         self.cells = padded.ravel()
         self.hits = hit[track.grid]  # unpadded, for the general path
         self.offsets = self._offset_table(v, self.padded_width)
+
+    @staticmethod
+    def check_size(track: Track, vmax: int | None = None) -> None:
+        """Refuse a map whose move table would not fit this machine (one clear line)."""
+        v = vmax if vmax is not None else max(track.height, track.width) + 1
+        table = (2 * v + 1) ** 2 * (v + 1) * 8
+        if table > MAX_TABLE_BYTES:
+            raise RacelogError(
+                f"map {track.name} ({track.height} x {track.width}) is too large: its move "
+                f"table would take {table / 2**30:.1f} GiB (at most {MAX_TABLE_BYTES / 2**30:.0f} "
+                "GiB; set RACELOG_MAX_TABLE_GIB to change)"
+            )
 
     @staticmethod
     def _offset_table(v: int, row: int) -> np.ndarray:

@@ -35,6 +35,12 @@ class Setting:
     speed_bound: int = DEFAULT_SPEED_BOUND  # B of RV
     noise_prob: float = NOISE_PROB
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.noise_prob < 1.0:
+            raise SettingError(f"noise must be in [0, 1), got {self.noise_prob}")
+        if self.speed_bound < 1:
+            raise SettingError(f"speed bound must be at least 1, got {self.speed_bound}")
+
     @property
     def noise(self) -> float:
         """Probability that the applied acceleration is (0, 0)."""
@@ -89,3 +95,13 @@ def parse_setting(
             f"or a training mode {', '.join(TRAIN_MODES)}"
         )
     return Setting(parts[0] == "RS", parts[1] == "RV", parts[2] == "N", speed_bound, noise_prob)
+
+
+def check_speed_bound(track: Track, speed_bound: int) -> None:
+    """Random-velocity starts faster than the map is wide leave it at once: refused."""
+    limit = max(track.width, track.height)
+    if not 1 <= speed_bound <= limit:
+        raise SettingError(
+            f"speed bound must be in [1, {limit}] on map {track.name} "
+            f"({track.height} x {track.width}), got {speed_bound}"
+        )

@@ -17,6 +17,7 @@ import duckdb
 
 from racelog.errors import RacelogError
 from racelog.resources import QUERIES_DIR
+from racelog.store.runs import readable_runs
 
 _NAME = re.compile(r"[A-Za-z0-9_]+")
 
@@ -42,15 +43,16 @@ def sql_text(name: str, where: str | None = None) -> str:
 def connect(root: str | os.PathLike, runs: list[str] | None = None) -> duckdb.DuckDBPyConnection:
     """A DuckDB connection with the views runs, episodes, steps, metrics over ``root``."""
     root = Path(root)
-    if not any(root.glob("*/run.json")):
-        raise RacelogError(f"no runs under {root} (record one first, or pass --root)")
     for run in runs or []:
         if not (root / run / "run.json").is_file():
             raise RacelogError(f"no run {run!r} under {root} (see 'racelog runs --root {root}')")
+    runs = list(runs) if runs else readable_runs(root)  # a folder without run.json: no run
+    if not runs:
+        raise RacelogError(f"no runs under {root} (record one first, or pass --root)")
     con = duckdb.connect()
     try:
         con.execute("SET file_search_path = ?", [str(root.resolve())])
-        con.execute("SET VARIABLE racelog_runs = ?", [list(runs) if runs else ["*"]])
+        con.execute("SET VARIABLE racelog_runs = ?", [runs])
         con.execute(sql_text("views"))
     except duckdb.Error as exc:
         con.close()

@@ -203,9 +203,12 @@ class Recorder:
         paths = {t: self.path / f".columns-{self.parts + 1:06d}-{t}" for t in tables}
         try:
             layout = {t: self._arenas[t].write_to(paths[t]) for t in tables}
-        except BaseException:  # Ctrl-C or a full disk: the rows stay for the next try
+        except BaseException as exc:  # Ctrl-C or a full disk: the rows stay for the next try
             for path in paths.values():
                 path.unlink(missing_ok=True)
+            if isinstance(exc, OSError):
+                kept = f"{self.counts['episodes']:,} episodes kept"
+                raise RacelogError(f"{_os_error(exc)} in run {self.run_id} ({kept})") from None
             raise
         self.parts += 1
         rows = {t: self._arenas[t].rows for t in tables}
@@ -256,7 +259,17 @@ class Recorder:
             raise RacelogError(f"writing run {self.run_id} failed: {self._writer_error}")
 
     def _read_acks(self) -> None:
-        """Acknowledgements from the writer process: counts, heartbeats, errors."""
+        """Acknowledgements from the writer process: counts, heartbeats, errors. Whatever
+        ends this thread releases every wait on it (no wait on a dead peer)."""
+        try:
+            self._take_acks()
+        except BaseException as exc:  # noqa: BLE001 - reported by the recording thread
+            with self._acked:
+                self._writer_error = self._writer_error or f"{type(exc).__name__}: {exc}"
+                self._pending = 0
+                self._acked.notify_all()
+
+    def _take_acks(self) -> None:
         for line in self._process.stdout:
             ack = json.loads(line)
             if ack.get("closed"):
@@ -269,7 +282,10 @@ class Recorder:
             else:
                 error = None
                 self._count(ack.get("rows", {}))
-                self._heartbeat()
+                try:
+                    self._heartbeat()
+                except OSError as exc:  # a full or read-only disk: the run cannot go on
+                    error = _os_error(exc)
             with self._acked:
                 self._writer_error = self._writer_error or error
                 self._pending -= 1
@@ -310,7 +326,11 @@ class Recorder:
             self.manifest["finished_at"] = now_iso()
             if error:
                 self.manifest["error"] = error
-            self._write_manifest()
+            try:
+                self._write_manifest()
+            except OSError:  # a full disk: run.json keeps its last heartbeat
+                if status == "finished":
+                    raise
 
     def _release_writer(self) -> None:
         """End this run in the writer process; keep the process for the next run if healthy."""
@@ -340,3 +360,9 @@ class Recorder:
             self.close("interrupted")
         else:
             self.close("failed", error=f"{exc_type.__name__}: {exc}")
+
+
+def _os_error(exc: OSError) -> str:
+    """An OS error as one line: what failed, on which file."""
+    what = exc.strerror or type(exc).__name__
+    return f"{what} writing {exc.filename}" if exc.filename else what

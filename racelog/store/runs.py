@@ -128,18 +128,53 @@ def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> st
     return "running"
 
 
-def list_runs(root: str | os.PathLike, repair: bool = True) -> list[dict[str, Any]]:
-    """Manifests of all runs under root, oldest first; stale 'running' runs marked interrupted."""
+def list_runs(root: str | os.PathLike) -> list[dict[str, Any]]:
+    """Manifests of all runs under root, oldest first, as they stand now: a 'running' run
+    whose process is gone shows as interrupted, with its counts taken from the parts on
+    disk; an unreadable run.json shows as 'corrupt' with the reason. Nothing is written."""
     root = Path(root)
     runs = []
     for path in sorted(root.glob("*/run.json")):
-        m = read_manifest(path)
-        status = effective_status(m)
-        if repair and status != m.get("status"):
-            m["status"] = status
-            write_atomic(path, json.dumps(m, indent=2).encode())
+        try:
+            m = read_manifest(path)
+            if not isinstance(m, dict) or "run_id" not in m:
+                raise RacelogError(f"{path}: not a run manifest")
+            status = effective_status(m)
+        except (RacelogError, ValueError, TypeError) as exc:
+            runs.append({"run_id": path.parent.name, "status": "corrupt", "error": str(exc)})
+            continue
+        if status == "interrupted" and m.get("status") == "running":
+            m["counts"] = counts_on_disk(path.parent) or m.get("counts")
+        m["status"] = status
         runs.append(m)
     return sorted(runs, key=lambda m: (m.get("started_at") or "", m["run_id"]))
+
+
+def counts_on_disk(run: Path) -> dict[str, int] | None:
+    """Rows per table in a run's committed Parquet parts (their footers only)."""
+    import pyarrow.parquet as pq
+
+    counts = {}
+    try:
+        for table in ("steps", "episodes", "metrics"):
+            counts[table] = sum(
+                pq.ParquetFile(p).metadata.num_rows for p in (run / table).glob("part-*.parquet")
+            )
+    except (OSError, pa.ArrowException):
+        return None
+    return counts
+
+
+def readable_runs(root: str | os.PathLike) -> list[str]:
+    """Ids of the runs under root whose run.json can be read (what queries cover)."""
+    out = []
+    for path in sorted(Path(root).glob("*/run.json")):
+        try:
+            if isinstance(json.loads(path.read_text()), dict):
+                out.append(path.parent.name)
+        except (OSError, ValueError):
+            continue
+    return out
 
 
 def find_run(root: str | os.PathLike, run_id: str) -> Path:
