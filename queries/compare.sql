@@ -1,11 +1,12 @@
--- Agents side by side per setting: goal rate, crash rate, mean return, mean steps to goal.
-SELECT setting, agent, count(*) AS n,
-       round(avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END), 4) AS goal_rate,
-       round(avg(CASE WHEN outcome = 'crash' THEN 1.0 ELSE 0.0 END), 4) AS crash_rate,
-       round(avg(CASE WHEN outcome = 'timeout' THEN 1.0 ELSE 0.0 END), 4) AS timeout_rate,
-       round(avg(discounted_return), 4) AS mean_return,
-       round(avg(steps) FILTER (outcome = 'goal'), 2) AS mean_steps_to_goal
+-- Agents side by side per run and setting: goal rate, crash rate, mean return, mean steps to
+-- goal (the evaluation episodes; two runs' rows are never pooled).
+SELECT run_id, setting, agent, count(*) AS n,
+       avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) AS goal_rate,
+       avg(CASE WHEN outcome = 'crash' THEN 1.0 ELSE 0.0 END) AS crash_rate,
+       avg(CASE WHEN outcome = 'timeout' THEN 1.0 ELSE 0.0 END) AS timeout_rate,
+       avg(discounted_return) AS mean_return,
+       avg(steps) FILTER (outcome = 'goal') AS mean_steps_to_goal
 FROM episodes
 WHERE phase = 'eval'
 GROUP BY ALL
-ORDER BY setting, goal_rate DESC, agent;
+ORDER BY run_id, setting, goal_rate DESC, agent;

@@ -1,4 +1,5 @@
 -- Goal / crash / timeout rates per run, phase, agent and setting, with 95% Wilson intervals.
+-- Exact values (no rounding here: tables round for display only).
 WITH counts AS (
     SELECT run_id, phase, agent, setting,
            count(*) AS n,
@@ -12,20 +13,20 @@ WITH counts AS (
     FROM counts
 )
 SELECT run_id, phase, agent, setting, n,
-       round(goal_rate, 4) AS goal_rate,
-       round((goal_rate + 1.96^2 / (2 * n) - 1.96 * sqrt(goal_rate * (1 - goal_rate) / n + 1.96^2 / (4 * n^2)))
-             / (1 + 1.96^2 / n), 4) AS goal_lo,
-       round((goal_rate + 1.96^2 / (2 * n) + 1.96 * sqrt(goal_rate * (1 - goal_rate) / n + 1.96^2 / (4 * n^2)))
-             / (1 + 1.96^2 / n), 4) AS goal_hi,
-       round(crash_rate, 4) AS crash_rate,
-       round((crash_rate + 1.96^2 / (2 * n) - 1.96 * sqrt(crash_rate * (1 - crash_rate) / n + 1.96^2 / (4 * n^2)))
-             / (1 + 1.96^2 / n), 4) AS crash_lo,
-       round((crash_rate + 1.96^2 / (2 * n) + 1.96 * sqrt(crash_rate * (1 - crash_rate) / n + 1.96^2 / (4 * n^2)))
-             / (1 + 1.96^2 / n), 4) AS crash_hi,
-       round(timeout_rate, 4) AS timeout_rate,
-       round((timeout_rate + 1.96^2 / (2 * n) - 1.96 * sqrt(timeout_rate * (1 - timeout_rate) / n + 1.96^2 / (4 * n^2)))
-             / (1 + 1.96^2 / n), 4) AS timeout_lo,
-       round((timeout_rate + 1.96^2 / (2 * n) + 1.96 * sqrt(timeout_rate * (1 - timeout_rate) / n + 1.96^2 / (4 * n^2)))
-             / (1 + 1.96^2 / n), 4) AS timeout_hi
+       goal_rate,
+       greatest(0.0, least(1.0, (goal_rate + 1.96^2 / (2 * n) - 1.96 * sqrt(goal_rate * (1 - goal_rate) / n + 1.96^2 / (4 * n^2)))
+             / (1 + 1.96^2 / n))) AS goal_lo,
+       greatest(0.0, least(1.0, (goal_rate + 1.96^2 / (2 * n) + 1.96 * sqrt(goal_rate * (1 - goal_rate) / n + 1.96^2 / (4 * n^2)))
+             / (1 + 1.96^2 / n))) AS goal_hi,
+       crash_rate,
+       greatest(0.0, least(1.0, (crash_rate + 1.96^2 / (2 * n) - 1.96 * sqrt(crash_rate * (1 - crash_rate) / n + 1.96^2 / (4 * n^2)))
+             / (1 + 1.96^2 / n))) AS crash_lo,
+       greatest(0.0, least(1.0, (crash_rate + 1.96^2 / (2 * n) + 1.96 * sqrt(crash_rate * (1 - crash_rate) / n + 1.96^2 / (4 * n^2)))
+             / (1 + 1.96^2 / n))) AS crash_hi,
+       timeout_rate,
+       greatest(0.0, least(1.0, (timeout_rate + 1.96^2 / (2 * n) - 1.96 * sqrt(timeout_rate * (1 - timeout_rate) / n + 1.96^2 / (4 * n^2)))
+             / (1 + 1.96^2 / n))) AS timeout_lo,
+       greatest(0.0, least(1.0, (timeout_rate + 1.96^2 / (2 * n) + 1.96 * sqrt(timeout_rate * (1 - timeout_rate) / n + 1.96^2 / (4 * n^2)))
+             / (1 + 1.96^2 / n))) AS timeout_hi
 FROM rates
 ORDER BY run_id, phase, agent, setting;

@@ -1,6 +1,9 @@
 """The SQL in queries/ over recorded runs, checked against numbers computed in Python."""
 
+import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -123,3 +126,46 @@ def test_one_bad_run_never_blocks_the_others(tmp_path, recorded, cli):
     assert run_query("success_rate", copy) == run_query("success_rate", root)
     n = run_query("SELECT count(DISTINCT run_id) FROM episodes", copy)[1]
     assert n == [(1,)]
+
+
+def test_rates_are_exact_and_runs_are_never_pooled(tmp_path, cli):
+    import racelog
+
+    for name, seed in (("one", 1), ("two", 2)):
+        racelog.evaluate(
+            ["expert", "random"],
+            map="barto-small",
+            episodes=300,
+            settings="NS-ZV-N",
+            seed=seed,
+            root=tmp_path,
+            name=name,
+            progress=False,
+        )
+    p = cli("query", "success_rate", "--root", tmp_path, "--format", "json")
+    rows = {(r["run_id"], r["agent"]): r for r in json.loads(p.stdout)}
+    assert set(rows) == {(run, a) for run in ("one", "two") for a in ("expert", "random")}
+    for (run, agent), row in rows.items():
+        goals = run_query(
+            f"SELECT count(*) FROM episodes WHERE agent = '{agent}' AND outcome = 'goal'",
+            tmp_path,
+            [run],
+        )[1][0][0]
+        assert row["goal_rate"] == goals / 300  # exact: 8 of 300 is 0.02666..., not 0.0267
+        assert 0.0 <= row["goal_lo"] <= row["goal_rate"] <= row["goal_hi"] <= 1.0
+    cols, compare = run_query("compare", tmp_path)
+    assert cols[:3] == ["run_id", "setting", "agent"]
+    assert sorted((r[0], r[2], r[3]) for r in compare) == sorted(
+        (run, agent, 300) for run in ("one", "two") for agent in ("expert", "random")
+    )
+    never = run_query("success_rate", tmp_path, ["one"])[1]
+    assert all(r[0] == "one" for r in never)
+
+
+def test_a_closed_pipe_ends_quietly(recorded):
+    root, _, _ = recorded
+    query = f"{sys.executable} -m racelog query 'SELECT * FROM steps' --root {root} --format csv"
+    cmd = f"{query} | head -1"  # far more than a pipe holds: the writer meets a closed pipe
+    p = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True)
+    assert p.stdout.startswith("run_id,phase,") and len(p.stdout.splitlines()) == 1
+    assert p.stderr == "" and p.returncode == 0
