@@ -32,9 +32,16 @@ from racelog.experiment.study import StudyResult, study
 from racelog.model.oracles import map_facts
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND
-from racelog.model.track import load_map, shipped_maps
+from racelog.model.track import map_summaries
 from racelog.store.queries import query_arrow
-from racelog.store.runs import find_run, list_runs, read_manifest, run_track
+from racelog.store.runs import (
+    find_run,
+    find_runs,
+    read_manifest,
+    remove_run,
+    run_track,
+    tag_run,
+)
 from racelog.views.replay import ReplayResult, replay
 
 __all__ = [
@@ -52,10 +59,12 @@ __all__ = [
     "open_run",
     "record_dqn",
     "record_imitation",
+    "remove",
     "replay",
     "report",
     "runs",
     "study",
+    "tag",
 ]
 
 
@@ -83,6 +92,10 @@ class Run:
     @property
     def seed(self) -> int | None:
         return self.manifest.get("seed")
+
+    @property
+    def tags(self) -> dict[str, str]:
+        return self.manifest.get("tags") or {}
 
     @property
     def agents(self) -> list[str]:
@@ -121,27 +134,36 @@ def open_run(run_id: str, root: str | os.PathLike = "recordings") -> Run:
     return Run(run_id, Path(root), path, read_manifest(path / "run.json"))
 
 
-def runs(root: str | os.PathLike = "recordings") -> list[dict[str, Any]]:
-    """The manifests of every run under ``root``, oldest first."""
-    return list_runs(root)
+def runs(
+    root: str | os.PathLike = "recordings",
+    *,
+    kind: str | None = None,
+    status: str | None = None,
+    tags: dict[str, str] | None = None,
+    study: str | None = None,
+    since: str | None = None,
+    sort: str = "started",
+    limit: int | None = None,
+) -> list[dict[str, Any]]:
+    """The manifests of the runs under ``root`` that match every filter (``tags`` all of
+    them; ``study`` its runs; ``since`` an ISO date or time), sorted by ``sort``."""
+    return find_runs(root, kind, status, tags, study, since, sort, limit)
+
+
+def tag(run_id: str, tags: dict[str, str], root: str | os.PathLike = "recordings") -> dict:
+    """Add or change tags of a run that is not running; its tags afterwards."""
+    return tag_run(root, run_id, tags)
+
+
+def remove(run_id: str, root: str | os.PathLike = "recordings", purge: bool = False):
+    """Move a run that is not running to ``root/trash/`` (``purge``: delete it); the new
+    place, or None when purged."""
+    return remove_run(root, run_id, purge)
 
 
 def maps() -> list[dict[str, Any]]:
     """The shipped maps with their sizes and cell counts."""
-    out = []
-    for name in shipped_maps():
-        t = load_map(name)
-        out.append(
-            {
-                "name": name,
-                "height": t.height,
-                "width": t.width,
-                "start": len(t.start_cells),
-                "goal": len(t.goal_cells),
-                "free": len(t.spawn_cells),
-            }
-        )
-    return out
+    return map_summaries()
 
 
 @dataclass

@@ -28,7 +28,9 @@ def _api():
 def cmd_maps(args: argparse.Namespace) -> int:
     """List the shipped maps."""
     print(f"{'name':<20} {'size':>7} {'start':>5} {'goal':>5} {'free':>5}")
-    for m in _api().maps():
+    from racelog.model.track import map_summaries  # racelog.api.maps, without the learners
+
+    for m in map_summaries():
         size = f"{m['height']:>3}x{m['width']:<3}"
         print(f"{m['name']:<20} {size} {m['start']:>5} {m['goal']:>5} {m['free']:>5}")
     return 0
@@ -36,12 +38,13 @@ def cmd_maps(args: argparse.Namespace) -> int:
 
 def cmd_map(args: argparse.Namespace) -> int:
     """Show a map and what the exact oracle says about it."""
+    from racelog.model.oracles import map_facts
     from racelog.model.track import load_map
 
     track = load_map(args.map)
     print(f"{track.name}: {track.height} rows x {track.width} columns, sha256 {track.sha256[:12]}")
     print(track.render())
-    f = _api().map_facts(track, args.setting, args.speed_bound, args.noise)
+    f = map_facts(track, args.setting, args.speed_bound, args.noise)
     print(f"\noracle over states reachable from {f['setting']} starts ({f['seconds']:.2f} s):")
     print(f"  reachable states           {f['reachable_states']:,}")
     print(f"  dead states                {f['dead_states']:,}")
@@ -68,6 +71,8 @@ def _given(**kwargs) -> dict:
 
 def _run_kwargs(args: argparse.Namespace) -> dict:
     """The keyword arguments every recorded run takes."""
+    from racelog.store.runs import parse_tags
+
     return _given(
         map=args.map,
         settings=args.settings,
@@ -79,6 +84,7 @@ def _run_kwargs(args: argparse.Namespace) -> dict:
         replays=args.replays,
         config=args.settings_,
         config_file=args.config,
+        tags=parse_tags(args.tag) or None,
     )
 
 
@@ -187,29 +193,147 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_runs(args: argparse.Namespace) -> int:
-    """List the runs under a recordings root."""
-    from racelog.store.runs import list_runs
+def _duration(m: dict) -> str:
+    start, end = m.get("started_at"), m.get("finished_at") or m.get("heartbeat_at")
+    if not (start and end):
+        return ""
+    return f"{(datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds():.0f} s"
 
-    runs = list_runs(args.root)
+
+def _key_config(m: dict) -> str:
+    """The few config values that tell runs apart at a glance."""
+    c = m.get("config") or {}
+    if "dqn" in c:
+        d = c["dqn"]
+        return f"{d.get('mode')} {d.get('episodes'):,} ep"
+    if "learner" in c:
+        return f"{(c.get('dataset_meta') or {}).get('recipe', '?')}"
+    if "agents" in c:
+        return f"{len(c['agents'])} agents"
+    return ""
+
+
+def cmd_runs(args: argparse.Namespace) -> int:
+    """List the runs under a recordings root: filter, sort, and the headline goal rate (the
+    run's own agent, mean over the evaluated settings)."""
+    from racelog.store.runs import find_runs, parse_tags
+
+    # racelog.api.runs without loading the learners (a quick answer over many runs)
+    runs = find_runs(
+        args.root,
+        args.kind,
+        args.status,
+        parse_tags(args.tag),
+        args.study,
+        args.since,
+        args.sort,
+        args.limit,
+    )
     if not runs:
-        print(f"no runs under {args.root}")
+        print(f"no runs under {args.root}" + (" match" if args.kind or args.tag else ""))
         return 0
-    print(f"{'run_id':<40} {'kind':<8} {'status':<12} {'episodes':>9} {'started':<20} duration")
+    head = f"{'run_id':<40} {'kind':<7} {'status':<11} {'episodes':>9} {'goal':>6}"
+    print(f"{head} {'config':<18} {'started':<19} duration  tags")
     for m in runs:
-        start, end = m.get("started_at"), m.get("finished_at") or m.get("heartbeat_at")
-        dur = ""
-        if start and end:
-            secs = (datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds()
-            dur = f"{secs:.0f} s"
         episodes = (m.get("counts") or {}).get("episodes", 0)
+        goal = (m.get("headline") or {}).get("goal_rate")
+        tags = " ".join(f"{k}={v}" for k, v in (m.get("tags") or {}).items())
         print(
-            f"{m['run_id']:<40} {m.get('kind', ''):<8} {m.get('status', ''):<12} "
-            f"{episodes:>9} {(start or '')[:19]:<20} {dur}"
+            f"{m['run_id']:<40} {m.get('kind', ''):<7} {m.get('status', ''):<11} "
+            f"{episodes:>9} {'' if goal is None else f'{goal:.4f}':>6} {_key_config(m):<18} "
+            f"{(m.get('started_at') or '')[:19]:<19} {_duration(m):>8}  {tags}".rstrip()
         )
     for m in runs:
         if m["status"] == "corrupt":
             print(f"corrupt: {m['error']}")
+    return 0
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _flat(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _success(run) -> list[tuple]:
+    from racelog.experiment.protocols import SUCCESS_COLUMNS
+
+    rows = run.sql("success_rate").to_pylist()
+    return [tuple(r[c] for c in SUCCESS_COLUMNS) for r in rows if r["phase"] == "eval"]
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    """Show one run: manifest, config, counts, agents, files and the success table."""
+    from racelog.experiment.protocols import SUCCESS_COLUMNS
+    from racelog.store.queries import format_table
+
+    run = _api().open_run(args.run, root=args.root)
+    m = run.manifest
+    print(f"run {run.run_id}: {run.kind}, {m.get('status')}, seed {run.seed}")
+    print(f"  map       {(m.get('map') or {}).get('name')}")
+    print(f"  started   {m.get('started_at')}  finished {m.get('finished_at')}")
+    print(f"  commit    {(m.get('versions') or {}).get('git_commit')}")
+    print(f"  counts    {m.get('counts')}")
+    print(f"  tags      {run.tags or '-'}")
+    print(f"  agents    {', '.join(run.agents) or '-'}")
+    files = [p for p in run.path.rglob("*") if p.is_file()]
+    size = sum(p.stat().st_size for p in files)
+    print(f"  files     {len(files)} in {run.path} ({size / 2**20:.1f} MiB)")
+    print("config:")
+    for key, value in _flat(run.config).items():
+        source = (m.get("config_sources") or {}).get(key, "")
+        print(f"  {key} = {value}" + (f"  ({source})" if source else ""))
+    rows = _success(run)
+    if rows:
+        print(format_table(SUCCESS_COLUMNS, rows))
+    return 0
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    """Two runs side by side: the config values that differ and the goal rates of the agents
+    and settings both evaluated (agents named RUN:NAME are matched by NAME)."""
+    from racelog.store.queries import format_table
+
+    a = _api().open_run(args.run_a, root=args.root)
+    b = _api().open_run(args.run_b, root=args.root)
+    ca, cb = ({"seed": r.seed} | _flat(r.config) for r in (a, b))
+    changed = [
+        (k, ca.get(k), cb.get(k)) for k in sorted(set(ca) | set(cb)) if ca.get(k) != cb.get(k)
+    ]
+    print(f"config ({a.run_id} vs {b.run_id}):")
+    print(format_table(["key", a.run_id, b.run_id], changed) if changed else "  the same")
+
+    def rates(run) -> dict:
+        return {(r[0].removeprefix(f"{run.run_id}:"), r[1]): r[3] for r in _success(run)}
+
+    ra, rb = rates(a), rates(b)
+    both = sorted(set(ra) & set(rb))
+    if both:
+        rows = [
+            (agent, s, ra[agent, s], rb[agent, s], rb[agent, s] - ra[agent, s]) for agent, s in both
+        ]
+        print("goal rate:")
+        print(format_table(["agent", "setting", a.run_id, b.run_id, "difference"], rows))
+    return 0
+
+
+def cmd_tag(args: argparse.Namespace) -> int:
+    """Add or change tags (KEY=VALUE) of a run that is not running."""
+    from racelog.store.runs import parse_tags
+
+    tags = _api().tag(args.run, parse_tags(args.tags), root=args.root)
+    print(f"run {args.run} tags: " + " ".join(f"{k}={v}" for k, v in tags.items()))
+    return 0
+
+
+def cmd_rm(args: argparse.Namespace) -> int:
+    """Remove a run that is not running: moved to ROOT/trash/ (kept), or deleted with --purge."""
+    where = _api().remove(args.run, root=args.root, purge=args.purge)
+    print(f"deleted run {args.run}" if where is None else f"moved run {args.run} to {where}")
     return 0
 
 
@@ -239,6 +363,7 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="seed of the run (0)")
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--name", help="run id to use instead of a generated one")
+    p.add_argument("--tag", action="append", metavar="KEY=VALUE", help="tag the run, repeatable")
     p.add_argument("--speed-bound", type=int, help=f"B of RV ({DEFAULT_SPEED_BOUND})")
     p.add_argument("--noise", type=float, help=f"noise probability ({NOISE_PROB})")
     _config_args(p)
@@ -456,7 +581,39 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("runs", help="list recorded runs", description=cmd_runs.__doc__)
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--kind", help="only runs of this kind (dqn, mlp, dagger, lr, lda, eval)")
+    p.add_argument("--status", help="only runs with this status (finished, interrupted, ...)")
+    p.add_argument("--tag", action="append", metavar="KEY=VALUE", help="only runs tagged so")
+    p.add_argument("--study", help="only the runs of this study")
+    p.add_argument("--since", metavar="DATE", help="only runs started since (2026-12-16)")
+    p.add_argument(
+        "--sort", default="started", help="started, run_id, kind, status, episodes or goal"
+    )
+    p.add_argument("--limit", type=int, help="at most this many runs")
     p.set_defaults(func=cmd_runs)
+
+    p = sub.add_parser("show", help="one run in full", description=cmd_show.__doc__)
+    p.add_argument("run", help="run id")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.set_defaults(func=cmd_show)
+
+    p = sub.add_parser("diff", help="two runs side by side", description=cmd_diff.__doc__)
+    p.add_argument("run_a", help="run id")
+    p.add_argument("run_b", help="run id")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.set_defaults(func=cmd_diff)
+
+    p = sub.add_parser("tag", help="tag a run", description=cmd_tag.__doc__)
+    p.add_argument("run", help="run id")
+    p.add_argument("tags", nargs="+", metavar="KEY=VALUE")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.set_defaults(func=cmd_tag)
+
+    p = sub.add_parser("rm", help="remove a run (to ROOT/trash)", description=cmd_rm.__doc__)
+    p.add_argument("run", help="run id")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--purge", action="store_true", help="delete it instead of moving it")
+    p.set_defaults(func=cmd_rm)
 
     p = sub.add_parser(
         "query", help="run a DuckDB query over recorded runs", description=cmd_query.__doc__

@@ -171,7 +171,11 @@ def _evaluate_into(
         run_evaluation(track, agents, cfg, rec, progress=bar.update)
     rec.flush()
     rows = query_rows("success_rate", rec.root, [rec.run_id])
-    return [{c: r[c] for c in SUCCESS_COLUMNS} for r in rows if r["phase"] == "eval"]
+    success = [{c: r[c] for c in SUCCESS_COLUMNS} for r in rows if r["phase"] == "eval"]
+    first = agents[0].name  # the run's own agent (best) or the first one evaluated
+    mine = [r["goal_rate"] for r in success if r["agent"] == first]
+    rec.note(headline={"agent": first, "goal_rate": sum(mine) / len(mine)})
+    return success
 
 
 def _write_replays(rec: Recorder, track: Track, k: int) -> list[Path]:
@@ -219,6 +223,7 @@ def evaluate(
     replays: int = 0,
     root: str | Path = "recordings",
     name: str | None = None,
+    tags: dict[str, str] | None = None,
     config: Config = None,
     config_file: str | Path | None = None,
     progress: bool = True,
@@ -247,7 +252,7 @@ def evaluate(
         "speed_bound": speed_bound,
         "noise_prob": noise,
     }
-    with Recorder(root, "eval", run_config, seed, track, name=name) as rec:
+    with Recorder(root, "eval", run_config, seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
         result = RunResult(rec.run_id, rec.path, "eval")
         result.success = _evaluate_into(rec, track, resolved, cfg, progress)
@@ -272,6 +277,7 @@ def record_dqn(
     noise: float | None = None,
     root: str | Path = "recordings",
     name: str | None = None,
+    tags: dict[str, str] | None = None,
     config: Config = None,
     config_file: str | Path | None = None,
     progress: bool = True,
@@ -322,7 +328,7 @@ def record_dqn(
             "agents": ["best", "final", "expert", "optimal"],
         },
     }
-    with Recorder(root, "dqn", run_config, seed, track, name=name) as rec:
+    with Recorder(root, "dqn", run_config, seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
         trainer = DQNTrainer(track, cfg)
         with _bar(cfg.episodes, f"dqn {cfg.mode}", "ep", progress) as bar:
@@ -438,6 +444,7 @@ def record_imitation(
     noise: float = NOISE_PROB,
     root: str | Path = "recordings",
     name: str | None = None,
+    tags: dict[str, str] | None = None,
     config: Config = None,
     config_file: str | Path | None = None,
     progress: bool = True,
@@ -503,7 +510,7 @@ def record_imitation(
         "validation": {"episodes": opts.validation_episodes, "seed": val_cfg.seed},
         "eval": {"settings": list(eval_cfg.settings), "episodes": eval_episodes},
     }
-    with Recorder(root, learner, run_config, seed, track, name=name) as rec:
+    with Recorder(root, learner, run_config, seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
         result = RunResult(rec.run_id, rec.path, learner, notes=notes)
         agents_dir = rec.path / "agents"

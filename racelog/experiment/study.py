@@ -144,9 +144,9 @@ def command_line(function: str, kwargs: dict[str, Any]) -> list[str]:
         if key in REPEATED:
             for v in value:
                 argv += [REPEATED[key], v]
-        elif key == "config":
+        elif key in ("config", "tags"):
             for k, v in value.items():
-                argv += ["--set", f"{k}={v}"]
+                argv += ["--set" if key == "config" else "--tag", f"{k}={v}"]
         else:
             argv += [f"--{key.replace('_', '-')}", str(value)]
     return argv
@@ -174,6 +174,7 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
     b = cfg.budgets()
     root = str(Path(cfg.root).resolve())
     common = {"map": cfg.map, "seed": cfg.seed, "root": root}
+    tagged = {"tags": {"study": study_id}}
     quiet = {"progress": False}
     jobs = []
     for recipe in RECIPES:
@@ -186,7 +187,8 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
         kwargs["config"] = cfg.settings_for(("dqn", "eval"))
         # from NS starts the agent learns to stand still and episodes run to the cap
         cost = 40.0 if mode.startswith("NS") else 15.0
-        jobs.append(Job(f"dqn-{mode}", "record_dqn", kwargs | common | quiet, run_id, cost=cost))
+        kwargs |= common | tagged | quiet
+        jobs.append(Job(f"dqn-{mode}", "record_dqn", kwargs, run_id, cost=cost))
     for learner in IMITATION:
         for recipe in RECIPES:
             run_id = f"{study_id}-{learner}-{recipe}"
@@ -203,7 +205,8 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
                 "config": cfg.settings_for(("bc", "dagger", "linear", "eval")),
             }
             cost = {"lr": 1.0, "lda": 0.5, "mlp": 3.0, "dagger": 8.0}[learner]
-            job = Job(f"{learner}-{recipe}", "record_imitation", kwargs | common | quiet, run_id)
+            kwargs |= common | tagged | quiet
+            job = Job(f"{learner}-{recipe}", "record_imitation", kwargs, run_id)
             job.needs, job.cost = [f"dataset-{recipe}"], cost
             jobs.append(job)
     return jobs
@@ -222,8 +225,14 @@ def candidates(jobs: list[Job]) -> dict[str, str]:
 
 
 def eval_job(
-    cfg: StudyConfig, name: str, run_id: str, agents: dict[str, str], seed: int, episodes: int
+    cfg: StudyConfig,
+    study_id: str,
+    name: str,
+    agents: dict[str, str],
+    seed: int,
+    episodes: int,
 ) -> Job:
+    run_id = f"{study_id}-{name}"
     specs = [spec if label == spec else f"{label}={spec}" for label, spec in agents.items()]
     kwargs = {
         "agents": specs,
@@ -232,6 +241,7 @@ def eval_job(
         "episodes": episodes,
         "root": str(Path(cfg.root).resolve()),
         "name": run_id,
+        "tags": {"study": study_id},
         "config": cfg.settings_for(("eval",)),
         "progress": False,
     }
@@ -425,9 +435,8 @@ def run_study(study: Study, backend, progress=None) -> None:
         )
     val_run = f"{study.study_id}-validation"
     cands = candidates(jobs)
-    val = eval_job(
-        cfg, "validation", val_run, cands, cfg.seed + VALIDATION_SEED_OFFSET, b.val_episodes
-    )
+    seed = cfg.seed + VALIDATION_SEED_OFFSET
+    val = eval_job(cfg, study.study_id, "validation", cands, seed, b.val_episodes)
     if run_jobs(study, [val], backend, progress):
         study.finish("failed")
         raise RacelogError(
@@ -441,7 +450,7 @@ def run_study(study: Study, backend, progress=None) -> None:
     study.save()
     agents = {m: p["agent"] for m, p in picks.items()} | {"expert": "expert", "optimal": "optimal"}
     eval_run = f"{study.study_id}-eval"
-    final = eval_job(cfg, "eval", eval_run, agents, cfg.seed, b.eval_episodes)
+    final = eval_job(cfg, study.study_id, "eval", agents, cfg.seed, b.eval_episodes)
     if run_jobs(study, [final], backend, progress):
         study.finish("failed")
         raise RacelogError(

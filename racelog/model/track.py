@@ -168,3 +168,21 @@ def load_map(name_or_path: str | os.PathLike) -> Track:
         raise MapError(f"{path}:1:1: cannot read map: {exc}") from None
     name = path.stem if path.parent.resolve() in {d.resolve() for d in map_dirs()} else str(path)
     return parse_map(text, name=name)
+
+
+def map_summaries() -> list[dict]:
+    """The shipped maps with their sizes and cell counts."""
+    out = []
+    for name in shipped_maps():
+        t = load_map(name)
+        out.append(
+            {
+                "name": name,
+                "height": t.height,
+                "width": t.width,
+                "start": len(t.start_cells),
+                "goal": len(t.goal_cells),
+                "free": len(t.spawn_cells),
+            }
+        )
+    return out

@@ -31,6 +31,7 @@ import numpy as np
 
 from racelog.errors import RacelogError
 from racelog.store.runs import (
+    check_tags,
     json_default,
     new_run_id,
     now_iso,
@@ -61,7 +62,9 @@ class Recorder:
         flush_seconds: float = 2.0,
         max_rows: int = 131_072,
         argv: list[str] | None = None,
+        tags: dict[str, str] | None = None,
     ):
+        tags = check_tags(tags or {})
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.run_id = validate_name(name) if name else new_run_id(kind)
@@ -94,6 +97,7 @@ class Recorder:
             "heartbeat_at": now_iso(),
             "counts": self.counts,
             "flush_seconds": flush_seconds,
+            "tags": tags,
         }
         self._manifest_lock = threading.Lock()
         self._files = PartWriter(self.path)

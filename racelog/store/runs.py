@@ -194,3 +194,114 @@ def run_track(manifest: dict[str, Any]):
             f"the one found now (sha256 {info['sha256'][:12]})"
         )
     return track
+
+
+# -- finding, tagging and removing runs ------------------------------------------------------
+TAG_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,39}$")
+SORT_KEYS = ("started", "run_id", "kind", "status", "episodes", "goal")
+
+
+def check_tags(tags: dict[str, str]) -> dict[str, str]:
+    """Tags are short names and values: what filters and tables show."""
+    for key, value in tags.items():
+        if not TAG_RE.match(str(key)) or not 0 < len(str(value)) <= 80:
+            raise RacelogError(
+                f"invalid tag {key}={value}: a key of letters, digits, '.', '_' or '-' "
+                "and a value of 1-80 characters"
+            )
+    return {str(k): str(v) for k, v in tags.items()}
+
+
+def parse_tags(items: list[str] | None) -> dict[str, str]:
+    """``["team=a", "try=3"]`` as a dict; one clear error for a malformed one."""
+    out = {}
+    for item in items or []:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise RacelogError(f"a tag is KEY=VALUE, got {item!r}")
+        out[key.strip()] = value.strip()
+    return check_tags(out)
+
+
+def select_runs(
+    runs: list[dict[str, Any]],
+    kind: str | None = None,
+    status: str | None = None,
+    tags: dict[str, str] | None = None,
+    since: str | None = None,
+    sort: str = "started",
+    limit: int | None = None,
+) -> list[dict[str, Any]]:
+    """The runs matching every filter, sorted (``goal`` and ``episodes`` highest first)."""
+    if sort not in SORT_KEYS:
+        raise RacelogError(f"unknown sort key {sort!r}: use {', '.join(SORT_KEYS)}")
+    if since is not None:
+        try:
+            since = datetime.fromisoformat(since).isoformat()[: len(since)]
+        except ValueError:
+            raise RacelogError(f"--since takes a date like 2026-12-16, got {since!r}") from None
+    out = [
+        m
+        for m in runs
+        if (kind is None or m.get("kind") == kind)
+        and (status is None or m.get("status") == status)
+        and all((m.get("tags") or {}).get(k) == v for k, v in (tags or {}).items())
+        and (since is None or (m.get("started_at") or "") >= since)
+    ]
+    keys = {
+        "started": lambda m: (m.get("started_at") or "", m["run_id"]),
+        "run_id": lambda m: m["run_id"],
+        "kind": lambda m: (m.get("kind") or "", m["run_id"]),
+        "status": lambda m: (m.get("status") or "", m["run_id"]),
+        "episodes": lambda m: -((m.get("counts") or {}).get("episodes") or 0),
+        "goal": lambda m: -(m.get("headline") or {}).get("goal_rate", -1.0),
+    }
+    out.sort(key=keys[sort])
+    return out if limit is None else out[: max(limit, 0)]
+
+
+def find_runs(
+    root: str | os.PathLike,
+    kind: str | None = None,
+    status: str | None = None,
+    tags: dict[str, str] | None = None,
+    study: str | None = None,
+    since: str | None = None,
+    sort: str = "started",
+    limit: int | None = None,
+) -> list[dict[str, Any]]:
+    """The runs under root matching every filter (``study``: its runs), sorted."""
+    tags = dict(tags or {}) | ({"study": study} if study else {})
+    return select_runs(list_runs(root), kind, status, tags, since, sort, limit)
+
+
+def _writable(root: str | os.PathLike, run_id: str) -> tuple[Path, dict[str, Any]]:
+    """A run that no process is writing, and its manifest."""
+    path = find_run(root, run_id)
+    manifest = read_manifest(path / "run.json")
+    if effective_status(manifest) == "running":
+        raise RacelogError(f"run {run_id} is running (pid {manifest.get('pid')}); wait for it")
+    return path, manifest
+
+
+def tag_run(root: str | os.PathLike, run_id: str, tags: dict[str, str]) -> dict[str, str]:
+    """Add (or change) tags of a finished run; its tags afterwards."""
+    path, manifest = _writable(root, run_id)
+    manifest["tags"] = (manifest.get("tags") or {}) | check_tags(tags)
+    write_atomic(path / "run.json", json.dumps(manifest, indent=2, default=json_default).encode())
+    return manifest["tags"]
+
+
+def remove_run(root: str | os.PathLike, run_id: str, purge: bool = False) -> Path | None:
+    """Move a run that is not running to ROOT/trash/ (or delete it with ``purge``)."""
+    import shutil
+
+    path, _ = _writable(root, run_id)
+    if purge:
+        shutil.rmtree(path)
+        return None
+    trash = Path(root) / "trash"
+    trash.mkdir(exist_ok=True)
+    target = trash / f"{run_id}.{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
+    path.rename(target)
+    return target

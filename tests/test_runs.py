@@ -1,0 +1,87 @@
+"""Finding runs: filters, sorting, tags, show, diff and rm, as a user types them."""
+
+import json
+
+import pytest
+
+import racelog
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    for name, seed, tags in (("e1", 1, {"try": "1"}), ("e2", 2, {"try": "2"})):
+        racelog.evaluate(
+            ["expert", "random"],
+            map="barto-small",
+            episodes=40,
+            settings="NS-ZV-N",
+            seed=seed,
+            root=root,
+            name=name,
+            tags=tags,
+            progress=False,
+        )
+    return root
+
+
+def _ids(stdout: str) -> list[str]:
+    return [line.split()[0] for line in stdout.splitlines()[1:] if not line.startswith("corrupt")]
+
+
+def test_runs_filter_sort_and_show_tags_and_headline(root, cli):
+    p = cli("runs", "--root", root)
+    assert p.returncode == 0 and _ids(p.stdout) == ["e1", "e2"]
+    assert "try=1" in p.stdout and "goal" in p.stdout.splitlines()[0]
+    assert _ids(cli("runs", "--root", root, "--tag", "try=2").stdout) == ["e2"]
+    assert _ids(cli("runs", "--root", root, "--kind", "dqn").stdout) == []
+    assert _ids(cli("runs", "--root", root, "--sort", "run_id", "--limit", "1").stdout) == ["e1"]
+    assert _ids(cli("runs", "--root", root, "--since", "2999-01-01").stdout) == []
+    by_goal = [m["run_id"] for m in racelog.runs(root, sort="goal")]
+    goals = [m["headline"]["goal_rate"] for m in racelog.runs(root, sort="goal")]
+    assert goals == sorted(goals, reverse=True) and set(by_goal) == {"e1", "e2"}
+    expert = racelog.open_run("e1", root=root).sql(
+        "SELECT avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) AS g FROM episodes "
+        "WHERE agent = 'expert'"
+    )
+    assert racelog.open_run("e1", root=root).manifest["headline"] == {
+        "agent": "expert",
+        "goal_rate": expert.column("g")[0].as_py(),
+    }
+    bad = cli("runs", "--root", root, "--sort", "colour")
+    assert bad.returncode == 2 and "unknown sort key 'colour'" in bad.stderr
+
+
+def test_show_and_diff(root, cli):
+    p = cli("show", "e1", "--root", root)
+    assert p.returncode == 0 and "run e1: eval, finished, seed 1" in p.stdout
+    assert "episodes = 40" in p.stdout and "expert  NS-ZV-N" in p.stdout
+    d = cli("diff", "e1", "e2", "--root", root)
+    assert d.returncode == 0
+    assert any(line.split()[:3] == ["seed", "1", "2"] for line in d.stdout.splitlines())
+    assert any(line.split()[:2] == ["expert", "NS-ZV-N"] for line in d.stdout.splitlines())
+    missing = cli("show", "nope", "--root", root)
+    assert missing.returncode == 2 and "no run 'nope'" in missing.stderr
+
+
+def test_tag_and_rm(tmp_path, root, cli):
+    import shutil
+
+    mine = tmp_path / "mine"
+    shutil.copytree(root, mine)
+    assert cli("tag", "e1", "team=a", "--root", mine).returncode == 0
+    assert json.loads((mine / "e1" / "run.json").read_text())["tags"] == {"try": "1", "team": "a"}
+    bad = cli("tag", "e1", "no-equals", "--root", mine)
+    assert bad.returncode == 2 and "a tag is KEY=VALUE" in bad.stderr
+    p = cli("rm", "e2", "--root", mine)
+    assert p.returncode == 0 and "moved run e2 to" in p.stdout
+    assert _ids(cli("runs", "--root", mine).stdout) == ["e1"]
+    assert list((mine / "trash").glob("e2.*/run.json"))
+    assert cli("rm", "e1", "--purge", "--root", mine).returncode == 0
+    assert not (mine / "e1").exists()
+    (mine / "live").mkdir()  # a run whose process is alive is left alone
+    manifest = json.loads((root / "e1" / "run.json").read_text())
+    manifest |= {"run_id": "live", "status": "running", "pid": __import__("os").getpid()}
+    (mine / "live" / "run.json").write_text(json.dumps(manifest))
+    p = cli("rm", "live", "--root", mine)
+    assert p.returncode == 2 and "is running" in p.stderr and (mine / "live").exists()
