@@ -291,6 +291,7 @@ def record_dqn(
     import torch
 
     from racelog.learners.dqn import DQNConfig, DQNTrainer
+    from racelog.learners.rewards import SHAPINGS
 
     torch.set_num_threads(1)
     given = {
@@ -313,6 +314,8 @@ def record_dqn(
     if setting.random_velocity or len(cfg.mode.split("-")) != 2:
         raise RacelogError(f"unknown mode {cfg.mode!r}: use {', '.join(TRAIN_MODES)}")
     cfg.mode = setting.name.replace("-ZV", "")
+    if cfg.shaping not in SHAPINGS:
+        raise RacelogError(f"unknown shaping {cfg.shaping!r}: use {', '.join(SHAPINGS)}")
     track = load_map(map)
     _check_model(track, cfg.speed_bound, cfg.noise_prob)
     seed = cfg.seed

@@ -36,6 +36,7 @@ import torch
 
 from racelog.agents.networks import QNetwork, input_scale
 from racelog.configs import setting
+from racelog.learners.rewards import TrainingReward
 from racelog.model.features import N_FEATURES, FeatureTable
 from racelog.model.physics import (
     GAMMA,
@@ -74,6 +75,14 @@ class DQNConfig:
     )
     best_window: int = setting(100, "training episodes in the window that picks `best`")
     q_init: float = setting(0.0, "initial bias of the output layer (optimistic if > 0)")
+    reward_goal: float = setting(100.0, "training reward of reaching the goal (the paper: 100)")
+    reward_crash: float = setting(-50.0, "training reward of a crash (the paper: -50)")
+    reward_step: float = setting(0.0, "training reward of any other move (the paper: 0)")
+    reward_rest: float = setting(0.0, "added to the training reward of a move ending at rest")
+    shaping: str = setting(
+        "none", "potential-based shaping from the exact oracle: none, distance or goal_prob"
+    )
+    shaping_scale: float = setting(1.0, "factor of the shaping potential")
     noise_prob: float = setting(NOISE_PROB, "probability that the acceleration is not applied")
     speed_bound: int = setting(DEFAULT_SPEED_BOUND, "B of random-velocity starts")
 
@@ -255,6 +264,7 @@ class DQNTrainer:
         self._layers = _layers(self.q), _layers(self.target)
         self._grads = views_like(self.opt.grad, [p.shape for p in self.q.parameters()])
         self.buffer = ReplayBuffer(cfg.buffer_size)
+        self.reward = TrainingReward(track, cfg)
         self.loss_sum, self.loss_n, self.learning_steps = 0.0, 0, 0
 
     def learn(self) -> None:
@@ -291,6 +301,7 @@ class DQNTrainer:
         episode = np.arange(n_envs)
         steps = np.zeros(n_envs, dtype=np.int64)
         idle = np.zeros(n_envs, dtype=np.int64)  # consecutive steps at rest on one cell
+        train_return = np.zeros(n_envs)  # each slot's undiscounted training reward so far
         active = np.ones(n_envs, dtype=bool)
         launched, done_count, transitions, pending, goals = n_envs, 0, 0, 0, 0
         eps = cfg.eps_start
@@ -314,8 +325,11 @@ class DQNTrainer:
                 nxt = res.states
                 terminal = res.outcome != RUNNING
                 observed[idx] = self._observe(nxt)
+                reward = res.reward if self.reward.is_paper else self.reward(s, nxt, res.outcome)
+                if not self.reward.is_paper:
+                    train_return[idx] += reward
                 self.buffer.add(
-                    obs, actions, res.reward, observed[idx], np.where(terminal, 0.0, cfg.gamma)
+                    obs, actions, reward, observed[idx], np.where(terminal, 0.0, cfg.gamma)
                 )
                 if recorder is not None:
                     recorder.moves(
@@ -379,11 +393,13 @@ class DQNTrainer:
                     means.append(window.mean)
                 if recorder is not None:
                     index = np.arange(done_count - len(disc) + 1, done_count + 1)
+                    extra = {} if self.reward.is_paper else {"train_reward": train_return[fin]}
                     recorder.metrics(
                         agent_name,
                         index,
                         epsilon=np.array(epsilons),
                         mean_return_100=np.array(means),
+                        **extra,
                     )
                     now = time.perf_counter()
                     if now - t_rate >= 2.0:
@@ -394,6 +410,7 @@ class DQNTrainer:
                         rate = n_rate / (now - t_rate)
                         recorder.metrics(agent_name, done_count, steps_per_second=rate, **extra)
                         t_rate, n_rate = now, 0
+                train_return[fin] = 0.0
                 if progress is not None:
                     progress(len(fin), eps, means[-1], sum(recent_goals) / len(recent_goals))
                 # Start new episodes in the freed slots while the budget lasts.
