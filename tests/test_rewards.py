@@ -95,3 +95,19 @@ def test_a_shaped_run_records_the_papers_reward_and_its_own(tmp_path, cli):
     )
     bad = cli("record", "dqn", "--set", "shaping=magic", "--root", tmp_path)
     assert bad.returncode == 2 and "unknown shaping 'magic'" in bad.stderr
+
+
+def test_value_shaping_pays_nothing_along_an_optimal_race_and_charges_standing_still():
+    r = TrainingReward(SMALL, DQNConfig(shaping="value"))
+    oracle, sim = oracle_for(SMALL, 5, 0.1), Simulator(SMALL)
+    state = np.array([[int(SMALL.start_cells[0][0]), int(SMALL.start_cells[0][1]), 0, 0]])
+    d = int(oracle.steps_to_goal(state)[0])
+    idle = r(state, state, np.array([RUNNING]))[0]
+    assert idle == pytest.approx(-0.01 * 100 * 0.99 ** (d - 1))
+    total = 0.0
+    for _ in range(d):
+        res = sim.step(state, oracle.expert_actions(state))
+        total += r(state, res.states, res.outcome)[0] - (100.0 if res.outcome[0] else 0.0)
+        state = res.states
+    # each running move 0, the goal move gives back Phi = 100 of its last state
+    assert res.outcome[0] == GOAL_REACHED and total == pytest.approx(-100.0)

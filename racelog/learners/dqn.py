@@ -80,7 +80,7 @@ class DQNConfig:
     reward_step: float = setting(0.0, "training reward of any other move (the paper: 0)")
     reward_rest: float = setting(0.0, "added to the training reward of a move ending at rest")
     shaping: str = setting(
-        "none", "potential-based shaping from the exact oracle: none, distance or goal_prob"
+        "none", "potential-based shaping from the exact oracle: none, distance, value, goal_prob"
     )
     shaping_scale: float = setting(1.0, "factor of the shaping potential")
     noise_prob: float = setting(NOISE_PROB, "probability that the acceleration is not applied")

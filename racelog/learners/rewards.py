@@ -4,9 +4,13 @@ By default it is the paper's: +100 goal, -50 crash, 0 otherwise. Options (``DQNC
 other goal, crash and step rewards; a penalty for a move that leaves the car at rest
 (v' = 0); and potential-based shaping F = gamma * Phi(s') - Phi(s) with Phi(terminal) = 0,
 which leaves the optimal policies unchanged (Ng, Harada and Russell 1999). Phi comes from
-the exact oracle: ``distance`` is minus the deterministic number of moves to the goal (a
-state with no path counts as one move more than the farthest one), ``goal_prob`` is 100
-times the maximal goal probability under noise; ``shaping_scale`` multiplies either.
+the exact oracle: ``distance`` is minus the deterministic number of moves d to the goal (a
+state with no path counts as one move more than the farthest one), ``value`` is the
+deterministic optimal value 100 * gamma^(d - 1) of the goal reward (0 without a path), and
+``goal_prob`` is 100 times the maximal goal probability under noise; ``shaping_scale``
+multiplies each. With ``distance`` a crash far from the goal and standing still earn a
+shaping bonus (Phi rises to 0 at the end, and gamma shrinks a negative Phi); ``value`` and
+``goal_prob`` make both cost.
 Evaluation, recorded rewards and returns, and the `best` window stay in the paper's reward.
 """
 
@@ -19,7 +23,7 @@ from racelog.model.physics import REWARD_CRASH, REWARD_GOAL, REWARD_STEP, RUNNIN
 from racelog.model.planning import UNREACHABLE
 from racelog.model.track import Track
 
-SHAPINGS = ("none", "distance", "goal_prob")
+SHAPINGS = ("none", "distance", "value", "goal_prob")
 
 
 class TrainingReward:
@@ -37,7 +41,8 @@ class TrainingReward:
         self.oracle, self.potential = None, None
         if self.shaping != "none":
             self.oracle = oracle_for(track, cfg.speed_bound, cfg.noise_prob)
-            self.potential = cfg.shaping_scale * _potentials(self.oracle, self.shaping)
+            potential = _potentials(self.oracle, self.shaping, cfg.gamma)
+            self.potential = cfg.shaping_scale * potential
 
     def phi(self, states: np.ndarray) -> np.ndarray:
         """Phi of running states (0 for a state the oracle does not hold)."""
@@ -56,11 +61,13 @@ class TrainingReward:
         return reward
 
 
-def _potentials(oracle, shaping: str) -> np.ndarray:
+def _potentials(oracle, shaping: str, gamma: float) -> np.ndarray:
     """Phi over the oracle's states."""
     if shaping == "goal_prob":
         return 100.0 * oracle.goal_prob.astype(np.float64)
     steps = oracle.steps.astype(np.float64)
     finite = steps < UNREACHABLE
+    if shaping == "value":
+        return np.where(finite, REWARD_GOAL * gamma ** (np.where(finite, steps, 1) - 1), 0.0)
     far = steps[finite].max() + 1 if finite.any() else 1.0
     return -np.where(finite, steps, far)
