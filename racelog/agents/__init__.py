@@ -1,0 +1,2 @@
+"""Agents and their evaluation: policies, networks, saved agents, the one batched rollout
+and the paper's evaluation protocol."""

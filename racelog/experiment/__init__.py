@@ -1,0 +1,1 @@
+"""Experiments: what one run does (protocols) and the whole study as jobs."""

@@ -1,0 +1,1 @@
+"""What people look at: replays (rerun .rrd files) and the study report."""
