@@ -1,4 +1,5 @@
 import os
+import signal
 import subprocess
 import sys
 
@@ -41,6 +42,12 @@ def run_cli(*args, home=None, **kw) -> subprocess.CompletedProcess:
     return subprocess.run(
         [*RACELOG, *map(str, args)], capture_output=True, text=True, env=env, **kw
     )
+
+
+def interruptible() -> None:
+    """For a child that a test stops with SIGINT: a shell that started the tests in the
+    background leaves SIGINT ignored, and Python then never raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 @pytest.fixture

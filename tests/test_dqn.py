@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from conftest import interruptible
 
 from racelog.agents.networks import QNetwork
 from racelog.learners.dqn import BestWindow, DQNConfig, DQNTrainer, ReplayBuffer
@@ -221,6 +222,7 @@ def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=interruptible,
     )
     deadline = time.time() + 120
     while not list((tmp_path / "cc").glob("run-*.mcap")) if (tmp_path / "cc").exists() else True:

@@ -10,7 +10,7 @@ from pathlib import Path
 import duckdb
 import numpy as np
 import pytest
-from conftest import SETTINGS  # noqa: E402
+from conftest import SETTINGS, interruptible
 from hypothesis import given
 from hypothesis import strategies as st
 from mcap.reader import make_reader
@@ -175,7 +175,7 @@ WRITER = textwrap.dedent("""
 
 
 def _start_writer(root: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(root)])
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(root)], preexec_fn=interruptible)
     deadline = time.time() + 60
     while len(list((root / "victim").glob("run-*.mcap"))) < 3:
         assert time.time() < deadline and proc.poll() is None
