@@ -29,6 +29,7 @@ from racelog.experiment.protocols import (
     record_imitation,
 )
 from racelog.experiment.study import StudyResult, study
+from racelog.experiment.sweep import SweepResult, sweep
 from racelog.model.oracles import map_facts
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND
@@ -64,6 +65,8 @@ __all__ = [
     "report",
     "runs",
     "study",
+    "sweep",
+    "SweepResult",
     "tag",
 ]
 

@@ -186,6 +186,31 @@ def cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Train a grid of config values at several seeds, each trial a recorded run evaluated on
+    the metric's setting, then the table: per grid point the mean of the metric (the `best`
+    agent's goal rate) over the seeds with its 95% t-interval."""
+    result = _api().sweep(
+        args.learner,
+        grid=args.grid,
+        seeds=args.seeds,
+        episodes=args.episodes,
+        eval_episodes=args.eval_episodes,
+        metric=args.metric,
+        map=args.map,
+        mode=args.mode,
+        root=args.root,
+        name=args.name,
+        jobs=args.jobs,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        resume=args.resume,
+        argv=args.argv,
+    )
+    print(result.text())
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """Write a finished study's report: report.md, report.json and PNG figures, every number
     from the SQL in queries/ over its recorded runs."""
@@ -341,7 +366,8 @@ def cmd_query(args: argparse.Namespace) -> int:
     """Run a query from queries/ (or SQL text) over a recordings root."""
     from racelog.store.queries import format_table, run_query
 
-    columns, rows = run_query(args.name, args.root, args.run)
+    variables = {"sweep": args.sweep} if args.sweep else None
+    columns, rows = run_query(args.name, args.root, args.run, variables=variables)
     if args.format == "csv":
         writer = csv.writer(sys.stdout)
         writer.writerow(columns)
@@ -566,6 +592,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser(
+        "sweep", help="a grid of config values x seeds, tabulated", description=cmd_sweep.__doc__
+    )
+    p.add_argument("learner", nargs="?", default="dqn", help="dqn (the one learner swept)")
+    p.add_argument(
+        "--grid",
+        action="append",
+        metavar="KEY=V1,V2",
+        help="config values to try, repeatable (e.g. learning_rate=2.5e-4,5e-4)",
+    )
+    p.add_argument("--seeds", default="0", help="seeds of every grid point: 0-3 or 0,2,5 (0)")
+    p.add_argument("--episodes", type=int, default=100_000, help="training episodes (100000)")
+    p.add_argument(
+        "--eval-episodes", type=int, default=2000, help="metric episodes per trial (2000)"
+    )
+    p.add_argument("--metric", default="NS-ZV-N", help="evaluation setting scored (NS-ZV-N)")
+    p.add_argument("--mode", default="RS-N", help="training mode (RS-N)")
+    p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--name", help="sweep id to use instead of a generated one")
+    p.add_argument("--jobs", type=int, help="trials in parallel (local: CPU count; ray: its CPUs)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local or ray")
+    p.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--resume", metavar="SWEEP_ID", help="run the trials a stopped sweep misses")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser(
         "config", help="a learner's settable config as TOML", description=cmd_config.__doc__
     )
     p.add_argument("learner", help="dqn, mlp, dagger, lr, lda, eval or study")
@@ -625,6 +677,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--run", action="append", help="restrict to this run id (repeatable)")
+    p.add_argument("--sweep", help="the sweep the query 'sweep' tabulates (default: all)")
     p.add_argument("--format", choices=("table", "csv", "json"), default="table")
     p.set_defaults(func=cmd_query)
     return parser

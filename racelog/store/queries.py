@@ -40,8 +40,13 @@ def sql_text(name: str, where: str | None = None) -> str:
     return text.replace("{where}", f"({where})" if where else "true")
 
 
-def connect(root: str | os.PathLike, runs: list[str] | None = None) -> duckdb.DuckDBPyConnection:
-    """A DuckDB connection with the views runs, episodes, steps, metrics over ``root``."""
+def connect(
+    root: str | os.PathLike,
+    runs: list[str] | None = None,
+    variables: dict[str, Any] | None = None,
+) -> duckdb.DuckDBPyConnection:
+    """A DuckDB connection with the views runs, episodes, steps, metrics over ``root``;
+    ``variables`` become DuckDB variables ``racelog_NAME`` (``getvariable`` in queries)."""
     root = Path(root)
     for run in runs or []:
         if not (root / run / "run.json").is_file():
@@ -53,6 +58,8 @@ def connect(root: str | os.PathLike, runs: list[str] | None = None) -> duckdb.Du
     try:
         con.execute("SET file_search_path = ?", [str(root.resolve())])
         con.execute("SET VARIABLE racelog_runs = ?", [runs])
+        for name, value in (variables or {}).items():
+            con.execute(f"SET VARIABLE racelog_{_checked(name)} = ?", [value])
         con.execute(sql_text("views"))
     except duckdb.Error as exc:
         con.close()
@@ -60,10 +67,16 @@ def connect(root: str | os.PathLike, runs: list[str] | None = None) -> duckdb.Du
     return con
 
 
-def _fetch(name_or_sql, root, runs, params, where, fetch):
+def _checked(name: str) -> str:
+    if not _NAME.fullmatch(name):
+        raise RacelogError(f"invalid query variable {name!r}")
+    return name
+
+
+def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None):
     """Run a named query or SQL text over the runs and ``fetch`` from its result."""
     sql = sql_text(name_or_sql, where) if _NAME.fullmatch(name_or_sql) else name_or_sql
-    con = connect(root, runs)
+    con = connect(root, runs, variables)
     try:
         return fetch(con.sql(sql, params=params) if params else con.sql(sql))
     except duckdb.Error as exc:
@@ -78,13 +91,14 @@ def run_query(
     runs: list[str] | None = None,
     params: dict[str, Any] | None = None,
     where: str | None = None,
+    variables: dict[str, Any] | None = None,
 ) -> tuple[list[str], list[tuple]]:
     """Run a named query (queries/NAME.sql) or SQL text; returns (columns, rows)."""
 
     def rows(rel):
         return ([] if rel is None else rel.columns), ([] if rel is None else rel.fetchall())
 
-    return _fetch(name_or_sql, root, runs, params, where, rows)
+    return _fetch(name_or_sql, root, runs, params, where, rows, variables)
 
 
 def query_rows(

@@ -15,21 +15,31 @@ from racelog.errors import RacelogError
 from racelog.store.runs import now_iso, read_manifest, validate_name, versions, write_atomic
 
 
-def new_study_id() -> str:
-    return f"study-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+def new_study_id(prefix: str = "study") -> str:
+    return f"{prefix}-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
 
 
-def study_dir(root: str | os.PathLike, study_id: str) -> Path:
-    return Path(root) / "studies" / study_id
+MANIFESTS = {"studies": "study.json", "sweeps": "sweep.json"}  # folder -> manifest file
+
+
+def study_dir(root: str | os.PathLike, study_id: str, folder: str = "studies") -> Path:
+    return Path(root) / folder / study_id
 
 
 class Study:
-    """A study's manifest and folder."""
+    """A study's (or a sweep's) manifest and folder: its jobs, their status, its results."""
 
-    def __init__(self, root: str | os.PathLike, study_id: str, manifest: dict[str, Any]) -> None:
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        study_id: str,
+        manifest: dict[str, Any],
+        folder: str = "studies",
+    ) -> None:
         self.root = Path(root)
         self.study_id = study_id
-        self.dir = study_dir(root, study_id)
+        self.dir = study_dir(root, study_id, folder)
+        self.file = self.dir / MANIFESTS[folder]
         self.manifest = manifest
 
     @classmethod
@@ -40,9 +50,11 @@ class Study:
         seed: int,
         argv: list[str],
         name: str | None = None,
+        folder: str = "studies",
     ) -> Study:
-        study_id = validate_name(name) if name else new_study_id()
-        path = study_dir(root, study_id)
+        prefix = "study" if folder == "studies" else "sweep"
+        study_id = validate_name(name) if name else new_study_id(prefix)
+        path = study_dir(root, study_id, folder)
         if path.exists():
             raise RacelogError(f"study {study_id!r} already exists in {path.parent}")
         path.mkdir(parents=True)
@@ -62,28 +74,27 @@ class Study:
             "validation_run": None,
             "eval_run": None,
         }
-        study = cls(root, study_id, manifest)
+        study = cls(root, study_id, manifest, folder)
         study.save()
         return study
 
     @classmethod
-    def load(cls, root: str | os.PathLike, study_id: str) -> Study:
-        path = study_dir(root, study_id) / "study.json"
+    def load(cls, root: str | os.PathLike, study_id: str, folder: str = "studies") -> Study:
+        path = study_dir(root, study_id, folder) / MANIFESTS[folder]
+        what = "study" if folder == "studies" else "sweep"
         if not path.is_file():
-            have = sorted(p.parent.name for p in Path(root).glob("studies/*/study.json"))
+            have = sorted(p.parent.name for p in Path(root).glob(f"{folder}/*/{MANIFESTS[folder]}"))
             raise RacelogError(
-                f"no study {study_id!r} under {root} (studies there: {', '.join(have) or 'none'})"
+                f"no {what} {study_id!r} under {root} ({folder} there: {', '.join(have) or 'none'})"
             )
         try:
             manifest = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
             raise RacelogError(f"{path}: not a valid study manifest ({exc.msg})") from None
-        return cls(root, study_id, manifest)
+        return cls(root, study_id, manifest, folder)
 
     def save(self) -> None:
-        write_atomic(
-            self.dir / "study.json", json.dumps(self.manifest, indent=2, default=str).encode()
-        )
+        write_atomic(self.file, json.dumps(self.manifest, indent=2, default=str).encode())
 
     def log_path(self, job: str) -> Path:
         return self.dir / "logs" / f"{job}.log"

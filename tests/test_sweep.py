@@ -1,0 +1,97 @@
+"""`racelog sweep`: grid x seeds as recorded runs, the table from SQL, resume, both backends."""
+
+import hashlib
+import json
+
+import pytest
+
+import racelog
+from racelog.experiment.sweep import parse_grid, parse_seeds
+from racelog.store.queries import run_query
+
+GRID = ["--grid", "learning_rate=5e-4,1e-3", "--seeds", "0-1", "--episodes", "300"]
+SMALL = ["--eval-episodes", "100", "--map", "barto-small", "--metric", "RS-ZV-N", "--jobs", "2"]
+
+
+def test_grid_and_seed_parsing():
+    assert parse_grid(["a=1,2", "b=x"]) == {"a": ["1", "2"], "b": ["x"]}
+    assert parse_seeds("0-2,5") == [0, 1, 2, 5] and parse_seeds("3") == [3]
+    for bad in ("0-", "a", "1,1"):
+        with pytest.raises(racelog.errors.RacelogError):
+            parse_seeds(bad)
+
+
+@pytest.mark.slow
+def test_a_sweep_records_every_trial_and_tabulates_them(tmp_path, cli):
+    p = cli("sweep", "dqn", *GRID, *SMALL, "--root", tmp_path, "--name", "sw")
+    assert p.returncode == 0, p.stderr
+    runs = racelog.runs(tmp_path, tags={"sweep": "sw"})
+    assert len(runs) == 4 and {r["seed"] for r in runs} == {0, 1}
+    rates = {}
+    for r in runs:
+        got = racelog.open_run(r["run_id"], root=tmp_path)
+        assert got.config["dqn"]["learning_rate"] in (5e-4, 1e-3)
+        assert got.manifest["config_sources"]["dqn.learning_rate"] == "flag"
+        row = [x for x in got.sql("success_rate").to_pylist() if x["agent"].endswith(":best")]
+        rates.setdefault(r["tags"]["params"], []).append(row[0]["goal_rate"])
+    out = json.loads(
+        cli("query", "sweep", "--sweep", "sw", "--root", tmp_path, "--format", "json").stdout
+    )
+    assert {r["params"] for r in out} == set(rates) and all(r["seeds"] == 2 for r in out)
+    for r in out:
+        assert r["mean"] == pytest.approx(sum(rates[r["params"]]) / 2)
+        assert r["lo"] <= r["mean"] <= r["hi"]
+    manifest = tmp_path / "sweeps" / "sw" / "sweep.json"
+    assert json.loads(manifest.read_text())["status"] == "finished"
+    before = {r["run_id"]: (tmp_path / r["run_id"] / "run.json").stat().st_mtime_ns for r in runs}
+    again = cli("sweep", "--resume", "sw", "--root", tmp_path)
+    assert again.returncode == 0, again.stderr
+    after = {r: (tmp_path / r / "run.json").stat().st_mtime_ns for r in before}
+    assert after == before  # a finished sweep resumes with nothing to run
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--grid", "nope=1,2"], "unknown config key 'nope'"),
+        (["--grid", "batch_size=big"], "dqn.batch_size takes an integer, got 'big'"),
+        (["--grid", "batch_size"], "--grid takes KEY=V1,V2"),
+        (["--grid", "tau=1", "--seeds", "x"], "seeds are like 0-4"),
+        (["--grid", "tau=1", "--metric", "RS-N"], "the metric is an evaluation setting"),
+        (["--resume", "nothing"], "no sweep 'nothing'"),
+    ],
+)
+def test_bad_sweeps_are_one_line(tmp_path, args, message, cli):
+    p = cli("sweep", *args, "--root", tmp_path)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and message in p.stderr, p.stderr
+    assert not (tmp_path / "sweeps").exists() or not any((tmp_path / "sweeps").iterdir())
+
+
+@pytest.mark.slow
+def test_ray_backend_gives_the_same_sweep(tmp_path, monkeypatch):
+    pytest.importorskip("ray")  # installed by the README's test command (racelog[ray])
+    monkeypatch.setenv("HOME", str(tmp_path))
+    tables, agents = {}, {}
+    for backend in ("local", "ray"):
+        root = tmp_path / backend
+        result = racelog.sweep(
+            "dqn",
+            grid={"batch_size": [128, 256]},
+            seeds="0-1",
+            episodes=200,
+            eval_episodes=50,
+            metric="RS-ZV-N",
+            map="barto-small",
+            root=root,
+            name="s",
+            jobs=2,
+            backend=backend,
+        )
+        tables[backend] = result.table
+        agents[backend] = {
+            p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in root.glob("s-*/agents/*.pt")
+        }
+    assert tables["local"] == tables["ray"] and len(tables["local"][1]) == 2
+    assert agents["local"] == agents["ray"] and len(agents["local"]) == 8
+    assert run_query("sweep", tmp_path / "ray")[1] == tables["ray"][1]
