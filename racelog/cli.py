@@ -637,6 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--status", help="only runs with this status (finished, interrupted, ...)")
     p.add_argument("--tag", action="append", metavar="KEY=VALUE", help="only runs tagged so")
     p.add_argument("--study", help="only the runs of this study")
+    p.add_argument("--sweep", help="only the trials of this sweep")
     p.add_argument("--since", metavar="DATE", help="only runs started since (2026-12-16)")
     p.add_argument(
         "--sort", default="started", help="started, run_id, kind, status, episodes or goal"

@@ -27,6 +27,8 @@ def test_a_sweep_records_every_trial_and_tabulates_them(tmp_path, cli):
     assert p.returncode == 0, p.stderr
     runs = racelog.runs(tmp_path, tags={"sweep": "sw"})
     assert len(runs) == 4 and {r["seed"] for r in runs} == {0, 1}
+    listed = cli("runs", "--root", tmp_path, "--sweep", "sw").stdout.splitlines()[1:]
+    assert sorted(line.split()[0] for line in listed) == sorted(r["run_id"] for r in runs)
     rates = {}
     for r in runs:
         got = racelog.open_run(r["run_id"], root=tmp_path)
