@@ -69,6 +69,11 @@ def _given(**kwargs) -> dict:
     return {k: v for k, v in kwargs.items() if v is not None}
 
 
+def _pick(args: argparse.Namespace, names: str) -> dict:
+    """The named options of a command, as keyword arguments of its API call."""
+    return {name: getattr(args, name) for name in names.split()}
+
+
 def _run_kwargs(args: argparse.Namespace) -> dict:
     """The keyword arguments every recorded run takes."""
     from racelog.store.runs import parse_tags
@@ -125,35 +130,16 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
 
 def cmd_dataset(args: argparse.Namespace) -> int:
     """Generate one of the paper's expert data sets (Table 2) as Parquet plus a JSON sidecar."""
-    result = _api().make_dataset(
-        args.recipe,
-        map=args.map,
-        size=args.size,
-        seed=args.seed,
-        speed_bound=args.speed_bound,
-        noise=args.noise,
-        root=args.root,
-        out=args.out,
-    )
+    options = _pick(args, "map size seed speed_bound noise root out")
+    result = _api().make_dataset(args.recipe, **options)
     print(result.text())
     return 0
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Render recorded episodes of a run to rerun .rrd files (open them with `rerun FILE.rrd`)."""
-    result = _api().replay(
-        args.run,
-        root=args.root,
-        phase=args.phase,
-        agent=args.agent,
-        setting=args.setting,
-        episode=args.episode,
-        where=args.where,
-        limit=args.limit,
-        out=args.out,
-        compare=args.compare,
-        training=args.training,
-    )
+    options = _pick(args, "root phase agent setting episode where limit out compare training")
+    result = _api().replay(args.run, **options)
     print(result.text())
     return 0
 
@@ -161,20 +147,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     """Run the paper's whole study on a map as parallel jobs: train every method, pick one
     agent per method on a validation seed, evaluate the picks beside expert and optimal."""
-    result = _api().study(
-        map=args.map,
-        scale=args.scale,
-        seed=args.seed,
-        root=args.root,
-        name=args.name,
-        jobs=args.jobs,
-        backend=args.backend,
-        ray_address=args.ray_address,
-        resume=args.resume,
-        config=args.settings_,
-        config_file=args.config,
-        argv=args.argv,
-    )
+    options = _pick(args, "map scale seed root name jobs backend ray_address resume argv")
+    result = _api().study(**options, config=args.settings_, config_file=args.config)
     print(result.text())
     return 0
 
@@ -190,23 +164,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     """Train a grid of config values at several seeds, each trial a recorded run evaluated on
     the metric's setting, then the table: per grid point the mean of the metric (the `best`
     agent's goal rate) over the seeds with its 95% t-interval."""
-    result = _api().sweep(
-        args.learner,
-        grid=args.grid,
-        seeds=args.seeds,
-        episodes=args.episodes,
-        eval_episodes=args.eval_episodes,
-        metric=args.metric,
-        map=args.map,
-        mode=args.mode,
-        root=args.root,
-        name=args.name,
-        jobs=args.jobs,
-        backend=args.backend,
-        ray_address=args.ray_address,
-        resume=args.resume,
-        argv=args.argv,
-    )
+    options = "grid seeds episodes eval_episodes metric map mode root name jobs backend"
+    result = _api().sweep(args.learner, **_pick(args, f"{options} ray_address resume argv"))
     print(result.text())
     return 0
 

@@ -294,6 +294,23 @@ def run_job(function: str, kwargs: dict[str, Any], log_path: str) -> tuple[int, 
     return rc, time.perf_counter() - t0
 
 
+def check_backend(backend: str, jobs: int | None) -> None:
+    """A backend name and a job count a study or sweep can run with (before any folder)."""
+    most = 4 * (os.cpu_count() or 1)
+    if jobs is not None and not 1 <= jobs <= most:
+        raise RacelogError(f"jobs must be in [1, {most}] (4 per CPU), got {jobs}")
+    if backend not in ("local", "ray"):
+        raise RacelogError(f"unknown backend {backend!r}: use local or ray")
+
+
+def make_backend(backend: str, jobs: int | None, ray_address: str | None):
+    """The backend that runs a study's or a sweep's jobs."""
+    check_backend(backend, jobs)
+    if backend == "ray":
+        return RayBackend(jobs, ray_address)
+    return LocalBackend(jobs or os.cpu_count() or 1)
+
+
 class LocalBackend:
     """Worker processes on this machine (spawned: no state shared with the parent)."""
 
@@ -507,11 +524,7 @@ def study(
     (``dqn.tau``, ``bc.batch_size``, ``eval.max_steps``, ...); the scale's budgets win."""
     from tqdm import tqdm
 
-    most = 4 * (os.cpu_count() or 1)
-    if jobs is not None and not 1 <= jobs <= most:
-        raise RacelogError(f"jobs must be in [1, {most}] (4 per CPU), got {jobs}")
-    if backend not in ("local", "ray"):
-        raise RacelogError(f"unknown backend {backend!r}: use local or ray")
+    check_backend(backend, jobs)
     if resume:
         st = Study.load(root, resume)
         st.manifest["status"] = "running"
@@ -532,8 +545,7 @@ def study(
             f"study {st.study_id}: {cfg.scale} scale on {cfg.map}, seed {cfg.seed}, "
             f"manifest {st.dir / 'study.json'}"
         )
-    runner = RayBackend(jobs, ray_address) if backend == "ray" else None
-    runner = runner or LocalBackend(jobs or os.cpu_count() or 1)
+    runner = make_backend(backend, jobs, ray_address)
     n_jobs = len(training_jobs(cfg, st.study_id, load_map(cfg.map))) + 2
     bar = tqdm(total=n_jobs, desc=f"study {cfg.scale}", unit="job", disable=not progress)
 

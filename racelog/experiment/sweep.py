@@ -19,7 +19,7 @@ from typing import Any
 
 from racelog import configs
 from racelog.errors import RacelogError
-from racelog.experiment.study import Job, LocalBackend, RayBackend, run_jobs
+from racelog.experiment.study import Job, check_backend, make_backend, run_jobs
 from racelog.model.settings import EVAL_SETTINGS, parse_setting
 from racelog.model.track import load_map
 from racelog.store.queries import format_table, run_query
@@ -144,6 +144,7 @@ def sweep(
 ) -> SweepResult:
     """Train every grid point at every seed as its own recorded run, then tabulate the
     metric (the `best` agent's goal rate in setting ``metric``) per grid point."""
+    check_backend(backend, jobs)
     if resume:
         st = Study.load(root, resume, folder="sweeps")
         st.manifest["status"] = "running"
@@ -181,13 +182,9 @@ def sweep(
         manifest_config = {k: v for k, v in asdict(cfg).items() if k != "root"}
         st = Study.create(root, manifest_config, cfg.seeds[0], argv or [], name, folder="sweeps")
         st.manifest["kind"] = "sweep"
-    most = 4 * (os.cpu_count() or 1)
-    if jobs is not None and not 1 <= jobs <= most:
-        raise RacelogError(f"jobs must be in [1, {most}] (4 per CPU), got {jobs}")
     st.manifest["backend"] = backend
     st.save()
-    runner = RayBackend(jobs, ray_address) if backend == "ray" else None
-    runner = runner or LocalBackend(jobs or os.cpu_count() or 1)
+    runner = make_backend(backend, jobs, ray_address)
     try:
         failed = run_jobs(st, trials(cfg, st.study_id), runner)
     finally:
