@@ -1,7 +1,9 @@
 """`racelog sweep`: grid x seeds as recorded runs, the table from SQL, resume, both backends."""
 
-import hashlib
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -69,31 +71,38 @@ def test_bad_sweeps_are_one_line(tmp_path, args, message, cli):
     assert not (tmp_path / "sweeps").exists() or not any((tmp_path / "sweeps").iterdir())
 
 
+BOTH_BACKENDS = """
+import hashlib, json, sys
+from pathlib import Path
+import racelog
+out = {}
+for backend in ("local", "ray"):
+    root = Path(sys.argv[1]) / backend
+    result = racelog.sweep(
+        "dqn", grid={"batch_size": [128, 256]}, seeds="0-1", episodes=200, eval_episodes=50,
+        metric="RS-ZV-N", map="barto-small", root=root, name="s", jobs=2, backend=backend,
+    )
+    agents = {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+              for p in root.glob("s-*/agents/*.pt")}
+    out[backend] = {"table": [list(r) for r in result.table[1]], "agents": agents}
+print(json.dumps(out))
+"""
+
+
 @pytest.mark.slow
-def test_ray_backend_gives_the_same_sweep(tmp_path, monkeypatch):
+def test_ray_backend_gives_the_same_sweep(tmp_path):
     pytest.importorskip("ray")  # installed by the README's test command (racelog[ray])
-    monkeypatch.setenv("HOME", str(tmp_path))
-    tables, agents = {}, {}
-    for backend in ("local", "ray"):
-        root = tmp_path / backend
-        result = racelog.sweep(
-            "dqn",
-            grid={"batch_size": [128, 256]},
-            seeds="0-1",
-            episodes=200,
-            eval_episodes=50,
-            metric="RS-ZV-N",
-            map="barto-small",
-            root=root,
-            name="s",
-            jobs=2,
-            backend=backend,
-        )
-        tables[backend] = result.table
-        agents[backend] = {
-            p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in root.glob("s-*/agents/*.pt")
-        }
-    assert tables["local"] == tables["ray"] and len(tables["local"][1]) == 2
-    assert agents["local"] == agents["ray"] and len(agents["local"]) == 8
-    assert run_query("sweep", tmp_path / "ray")[1] == tables["ray"][1]
+    # a process of its own: Ray does not start a second time in a process that ran it
+    env = dict(os.environ, HOME=str(tmp_path))  # ray writes its session files there
+    p = subprocess.run(
+        [sys.executable, "-c", BOTH_BACKENDS, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["local"]["table"] == out["ray"]["table"] and len(out["local"]["table"]) == 2
+    assert out["local"]["agents"] == out["ray"]["agents"] and len(out["local"]["agents"]) == 8
+    assert run_query("sweep", tmp_path / "ray")[1] == [tuple(r) for r in out["ray"]["table"]]
