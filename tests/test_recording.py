@@ -183,13 +183,32 @@ def _start_writer(root: Path) -> subprocess.Popen:
     return proc
 
 
+def _settled(run: Path, quiet: float = 1.0, limit: float = 30.0) -> None:
+    """Wait until no file of the run has changed for ``quiet`` seconds."""
+    deadline, last, since = time.time() + limit, None, time.time()
+    while time.time() < deadline:
+        now = []
+        for p in run.rglob("*"):
+            try:
+                now.append((p.name, p.stat().st_size))
+            except FileNotFoundError:  # renamed into place while we looked
+                continue
+        now.sort()
+        if now != last:
+            last, since = now, time.time()
+        elif time.time() - since >= quiet:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"files of {run} still changing after {limit} s")
+
+
 def test_sigkill_keeps_earlier_data_readable(tmp_path):
     proc = _start_writer(tmp_path)
     time.sleep(0.3)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     run = tmp_path / "victim"
-    # The writer process may still commit parts it was handed: count in one statement.
+    _settled(run)  # the writer process commits the parts it was handed, then ends
     [(n_steps, n_eps)] = run_query(
         "SELECT (SELECT count(*) FROM steps), (SELECT count(*) FROM episodes)", tmp_path
     )[1]
