@@ -286,7 +286,7 @@ def test_ray_backend_runs_the_same_jobs_as_local(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")  # installed by the README's test command (racelog[ray])
     from racelog.experiment.study import LocalBackend, RayBackend
 
-    monkeypatch.setenv("HOME", str(tmp_path))  # ray writes its session files there
+    monkeypatch.setenv("HOME", str(tmp_path))  # ray writes its temporary files there
     results = {}
     for name in ("local", "ray"):
         root = tmp_path / name
@@ -294,7 +294,7 @@ def test_ray_backend_runs_the_same_jobs_as_local(tmp_path, monkeypatch):
         backend = LocalBackend(2) if name == "local" else RayBackend(2, None)
         try:
             assert run_jobs(study, _two_jobs(root), backend) == []
-            if name == "ray":  # a second backend joins the running session, leaves it up
+            if name == "ray":  # a second backend joins the running Ray instance, leaves it up
                 guest = RayBackend(None, None)
                 assert backend.owns_ray and not guest.owns_ray
                 guest.close()

@@ -93,7 +93,7 @@ print(json.dumps(out))
 def test_ray_backend_gives_the_same_sweep(tmp_path):
     pytest.importorskip("ray")  # installed by the README's test command (racelog[ray])
     # a process of its own: Ray does not start a second time in a process that ran it
-    env = dict(os.environ, HOME=str(tmp_path))  # ray writes its session files there
+    env = dict(os.environ, HOME=str(tmp_path))  # ray writes its temporary files there
     p = subprocess.run(
         [sys.executable, "-c", BOTH_BACKENDS, str(tmp_path)],
         capture_output=True,
