@@ -21,6 +21,7 @@ from racelog.agents.policy import Agent
 from racelog.agents.saved import resolve_agent
 from racelog.errors import RacelogError
 from racelog.experiment.protocols import (
+    SUCCESS_COLUMNS,
     DatasetResult,
     RunResult,
     evaluate,
@@ -52,7 +53,9 @@ __all__ = [
     "Run",
     "RunResult",
     "StudyResult",
+    "RunDiff",
     "config_toml",
+    "diff",
     "evaluate",
     "make_dataset",
     "map_facts",
@@ -130,6 +133,60 @@ class Run:
         """Training metrics in long format (pyarrow Table)."""
         return self.sql("SELECT * FROM metrics")
 
+    def success(self) -> list[dict[str, Any]]:
+        """The run's evaluation rows of ``success_rate`` (agent, setting, n and rates)."""
+        rows = self.sql("success_rate").to_pylist()
+        return [{c: r[c] for c in SUCCESS_COLUMNS} for r in rows if r["phase"] == "eval"]
+
+    def settings(self) -> dict[str, Any]:
+        """Seed and config as flat ``section.key`` entries (what ``diff`` compares)."""
+        return {"seed": self.seed} | _flatten(self.config)
+
+    def disk_usage(self) -> tuple[int, int]:
+        """Files and bytes in the run's folder."""
+        sizes = [p.stat().st_size for p in self.path.rglob("*") if p.is_file()]
+        return len(sizes), sum(sizes)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _flatten(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+@dataclass
+class RunDiff:
+    """Two runs side by side: the settings that differ (key, a, b) and the goal rates of
+    the agents and settings both evaluated (agent, setting, a, b, b - a)."""
+
+    a: str
+    b: str
+    settings: list[tuple[str, Any, Any]]
+    goal_rates: list[tuple[str, str, float, float, float]]
+
+
+def diff(run_a: str, run_b: str, root: str | os.PathLike = "recordings") -> RunDiff:
+    """Compare two runs; agents named ``RUN_ID:NAME`` are matched by NAME."""
+    a, b = open_run(run_a, root), open_run(run_b, root)
+    sa, sb = a.settings(), b.settings()
+    changed = [
+        (k, sa.get(k), sb.get(k)) for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)
+    ]
+
+    def rates(run: Run) -> dict[tuple[str, str], float]:
+        prefix = f"{run.run_id}:"
+        return {
+            (r["agent"].removeprefix(prefix), r["setting"]): r["goal_rate"] for r in run.success()
+        }
+
+    ra, rb = rates(a), rates(b)
+    both = sorted(set(ra) & set(rb))
+    return RunDiff(a.run_id, b.run_id, changed, [(*k, ra[k], rb[k], rb[k] - ra[k]) for k in both])
+
 
 def open_run(run_id: str, root: str | os.PathLike = "recordings") -> Run:
     """A recorded run by id; one clear error if there is none."""
@@ -137,20 +194,7 @@ def open_run(run_id: str, root: str | os.PathLike = "recordings") -> Run:
     return Run(run_id, Path(root), path, read_manifest(path / "run.json"))
 
 
-def runs(
-    root: str | os.PathLike = "recordings",
-    *,
-    kind: str | None = None,
-    status: str | None = None,
-    tags: dict[str, str] | None = None,
-    study: str | None = None,
-    since: str | None = None,
-    sort: str = "started",
-    limit: int | None = None,
-) -> list[dict[str, Any]]:
-    """The manifests of the runs under ``root`` that match every filter (``tags`` all of
-    them; ``study`` its runs; ``since`` an ISO date or time), sorted by ``sort``."""
-    return find_runs(root, kind, status, tags, study, since, sort, limit)
+runs = find_runs  # the manifests of the runs under a root that match every filter
 
 
 def tag(run_id: str, tags: dict[str, str], root: str | os.PathLike = "recordings") -> dict:

@@ -203,16 +203,8 @@ def cmd_runs(args: argparse.Namespace) -> int:
     from racelog.store.runs import find_runs, parse_tags
 
     # racelog.api.runs without loading the learners (a quick answer over many runs)
-    runs = find_runs(
-        args.root,
-        args.kind,
-        args.status,
-        parse_tags(args.tag),
-        args.study,
-        args.since,
-        args.sort,
-        args.limit,
-    )
+    tags = parse_tags(args.tag) | ({"sweep": args.sweep} if args.sweep else {})
+    runs = find_runs(args.root, tags=tags, **_pick(args, "kind status study since sort limit"))
     if not runs:
         print(f"no runs under {args.root}" + (" match" if args.kind or args.tag else ""))
         return 0
@@ -233,26 +225,8 @@ def cmd_runs(args: argparse.Namespace) -> int:
     return 0
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out |= _flat(v, f"{prefix}{k}.")
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def _success(run) -> list[tuple]:
-    from racelog.experiment.protocols import SUCCESS_COLUMNS
-
-    rows = run.sql("success_rate").to_pylist()
-    return [tuple(r[c] for c in SUCCESS_COLUMNS) for r in rows if r["phase"] == "eval"]
-
-
 def cmd_show(args: argparse.Namespace) -> int:
     """Show one run: manifest, config, counts, agents, files and the success table."""
-    from racelog.experiment.protocols import SUCCESS_COLUMNS
     from racelog.store.queries import format_table
 
     run = _api().open_run(args.run, root=args.root)
@@ -264,16 +238,16 @@ def cmd_show(args: argparse.Namespace) -> int:
     print(f"  counts    {m.get('counts')}")
     print(f"  tags      {run.tags or '-'}")
     print(f"  agents    {', '.join(run.agents) or '-'}")
-    files = [p for p in run.path.rglob("*") if p.is_file()]
-    size = sum(p.stat().st_size for p in files)
-    print(f"  files     {len(files)} in {run.path} ({size / 2**20:.1f} MiB)")
+    files, size = run.disk_usage()
+    print(f"  files     {files} in {run.path} ({size / 2**20:.1f} MiB)")
     print("config:")
-    for key, value in _flat(run.config).items():
-        source = (m.get("config_sources") or {}).get(key, "")
-        print(f"  {key} = {value}" + (f"  ({source})" if source else ""))
-    rows = _success(run)
+    sources = m.get("config_sources") or {}
+    for key, value in run.settings().items():
+        if key != "seed":
+            print(f"  {key} = {value}" + (f"  ({sources[key]})" if key in sources else ""))
+    rows = run.success()
     if rows:
-        print(format_table(SUCCESS_COLUMNS, rows))
+        print(format_table(list(rows[0]), [tuple(r.values()) for r in rows]))
     return 0
 
 
@@ -282,26 +256,12 @@ def cmd_diff(args: argparse.Namespace) -> int:
     and settings both evaluated (agents named RUN:NAME are matched by NAME)."""
     from racelog.store.queries import format_table
 
-    a = _api().open_run(args.run_a, root=args.root)
-    b = _api().open_run(args.run_b, root=args.root)
-    ca, cb = ({"seed": r.seed} | _flat(r.config) for r in (a, b))
-    changed = [
-        (k, ca.get(k), cb.get(k)) for k in sorted(set(ca) | set(cb)) if ca.get(k) != cb.get(k)
-    ]
-    print(f"config ({a.run_id} vs {b.run_id}):")
-    print(format_table(["key", a.run_id, b.run_id], changed) if changed else "  the same")
-
-    def rates(run) -> dict:
-        return {(r[0].removeprefix(f"{run.run_id}:"), r[1]): r[3] for r in _success(run)}
-
-    ra, rb = rates(a), rates(b)
-    both = sorted(set(ra) & set(rb))
-    if both:
-        rows = [
-            (agent, s, ra[agent, s], rb[agent, s], rb[agent, s] - ra[agent, s]) for agent, s in both
-        ]
+    d = _api().diff(args.run_a, args.run_b, root=args.root)
+    print(f"config ({d.a} vs {d.b}):")
+    print(format_table(["key", d.a, d.b], d.settings) if d.settings else "  the same")
+    if d.goal_rates:
         print("goal rate:")
-        print(format_table(["agent", "setting", a.run_id, b.run_id, "difference"], rows))
+        print(format_table(["agent", "setting", d.a, d.b, "difference"], d.goal_rates))
     return 0
 
 

@@ -35,6 +35,8 @@ def test_runs_filter_sort_and_show_tags_and_headline(root, cli):
     assert "try=1" in p.stdout and "goal" in p.stdout.splitlines()[0]
     assert _ids(cli("runs", "--root", root, "--tag", "try=2").stdout) == ["e2"]
     assert _ids(cli("runs", "--root", root, "--kind", "dqn").stdout) == []
+    assert _ids(cli("runs", "--root", root, "--sweep", "nope").stdout) == []
+    assert _ids(cli("runs", "--root", root, "--study", "nope").stdout) == []
     assert _ids(cli("runs", "--root", root, "--sort", "run_id", "--limit", "1").stdout) == ["e1"]
     assert _ids(cli("runs", "--root", root, "--since", "2999-01-01").stdout) == []
     by_goal = [m["run_id"] for m in racelog.runs(root, sort="goal")]

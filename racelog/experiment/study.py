@@ -336,7 +336,9 @@ class RayBackend:
         except ImportError:
             raise RacelogError("--backend ray needs Ray: pip install 'racelog[ray]'") from None
         self.ray = ray
-        self.owns_ray = not ray.is_initialized()  # a Ray instance the caller started is left running
+        self.owns_ray = (
+            not ray.is_initialized()
+        )  # a Ray instance the caller started is left running
         if self.owns_ray:
             ray.init(address=address, include_dashboard=False, log_to_driver=False)
         self.slots = jobs or max(1, int(ray.cluster_resources().get("CPU", 1)))

@@ -261,7 +261,8 @@ def select_runs(
 
 
 def find_runs(
-    root: str | os.PathLike,
+    root: str | os.PathLike = "recordings",
+    *,
     kind: str | None = None,
     status: str | None = None,
     tags: dict[str, str] | None = None,
@@ -270,7 +271,8 @@ def find_runs(
     sort: str = "started",
     limit: int | None = None,
 ) -> list[dict[str, Any]]:
-    """The runs under root matching every filter (``study``: its runs), sorted."""
+    """The manifests of the runs under ``root`` that match every filter (``tags`` all of
+    them; ``study`` its runs; ``since`` an ISO date or time), sorted by ``sort``."""
     tags = dict(tags or {}) | ({"study": study} if study else {})
     return select_runs(list_runs(root), kind, status, tags, since, sort, limit)
 
