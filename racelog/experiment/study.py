@@ -528,9 +528,7 @@ def study(
 
     check_backend(backend, jobs)
     if resume:
-        st = Study.load(root, resume)
-        st.manifest["status"] = "running"
-        st.manifest.setdefault("resumed_at", []).append(now_iso())
+        st = Study.reopen(root, resume)
     else:
         cfg = StudyConfig(map, scale, seed, str(root), study_settings(config, config_file))
         budgets = cfg.budgets()
@@ -545,7 +543,7 @@ def study(
     if progress:
         print(
             f"study {st.study_id}: {cfg.scale} scale on {cfg.map}, seed {cfg.seed}, "
-            f"manifest {st.dir / 'study.json'}"
+            f"manifest {st.file}"
         )
     runner = make_backend(backend, jobs, ray_address)
     n_jobs = len(training_jobs(cfg, st.study_id, load_map(cfg.map))) + 2

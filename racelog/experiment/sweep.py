@@ -19,11 +19,10 @@ from typing import Any
 
 from racelog import configs
 from racelog.errors import RacelogError
-from racelog.experiment.study import Job, check_backend, make_backend, run_jobs
-from racelog.model.settings import EVAL_SETTINGS, parse_setting
+from racelog.experiment.study import Job, check_backend, make_backend, run_jobs, study_sections
+from racelog.model.settings import EVAL_SETTINGS
 from racelog.model.track import load_map
 from racelog.store.queries import format_table, run_query
-from racelog.store.runs import now_iso
 from racelog.store.studies import Study
 
 LEARNERS = ("dqn",)
@@ -146,42 +145,37 @@ def sweep(
     metric (the `best` agent's goal rate in setting ``metric``) per grid point."""
     check_backend(backend, jobs)
     if resume:
-        st = Study.load(root, resume, folder="sweeps")
-        st.manifest["status"] = "running"
-        st.manifest.setdefault("resumed_at", []).append(now_iso())
+        st = Study.reopen(root, resume, folder="sweeps")
         cfg = SweepConfig.of(st.manifest, str(root))
     else:
         if learner not in LEARNERS:
             raise RacelogError(f"sweeps take {', '.join(LEARNERS)}, got {learner!r}")
         grid = parse_grid(grid) if isinstance(grid, list) or grid is None else grid
         grid = {k: [str(v) for v in vs] for k, vs in grid.items()}
-        from racelog.agents.evaluation import EvalOptions
-        from racelog.learners.dqn import DQNConfig
-
-        sections = {"dqn": DQNConfig, "eval": EvalOptions}
+        sections = {k: v for k, v in study_sections().items() if k in ("dqn", "eval")}
         for key, values in grid.items():  # every value of every key, checked now
             for value in values:
                 configs.resolve(sections, settings={key: value})
         if metric not in EVAL_SETTINGS:
-            parse_setting(metric)
-            raise RacelogError(f"the metric is an evaluation setting like NS-ZV-N, got {metric!r}")
+            raise RacelogError(
+                f"the metric is an evaluation setting ({', '.join(EVAL_SETTINGS)}), got {metric!r}"
+            )
         cfg = SweepConfig(
-            learner,
-            grid,
-            parse_seeds(seeds),
-            episodes,
-            eval_episodes,
-            metric,
-            map,
-            mode,
-            str(root),
+            learner=learner,
+            grid=grid,
+            seeds=parse_seeds(seeds),
+            episodes=episodes,
+            eval_episodes=eval_episodes,
+            metric=metric,
+            map=map,
+            mode=mode,
+            root=str(root),
         )
         if episodes < 1 or eval_episodes < 1:
             raise RacelogError("a sweep's episodes and eval_episodes must be positive")
         load_map(map)
         manifest_config = {k: v for k, v in asdict(cfg).items() if k != "root"}
         st = Study.create(root, manifest_config, cfg.seeds[0], argv or [], name, folder="sweeps")
-        st.manifest["kind"] = "sweep"
     st.manifest["backend"] = backend
     st.save()
     runner = make_backend(backend, jobs, ray_address)
@@ -196,5 +190,5 @@ def sweep(
             f"rerun with --resume {st.study_id}"
         )
     st.finish("finished")
-    table = run_query("sweep", root, params=None, where=None, variables={"sweep": st.study_id})
+    table = run_query("sweep", root, variables={"sweep": st.study_id})
     return SweepResult(st.study_id, st.dir, table)

@@ -61,7 +61,7 @@ class Study:
         (path / "logs").mkdir()
         manifest = {
             "study_id": study_id,
-            "kind": "study",
+            "kind": prefix,
             "status": "running",
             "argv": argv,
             "config": config,
@@ -92,6 +92,14 @@ class Study:
         except json.JSONDecodeError as exc:
             raise RacelogError(f"{path}: not a valid study manifest ({exc.msg})") from None
         return cls(root, study_id, manifest, folder)
+
+    @classmethod
+    def reopen(cls, root: str | os.PathLike, study_id: str, folder: str = "studies") -> Study:
+        """A stopped study (or sweep) to run on: marked running, the resume noted."""
+        study = cls.load(root, study_id, folder)
+        study.manifest["status"] = "running"
+        study.manifest.setdefault("resumed_at", []).append(now_iso())
+        return study
 
     def save(self) -> None:
         write_atomic(self.file, json.dumps(self.manifest, indent=2, default=str).encode())
