@@ -40,18 +40,15 @@ def describe(cls: type) -> list[tuple[str, Any, str, str]]:
     return out
 
 
-def to_toml(sections: Mapping[str, Any]) -> str:
-    """Sections (dataclass types or instances) as TOML, each field under its description."""
+def to_toml(sections: Mapping[str, type]) -> str:
+    """Config sections (dataclass types) as TOML: each default under its description."""
     lines = []
-    for name, cfg in sections.items():
-        values = dataclasses.asdict(cfg) if not isinstance(cfg, type) else None
+    for name, cls in sections.items():
         lines.append(f"[{name}]")
-        for field, default, kind, help in describe(cfg if isinstance(cfg, type) else type(cfg)):
-            value = default if values is None else values[field]
+        for field, default, kind, help in describe(cls):
             lines.append(f"# {help} ({kind})")
-            lines.append(
-                f"{field} = {_toml_value(value)}" if value is not None else f"# {field} = (unset)"
-            )
+            unset = default is None  # TOML has no null: an unset field stays a comment
+            lines.append(f"# {field} = (unset)" if unset else f"{field} = {_toml_value(default)}")
         lines.append("")
     return "\n".join(lines)
 
