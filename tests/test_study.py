@@ -172,6 +172,12 @@ def test_figures_are_real_images(smoke):
         assert f"]({name})" in md
 
 
+def _unfinished(root: Path, run_id: str | None) -> bool:
+    """A run that has started recording and not finished."""
+    path = root / run_id / "run.json" if run_id else None
+    return bool(path and path.is_file()) and json.loads(path.read_text())["status"] != "finished"
+
+
 def test_resume_after_sigkill_reruns_only_what_is_missing(tmp_path):
     cmd = [sys.executable, "-m", "racelog", "study", "--scale", "smoke", "--map"]
     cmd += ["barto-small", "--root", str(tmp_path), "--name", "k", "--jobs", "2"]
@@ -191,9 +197,7 @@ def test_resume_after_sigkill_reruns_only_what_is_missing(tmp_path):
             midway = [
                 j
                 for j in jobs.values()
-                if j.get("status") == "running"
-                and j.get("run_id")
-                and (tmp_path / j["run_id"] / "run.json").is_file()
+                if j.get("status") == "running" and _unfinished(tmp_path, j.get("run_id"))
             ]
             if len(finished) >= 3 and midway:  # some jobs done, one run half recorded
                 break
@@ -207,10 +211,12 @@ def test_resume_after_sigkill_reruns_only_what_is_missing(tmp_path):
         for n, j in before["jobs"].items()
         if j.get("status") == "finished" and j.get("run_id")
     }
+    # a job still "running" in the study's manifest may have finished its run just before
+    # the kill: only runs not finished on disk count as cut
     cut = [
         j["run_id"]
         for j in before["jobs"].values()
-        if j.get("status") == "running" and j.get("run_id") and (tmp_path / j["run_id"]).exists()
+        if j.get("status") == "running" and _unfinished(tmp_path, j.get("run_id"))
     ]
     assert cut
     assert main(["study", "--resume", "k", "--root", str(tmp_path), "--jobs", "2"]) == 0
