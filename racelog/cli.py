@@ -102,6 +102,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_record_dqn(args: argparse.Namespace) -> int:
     """Train DQN as in the paper, record every episode, evaluate it beside expert and optimal."""
+    if args.resume:
+        others = [k for k, v in vars(args).items() if k in _RESUME_CONFLICTS and v not in (None, 0)]
+        if others or args.map != "barto-big":
+            flags = ", ".join(f"--{k.rstrip('_').replace('_', '-')}" for k in others or ["map"])
+            raise RacelogError(f"--resume continues a run with its own config; drop {flags}")
+        print(_api().record_dqn(resume=args.resume, root=args.root).text())
+        return 0
     given = _given(
         mode=args.mode,
         episodes=args.episodes,
@@ -111,6 +118,23 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
     result = _api().record_dqn(**given, **_run_kwargs(args))
     print(result.text())
     return 0
+
+
+_RESUME_CONFLICTS = [
+    "mode",
+    "episodes",
+    "num_envs",
+    "eval_episodes",
+    "settings",
+    "seed",
+    "name",
+    "tag",
+    "speed_bound",
+    "noise",
+    "settings_",
+    "config",
+    "replays",
+]
 
 
 def cmd_record_imitation(args: argparse.Namespace) -> int:
@@ -419,6 +443,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, help="training episodes (100000)")
     p.add_argument("--num-envs", type=int, help="episodes stepped together (32)")
     _record_args(p)
+    p.add_argument(
+        "--resume",
+        metavar="RUN_ID",
+        help="continue a cut DQN run under --root from its last checkpoint (written every "
+        "checkpoint_every episodes), with the config it was started with; the result is "
+        "that of an uninterrupted run",
+    )
     p.set_defaults(func=cmd_record_dqn)
 
     for learner, text in (

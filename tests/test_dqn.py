@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import interruptible
+from conftest import RACELOG, interruptible
 
 from racelog.agents.networks import QNetwork
 from racelog.learners.dqn import BestWindow, DQNConfig, DQNTrainer, ReplayBuffer
@@ -303,3 +303,162 @@ def test_a_car_at_rest_ends_its_training_episode(tmp_path, max_idle, max_steps, 
     assert rows == [(want, "timeout")]
     moved = run_query("SELECT count(*) FROM steps WHERE x != next_x OR y != next_y", tmp_path)
     assert moved[1] == [(0,)]
+
+
+# --- checkpoints and resume -------------------------------------------------------------
+
+
+class _Stop(Exception):
+    pass
+
+
+def _weights(result):
+    return [t.clone() for net in (result.final, result.best) for t in net.state_dict().values()]
+
+
+@pytest.mark.parametrize("mode, shaping", [("RS-N", "none"), ("NS-D", "value")])
+def test_a_restored_checkpoint_continues_to_the_uninterrupted_result(tmp_path, mode, shaping):
+    """Train straight through; train again, stop after the checkpoint at 60 episodes, and
+    continue a fresh trainer from the file: the same networks, counters and `best`."""
+    from racelog.learners import checkpoints
+
+    torch.set_num_threads(1)
+    cfg = DQNConfig(mode=mode, seed=5, shaping=shaping, log_every=3, **TINY)
+    track = load_map("barto-small")
+    straight = DQNTrainer(track, cfg).train()
+    saver = checkpoints.Checkpoints(tmp_path, every=60)
+
+    def stop_after_checkpoint(trainer, loop):
+        saver(trainer, loop)
+        if saver.written:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        DQNTrainer(track, cfg).train(callbacks=[stop_after_checkpoint])
+    path = checkpoints.latest(tmp_path)
+    assert path is not None and len(list(tmp_path.iterdir())) == 1  # no temporary left
+    meta, arrays = checkpoints.read(path)
+    assert 60 <= meta["done"] < TINY["episodes"]
+    again = DQNTrainer(track, cfg)
+    resumed = again.train(loop=again.restore(meta, arrays))
+    for a, b in zip(_weights(straight), _weights(resumed), strict=True):
+        assert torch.equal(a, b)
+    for field in ("episodes_done", "transitions", "learning_steps", "best_episode", "goals"):
+        assert getattr(resumed, field) == getattr(straight, field), field
+    assert resumed.best_mean_return == straight.best_mean_return
+
+
+def test_a_checkpoint_refuses_another_config(tmp_path):
+    from racelog.learners import checkpoints
+
+    track = load_map("barto-small")
+    cfg = DQNConfig(mode="RS-N", seed=0, **TINY)
+    trainer = DQNTrainer(track, cfg)
+    loop = trainer.start()
+    checkpoints.write(tmp_path, 0, *trainer.state(loop))
+    other = DQNTrainer(track, DQNConfig(mode="RS-N", seed=1, **TINY))
+    with pytest.raises(ValueError, match="another DQN config"):
+        other.restore(*checkpoints.read(checkpoints.latest(tmp_path)))
+
+
+def test_checkpoints_keep_only_the_newest(tmp_path):
+    from racelog.learners import checkpoints
+
+    cfg = DQNConfig(mode="RS-N", seed=0, **TINY)
+    saver = checkpoints.Checkpoints(tmp_path, every=40)
+    DQNTrainer(load_map("barto-small"), cfg).train(callbacks=[saver])
+    assert saver.written == 3  # after 40, 80 and 120 of the 150 episodes
+    (left,) = tmp_path.iterdir()
+    assert checkpoints.read(left)[0]["done"] >= 120
+
+
+def test_learning_signals_are_logged_every_n_learning_steps(tmp_path):
+    track = load_map("barto-small")
+    with Recorder(tmp_path, "dqn", {}, 0, track, name="t") as rec:
+        res = _train(0, rec, mode="RS-D", log_every=5)
+    sql = (
+        "SELECT metric, count(*), min(value), max(value) FROM metrics "
+        "WHERE metric IN ('learning_step', 'loss', 'q_mean', 'q_max', 'td_error') GROUP BY metric"
+    )
+    rows = {r[0]: r[1:] for r in run_query(sql, tmp_path)[1]}
+    n = res.learning_steps // 5
+    assert n > 3 and {m: r[0] for m, r in rows.items()} == dict.fromkeys(
+        ("learning_step", "loss", "q_mean", "q_max", "td_error"), n
+    )
+    assert rows["learning_step"][1:] == (5.0, 5.0 * n)
+    assert rows["loss"][1] >= 0 and rows["td_error"][1] >= 0
+    assert rows["q_max"][1] >= rows["q_mean"][1]
+
+
+def _rows(root, run_id: str, table: str) -> list[tuple]:
+    """A run's rows without its run id (agent labels RUN:NAME reduced to NAME), sorted."""
+    import duckdb
+
+    files = f"{root}/{run_id}/{table}/*.parquet"
+    sql = (
+        f"SELECT * EXCLUDE (run_id, agent), replace(agent, '{run_id}:', '') AS agent "
+        f"FROM read_parquet('{files}')"
+    )
+    return sorted(duckdb.connect().execute(sql).fetchall(), key=repr)
+
+
+def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path, cli):
+    """`record dqn` killed with SIGKILL after its second checkpoint, then `--resume`: the
+    same best.pt and final.pt bytes, the same episode and step rows, counts and status."""
+
+    root = tmp_path / "rec"
+    args = [
+        "record", "dqn", "--map", "barto-small", "--mode", "RS-N", "--episodes", "3000",
+        "--eval-episodes", "20", "--settings", "NS-ZV-N,RS-RV-D", "--root", root,
+        "--set", "checkpoint_every=500", "--seed", "2",
+    ]  # fmt: skip
+    assert cli(*args, "--name", "whole").returncode == 0
+    proc = subprocess.Popen([*RACELOG, *map(str, args), "--name", "cut"], stderr=subprocess.DEVNULL)
+    folder = root / "cut" / "checkpoints"
+    deadline = time.monotonic() + 120
+    while not list(folder.glob("ckpt-00000[1-9]*.npz")) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.2)  # recording goes on past the checkpoint: those rows must be dropped
+    proc.kill()
+    proc.wait()
+    assert cli("runs", "--root", root).stdout.count("interrupted") == 1
+    res = cli("record", "dqn", "--resume", "cut", "--root", root)
+    assert res.returncode == 0, res.stderr
+    assert "resumed run cut from its checkpoint at episode" in res.stdout
+    for agent in ("best.pt", "final.pt"):
+        whole = (root / "whole" / "agents" / agent).read_bytes()
+        assert whole == (root / "cut" / "agents" / agent).read_bytes(), agent
+    for table in ("episodes", "steps"):
+        assert _rows(root, "cut", table) == _rows(root, "whole", table), table
+    whole, cut = (json.loads((root / r / "run.json").read_text()) for r in ("whole", "cut"))
+    assert cut["status"] == "finished" and len(cut["resumed"]) == 1
+    assert cut["counts"]["episodes"] == whole["counts"]["episodes"]
+    assert cut["counts"]["steps"] == whole["counts"]["steps"]
+    assert not list((root / "cut").glob(".*"))
+    # A finished run is not resumed again; a run without checkpoints cannot be; nor can
+    # --resume take settings of its own.
+    again = cli("record", "dqn", "--resume", "cut", "--root", root)
+    assert again.returncode == 2 and "nothing to resume" in again.stderr
+    assert "Traceback" not in again.stderr and again.stderr.count("\n") == 1
+    mixed = cli("record", "dqn", "--resume", "cut", "--root", root, "--episodes", "5")
+    assert mixed.returncode == 2 and "drop --episodes" in mixed.stderr
+    missing = cli("record", "dqn", "--resume", "nope", "--root", root)
+    assert missing.returncode == 2 and "no run 'nope'" in missing.stderr
+
+
+def test_a_run_cut_before_its_first_checkpoint_says_so(tmp_path, cli):
+    root = tmp_path / "rec"
+    args = ["record", "dqn", "--map", "barto-small", "--episodes", "20000", "--root", root]
+    proc = subprocess.Popen(
+        [*RACELOG, *map(str, args), "--name", "early"],
+        stderr=subprocess.DEVNULL,
+        preexec_fn=interruptible,
+    )
+    deadline = time.monotonic() + 60
+    while not list((root / "early" / "steps").glob("part-000001.parquet")):
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    res = cli("record", "dqn", "--resume", "early", "--root", root)
+    assert res.returncode == 2 and "has no checkpoint" in res.stderr

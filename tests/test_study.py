@@ -313,3 +313,36 @@ def test_ray_backend_runs_the_same_jobs_as_local(tmp_path, monkeypatch):
     assert not ray.is_initialized()
     for k, v in results["local"].items():
         np.testing.assert_array_equal(v, results["ray"][k])
+
+
+def test_resume_continues_a_cut_dqn_job_from_its_checkpoint(tmp_path):
+    """A study's DQN job killed after a checkpoint is continued from it, not run again."""
+    from racelog.experiment.study import LocalBackend
+
+    kwargs = {
+        "map": "barto-small", "mode": "RS-N", "episodes": 3000, "eval_episodes": 0,
+        "root": str(tmp_path), "name": "d", "config": {"checkpoint_every": 500},
+        "progress": False,
+    }  # fmt: skip
+    job = Job("dqn-RS-N", "record_dqn", kwargs, run_id="d")
+    proc = subprocess.Popen([sys.executable, "-m", "racelog", *job.argv], stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list((tmp_path / "d" / "checkpoints").glob("ckpt-00000[1-9]*.npz")):
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.02)
+    proc.kill()
+    proc.wait()
+    study = Study.create(tmp_path, {"map": "barto-small", "scale": "smoke", "seed": 0}, 0, [], "s")
+    backend = LocalBackend(1)
+    try:
+        assert run_jobs(study, [job], backend) == []
+    finally:
+        backend.close()
+    entry = study.manifest["jobs"]["dqn-RS-N"]
+    assert entry["status"] == "finished" and entry["resumed"] == 1
+    run = json.loads((tmp_path / "d" / "run.json").read_text())
+    assert run["status"] == "finished" and len(run["resumed"]) == 1
+    assert run["training"]["episodes"] == 3000
+    assert not (study.dir / "stale").exists()  # kept in place, not set aside
+    log = study.log_path("dqn-RS-N").read_text()
+    assert "racelog record dqn --resume d --root" in log and "resumed run d" in log

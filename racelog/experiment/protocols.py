@@ -280,6 +280,7 @@ def record_dqn(
     tags: dict[str, str] | None = None,
     config: Config = None,
     config_file: str | Path | None = None,
+    resume: str | None = None,
     progress: bool = True,
 ) -> RunResult:
     """Train DQN as in the paper, record every episode, save `best` and `final`, and
@@ -287,13 +288,19 @@ def record_dqn(
 
     Every ``DQNConfig`` and ``EvalOptions`` field is settable: ``config`` (a dict, or
     ``["learning_rate=1e-3", "eval.max_steps=500"]``) over a TOML ``config_file`` over the
-    defaults; the keyword arguments (None: not given) win over both."""
+    defaults; the keyword arguments (None: not given) win over both.
+
+    ``resume``: the id of a cut DQN run under ``root`` to continue from its last
+    checkpoint, with the config it was started with (the other arguments are not used);
+    the result equals that of an uninterrupted run."""
     import torch
 
-    from racelog.learners.dqn import DQNConfig, DQNTrainer
+    from racelog.learners.dqn import DQNConfig
     from racelog.learners.rewards import SHAPINGS
 
     torch.set_num_threads(1)
+    if resume is not None:
+        return _resume_dqn(Path(root), resume, progress)
     given = {
         "dqn.mode": mode,
         "dqn.episodes": episodes,
@@ -310,6 +317,9 @@ def record_dqn(
     cfg, opts = sections["dqn"], sections["eval"]
     _positive("episodes", cfg.episodes)
     _positive("num_envs", cfg.num_envs)
+    _positive("log_every", cfg.log_every)
+    _positive("checkpoint_every", cfg.checkpoint_every, allow_zero=True)
+    _positive("replays", replays, allow_zero=True)
     setting = parse_setting(cfg.mode)
     if setting.random_velocity or len(cfg.mode.split("-")) != 2:
         raise RacelogError(f"unknown mode {cfg.mode!r}: use {', '.join(TRAIN_MODES)}")
@@ -318,72 +328,150 @@ def record_dqn(
         raise RacelogError(f"unknown shaping {cfg.shaping!r}: use {', '.join(SHAPINGS)}")
     track = load_map(map)
     _check_model(track, cfg.speed_bound, cfg.noise_prob)
-    seed = cfg.seed
-    eval_cfg = _eval_config(opts, seed, cfg.speed_bound, cfg.noise_prob, zero=True)
-    eval_episodes = opts.episodes
+    eval_cfg = _eval_config(opts, cfg.seed, cfg.speed_bound, cfg.noise_prob, zero=True)
     run_config = {
         "map": track.name,
         "dqn": cfg.as_dict(),
         "eval": {
             "settings": list(eval_cfg.settings),
-            "episodes": eval_episodes,
+            "episodes": opts.episodes,
             "max_steps": eval_cfg.max_steps,
             "agents": ["best", "final", "expert", "optimal"],
         },
+        "replays": replays,
     }
-    with Recorder(root, "dqn", run_config, seed, track, name=name, tags=tags) as rec:
+    with Recorder(root, "dqn", run_config, cfg.seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
-        trainer = DQNTrainer(track, cfg)
-        with _bar(cfg.episodes, f"dqn {cfg.mode}", "ep", progress) as bar:
+        return _train_dqn(rec, track, cfg, eval_cfg, opts.episodes, replays, progress)
 
-            def report(k: int, eps: float, mean: float, goal_rate: float) -> None:
-                bar.update(k)
-                bar.set_postfix(
-                    eps=f"{eps:.4f}",
-                    ret100=f"{mean:.1f}",
-                    goal100=f"{goal_rate:.2f}",
-                    refresh=False,
-                )
 
-            trained = trainer.train(rec, report)
-        for agent_name, net in (("best", trained.best), ("final", trained.final)):
-            save_agent(
-                rec.path / "agents" / agent_name,
-                net,
-                track,
-                run_id=rec.run_id,
-                name=agent_name,
-                trained_episodes=trained.episodes_done,
+def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
+    """Continue a cut DQN run from its newest checkpoint (see ``record_dqn``)."""
+    from racelog.learners import checkpoints
+    from racelog.learners.dqn import DQNConfig
+    from racelog.store.runs import effective_status, find_run, pid_alive, read_manifest, run_track
+
+    path = find_run(root, run_id)
+    manifest = read_manifest(path / "run.json")
+    if manifest.get("kind") != "dqn":
+        raise RacelogError(f"run {run_id} is a {manifest.get('kind')} run, not a DQN run")
+    status = effective_status(manifest)
+    if status == "running":
+        raise RacelogError(f"run {run_id} is still running (pid {manifest.get('pid')})")
+    if status == "finished":
+        raise RacelogError(f"run {run_id} has finished; there is nothing to resume")
+    writer = int(manifest.get("writer_pid") or -1)
+    for _ in range(100):  # the cut run's writer process finishes the parts it was handed
+        if not pid_alive(writer):
+            break
+        time.sleep(0.1)
+    else:
+        raise RacelogError(f"run {run_id}: its writer process (pid {writer}) is still writing")
+    found = checkpoints.latest(path / checkpoints.FOLDER)
+    if found is None:
+        every = manifest["config"]["dqn"].get("checkpoint_every")
+        raise RacelogError(
+            f"run {run_id} has no checkpoint (one is written every {every} episodes); "
+            "record it again"
+        )
+    meta, arrays = checkpoints.read(found)
+    config = manifest["config"]
+    cfg = DQNConfig(**config["dqn"])
+    track = run_track(manifest)
+    opts = config["eval"]
+    eval_cfg = _eval_config(
+        EvalOptions(
+            settings=opts["settings"], episodes=opts["episodes"], max_steps=opts["max_steps"]
+        ),
+        cfg.seed,
+        cfg.speed_bound,
+        cfg.noise_prob,
+        zero=True,
+    )
+    recorded = meta["recorder"]
+    with Recorder.resume(root, run_id, recorded["parts"], recorded["counts"]) as rec:
+        result = _train_dqn(
+            rec,
+            track,
+            cfg,
+            eval_cfg,
+            opts["episodes"],
+            int(config.get("replays", 0)),
+            progress,
+            checkpoint=(meta, arrays),
+        )
+    result.notes.insert(0, f"resumed run {run_id} from its checkpoint at episode {meta['done']:,}")
+    return result
+
+
+def _train_dqn(
+    rec: Recorder,
+    track: Track,
+    cfg,
+    eval_cfg: EvalConfig,
+    eval_episodes: int,
+    replays: int,
+    progress: bool,
+    checkpoint: tuple[dict, dict] | None = None,
+) -> RunResult:
+    """Train (or continue from ``checkpoint``) into ``rec``, save the agents, evaluate."""
+    from racelog.learners.checkpoints import FOLDER, Checkpoints
+    from racelog.learners.dqn import DQNTrainer
+
+    trainer = DQNTrainer(track, cfg)
+    loop = None if checkpoint is None else trainer.restore(*checkpoint)
+    saver = Checkpoints(rec.path / FOLDER, cfg.checkpoint_every, rec, loop.done if loop else 0)
+    with _bar(cfg.episodes, f"dqn {cfg.mode}", "ep", progress) as bar:
+        bar.update(loop.done if loop else 0)
+
+        def report(k: int, eps: float, mean: float, goal_rate: float) -> None:
+            bar.update(k)
+            bar.set_postfix(
+                eps=f"{eps:.4f}",
+                ret100=f"{mean:.1f}",
+                goal100=f"{goal_rate:.2f}",
+                refresh=False,
             )
-        training = {
-            "episodes": trained.episodes_done,
-            "transitions": trained.transitions,
-            "learning_steps": trained.learning_steps,
-            "seconds": round(trained.seconds, 2),
-            "best_mean_return_100": trained.best_mean_return,
-            "best_at_episode": trained.best_episode,
-            "goal_episodes": trained.goals,
-        }
-        rec.note(training=training)
-        result = RunResult(rec.run_id, rec.path, "dqn", training=training)
+
+        trained = trainer.train(rec, report, callbacks=[saver], loop=loop)
+    for agent_name, net in (("best", trained.best), ("final", trained.final)):
+        save_agent(
+            rec.path / "agents" / agent_name,
+            net,
+            track,
+            run_id=rec.run_id,
+            name=agent_name,
+            trained_episodes=trained.episodes_done,
+        )
+    training = {
+        "episodes": trained.episodes_done,
+        "transitions": trained.transitions,
+        "learning_steps": trained.learning_steps,
+        "seconds": round(trained.seconds, 2),
+        "checkpoints": saver.written,
+        "checkpoint_seconds": round(saver.seconds, 3),
+        "best_mean_return_100": trained.best_mean_return,
+        "best_at_episode": trained.best_episode,
+        "goal_episodes": trained.goals,
+    }
+    rec.note(training=training)
+    result = RunResult(rec.run_id, rec.path, "dqn", training=training)
+    result.notes.append(
+        f"trained {trained.episodes_done:,} episodes ({trained.transitions:,} transitions, "
+        f"{trained.learning_steps:,} learning steps) in {trained.seconds:.0f} s; "
+        f"{trained.goals:,} of them reached the goal; best mean return "
+        f"{trained.best_mean_return:.2f} at episode {trained.best_episode}"
+    )
+    if trained.goals == 0 and trained.episodes_done:
         result.notes.append(
-            f"trained {trained.episodes_done:,} episodes ({trained.transitions:,} transitions, "
-            f"{trained.learning_steps:,} learning steps) in {trained.seconds:.0f} s; "
-            f"{trained.goals:,} of them reached the goal; best mean return "
-            f"{trained.best_mean_return:.2f} at episode {trained.best_episode}"
+            "note: no training episode reached the goal, so the agents never met its "
+            "reward; from the start line (NS modes) of a large map DQN learns to stand "
+            "still (README, 'The learners')"
         )
-        if trained.goals == 0 and trained.episodes_done:
-            result.notes.append(
-                "note: no training episode reached the goal, so the agents never met its "
-                "reward; from the start line (NS modes) of a large map DQN learns to stand "
-                "still (README, 'The learners')"
-            )
-        result.notes.append(f"agents saved in {rec.path / 'agents'} (best, final)")
-        if trained.interrupted:
-            raise KeyboardInterrupt
-        _finish_run(
-            rec, track, result, ["best", "final"], eval_cfg, eval_episodes, replays, progress
-        )
+    result.notes.append(f"agents saved in {rec.path / 'agents'} (best, final)")
+    if trained.interrupted:
+        raise KeyboardInterrupt
+    _finish_run(rec, track, result, ["best", "final"], eval_cfg, eval_episodes, replays, progress)
     return result
 
 

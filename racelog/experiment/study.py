@@ -20,7 +20,7 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import redirect_stderr, redirect_stdout
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -134,6 +134,8 @@ NOT_FLAGS = {"progress"}  # API-only keywords
 
 def command_line(function: str, kwargs: dict[str, Any]) -> list[str]:
     """The racelog command line equivalent to a protocol call."""
+    if kwargs.get("resume"):  # a resumed run takes its config from its manifest
+        return [*COMMANDS[function], "--resume", kwargs["resume"], "--root", str(kwargs["root"])]
     if function == "record_imitation":
         argv = ["record", kwargs["learner"]]
     else:
@@ -362,6 +364,16 @@ def is_done(study: Study, job: Job) -> bool:
     return study.run_finished(job.run_id)
 
 
+def resumable(study: Study, job: Job) -> bool:
+    """A DQN job whose cut run has a checkpoint to continue from."""
+    from racelog.learners.checkpoints import FOLDER, latest
+
+    if job.function != "record_dqn" or not job.run_id:
+        return False
+    run = study.root / job.run_id
+    return (run / "run.json").is_file() and latest(run / FOLDER) is not None
+
+
 def run_jobs(
     study: Study, jobs: list[Job], backend, progress: Callable[[str, dict], None] | None = None
 ) -> list[str]:
@@ -382,7 +394,10 @@ def run_jobs(
             if progress:
                 progress(job.name, entry)
         else:
-            if job.run_id:
+            if resumable(study, job):  # a cut DQN run continues from its checkpoint
+                job = replace(job, kwargs=job.kwargs | {"resume": job.run_id})
+                entry["resumed"] = entry.get("resumed", 0) + 1
+            elif job.run_id:
                 study.set_aside(job.run_id)
             entry.update(status="pending", log=str(study.log_path(job.name)))
             todo[job.name] = job

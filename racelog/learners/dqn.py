@@ -29,7 +29,9 @@ import copy
 import math
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -85,6 +87,10 @@ class DQNConfig:
     shaping_scale: float = setting(1.0, "factor of the shaping potential")
     noise_prob: float = setting(NOISE_PROB, "probability that the acceleration is not applied")
     speed_bound: int = setting(DEFAULT_SPEED_BOUND, "B of random-velocity starts")
+    log_every: int = setting(100, "learning steps between logged learning signals (loss, Q)")
+    checkpoint_every: int = setting(
+        5_000, "episodes between checkpoints of a recorded run (0: none); --resume continues"
+    )
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -216,15 +222,15 @@ class BestWindow:
 
     def __init__(self, size: int):
         self.size = size
-        self._returns: deque[float] = deque(maxlen=size)
+        self.returns: deque[float] = deque(maxlen=size)
         self.best = -np.inf
         self.mean = np.nan  # mean discounted return of the window so far (training curve)
 
     def add(self, discounted: float) -> bool:
         """One finished episode; True if the window is full and now the best one."""
-        self._returns.append(discounted)
-        self.mean = float(np.mean(self._returns))
-        if len(self._returns) < self.size or self.mean <= self.best:
+        self.returns.append(discounted)
+        self.mean = float(np.mean(self.returns))
+        if len(self.returns) < self.size or self.mean <= self.best:
             return False
         self.best = self.mean
         return True
@@ -244,8 +250,44 @@ class DQNResult:
     goals: int = 0  # training episodes that reached the goal
 
 
+@dataclass
+class TrainingLoop:
+    """What changes as DQN trains, besides the networks, the optimizer, the replay buffer
+    and the random generator: the ``num_envs`` episodes in flight (one slot each) and the
+    counters. A checkpoint holds it with those, so training continues where it stopped."""
+
+    states: np.ndarray  # (slots, 4) each slot's state
+    starts: np.ndarray  # (slots, 4) each slot's initial state
+    observed: np.ndarray  # (slots, 15) each slot's features, as the network sees them
+    episode: np.ndarray  # each slot's episode number
+    steps: np.ndarray  # each slot's steps so far
+    idle: np.ndarray  # each slot's consecutive steps at rest on one cell
+    train_return: np.ndarray  # each slot's undiscounted training reward so far
+    active: np.ndarray  # slots still running (the budget is not spent)
+    window: BestWindow
+    recent_goals: deque  # goals of the last best_window episodes (progress report)
+    best_state: dict  # weights of `best`
+    eps: float
+    launched: int
+    done: int = 0
+    transitions: int = 0
+    pending: int = 0  # transitions since the last learning step
+    goals: int = 0
+    best_episode: int = -1
+    seconds: float = 0.0  # training time before this process (resumed runs)
+
+
+SLOT_ARRAYS = ("states", "starts", "observed", "episode", "steps", "idle", "train_return", "active")
+LOOP_COUNTERS = ("eps", "launched", "done", "transitions", "pending", "goals", "best_episode")
+
+# Learning signals logged every ``log_every`` learning steps, of that step's batch.
+SIGNALS = ("loss", "q_mean", "q_max", "td_error")
+
+
 class DQNTrainer:
-    """Trains one agent; ``train`` records into a Recorder and reports progress."""
+    """Trains one agent: ``train`` runs (or continues) the loop, records every episode
+    into a Recorder, reports progress and calls ``callbacks(trainer, loop)`` after every
+    batch of finished episodes (checkpoints, for example)."""
 
     def __init__(self, track: Track, cfg: DQNConfig):
         self.track, self.cfg = track, cfg
@@ -265,7 +307,8 @@ class DQNTrainer:
         self._grads = views_like(self.opt.grad, [p.shape for p in self.q.parameters()])
         self.buffer = ReplayBuffer(cfg.buffer_size)
         self.reward = TrainingReward(track, cfg)
-        self.loss_sum, self.loss_n, self.learning_steps = 0.0, 0, 0
+        self.learning_steps = 0
+        self.signals: list[tuple[float, ...]] = []  # (learning step, *SIGNALS) not yet recorded
 
     def learn(self) -> None:
         """One MSE step on a replay batch against the target network, then a soft update."""
@@ -277,170 +320,290 @@ class DQNTrainer:
             err = mlp_mse_grads(weights, biases, obs, act, target, self._grads)
             self.opt.step()
             self._target_flat.lerp_(self.opt.params, self.cfg.tau)
-        self.loss_sum += torch.dot(err, err).item() / len(err)
-        self.loss_n += 1
         self.learning_steps += 1
+        if self.learning_steps % self.cfg.log_every == 0:
+            q_taken = err + target
+            self.signals.append(
+                (
+                    self.learning_steps,
+                    torch.dot(err, err).item() / len(err),
+                    q_taken.mean().item(),
+                    q_taken.max().item(),
+                    err.abs().mean().item(),
+                )
+            )
 
     def _observe(self, states: np.ndarray) -> np.ndarray:
         """The 15 features of (N, 4) states divided by the input scale."""
         return self.features.of_states(states) / self._scale
 
-    def train(self, recorder=None, progress=None, agent_name: str = "dqn") -> DQNResult:
-        """Runs cfg.episodes training episodes; ``progress(k, eps, mean, goal_rate)`` is
+    def start(self) -> TrainingLoop:
+        """The loop before the first move: ``num_envs`` episodes from fresh starts."""
+        cfg = self.cfg
+        n_envs = min(cfg.num_envs, cfg.episodes)
+        states = self.setting.sample(self.track, n_envs, self.rng)
+        return TrainingLoop(
+            states=states,
+            starts=states.copy(),
+            observed=self._observe(states),
+            episode=np.arange(n_envs),
+            steps=np.zeros(n_envs, dtype=np.int64),
+            idle=np.zeros(n_envs, dtype=np.int64),
+            train_return=np.zeros(n_envs),
+            active=np.ones(n_envs, dtype=bool),
+            window=BestWindow(cfg.best_window),
+            recent_goals=deque(maxlen=cfg.best_window),
+            best_state=copy.deepcopy(self.q.state_dict()),
+            eps=cfg.eps_start,
+            launched=n_envs,
+        )
+
+    def train(
+        self,
+        recorder=None,
+        progress=None,
+        agent_name: str = "dqn",
+        callbacks: Sequence[Callable[[DQNTrainer, TrainingLoop], None]] = (),
+        loop: TrainingLoop | None = None,
+    ) -> DQNResult:
+        """Runs the loop (``loop``: one restored from a checkpoint, else a new one) until
+        cfg.episodes training episodes are done; ``progress(k, eps, mean, goal_rate)`` is
         called after every batch of k finished episodes with epsilon and the mean return
         and goal rate of the last ``best_window`` episodes."""
         # Adam's moments of parameters whose gradient has stopped (dead units) decay
         # geometrically into subnormal floats; an Adam step on subnormals measured 8x slower
         # here (282 vs 33 us), so this thread flushes them to zero (torch's CPU flag).
         torch.set_flush_denormal(True)
+        loop = self.start() if loop is None else loop
         cfg, track, rng = self.cfg, self.track, self.rng
-        n_envs = min(cfg.num_envs, cfg.episodes)
-        states = self.setting.sample(track, n_envs, rng)
-        starts = states.copy()
-        observed = self._observe(states)  # each slot's features, as the network sees them
-        episode = np.arange(n_envs)
-        steps = np.zeros(n_envs, dtype=np.int64)
-        idle = np.zeros(n_envs, dtype=np.int64)  # consecutive steps at rest on one cell
-        train_return = np.zeros(n_envs)  # each slot's undiscounted training reward so far
-        active = np.ones(n_envs, dtype=bool)
-        launched, done_count, transitions, pending, goals = n_envs, 0, 0, 0, 0
-        eps = cfg.eps_start
-        window = BestWindow(cfg.best_window)
-        recent_goals: deque[bool] = deque(maxlen=cfg.best_window)  # for the progress report
-        best_episode, best_state = -1, copy.deepcopy(self.q.state_dict())
         t_start, t_rate, n_rate = time.perf_counter(), time.perf_counter(), 0
+        self._t_start, self._seconds_before = t_start, loop.seconds
         interrupted = False
         try:
-            while active.any():
-                idx = np.flatnonzero(active)
-                s = states[idx]
-                obs = observed[idx]
+            while loop.active.any():
+                idx = np.flatnonzero(loop.active)
+                s = loop.states[idx]
+                obs = loop.observed[idx]
                 with torch.no_grad():
                     q, _ = mlp_forward(*self._layers[0], torch.from_numpy(obs))
                     greedy = q.argmax(dim=1).numpy()
-                explore = rng.random(len(idx)) < eps
+                explore = rng.random(len(idx)) < loop.eps
                 actions = np.where(explore, rng.integers(0, 9, len(idx)), greedy)
                 applied = apply_noise(actions, rng.random(len(idx)), self.setting.noise)
                 res = self.sim.step(s, applied)
                 nxt = res.states
                 terminal = res.outcome != RUNNING
-                observed[idx] = self._observe(nxt)
+                loop.observed[idx] = self._observe(nxt)
                 reward = res.reward if self.reward.is_paper else self.reward(s, nxt, res.outcome)
                 if not self.reward.is_paper:
-                    train_return[idx] += reward
+                    loop.train_return[idx] += reward
                 self.buffer.add(
-                    obs, actions, reward, observed[idx], np.where(terminal, 0.0, cfg.gamma)
+                    obs, actions, reward, loop.observed[idx], np.where(terminal, 0.0, cfg.gamma)
                 )
                 if recorder is not None:
                     recorder.moves(
                         "train",
                         agent_name,
                         cfg.mode,
-                        episode[idx],
-                        steps[idx],
+                        loop.episode[idx],
+                        loop.steps[idx],
                         s,
                         actions,
                         applied,
                         res,
                     )
-                states[idx] = nxt
-                steps[idx] += 1
-                transitions += len(idx)
+                loop.states[idx] = nxt
+                loop.steps[idx] += 1
+                loop.transitions += len(idx)
                 n_rate += len(idx)
-                pending += len(idx)
-                while pending >= cfg.train_every and len(self.buffer) >= cfg.learning_starts:
+                loop.pending += len(idx)
+                while loop.pending >= cfg.train_every and len(self.buffer) >= cfg.learning_starts:
                     self.learn()
-                    pending -= cfg.train_every
+                    loop.pending -= cfg.train_every
                 if len(self.buffer) < cfg.learning_starts:
-                    pending = 0
+                    loop.pending = 0
                 at_rest = (nxt == s).all(axis=1)  # p' = p + v': the same cell means v' = 0
-                idle[idx] = np.where(at_rest, idle[idx] + 1, 0)
-                finished = terminal | (steps[idx] >= cfg.max_steps)
+                loop.idle[idx] = np.where(at_rest, loop.idle[idx] + 1, 0)
+                finished = terminal | (loop.steps[idx] >= cfg.max_steps)
                 if cfg.max_idle is not None:
-                    finished |= idle[idx] >= cfg.max_idle
+                    finished |= loop.idle[idx] >= cfg.max_idle
                 if not finished.any():
                     continue
                 fin = idx[finished]
                 outcome = np.where(terminal[finished], res.outcome[finished], 0)
-                reached = outcome == GOAL_REACHED
-                goals += int(np.count_nonzero(reached))
-                recent_goals.extend(reached.tolist())
                 reward_end = np.where(terminal[finished], res.reward[finished], 0.0)
-                disc = discounted_return(reward_end, steps[fin])
+                means = self._finish(loop, fin, outcome, reward_end, recorder, agent_name)
                 if recorder is not None:
-                    recorder.episodes(
-                        "train",
-                        agent_name,
-                        cfg.mode,
-                        episode=episode[fin],
-                        start_x=starts[fin, 0],
-                        start_y=starts[fin, 1],
-                        start_vx=starts[fin, 2],
-                        start_vy=starts[fin, 3],
-                        outcome=outcome,
-                        steps=steps[fin],
-                        total_reward=reward_end,
-                        discounted_return=disc,
-                    )
-                means, epsilons = [], []
-                for g in disc:  # in finishing order, as if sequential
-                    done_count += 1
-                    eps = max(eps * cfg.eps_decay, cfg.eps_end)
-                    epsilons.append(eps)
-                    if window.add(float(g)):
-                        best_episode = done_count
-                        best_state = copy.deepcopy(self.q.state_dict())
-                    means.append(window.mean)
-                if recorder is not None:
-                    index = np.arange(done_count - len(disc) + 1, done_count + 1)
-                    extra = {} if self.reward.is_paper else {"train_reward": train_return[fin]}
-                    recorder.metrics(
-                        agent_name,
-                        index,
-                        epsilon=np.array(epsilons),
-                        mean_return_100=np.array(means),
-                        **extra,
-                    )
                     now = time.perf_counter()
                     if now - t_rate >= 2.0:
-                        extra = {}
-                        if self.loss_n:
-                            extra["loss"] = self.loss_sum / self.loss_n
-                            self.loss_sum, self.loss_n = 0.0, 0
                         rate = n_rate / (now - t_rate)
-                        recorder.metrics(agent_name, done_count, steps_per_second=rate, **extra)
+                        recorder.metrics(agent_name, loop.done, steps_per_second=rate)
                         t_rate, n_rate = now, 0
-                train_return[fin] = 0.0
                 if progress is not None:
-                    progress(len(fin), eps, means[-1], sum(recent_goals) / len(recent_goals))
-                # Start new episodes in the freed slots while the budget lasts.
-                k = min(len(fin), cfg.episodes - launched)
-                reuse, stop = fin[:k], fin[k:]
-                if k:
-                    fresh = self.setting.sample(track, k, rng)
-                    states[reuse], starts[reuse] = fresh, fresh
-                    observed[reuse] = self._observe(fresh)
-                    episode[reuse] = launched + np.arange(k)
-                    steps[reuse] = 0
-                    idle[reuse] = 0
-                    launched += k
-                active[stop] = False
+                    goal_rate = sum(loop.recent_goals) / len(loop.recent_goals)
+                    progress(len(fin), loop.eps, means[-1], goal_rate)
+                self._restart(loop, fin)
+                for callback in callbacks:
+                    callback(self, loop)
         except KeyboardInterrupt:
             interrupted = True
         best = QNetwork(input_scale(track))
-        best.load_state_dict(best_state)
+        best.load_state_dict(loop.best_state)
         return DQNResult(
             self.q,
             best,
-            window.best,
-            best_episode,
-            done_count,
-            transitions,
+            loop.window.best,
+            loop.best_episode,
+            loop.done,
+            loop.transitions,
             self.learning_steps,
-            time.perf_counter() - t_start,
+            self.seconds(),
             interrupted,
-            goals,
+            loop.goals,
         )
+
+    def seconds(self) -> float:
+        """Training time so far, including that of the processes before a resume."""
+        return self._seconds_before + time.perf_counter() - self._t_start
+
+    def _finish(self, loop, fin, outcome, reward_end, recorder, agent_name) -> list[float]:
+        """Book the episodes that ended in slots ``fin``: epsilon, the best window, the
+        episode rows and metrics; the window's means after each."""
+        cfg = self.cfg
+        reached = outcome == GOAL_REACHED
+        loop.goals += int(np.count_nonzero(reached))
+        loop.recent_goals.extend(reached.tolist())
+        disc = discounted_return(reward_end, loop.steps[fin])
+        if recorder is not None:
+            starts = loop.starts[fin]
+            recorder.episodes(
+                "train",
+                agent_name,
+                cfg.mode,
+                episode=loop.episode[fin],
+                start_x=starts[:, 0],
+                start_y=starts[:, 1],
+                start_vx=starts[:, 2],
+                start_vy=starts[:, 3],
+                outcome=outcome,
+                steps=loop.steps[fin],
+                total_reward=reward_end,
+                discounted_return=disc,
+            )
+        means, epsilons = [], []
+        for g in disc:  # in finishing order, as if sequential
+            loop.done += 1
+            loop.eps = max(loop.eps * cfg.eps_decay, cfg.eps_end)
+            epsilons.append(loop.eps)
+            if loop.window.add(float(g)):
+                loop.best_episode = loop.done
+                loop.best_state = copy.deepcopy(self.q.state_dict())
+            means.append(loop.window.mean)
+        if recorder is not None:
+            index = np.arange(loop.done - len(disc) + 1, loop.done + 1)
+            extra = {} if self.reward.is_paper else {"train_reward": loop.train_return[fin]}
+            recorder.metrics(
+                agent_name,
+                index,
+                epsilon=np.array(epsilons),
+                mean_return_100=np.array(means),
+                **extra,
+            )
+            if self.signals:  # at the episode count they were taken by
+                signals = np.array(self.signals)
+                values = dict(zip(("learning_step", *SIGNALS), signals.T, strict=True))
+                recorder.metrics(agent_name, loop.done, **values)
+        self.signals.clear()
+        loop.train_return[fin] = 0.0
+        return means
+
+    def _restart(self, loop: TrainingLoop, fin: np.ndarray) -> None:
+        """New episodes in the freed slots while the budget lasts; the other slots stop."""
+        k = min(len(fin), self.cfg.episodes - loop.launched)
+        reuse, stop = fin[:k], fin[k:]
+        if k:
+            fresh = self.setting.sample(self.track, k, self.rng)
+            loop.states[reuse], loop.starts[reuse] = fresh, fresh
+            loop.observed[reuse] = self._observe(fresh)
+            loop.episode[reuse] = loop.launched + np.arange(k)
+            loop.steps[reuse] = 0
+            loop.idle[reuse] = 0
+            loop.launched += k
+        loop.active[stop] = False
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def state(self, loop: TrainingLoop) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """Everything training depends on, as JSON-able facts and arrays (a checkpoint)."""
+        n = len(self.buffer)
+        meta = {name: getattr(loop, name) for name in LOOP_COUNTERS}
+        meta |= {
+            "seconds": self.seconds() if hasattr(self, "_t_start") else loop.seconds,
+            "window_best": loop.window.best,
+            "learning_steps": self.learning_steps,
+            "adam_steps": self.opt.steps,
+            "buffer_pos": self.buffer.pos,
+            "buffer_full": self.buffer.full,
+            "rng": self.rng.bit_generator.state,
+            "config": self.cfg.as_dict(),
+        }
+        arrays = {name: getattr(loop, name) for name in SLOT_ARRAYS}
+        arrays |= {
+            "window_returns": np.array(loop.window.returns, dtype=np.float64),
+            "recent_goals": np.array(loop.recent_goals, dtype=bool),
+            "best": _flat(loop.best_state),
+            "online": self.opt.params.numpy(),
+            "target": self._target_flat.numpy(),
+            "adam_exp_avg": self.opt.exp_avg.numpy(),
+            "adam_exp_avg_sq": self.opt.exp_avg_sq.numpy(),
+            "buffer": self.buffer.rows[: self.buffer.size if self.buffer.full else n],
+            "torch_rng": torch.get_rng_state().numpy(),
+        }
+        return meta, arrays
+
+    def restore(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> TrainingLoop:
+        """Put a checkpoint's state back (into a trainer made with the same config); the
+        loop to pass to ``train``."""
+        if meta["config"] != self.cfg.as_dict():
+            raise ValueError("the checkpoint was written with another DQN config")
+        loop = self.start()  # shapes and the window's size; every value is overwritten
+        for name in SLOT_ARRAYS:
+            setattr(loop, name, arrays[name].copy())
+        for name in LOOP_COUNTERS:
+            setattr(loop, name, meta[name])
+        loop.seconds = meta["seconds"]
+        loop.window.returns.extend(arrays["window_returns"].tolist())
+        loop.window.best = meta["window_best"]
+        if len(loop.window.returns):
+            loop.window.mean = float(np.mean(loop.window.returns))
+        loop.recent_goals.extend(arrays["recent_goals"].tolist())
+        _unflat(loop.best_state, arrays["best"])
+        with torch.no_grad():
+            self.opt.params.copy_(torch.from_numpy(arrays["online"]))
+            self._target_flat.copy_(torch.from_numpy(arrays["target"]))
+            self.opt.exp_avg.copy_(torch.from_numpy(arrays["adam_exp_avg"]))
+            self.opt.exp_avg_sq.copy_(torch.from_numpy(arrays["adam_exp_avg_sq"]))
+        self.opt.steps = meta["adam_steps"]
+        self.learning_steps = meta["learning_steps"]
+        rows = arrays["buffer"]
+        self.buffer.rows[: len(rows)] = rows
+        self.buffer.pos, self.buffer.full = meta["buffer_pos"], meta["buffer_full"]
+        self.rng.bit_generator.state = meta["rng"]
+        torch.set_rng_state(torch.from_numpy(arrays["torch_rng"].copy()))
+        return loop
+
+
+def _flat(state: dict[str, torch.Tensor]) -> np.ndarray:
+    return torch.cat([t.reshape(-1) for t in state.values()]).numpy()
+
+
+def _unflat(state: dict[str, torch.Tensor], flat: np.ndarray) -> None:
+    """Copy a flat vector (as from ``_flat``) into the tensors of a state dict."""
+    offset = 0
+    with torch.no_grad():
+        for t in state.values():
+            n = t.numel()
+            t.copy_(torch.from_numpy(flat[offset : offset + n]).view_as(t))
+            offset += n
 
 
 def _layers(net: QNetwork) -> tuple[list[torch.Tensor], list[torch.Tensor]]:

@@ -35,6 +35,7 @@ from racelog.store.runs import (
     json_default,
     new_run_id,
     now_iso,
+    read_manifest,
     validate_name,
     versions,
     write_atomic,
@@ -103,11 +104,59 @@ class Recorder:
         self._files = PartWriter(self.path)
         for table, schema in TABLES.items():  # empty parts: SQL over the run binds from the start
             self._files.write_parquet(table, schema.empty_table(), 0)
-        self._write_manifest()
+        self._start_writer()
+
+    @classmethod
+    def resume(
+        cls, root: str | os.PathLike, run_id: str, parts: int, counts: dict[str, int]
+    ) -> Recorder:
+        """Continue recording a cut run from a checkpoint: the parts numbered above
+        ``parts`` (recorded after it) are removed, and recording goes on from there."""
+        self = cls.__new__(cls)
+        self.root = Path(root)
+        self.run_id = run_id
+        self.path = self.root / run_id
+        self.manifest = read_manifest(self.path / "run.json")
+        self.flush_seconds = float(self.manifest.get("flush_seconds", 2.0))
+        self.max_rows = 131_072
+        self._arenas = {}
+        self.parts = parts
+        self.counts = {t: int(counts.get(t, 0)) for t in TABLES}
+        self._last_flush = time.monotonic()
+        for stray in self.path.glob(".*"):  # columns handed over and never written, temp files
+            if stray.is_file():
+                stray.unlink()
+        for table in TABLES:
+            for part in (self.path / table).glob("part-*.parquet"):
+                if int(part.stem.split("-")[1]) > parts:
+                    part.unlink()
+        for part in self.path.glob("run-*.mcap"):
+            if int(part.stem.split("-")[1]) > parts:
+                part.unlink()
+        resumed = self.manifest.setdefault("resumed", [])
+        resumed.append({"at": now_iso(), "from_part": parts, "pid": os.getpid()})
+        for key in ("finished_at", "error"):
+            self.manifest.pop(key, None)
+        self.manifest.update(
+            status="running",
+            counts=self.counts,
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            heartbeat_at=now_iso(),
+        )
+        self._manifest_lock = threading.Lock()
+        self._files = PartWriter(self.path)
+        self._start_writer()
+        return self
+
+    def _start_writer(self) -> None:
+        """Attach a writer process (its pid goes into the manifest) and its ack thread."""
         self._writer_error: str | None = None
         self._pending = 0  # frames sent to the writer process and not yet acknowledged
         self._acked = threading.Condition()
         self._process = take_writer()
+        self.manifest["writer_pid"] = self._process.pid
+        self._write_manifest()
         self._acks = threading.Thread(
             target=self._read_acks, name=f"racelog-acks-{self.run_id}", daemon=True
         )

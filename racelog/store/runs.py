@@ -102,14 +102,20 @@ def read_manifest(path: Path) -> dict[str, Any]:
         raise RacelogError(f"{path}: unreadable run manifest ({exc})") from None
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process of this host with that pid exists (a zombie counts as gone)."""
+    if pid <= 0:
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:  # a process whose parent died and that no one reaped
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> str:
@@ -118,7 +124,7 @@ def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> st
     if status != "running":
         return status
     if manifest.get("host") == socket.gethostname():
-        return "running" if _pid_alive(int(manifest.get("pid", -1))) else "interrupted"
+        return "running" if pid_alive(int(manifest.get("pid", -1))) else "interrupted"
     beat = manifest.get("heartbeat_at")
     if beat:
         age = (datetime.now(UTC) - datetime.fromisoformat(beat)).total_seconds()
