@@ -1,8 +1,10 @@
 -- racelog's own: the episodes of the runs in view that `racelog replay` renders, kept in a
 -- temporary table `chosen` for _replay_steps.sql. Parameters may be NULL (no filter);
--- {where} is the user's extra condition (--where).
+-- {where} is the user's extra condition (--where); `matching` counts the episodes that
+-- match before the limit.
 CREATE OR REPLACE TEMP TABLE chosen AS
-SELECT run_id, phase, agent, setting, episode, outcome, steps, total_reward, discounted_return
+SELECT run_id, phase, agent, setting, episode, outcome, steps, total_reward, discounted_return,
+       count(*) OVER () AS matching
 FROM episodes
 WHERE ($phase::VARCHAR IS NULL OR phase = $phase)
   AND ($agent::VARCHAR IS NULL OR agent = $agent)

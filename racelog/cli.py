@@ -437,8 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--mode",
-        help="training mode NS-D, NS-N, RS-D, RS-N (NS-N); on barto-big only the RS modes "
-        "(random starts) meet the goal in training, the NS ones learn to stand still",
+        help="training mode RS-N, RS-D, NS-D, NS-N (RS-N, random starts: learns the map in "
+        "minutes); the paper trains all four; from the start line (NS) on barto-big the "
+        "paper's reward never meets the goal and the agent learns to stand still",
     )
     p.add_argument("--episodes", type=int, help="training episodes (100000)")
     p.add_argument("--num-envs", type=int, help="episodes stepped together (32)")
@@ -487,22 +488,35 @@ def build_parser() -> argparse.ArgumentParser:
         help="render recorded episodes to rerun .rrd files",
         description=cmd_replay.__doc__,
     )
-    p.add_argument("run", help="run id (see 'racelog runs')")
+    p.add_argument("run", nargs="+", help="run id (see 'racelog runs'); several with --training")
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--phase", default="eval", help="train or eval (eval)")
     p.add_argument("--agent", help="only this agent")
     p.add_argument("--setting", help="only this setting (or training mode)")
     p.add_argument("--episode", type=int, action="append", help="episode number (repeatable)")
     p.add_argument("--where", help="extra SQL condition on episodes, e.g. \"outcome = 'crash'\"")
-    p.add_argument("--limit", type=int, help="at most this many episodes")
-    p.add_argument("--out", help="output .rrd (one episode) or folder (default RUN/replays)")
+    p.add_argument(
+        "--limit",
+        type=int,
+        help="at most this many episodes (10; the command says how many it left out)",
+    )
+    p.add_argument(
+        "--out",
+        help="output .rrd for one episode, or a folder for several (default RUN/replays)",
+    )
     p.add_argument(
         "--compare",
         nargs="+",
-        metavar="RUN[:AGENT]",
-        help="overlay these runs' (or agents') episode on RUN's, the expert's in black",
+        metavar="[LABEL=]RUN[:AGENT]",
+        help="overlay these runs' (or agents') episode on RUN's, with the expert's optimal "
+        "path; traces are labelled LABEL, else by the agent's name (best, final, expert)",
     )
-    p.add_argument("--training", action="store_true", help="write the run's training curves")
+    p.add_argument(
+        "--training",
+        action="store_true",
+        help="write the training curves of the run(s) into one file: a panel per quantity "
+        "(return, goal rate, epsilon, loss, Q, validation scores), a colour per run",
+    )
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser(

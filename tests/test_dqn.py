@@ -435,6 +435,7 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path,
     assert cut["counts"]["episodes"] == whole["counts"]["episodes"]
     assert cut["counts"]["steps"] == whole["counts"]["steps"]
     assert not list((root / "cut").glob(".*"))
+    assert not (root / "cut" / "checkpoints").exists()  # a finished run keeps none
     # A finished run is not resumed again; a run without checkpoints cannot be; nor can
     # --resume take settings of its own.
     again = cli("record", "dqn", "--resume", "cut", "--root", root)

@@ -150,17 +150,111 @@ def test_many_episodes_and_compare(run, tmp_path, cli):
     )
     assert p.returncode == 0, p.stderr
     paths = set(_chunks(out))
-    assert "/episodes/expert-optimal/trail" in paths
-    assert {
-        "/episodes/eval-optimal-RS-ZV-D-ep2/trail",
-        "/episodes/eval-random-RS-ZV-D-ep2/trail",
-    } <= paths
+    assert "/episodes/expert-optimal-path/trail" in paths
+    # traces are labelled by agent, not by run id
+    assert {"/episodes/optimal/trail", "/episodes/random/trail"} <= paths
     # the per-step panel compares the agents' speeds: one series per agent, a value per move
     chunks = _chunks(out)
     for agent in ("optimal", "random"):
-        series = chunks[f"/plots/speed/eval-{agent}-RS-ZV-D-ep2"]
+        series = chunks[f"/plots/speed/{agent}"]
         values = [v for ch in series for v in ch.get("Scalars:scalars", []) if v is not None]
         assert len(values) == int(results[agent, "RS-ZV-D"]["steps"][2]) > 0
+
+
+def test_compare_labels_and_coinciding_traces(run, tmp_path, cli):
+    """LABEL=RUN:AGENT names a trace; earlier traces are drawn wider, so a later one on
+    the same path (here the optimal agent on the expert's) leaves them visible."""
+    root, _ = run
+    out = tmp_path / "cmp.rrd"
+    p = cli(
+        "replay", "r:expert", "--root", root, "--compare", "again=r:optimal", "r:random",
+        "--setting", "RS-ZV-D", "--episode", "2", "--out", out, home=tmp_path,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    chunks = _chunks(out)
+    widths = {}
+    for label in ("expert", "again", "random"):
+        (trail,) = chunks[f"/episodes/{label}/trail"]
+        widths[label] = trail["LineStrips2D:radii"][0][0]
+    assert widths["expert"] > widths["again"] > widths["random"]
+    text = chunks["/facts/compare"][0]["TextDocument:text"][0][0]
+    assert "**again**" in text and "the expert's optimal path" in text
+
+
+def _series(chunks, path):
+    """The scalar values of a series, in order."""
+    rows = [v for ch in chunks[path] for v in ch.get("Scalars:scalars", []) if v is not None]
+    return [x for row in rows for x in row]
+
+
+def _style(chunks, path, kind="SeriesLines"):
+    return next(ch for ch in chunks[path] if f"{kind}:names" in ch)[f"{kind}:names"][0]
+
+
+@pytest.mark.parametrize("setting", ["RS-ZV-D", "NS-ZV-N"])
+def test_per_step_panels_have_their_own_series(run, tmp_path, cli, setting):
+    """Reward, speed and velocity as named series; action classes (deterministic settings
+    only) as one point series per class; the episode text says which."""
+    root, results = run
+    out = tmp_path / "ep.rrd"
+    args = ["replay", "r", "--root", root, "--agent", "random", "--setting", setting]
+    assert cli(*args, "--episode", "4", "--out", out, home=tmp_path).returncode == 0
+    chunks = _chunks(out)
+    n = int(results["random", setting]["steps"][4])
+    assert len(_series(chunks, "/plots/reward")) == n
+    assert _style(chunks, "/plots/reward") == ["reward"]
+    for name in ("speed", "vx", "vy"):
+        assert len(_series(chunks, f"/plots/motion/{name}")) == n
+    speed = np.array(_series(chunks, "/plots/motion/speed"))
+    vx, vy = (np.array(_series(chunks, f"/plots/motion/{v}")) for v in ("vx", "vy"))
+    np.testing.assert_array_equal(speed, np.maximum(np.abs(vx), np.abs(vy)))
+    text = chunks["/facts/episode"][0]["TextDocument:text"][0][0]
+    classes = [p for p in chunks if p.startswith("/plots/action_class/")]
+    if setting.endswith("-D"):
+        points = sum(len(_series(chunks, p)) for p in classes)
+        assert points == n and "0 optimal, 1 secure" in text
+        assert _style(chunks, "/plots/action_class/fatal", "SeriesPoints") == ["fatal"]
+    else:
+        assert not classes and "no action classes" in text
+
+
+def test_replay_without_filters_writes_ten_and_says_what_it_left_out(run, tmp_path, cli):
+    root, _ = run
+    p = cli("replay", "r", "--root", root, "--out", tmp_path / "all", home=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert len(list((tmp_path / "all").glob("*.rrd"))) == 10
+    assert "left out 230 more matching episode(s) (--limit 10" in p.stdout  # 3 x 2 x 40 = 240
+    one = tmp_path / "one.rrd"
+    p = cli("replay", "r", "--root", root, "--setting", "RS-ZV-D", "--out", one, home=tmp_path)
+    assert p.returncode == 2 and "names one file, but 120 episodes match" in p.stderr
+    assert p.stderr.count("\n") == 1 and not one.exists()
+
+
+def test_training_view_of_two_runs(tmp_path, cli):
+    """One file, a panel per quantity, a series per run; the goal rate of the last 100
+    training episodes is the one SQL gives."""
+    root = tmp_path / "rec"
+    for seed in (1, 2):
+        args = ["record", "dqn", "--map", "barto-small", "--episodes", "300", "--eval-episodes"]
+        args += ["0", "--root", root, "--name", f"s{seed}", "--seed", seed, "--set", "log_every=5"]
+        assert cli(*args).returncode == 0
+    out = tmp_path / "t.rrd"
+    p = cli("replay", "s1", "s2", "--training", "--root", root, "--out", out, home=tmp_path)
+    assert p.returncode == 0, p.stderr
+    chunks = _chunks(out)
+    for run_id in ("s1", "s2"):
+        for metric in ("mean_return_100", "goal_rate_100", "epsilon", "loss", "q_max"):
+            assert _series(chunks, f"/training/{metric}/{run_id}"), (metric, run_id)
+    from racelog.store.queries import run_query
+
+    goals = run_query(
+        "SELECT count(*) FILTER (WHERE outcome = 'goal') FROM episodes "
+        "WHERE run_id = 's2' AND phase = 'train' AND episode >= 200",
+        root,
+    )[1][0][0]
+    assert _series(chunks, "/training/goal_rate_100/s2")[-1] == pytest.approx(goals / 100)
+    bad = cli("replay", "s1", "s2", "--root", root, home=tmp_path)
+    assert bad.returncode == 2 and "only with --training" in bad.stderr
 
 
 @pytest.mark.parametrize("args, message", [

@@ -472,6 +472,7 @@ def _train_dqn(
     if trained.interrupted:
         raise KeyboardInterrupt
     _finish_run(rec, track, result, ["best", "final"], eval_cfg, eval_episodes, replays, progress)
+    shutil.rmtree(rec.path / FOLDER, ignore_errors=True)  # a finished run is not resumed
     return result
 
 
@@ -640,10 +641,20 @@ def record_imitation(
             "validation_goal_rate": scores,
         }
         rec.note(selection=result.selection)
+        _record_scores(rec, learner, scores)
         if len(scores) > 1:
             notes.append(f"best snapshot on validation: {best} (mean goal rate {scores[best]:.4f})")
         _finish_run(rec, track, result, ["best"], eval_cfg, eval_episodes, replays, progress)
     return result
+
+
+def _record_scores(rec: Recorder, learner: str, scores: dict[str, float]) -> None:
+    """Each snapshot's validation score as a metric: val_goal_rate at its epoch (0 for a
+    linear model), val_goal_rate_iteration at its DAgger iteration."""
+    for snap, score in scores.items():
+        kind, _, number = snap.partition("-")
+        metric = "val_goal_rate_iteration" if kind == "iter" else "val_goal_rate"
+        rec.metrics(learner, int(number) if number.isdigit() else 0, **{metric: score})
 
 
 def _frozen(net):

@@ -57,7 +57,9 @@ from racelog.model.track import Track
 class DQNConfig:
     """DQN's settings: the paper's where it fixes them, racelog's choices where it does not."""
 
-    mode: str = setting("NS-N", "training mode: NS-D, NS-N, RS-D or RS-N")
+    mode: str = setting(
+        "RS-N", "training mode: RS-N (learns in minutes), RS-D, or the start line NS-D, NS-N"
+    )
     episodes: int = setting(100_000, "training episodes")
     seed: int = setting(0, "seed of the run (network init, exploration, starts, noise)")
     num_envs: int = setting(32, "episodes stepped together through the batched simulator")
@@ -89,7 +91,7 @@ class DQNConfig:
     speed_bound: int = setting(DEFAULT_SPEED_BOUND, "B of random-velocity starts")
     log_every: int = setting(100, "learning steps between logged learning signals (loss, Q)")
     checkpoint_every: int = setting(
-        5_000, "episodes between checkpoints of a recorded run (0: none); --resume continues"
+        10_000, "episodes between checkpoints of a recorded run (0: none); --resume continues"
     )
 
     def as_dict(self) -> dict:

@@ -116,7 +116,12 @@ def select_episodes(
     where: str | None = None,
     limit: int | None = None,
 ) -> list[Episode]:
-    """Episodes of one run matching the filters, with their steps."""
+    """Episodes of one run matching the filters (at most ``limit``), with their steps."""
+    return _select(root, run_id, phase, agent, setting, episodes, where, limit)[0]
+
+
+def _select(root, run_id, phase, agent, setting, episodes, where, limit):
+    """The chosen episodes, and how many matched before the limit."""
     params = {
         "phase": phase,
         "agent": agent,
@@ -134,7 +139,7 @@ def select_episodes(
     finally:
         con.close()
     if not rows:
-        return []
+        return [], 0
     keys = list(
         zip(steps["phase"], steps["agent"], steps["setting"], steps["episode"], strict=True)
     )
@@ -156,7 +161,7 @@ def select_episodes(
                 r[0], r[1], r[2], r[3], int(r[4]), r[5], int(r[6]), float(r[7]), float(r[8]), cols
             )
         )
-    return out
+    return out, int(rows[0][9])
 
 
 def episode_range(root, run_id: str, phase=None, agent=None, setting=None) -> str:
@@ -179,14 +184,69 @@ def _log_map(rec: rr.RecordingStream, track: Track) -> None:
     )
 
 
-def _blueprint(series: list[str]) -> rrb.Blueprint:
+# Per-step panels of an episode file: panel -> its series (entity under plots/, colour).
+MOTION = [
+    ("speed", (31, 119, 180)),  # max(|vx'|, |vy'|)
+    ("vx", (44, 160, 44)),
+    ("vy", (255, 127, 14)),
+]
+CLASS_CODES = {"optimal": 0, "secure": 1, "fatal": 2}
+CLASS_COLORS = {"optimal": (44, 160, 44), "secure": (240, 170, 0), "fatal": (214, 39, 40)}
+REWARD_COLOR = (120, 60, 160)
+
+
+def _steps_axis(n: int) -> rrb.TimeAxis:
+    """An x axis over the whole episode (or run): the file opens with everything in view."""
+    return rrb.TimeAxis(
+        view_range=rrb.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seq=0),
+            end=rrb.TimeRangeBoundary.absolute(seq=max(int(n), 1)),
+        )
+    )
+
+
+def _episode_blueprint(ep: Episode) -> rrb.Blueprint:
+    """Track on the left; reward, motion (and action classes) with their own axes, and the
+    episode's facts on the right."""
+    c = ep.cols
+    n = len(c["x"])
+    vmax = float(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
+    legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop)
+    panels = [
+        rrb.TimeSeriesView(
+            name="reward of each move",
+            origin="/plots/reward",
+            axis_x=_steps_axis(n),
+            axis_y=rrb.ScalarAxis(range=(-55.0, 105.0)),
+            plot_legend=legend,
+        ),
+        rrb.TimeSeriesView(
+            name="speed and velocity after each move",
+            origin="/plots/motion",
+            axis_x=_steps_axis(n),
+            axis_y=rrb.ScalarAxis(range=(-vmax - 0.5, vmax + 0.5)),
+            plot_legend=legend,
+        ),
+    ]
+    if has_classes(ep):
+        panels.append(
+            rrb.TimeSeriesView(
+                name="action class: 0 optimal, 1 secure, 2 fatal",
+                origin="/plots/action_class",
+                axis_x=_steps_axis(n),
+                axis_y=rrb.ScalarAxis(range=(-0.5, 2.5), zoom_lock=True),
+                plot_legend=legend,
+            )
+        )
+    panels.append(rrb.TextDocumentView(name="episode", origin="/facts"))
+    return _track_beside(rrb.Vertical(*panels, row_shares=[2] * (len(panels) - 1) + [3]))
+
+
+def _track_beside(right) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(name="track", origin="/", contents=["map/**", "episodes/**"]),
-            rrb.Vertical(
-                rrb.TimeSeriesView(name="per step", origin="/", contents=series or ["plots/**"]),
-                rrb.TextDocumentView(name="episode", origin="/", contents=["facts/**"]),
-            ),
+            right,
             column_shares=[3, 2],
         ),
         rrb.TimePanel(timeline="step", play_state="following", state="collapsed"),
@@ -195,7 +255,13 @@ def _blueprint(series: list[str]) -> rrb.Blueprint:
 
 
 def _log_episode(
-    rec: rr.RecordingStream, ep: Episode, track: Track, base: str, color, trail_only: bool = False
+    rec: rr.RecordingStream,
+    ep: Episode,
+    track: Track,
+    base: str,
+    color,
+    trail_only: bool = False,
+    width: float = 0.08,
 ):
     """Columnar logging of one episode on the `step` timeline under entity `base`."""
     c = ep.cols
@@ -218,7 +284,7 @@ def _log_episode(
         rr.LineStrips2D.columns(
             strips=np.split(trail, np.cumsum(np.arange(1, n + 1))),
             colors=np.tile(color, (n + 1, 1)),
-            radii=np.full(n + 1, 0.08),
+            radii=np.full(n + 1, width),
         ),
     )
     if trail_only:
@@ -268,19 +334,51 @@ def _log_episode(
                 positions=pos[-1:], colors=[marker], radii=[0.6], labels=[ep.outcome]
             ),
         )
-    rec.send_columns(
-        f"plots/{ep.label}/reward",
-        t_moves,
-        rr.Scalars.columns(scalars=c["reward"].astype(np.float64)),
-    )
-    _log_speed(rec, ep, f"plots/{ep.label}/speed")
-    code = {"optimal": 0.0, "secure": 1.0, "fatal": 2.0}
-    if any(c["action_class"]):
-        vals = np.array([code.get(v, np.nan) for v in c["action_class"]])
-        rec.send_columns(f"plots/{ep.label}/action_class", t_dec, rr.Scalars.columns(scalars=vals))
+    _log_step_plots(rec, ep, t_moves)
+
+
+def has_classes(ep: Episode) -> bool:
+    """Whether the episode's steps carry action classes (deterministic settings)."""
+    return bool(any(ep.cols["action_class"]))
+
+
+def _log_step_plots(rec: rr.RecordingStream, ep: Episode, t_moves) -> None:
+    """The per-step series: reward, speed and velocity, and the action classes if any."""
+    c = ep.cols
+    rec.log("plots/reward", rr.SeriesLines(colors=[REWARD_COLOR], names=["reward"]), static=True)
+    rec.send_columns("plots/reward", t_moves, rr.Scalars.columns(scalars=c["reward"]))
+    speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"]))
+    values = {"speed": speed, "vx": c["next_vx"], "vy": c["next_vy"]}
+    for name, color in MOTION:
+        path = f"plots/motion/{name}"
+        label = "speed max(|vx|, |vy|)" if name == "speed" else name
+        rec.log(path, rr.SeriesLines(colors=[color], names=[label]), static=True)
+        rec.send_columns(path, t_moves, rr.Scalars.columns(scalars=values[name].astype(float)))
+    if not has_classes(ep):
+        return
+    for name, code in CLASS_CODES.items():
+        at = np.flatnonzero(c["action_class"] == name)
+        path = f"plots/action_class/{name}"
+        rec.log(
+            path,
+            rr.SeriesPoints(colors=[CLASS_COLORS[name]], names=[name], marker_sizes=[4.0]),
+            static=True,
+        )
+        if len(at):
+            rec.send_columns(
+                path,
+                [rr.TimeColumn("step", sequence=np.arange(len(c["x"]))[at])],
+                rr.Scalars.columns(scalars=np.full(len(at), float(code))),
+            )
 
 
 def _facts(ep: Episode) -> str:
+    classes = (
+        "- action classes (per-step panel): how the chosen action compares with the "
+        "exact oracle: 0 optimal, 1 secure (no crash is forced), 2 fatal\n"
+        if has_classes(ep)
+        else "- no action classes: they are computed in deterministic settings only\n"
+    )
     return (
         f"### {ep.agent} · {ep.setting} · episode {ep.episode}\n\n"
         f"- run: `{ep.run_id}` ({ep.phase})\n- outcome: **{ep.outcome}**\n"
@@ -288,7 +386,8 @@ def _facts(ep: Episode) -> str:
         f"- discounted return: {ep.discounted_return:.3f}\n"
         f"- start: ({int(ep.cols['x'][0])}, {int(ep.cols['y'][0])}) velocity "
         f"({int(ep.cols['vx'][0])}, {int(ep.cols['vy'][0])})\n"
-        "- action class plot: 0 optimal, 1 secure, 2 fatal\n"
+        "- track: the car (dot), its trail, the cells each move crosses (yellow), velocity "
+        "(dark blue), chosen (light blue) and applied (red) acceleration\n" + classes
     )
 
 
@@ -308,7 +407,7 @@ def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
     rec = _new_recording()
     tmp = _tmp_path(path)
-    rec.save(tmp, default_blueprint=_blueprint([f"plots/{ep.label}/**"]))
+    rec.save(tmp, default_blueprint=_episode_blueprint(ep))
     _log_map(rec, track)
     rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
     _log_episode(rec, ep, track, f"episodes/{ep.label}", AGENT_COLORS[0])
@@ -345,49 +444,78 @@ def expert_episode(
     return Episode("-", "eval", "expert", setting, episode, outcome, len(tr.t), total, 0.0, cols)
 
 
-def write_episodes(track: Track, jobs: list[tuple[Path, Episode]], workers: int = 2) -> None:
-    """Many episode files, split over worker processes (rerun's per-file cost is Python-bound)."""
-    if len(jobs) < 64 or workers <= 1:
-        for path, ep in jobs:
-            write_episode(path, track, ep)
-        return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+def write_episodes(
+    track: Track, jobs: list[tuple[Path, Episode]], workers: int = 2, progress: bool = False
+) -> None:
+    """Many episode files, split over worker processes (rerun's per-file cost is
+    Python-bound), with a progress bar from 64 files on if ``progress``."""
+    from tqdm import tqdm
 
-    chunks = [jobs[i::workers] for i in range(workers)]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        for _ in pool.map(_write_chunk, [track] * workers, chunks):
-            pass
+    with tqdm(
+        total=len(jobs), desc="replay", unit="file", disable=not progress or len(jobs) < 64
+    ) as bar:
+        if len(jobs) < 64 or workers <= 1:
+            for path, ep in jobs:
+                write_episode(path, track, ep)
+                bar.update()
+            return
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        size = max(1, min(64, len(jobs) // (4 * workers)))
+        chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
+            for fut in as_completed(futures):
+                bar.update(fut.result())
 
 
-def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]]) -> None:
+def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]]) -> int:
     for path, ep in jobs:
         write_episode(path, track, ep)
+    return len(jobs)
 
 
 def write_compare(
-    path: Path, track: Track, episodes: list[Episode], expert: Episode | None
+    path: Path,
+    track: Track,
+    episodes: list[Episode],
+    expert: Episode | None,
+    labels: list[str] | None = None,
 ) -> Path:
-    """Several agents' episodes from one initial state overlaid; the expert's in black."""
+    """Several agents' episodes from one initial state overlaid, each under a short label;
+    earlier traces are drawn wider, so a trace that coincides with a later one still shows
+    around it. The expert's optimal path is the thin black line."""
+    labels = labels or [ep.agent for ep in episodes]
     rec = _new_recording()
     tmp = _tmp_path(path)
-    rec.save(tmp, default_blueprint=_blueprint(["plots/speed/**"]))
+    right = rrb.Vertical(
+        rrb.TimeSeriesView(name="speed after each move", origin="/plots/speed"),
+        rrb.TextDocumentView(name="traces", origin="/facts"),
+        row_shares=[1, 1],
+    )
+    rec.save(tmp, default_blueprint=_track_beside(right))
     _log_map(rec, track)
     lines = ["### traces from one initial state\n"]
-    for i, ep in enumerate(episodes):
+    n = len(episodes)
+    for i, (ep, label) in enumerate(zip(episodes, labels, strict=True)):
         color = AGENT_COLORS[i % len(AGENT_COLORS)]
-        _log_episode(rec, ep, track, f"episodes/{ep.label}", color, trail_only=True)
-        # each agent's speed in its trace colour, so the per-step panel compares them
-        series = f"plots/speed/{ep.label}"
-        rec.log(series, rr.SeriesLines(colors=[color], names=[f"{ep.agent} speed"]), static=True)
+        width = 0.08 + 0.07 * (n - 1 - i)  # the first is the widest
+        _log_episode(rec, ep, track, f"episodes/{label}", color, trail_only=True, width=width)
+        series = f"plots/speed/{label}"
+        rec.log(series, rr.SeriesLines(colors=[color], names=[label]), static=True)
         _log_speed(rec, ep, series)
         lines.append(
-            f"- {ep.agent} ({COLOR_NAMES[i % len(COLOR_NAMES)]}): {ep.outcome} in {ep.steps} "
-            f"steps, return {ep.discounted_return:.3f}"
+            f"- **{label}** ({COLOR_NAMES[i % len(COLOR_NAMES)]}): {ep.outcome} in {ep.steps} "
+            f"steps, discounted return {ep.discounted_return:.3f}"
         )
     if expert is not None:
-        _log_episode(rec, expert, track, "episodes/expert-optimal", EXPERT_COLOR, trail_only=True)
-        lines.append(f"- optimal (expert, black): {expert.outcome} in {expert.steps} steps")
+        base = "episodes/expert-optimal-path"
+        _log_episode(rec, expert, track, base, EXPERT_COLOR, trail_only=True, width=0.05)
+        lines.append(
+            f"- **the expert's optimal path** (thin black line, deterministic, from the "
+            f"same start): {expert.outcome} in {expert.steps} steps"
+        )
     rec.log(
         "facts/compare", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True
     )
@@ -397,24 +525,72 @@ def write_compare(
     return path
 
 
-def write_training(path: Path, root: str | os.PathLike, run_id: str) -> Path:
-    """A run's training metrics as time series on an `episode` timeline."""
-    rows = queries.query_numpy("_training_metrics", root, [run_id])
+# Training-view panels: title -> the metrics drawn in it (each run its own colour).
+TRAINING_PANELS = {
+    "mean discounted return of the last 100 episodes": ["mean_return_100"],
+    "goal rate of the last 100 episodes": ["goal_rate_100"],
+    "epsilon": ["epsilon"],
+    "loss (MSE of the learning step)": ["loss"],
+    "TD error (mean |Q - target| of the batch)": ["td_error"],
+    "Q of the replayed actions (mean, max)": ["q_mean", "q_max"],
+    "validation goal rate of each snapshot": ["val_goal_rate", "val_goal_rate_iteration"],
+}
+
+
+def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> Path:
+    """Runs' training curves on an `episode` timeline (an `index` one for imitation
+    metrics): a panel per quantity, a colour per run, the whole run in view."""
+    if isinstance(run_ids, str):
+        run_ids = [run_ids]
+    rows = queries.query_numpy("_training_metrics", root, run_ids)
     if len(rows["index"]) == 0:
-        raise RacelogError(f"run {run_id} has no training metrics")
+        raise RacelogError(f"run {', '.join(run_ids)} has no training metrics")
     rec = _new_recording()
     tmp = _tmp_path(path)
+    metrics = set(rows["metric"].tolist())
+    top = max(int(rows["index"].max()), 1)
+    shown = {m for ms in TRAINING_PANELS.values() for m in ms} | {"learning_step"}
+    panels = [
+        rrb.TimeSeriesView(
+            name=title,
+            origin="/training",
+            contents=[f"/training/{m}/**" for m in ms],
+            axis_x=_steps_axis(top),
+        )
+        for title, ms in TRAINING_PANELS.items()
+        if metrics & set(ms)
+    ]
+    others = sorted(metrics - shown)
+    if others:
+        panels.append(
+            rrb.TimeSeriesView(
+                name=f"other metrics ({', '.join(others)})",
+                origin="/training",
+                contents=[f"/training/{m}/**" for m in others],
+                axis_x=_steps_axis(top),
+            )
+        )
     rec.save(
         tmp,
-        default_blueprint=rrb.Blueprint(rrb.TimeSeriesView(name="training", origin="/training")),
+        default_blueprint=rrb.Blueprint(
+            rrb.Grid(*panels),
+            rrb.TimePanel(timeline="episode", state="collapsed"),
+            collapse_panels=True,
+        ),
     )
-    keys = list(zip(rows["agent"], rows["metric"], strict=True))
+    colors = {}
+    keys = list(zip(rows["run_id"], rows["agent"], rows["metric"], strict=True))
     lo = 0
     for i in range(1, len(keys) + 1):
         if i == len(keys) or keys[i] != keys[lo]:
-            agent, metric = keys[lo]
+            run_id, agent, metric = keys[lo]
+            who = run_id if len(run_ids) > 1 else agent
+            color = colors.setdefault(who, AGENT_COLORS[len(colors) % len(AGENT_COLORS)])
+            entity = f"training/{metric}/{who}".replace(":", "_")
+            style = rr.SeriesLines(colors=[color], names=[f"{who} {metric}"])
+            rec.log(entity, style, static=True)
             rec.send_columns(
-                f"training/{agent}/{metric}".replace(":", "_"),
+                entity,
                 [rr.TimeColumn("episode", sequence=rows["index"][lo:i])],
                 rr.Scalars.columns(scalars=rows["value"][lo:i]),
             )
@@ -435,23 +611,33 @@ def _tmp_path(path: Path) -> Path:
 
 @dataclass
 class ReplayResult:
-    """The .rrd files written."""
+    """The .rrd files written, and how many matching episodes were left out."""
 
     paths: list[Path]
     what: str  # "episodes", "training" or "compare"
+    left_out: int = 0
+    limit: int | None = None
 
     def text(self) -> str:
-        if self.what == "episodes":
-            where = self.paths[0] if len(self.paths) == 1 else self.paths[0].parent
-            return (
-                f"wrote {len(self.paths)} replay file(s) to {where}  "
-                f"(open with: rerun {self.paths[0]})"
+        if self.what != "episodes":
+            return f"wrote {self.paths[0]}  (open with: rerun {self.paths[0]})"
+        where = self.paths[0] if len(self.paths) == 1 else self.paths[0].parent
+        lines = [
+            f"wrote {len(self.paths)} replay file(s) to {where}  (open with: rerun {self.paths[0]})"
+        ]
+        if self.left_out:
+            lines.append(
+                f"left out {self.left_out:,} more matching episode(s) (--limit {self.limit}; "
+                "narrow with --agent, --setting, --episode, --where or raise --limit)"
             )
-        return f"wrote {self.paths[0]}  (open with: rerun {self.paths[0]})"
+        return "\n".join(lines)
+
+
+DEFAULT_LIMIT = 10  # episodes a replay writes unless --limit says otherwise
 
 
 def replay(
-    run: str,
+    run: str | list[str],
     *,
     root: str | os.PathLike = "recordings",
     phase: str = "eval",
@@ -463,20 +649,31 @@ def replay(
     out: str | os.PathLike | None = None,
     compare: list[str] | None = None,
     training: bool = False,
+    progress: bool = True,
 ) -> ReplayResult:
-    """Render recorded episodes of a run to .rrd files (default ``RUN/replays/``); with
-    ``training`` its training curves, with ``compare`` one episode of several runs or
-    agents overlaid with the expert's optimal trajectory."""
+    """Render recorded episodes of a run to .rrd files (default ``RUN/replays/``; at most
+    ``limit`` of them, 10 unless given); with ``training`` the training curves of one or
+    more runs in one file; with ``compare`` one episode of several runs or agents
+    (``[LABEL=]RUN[:AGENT]``) overlaid with the expert's optimal path."""
+    runs = [run] if isinstance(run, str) else list(run)
+    if not runs:
+        raise RacelogError("replay needs a run")
+    if len(runs) > 1 and not training:
+        raise RacelogError("several runs go together only with --training (or use --compare)")
     episodes = [episode] if isinstance(episode, int) else list(episode or [])
+    if limit is not None and limit < 1:
+        raise RacelogError(f"--limit must be positive, got {limit}")
     if compare:
-        return _replay_compare(run, compare, root, setting, episodes, out)
-    path = find_run(root, run)
-    track = run_track(read_manifest(path / "run.json"))
+        return _replay_compare(runs[0], compare, root, setting, episodes, out)
+    paths = [find_run(root, r) for r in runs]
     if training:
-        target = Path(out) if out else path / "replays" / "training.rrd"
+        target = Path(out) if out else paths[0] / "replays" / "training.rrd"
         target.parent.mkdir(parents=True, exist_ok=True)
-        return ReplayResult([write_training(target, root, run)], "training")
-    chosen = select_episodes(root, run, phase, agent, setting, episodes, where, limit)
+        return ReplayResult([write_training(target, root, runs)], "training")
+    run, path = runs[0], paths[0]
+    track = run_track(read_manifest(path / "run.json"))
+    limit = limit or max(DEFAULT_LIMIT, len(episodes))
+    chosen, matching = _select(root, run, phase, agent, setting, episodes, where, limit)
     if not chosen:
         if episodes:
             have = episode_range(root, run, phase, agent, setting)
@@ -485,36 +682,53 @@ def replay(
                 f"filters (episodes there: {have})"
             )
         raise RacelogError(f"no episode of run {run} matches the filters")
-    if out and len(chosen) == 1 and str(out).endswith(".rrd"):
+    one_file = out is not None and str(out).endswith(".rrd")
+    if one_file and len(chosen) > 1:
+        raise RacelogError(
+            f"--out {out} names one file, but {matching:,} episodes match; give a folder, "
+            "or narrow the choice to one episode (--episode N, --limit 1)"
+        )
+    if one_file:
         paths = [Path(out)]
     else:
         folder = Path(out) if out else path / "replays"
         paths = [folder / f"{ep.label}.rrd" for ep in chosen]
     for folder in {p.parent for p in paths}:
         folder.mkdir(parents=True, exist_ok=True)
-    write_episodes(track, list(zip(paths, chosen, strict=True)))
-    return ReplayResult(paths, "episodes")
+    write_episodes(track, list(zip(paths, chosen, strict=True)), progress=progress)
+    return ReplayResult(paths, "episodes", matching - len(chosen), limit)
+
+
+def _compare_spec(spec: str) -> tuple[str | None, str, str]:
+    """[LABEL=]RUN[:AGENT] -> (label or None, run id, agent or '')."""
+    label, _, rest = spec.rpartition("=")
+    run_id, _, agent = rest.partition(":")
+    return label or None, run_id, agent
 
 
 def _replay_compare(run, compare, root, setting, episodes, out) -> ReplayResult:
     """Overlay one evaluation episode of several runs or agents, the expert's in black."""
     if not setting or len(episodes) != 1:
         raise RacelogError("--compare needs --setting S and exactly one --episode N")
-    chosen, track = [], None
+    chosen, labels, track = [], [], None
     for spec in [run, *compare]:
-        run_id, _, agent = spec.partition(":")
+        label, run_id, agent = _compare_spec(spec)
         path = find_run(root, run_id)
         track = track or run_track(read_manifest(path / "run.json"))
         for ep in select_episodes(root, run_id, "eval", None, setting, episodes):
             wanted = not agent or ep.agent in (agent, f"{run_id}:{agent}")
             if wanted and all((e.run_id, e.agent) != (ep.run_id, ep.agent) for e in chosen):
                 chosen.append(ep)
+                labels.append(label or ep.agent.rpartition(":")[2])
     if not chosen:
         raise RacelogError(f"no eval episode {episodes[0]} in setting {setting} there")
+    for i, label in enumerate(labels):  # the same short label twice: tell the runs apart
+        if labels.count(label) > 1:
+            labels[i] = f"{label} ({chosen[i].run_id[-6:]})"
     start = tuple(int(chosen[0].cols[c][0]) for c in ("x", "y", "vx", "vy"))
     expert = expert_episode(track, start, setting, episodes[0])
-    default = find_run(root, run.partition(":")[0]) / "replays"
+    default = find_run(root, _compare_spec(run)[1]) / "replays"
     target = Path(out) if out else default / f"compare-{setting}-ep{episodes[0]}.rrd"
     target.parent.mkdir(parents=True, exist_ok=True)
-    write_compare(target, track, chosen, expert)
+    write_compare(target, track, chosen, expert, labels)
     return ReplayResult([target], "compare")
