@@ -17,6 +17,7 @@ from racelog import __version__
 from racelog.errors import RacelogError
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND
+from racelog.signals import Terminated, terminate_like_interrupt
 
 
 def _api():
@@ -306,11 +307,15 @@ def cmd_rm(args: argparse.Namespace) -> int:
 
 
 def cmd_query(args: argparse.Namespace) -> int:
-    """Run a query from queries/ (or SQL text) over a recordings root."""
+    """Run a query from queries/ (or SELECT statements) over a recordings root. DuckDB
+    reaches only the files under the root; an unreadable Parquet part is left out with a
+    warning (or, with --run, named in the error)."""
     from racelog.store.queries import format_table, run_query
 
     variables = {"sweep": args.sweep} if args.sweep else None
-    columns, rows = run_query(args.name, args.root, args.run, variables=variables)
+    columns, rows = run_query(
+        args.name, args.root, args.run, variables=variables, unsafe=args.unsafe
+    )
     if args.format == "csv":
         writer = csv.writer(sys.stdout)
         writer.writerow(columns)
@@ -644,6 +649,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", action="append", help="restrict to this run id (repeatable)")
     p.add_argument("--sweep", help="the sweep the query 'sweep' tabulates (default: all)")
     p.add_argument("--format", choices=("table", "csv", "json"), default="table")
+    p.add_argument(
+        "--unsafe",
+        action="store_true",
+        help="run any SQL with DuckDB's full access (files outside the root, COPY, "
+        "ATTACH, extensions); without it SQL text is SELECT statements over the root only",
+    )
     p.set_defaults(func=cmd_query)
     return parser
 
@@ -652,11 +663,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
+    terminate_like_interrupt()  # SIGTERM closes a run as Ctrl-C does
     try:
         return int(args.func(args) or 0)
     except RacelogError as exc:
         print(f"racelog: error: {exc}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("racelog: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("racelog: interrupted", file=sys.stderr)
         return 130

@@ -17,6 +17,7 @@ LAYERS = {
     "racelog": 0,
     "racelog.errors": 0,
     "racelog.resources": 0,
+    "racelog.signals": 0,
     "racelog.model": 1,
     "racelog.store": 2,
     "racelog.agents": 3,

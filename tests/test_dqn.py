@@ -137,7 +137,7 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path, cli):
     paths = {
         c.entity_path for c in rrc.RrdReader(tmp_path / "e2e" / "replays" / "training.rrd").stream()
     }
-    assert {"/training/dqn/mean_return_100", "/training/dqn/epsilon"} <= paths
+    assert {"/training/mean_return_100/dqn", "/training/epsilon/dqn"} <= paths
     p = cli(
         "eval",
         "--agent",
@@ -463,3 +463,24 @@ def test_a_run_cut_before_its_first_checkpoint_says_so(tmp_path, cli):
     assert proc.wait(timeout=60) == 130
     res = cli("record", "dqn", "--resume", "early", "--root", root)
     assert res.returncode == 2 and "has no checkpoint" in res.stderr
+
+
+def test_sigterm_closes_the_run_like_ctrl_c(tmp_path):
+    """SIGTERM (what `kill` and schedulers send): exit 143, the run closed as interrupted
+    with every buffered row written and counted."""
+    root = tmp_path / "rec"
+    args = ["record", "dqn", "--map", "barto-small", "--episodes", "100000", "--root", root]
+    proc = subprocess.Popen(
+        [*RACELOG, *map(str, args), "--name", "t"], stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.monotonic() + 60
+    while not (root / "t" / "steps" / "part-000002.parquet").is_file():
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 143
+    assert proc.stderr.read().strip().splitlines()[-1] == "racelog: terminated"
+    manifest = json.loads((root / "t" / "run.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["finished_at"]
+    counted = run_query("SELECT count(*) FROM steps", root)[1][0][0]
+    assert counted == manifest["counts"]["steps"] > 0

@@ -52,17 +52,75 @@ def test_returns_and_steps_queries_match_python(recorded):
             )
 
 
-def test_truncated_parquet_is_a_clear_error(tmp_path, recorded, cli):
-    root, rec, _ = recorded
+def test_a_truncated_part_is_left_out_with_a_warning_unless_its_run_is_named(
+    tmp_path, recorded, cli
+):
+    import pyarrow.parquet as pq
 
+    root, rec, _ = recorded
     copy = tmp_path / "root"
     shutil.copytree(root, copy)
-    part = sorted((copy / rec.run_id / "episodes").glob("part-*.parquet"))[-1]
+    parts = sorted((copy / rec.run_id / "episodes").glob("part-*.parquet"))
+    part = max(parts, key=lambda p: pq.read_metadata(p).num_rows)
+    lost = pq.read_metadata(part).num_rows
     data = part.read_bytes()
     part.write_bytes(data[: len(data) // 2])
-    proc = cli("query", "success_rate", "--root", copy)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1 and part.name in proc.stderr
+    proc = cli("query", "SELECT count(*) AS n FROM episodes", "--root", copy, "--format", "csv")
+    assert proc.returncode == 0, proc.stderr
+    (warning,) = proc.stderr.strip().splitlines()
+    assert warning.startswith("racelog: warning: left out unreadable part") and part.name in warning
+    assert proc.stdout.split() == ["n", str(rec.counts["episodes"] - lost)]
+    named = cli("query", "success_rate", "--root", copy, "--run", rec.run_id)
+    assert named.returncode == 2 and "Traceback" not in named.stderr
+    assert len(named.stderr.strip().splitlines()) == 1 and part.name in named.stderr
+
+
+@pytest.mark.parametrize(
+    "sql, message",
+    [
+        ("SELECT * FROM read_text('/etc/passwd')", "file system operations are disabled"),
+        ("SELECT * FROM read_csv('https://example.com/x.csv')", "disabled"),
+        ("COPY (SELECT 1) TO 'x.csv'", "SELECT statements only (got COPY)"),
+        ("ATTACH 'x.db'", "SELECT statements only (got ATTACH)"),
+        ("INSTALL httpfs", "SELECT statements only"),
+        ("SELECT 1; DROP VIEW episodes", "SELECT statements only (got DROP)"),
+        (";", "no SQL statement"),
+        ("", "no SQL statement"),
+    ],
+)
+def test_query_reaches_nothing_outside_the_root(recorded, tmp_path, cli, sql, message):
+    root, _, _ = recorded
+    before = sorted(p.name for p in root.rglob("*"))
+    proc = cli("query", sql, "--root", root, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stdout
+    assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert sorted(p.name for p in root.rglob("*")) == before
+    assert not list(tmp_path.iterdir())
+
+
+def test_unsafe_query_has_duckdbs_full_access(recorded, tmp_path, cli):
+    root, _, _ = recorded
+    outside = tmp_path / "note.txt"
+    outside.write_text("hello")
+    sql = f"SELECT content FROM read_text('{outside}')"
+    assert cli("query", sql, "--root", root).returncode == 2
+    proc = cli("query", sql, "--root", root, "--unsafe", "--format", "csv")
+    assert proc.returncode == 0 and proc.stdout.split() == ["content", "hello"]
+
+
+@pytest.mark.parametrize(
+    "where",
+    [
+        "true); DROP TABLE chosen; SELECT (1",
+        "true) -- ",
+        "episode = (SELECT count(*) FROM read_text('/etc/passwd'))",
+    ],
+)
+def test_replay_where_is_one_guarded_expression(recorded, tmp_path, cli, where):
+    root, rec, _ = recorded
+    proc = cli("replay", rec.run_id, "--root", root, "--where", where, "--out", tmp_path / "o")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize(

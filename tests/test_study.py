@@ -12,6 +12,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import run_cli
 
 import racelog
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
@@ -346,3 +347,107 @@ def test_resume_continues_a_cut_dqn_job_from_its_checkpoint(tmp_path):
     assert not (study.dir / "stale").exists()  # kept in place, not set aside
     log = study.log_path("dqn-RS-N").read_text()
     assert "racelog record dqn --resume d --root" in log and "resumed run d" in log
+
+
+def _descendants(pid: int) -> set[int]:
+    """Pids of a process's children and their children (from /proc)."""
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = set(), [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            if child not in out:
+                out.add(child)
+                todo.append(child)
+    return out
+
+
+def _alive(pids: set[int]) -> set[int]:
+    from racelog.store.runs import pid_alive
+
+    return {p for p in pids if pid_alive(p)}
+
+
+def _start_study(root: Path, name: str) -> tuple[subprocess.Popen, Path]:
+    """A smoke study in the background, returned once a job is recording a run."""
+    cmd = [sys.executable, "-m", "racelog", "study", "--scale", "smoke", "--map"]
+    cmd += ["barto-small", "--root", str(root), "--name", name, "--jobs", "2"]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    manifest = root / "studies" / name / "study.json"
+    deadline = time.time() + 90
+    while time.time() < deadline:
+        try:
+            jobs = json.loads(manifest.read_text())["jobs"]
+        except (OSError, json.JSONDecodeError):
+            jobs = {}
+        running = [
+            j
+            for j in jobs.values()
+            if j.get("status") == "running" and _unfinished(root, j.get("run_id"))
+        ]
+        if running and (root / running[0]["run_id"] / "run.json").is_file():
+            return proc, manifest
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    raise AssertionError("no job started recording within 90 s")
+
+
+def _runs_still_running(root: Path) -> list[str]:
+    from racelog.store.runs import list_runs
+
+    return [r["run_id"] for r in list_runs(root) if r["status"] == "running"]
+
+
+def test_a_study_killed_with_sigkill_leaves_no_process_and_no_run_running(tmp_path):
+    """Its workers die with it (closing their runs as interrupted), their writers finish;
+    while it ran, a second process could not resume it."""
+    proc, _ = _start_study(tmp_path, "k")
+    second = run_cli("study", "--resume", "k", "--root", tmp_path)
+    assert second.returncode == 2 and "is still running (pid" in second.stderr
+    family = _descendants(proc.pid)
+    assert family
+    os.kill(proc.pid, signal.SIGKILL)  # the study process only, not its group
+    proc.wait()
+    deadline = time.time() + 30
+    while _alive(family) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not _alive(family)
+    assert _runs_still_running(tmp_path) == []
+    assert _group(proc.pid) == set()  # nothing left of the study's process group
+
+
+def _group(pgid: int) -> set[int]:
+    """Live (not zombie) processes of a process group."""
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.add(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_sigint_or_sigterm_to_the_study_stops_it_within_seconds(tmp_path, sig, code):
+    proc, manifest = _start_study(tmp_path, "s")
+    family = _descendants(proc.pid)
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    assert proc.wait(timeout=30) == code
+    assert time.monotonic() - t0 < 20
+    deadline = time.time() + 15
+    while _alive(family) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not _alive(family)
+    study = json.loads(manifest.read_text())
+    assert study["status"] == "interrupted"
+    assert _runs_still_running(tmp_path) == []

@@ -469,8 +469,8 @@ def _train_dqn(
             "still (README, 'The learners')"
         )
     result.notes.append(f"agents saved in {rec.path / 'agents'} (best, final)")
-    if trained.interrupted:
-        raise KeyboardInterrupt
+    if trained.interrupted is not None:
+        raise trained.interrupted
     _finish_run(rec, track, result, ["best", "final"], eval_cfg, eval_episodes, replays, progress)
     shutil.rmtree(rec.path / FOLDER, ignore_errors=True)  # a finished run is not resumed
     return result

@@ -314,19 +314,41 @@ def make_backend(backend: str, jobs: int | None, ray_address: str | None):
 
 
 class LocalBackend:
-    """Worker processes on this machine (spawned: no state shared with the parent)."""
+    """Worker processes on this machine (spawned: no state shared with the parent). They
+    die with the parent (SIGTERM closes their runs as interrupted); ``close(cancel=True)``
+    stops them within seconds."""
 
     def __init__(self, jobs: int) -> None:
         import multiprocessing
 
+        from racelog.signals import die_with_parent
+
         self.slots = jobs
-        self.pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+        self.pool = ProcessPoolExecutor(
+            jobs,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=die_with_parent,
+            initargs=(os.getpid(),),
+        )
 
     def submit(self, job: Job, log: str) -> Future:
         return self.pool.submit(run_job, job.function, job.kwargs, log)
 
-    def close(self, cancel: bool = False) -> None:
-        self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
+    def close(self, cancel: bool = False, grace: float = 10.0) -> None:
+        if not cancel:
+            self.pool.shutdown(wait=True)
+            return
+        workers = list(getattr(self.pool, "_processes", {}).values())
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for proc in workers:  # each closes its run as interrupted, then exits
+            if proc.is_alive():
+                proc.terminate()
+        deadline = time.monotonic() + grace
+        for proc in workers:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
 
 
 class RayBackend:
@@ -554,6 +576,7 @@ def study(
         st = Study.create(root, manifest_config, seed, argv, name)
     cfg = StudyConfig.of(st)
     st.manifest["backend"] = backend
+    st.mark_running()
     st.save()
     if progress:
         print(

@@ -177,6 +177,7 @@ def sweep(
         manifest_config = {k: v for k, v in asdict(cfg).items() if k != "root"}
         st = Study.create(root, manifest_config, cfg.seeds[0], argv or [], name, folder="sweeps")
     st.manifest["backend"] = backend
+    st.mark_running()
     st.save()
     runner = make_backend(backend, jobs, ray_address)
     try:

@@ -248,7 +248,7 @@ class DQNResult:
     transitions: int
     learning_steps: int
     seconds: float
-    interrupted: bool = False
+    interrupted: KeyboardInterrupt | None = None  # Ctrl-C or SIGTERM that stopped training
     goals: int = 0  # training episodes that reached the goal
 
 
@@ -380,7 +380,7 @@ class DQNTrainer:
         cfg, track, rng = self.cfg, self.track, self.rng
         t_start, t_rate, n_rate = time.perf_counter(), time.perf_counter(), 0
         self._t_start, self._seconds_before = t_start, loop.seconds
-        interrupted = False
+        interrupted = None
         try:
             while loop.active.any():
                 idx = np.flatnonzero(loop.active)
@@ -447,8 +447,8 @@ class DQNTrainer:
                 self._restart(loop, fin)
                 for callback in callbacks:
                     callback(self, loop)
-        except KeyboardInterrupt:
-            interrupted = True
+        except KeyboardInterrupt as exc:
+            interrupted = exc
         best = QNetwork(input_scale(track))
         best.load_state_dict(loop.best_state)
         return DQNResult(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -44,9 +45,15 @@ def connect(
     root: str | os.PathLike,
     runs: list[str] | None = None,
     variables: dict[str, Any] | None = None,
+    unsafe: bool = False,
+    skip: list[str] | None = None,
 ) -> duckdb.DuckDBPyConnection:
     """A DuckDB connection with the views runs, episodes, steps, metrics over ``root``;
-    ``variables`` become DuckDB variables ``racelog_NAME`` (``getvariable`` in queries)."""
+    ``variables`` become DuckDB variables ``racelog_NAME`` (``getvariable`` in queries).
+
+    The connection reaches no file outside the root: external access is off except for
+    the root, extensions are neither installed nor loaded, and the configuration is
+    locked (``unsafe`` leaves DuckDB as it is). ``skip``: Parquet parts left out."""
     root = Path(root)
     for run in runs or []:
         if not (root / run / "run.json").is_file():
@@ -54,17 +61,120 @@ def connect(
     runs = list(runs) if runs else readable_runs(root)  # a folder without run.json: no run
     if not runs:
         raise RacelogError(f"no runs under {root} (record one first, or pass --root)")
-    con = duckdb.connect()
+    base = root.resolve()
+    guard = (
+        {}
+        if unsafe
+        else {"autoinstall_known_extensions": False, "autoload_known_extensions": False}
+    )
+    con = duckdb.connect(config=guard)
     try:
-        con.execute("SET file_search_path = ?", [str(root.resolve())])
-        con.execute("SET VARIABLE racelog_runs = ?", [runs])
+        con.execute("SET file_search_path = ?", [str(base)])
+        if not unsafe:
+            con.execute("SET allowed_directories = ?", [[f"{base}{os.sep}"]])
+            con.execute("SET enable_external_access = false")
+            con.execute("SET lock_configuration = true")
+        con.execute("SET VARIABLE racelog_runs = ?", [[str(base / r) for r in runs]])
         for name, value in (variables or {}).items():
             con.execute(f"SET VARIABLE racelog_{_checked(name)} = ?", [value])
-        con.execute(sql_text("views"))
+        _views(con, base, runs, skip)
     except duckdb.Error as exc:
         con.close()
         raise RacelogError(f"cannot read the runs under {root}: {first_line(exc)}") from None
     return con
+
+
+def _views(con, base: Path, runs: list[str], skip: list[str] | None) -> None:
+    """The views runs, episodes, steps, metrics. With ``skip`` (a list) an unreadable
+    Parquet part is added to it with one warning line and left out, instead of failing."""
+    while True:
+        try:
+            if skip:
+                _views_without(con, base, runs, set(skip))
+            else:
+                con.execute(sql_text("views"))
+            if skip is not None:  # bind every view now: an unreadable footer shows here
+                for table in ("episodes", "steps", "metrics"):
+                    con.execute(f"SELECT * FROM {table} LIMIT 0")
+            return
+        except duckdb.Error as exc:
+            if skip is None:
+                raise
+            _skip_part(exc, base, skip)
+
+
+def _skip_part(exc: duckdb.Error, base: Path, skip: list[str]) -> None:
+    """Add the unreadable part an error names to ``skip`` (one warning line), or re-raise."""
+    bad = _unreadable_part(exc, base)
+    if bad is None or bad in skip:
+        raise exc
+    skip.append(bad)
+    print(f"racelog: warning: left out unreadable part {bad} ({first_line(exc)})", file=sys.stderr)
+
+
+def _listed(paths: list[str]) -> str:
+    return "[" + ", ".join("'" + p.replace("'", "''") + "'" for p in paths) + "]"
+
+
+def _views_without(con, base: Path, runs: list[str], skip: set[str]) -> None:
+    """The views over explicit file lists, without the skipped parts."""
+    manifests = [str(base / r / "run.json") for r in runs]
+    con.execute(
+        f"CREATE OR REPLACE VIEW runs AS SELECT * FROM read_json({_listed(manifests)}, "
+        "union_by_name = true, format = 'auto')"
+    )
+    for table in ("episodes", "steps", "metrics"):
+        files = [str(p) for r in runs for p in sorted((base / r / table).glob("part-*.parquet"))]
+        files = [f for f in files if f not in skip]
+        con.execute(
+            f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM read_parquet({_listed(files)}, "
+            "union_by_name = true)"
+        )
+
+
+_BAD_PART = re.compile(r"""['"]([^'"]+/part-\d+\.parquet)['"]""")
+
+
+def _unreadable_part(exc: duckdb.Error, base: Path) -> str | None:
+    """The Parquet part of a run under ``base`` that an error names, if it names one."""
+    found = _BAD_PART.search(str(exc))
+    if found is None:
+        return None
+    path = Path(found.group(1))
+    path = path if path.is_absolute() else base / path
+    return str(path) if base in path.parents else None
+
+
+def check_condition(where: str) -> str:
+    """A user's SQL condition (``replay --where``) that stays one expression: no second
+    statement, no comment that swallows the rest of the query."""
+    try:
+        statements = duckdb.connect().extract_statements(f"SELECT 1 WHERE ({where})")
+    except duckdb.Error as exc:
+        raise RacelogError(f"invalid condition {where!r}: {first_line(exc)}") from None
+    if len(statements) != 1 or "--" in where or "/*" in where:
+        raise RacelogError(f"invalid condition {where!r}: one SQL expression, no statements")
+    return where
+
+
+READ_ONLY = {"SELECT", "EXPLAIN"}
+
+
+def check_read_only(sql: str) -> None:
+    """User SQL for ``racelog query``: SELECT (or EXPLAIN) statements only."""
+    try:
+        statements = duckdb.connect().extract_statements(sql)
+    except duckdb.Error as exc:
+        raise RacelogError(f"query failed: {first_line(exc)}") from None
+    if not statements:
+        raise RacelogError("query failed: no SQL statement given")
+    for st in statements:
+        kind = st.type.name
+        if kind not in READ_ONLY:
+            raise RacelogError(
+                f"racelog query runs SELECT statements only (got {kind}); --unsafe runs "
+                "any SQL, with DuckDB's full access to files and extensions"
+            )
 
 
 def _checked(name: str) -> str:
@@ -73,16 +183,29 @@ def _checked(name: str) -> str:
     return name
 
 
-def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None):
-    """Run a named query or SQL text over the runs and ``fetch`` from its result."""
-    sql = sql_text(name_or_sql, where) if _NAME.fullmatch(name_or_sql) else name_or_sql
-    con = connect(root, runs, variables)
-    try:
-        return fetch(con.sql(sql, params=params) if params else con.sql(sql))
-    except duckdb.Error as exc:
-        raise RacelogError(f"query failed: {first_line(exc)}") from None
-    finally:
-        con.close()
+def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe=False):
+    """Run a named query or SQL text over the runs and ``fetch`` from its result. A part
+    that cannot be read is left out with one warning line, unless the runs were named."""
+    named = _NAME.fullmatch(name_or_sql)
+    if where is not None:
+        check_condition(where)
+    sql = sql_text(name_or_sql, where) if named else name_or_sql
+    if not named and not unsafe:
+        check_read_only(sql)
+    skip: list[str] | None = None if runs else []  # named runs: an unreadable part fails
+    while True:
+        con = connect(root, runs, variables, unsafe, skip)
+        try:
+            return fetch(con.sql(sql, params=params) if params else con.sql(sql))
+        except duckdb.Error as exc:
+            try:
+                if skip is None:
+                    raise
+                _skip_part(exc, Path(root).resolve(), skip)
+            except duckdb.Error:
+                raise RacelogError(f"query failed: {first_line(exc)}") from None
+        finally:
+            con.close()
 
 
 def run_query(
@@ -92,13 +215,15 @@ def run_query(
     params: dict[str, Any] | None = None,
     where: str | None = None,
     variables: dict[str, Any] | None = None,
+    unsafe: bool = False,
 ) -> tuple[list[str], list[tuple]]:
-    """Run a named query (queries/NAME.sql) or SQL text; returns (columns, rows)."""
+    """Run a named query (queries/NAME.sql) or SQL text; returns (columns, rows). SQL text
+    must be SELECT statements unless ``unsafe`` (which also lifts the file guard)."""
 
     def rows(rel):
         return ([] if rel is None else rel.columns), ([] if rel is None else rel.fetchall())
 
-    return _fetch(name_or_sql, root, runs, params, where, rows, variables)
+    return _fetch(name_or_sql, root, runs, params, where, rows, variables, unsafe)
 
 
 def query_rows(

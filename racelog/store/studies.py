@@ -7,12 +7,21 @@ import json
 import os
 import secrets
 import shutil
+import socket
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from racelog.errors import RacelogError
-from racelog.store.runs import now_iso, read_manifest, validate_name, versions, write_atomic
+from racelog.store.runs import (
+    effective_status,
+    now_iso,
+    pid_alive,
+    read_manifest,
+    validate_name,
+    versions,
+    write_atomic,
+)
 
 
 def new_study_id(prefix: str = "study") -> str:
@@ -20,6 +29,11 @@ def new_study_id(prefix: str = "study") -> str:
 
 
 MANIFESTS = {"studies": "study.json", "sweeps": "sweep.json"}  # folder -> manifest file
+
+
+def _what(manifest: dict[str, Any]) -> str:
+    """What the manifest is of, for messages."""
+    return "sweep" if manifest.get("kind") == "sweep" else "study"
 
 
 def study_dir(root: str | os.PathLike, study_id: str, folder: str = "studies") -> Path:
@@ -97,9 +111,36 @@ class Study:
     def reopen(cls, root: str | os.PathLike, study_id: str, folder: str = "studies") -> Study:
         """A stopped study (or sweep) to run on: marked running, the resume noted."""
         study = cls.load(root, study_id, folder)
+        study.check_stopped()
         study.manifest["status"] = "running"
         study.manifest.setdefault("resumed_at", []).append(now_iso())
         return study
+
+    def check_stopped(self) -> None:
+        """Refuse to go on with a study whose process, or a run of one of its jobs, is
+        still alive on this host (two processes would write the same runs)."""
+        m, what = self.manifest, _what(self.manifest)
+        here = m.get("host") == socket.gethostname()
+        if m.get("status") == "running" and here and pid_alive(int(m.get("pid") or -1)):
+            raise RacelogError(
+                f"{what} {self.study_id} is still running (pid {m['pid']}); stop it first"
+            )
+        for name, job in m.get("jobs", {}).items():
+            run = self.root / str(job.get("run_id")) / "run.json"
+            if job.get("status") == "running" and job.get("run_id") and run.is_file():
+                try:
+                    manifest = read_manifest(run)
+                except RacelogError:
+                    continue
+                if effective_status(manifest) == "running":
+                    raise RacelogError(
+                        f"{what} {self.study_id}: job {name} is still writing run "
+                        f"{job['run_id']} (pid {manifest.get('pid')}); stop it first"
+                    )
+
+    def mark_running(self) -> None:
+        """This process runs the study now: its pid and host, for check_stopped."""
+        self.manifest.update(pid=os.getpid(), host=socket.gethostname())
 
     def save(self) -> None:
         write_atomic(self.file, json.dumps(self.manifest, indent=2, default=str).encode())

@@ -129,6 +129,8 @@ def _select(root, run_id, phase, agent, setting, episodes, where, limit):
         "episodes": list(episodes) if episodes else None,
         "limit": None if limit is None else int(limit),
     }
+    if where is not None:
+        queries.check_condition(where)
     con = queries.connect(root, [run_id])
     try:
         con.execute(queries.sql_text("_replay_episodes", where), params)
