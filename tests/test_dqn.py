@@ -484,3 +484,44 @@ def test_sigterm_closes_the_run_like_ctrl_c(tmp_path):
     assert manifest["status"] == "interrupted" and manifest["finished_at"]
     counted = run_query("SELECT count(*) FROM steps", root)[1][0][0]
     assert counted == manifest["counts"]["steps"] > 0
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_learning_step_loss_is_the_textbook_target_and_double_dqn_changes_it(double):
+    """One learn() on a random replay buffer: its logged loss is the MSE against
+    r + discount * Q_target(s', a') with a' = argmax Q_target (DQN) or argmax Q_online
+    (Double DQN), both computed here with the networks as modules."""
+    import copy
+
+    torch.manual_seed(0)
+    cfg = DQNConfig(mode="RS-N", log_every=1, double_dqn=double, buffer_size=2000)
+    trainer = DQNTrainer(load_map("barto-small"), cfg)
+    rng = np.random.default_rng(3)
+    n = 2000
+    trainer.buffer.add(
+        rng.random((n, 15), dtype=np.float32),
+        rng.integers(0, 9, n),
+        rng.normal(size=n) * 10,
+        rng.random((n, 15), dtype=np.float32),
+        np.where(rng.random(n) < 0.1, 0.0, 0.99),
+    )
+    with torch.no_grad():  # a target network unlike the online one
+        for p in trainer.target.parameters():
+            p.add_(torch.randn_like(p) * 0.5)
+    sampler = copy.deepcopy(trainer.rng)
+    obs, nxt, act, rew, disc = trainer.buffer.sample(sampler, cfg.batch_size)
+    scale = float(trainer.q.input_scale)
+    with torch.no_grad():
+        q_target_next = trainer.target(nxt * scale)
+        online_next = trainer.q(nxt * scale).argmax(dim=1, keepdim=True)
+        target_next = q_target_next.amax(dim=1)
+        double_next = q_target_next.gather(1, online_next)[:, 0]
+        q = trainer.q(obs * scale).gather(1, act[:, None])[:, 0]
+    want = {
+        False: torch.mean((q - (rew + disc * target_next)) ** 2).item(),
+        True: torch.mean((q - (rew + disc * double_next)) ** 2).item(),
+    }
+    assert abs(want[True] - want[False]) > 1e-3 * want[False]  # the two targets differ here
+    trainer.learn()
+    ((_, loss, *_),) = trainer.signals
+    assert loss == pytest.approx(want[double], rel=1e-4)

@@ -68,6 +68,9 @@ class DQNConfig:
     learning_rate: float = setting(5e-4, "Adam learning rate")
     gamma: float = setting(GAMMA, "discount factor")
     tau: float = setting(1e-3, "soft target update rate after every learning step")
+    double_dqn: bool = setting(
+        False, "Double DQN target: the online network picks the next action, the target values it"
+    )
     train_every: int = setting(20, "transitions per learning step")
     learning_starts: int = setting(1_000, "transitions stored before learning begins")
     eps_start: float = setting(1.0, "initial epsilon of epsilon-greedy exploration")
@@ -318,7 +321,12 @@ class DQNTrainer:
         (weights, biases), (target_w, target_b) = self._layers
         with torch.no_grad():
             q_next, _ = mlp_forward(target_w, target_b, nxt)
-            target = torch.addcmul(rew, discount, q_next.amax(dim=1))
+            if self.cfg.double_dqn:  # van Hasselt et al. 2016
+                chosen = mlp_forward(weights, biases, nxt)[0].argmax(dim=1, keepdim=True)
+                next_value = q_next.gather(1, chosen).squeeze_(1)
+            else:
+                next_value = q_next.amax(dim=1)
+            target = torch.addcmul(rew, discount, next_value)
             err = mlp_mse_grads(weights, biases, obs, act, target, self._grads)
             self.opt.step()
             self._target_flat.lerp_(self.opt.params, self.cfg.tau)
