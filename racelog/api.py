@@ -219,24 +219,33 @@ class ReportResult:
 
     path: Path
     findings: list[dict[str, Any]]
+    smoke: bool = False
 
     def text(self) -> str:
         from racelog.store.queries import format_table
 
         rows = [(f["verdict"], f["claim"]) for f in self.findings]
         table = format_table(["verdict", "finding"], rows)
-        return f"{table}\nwrote {self.path} and its figures in {self.path.parent}"
+        note = "smoke scale: these verdicts say nothing about the methods\n" if self.smoke else ""
+        return f"{note}{table}\nwrote {self.path} and its figures in {self.path.parent}"
 
 
 def report(
-    study_id: str, *, root: str | os.PathLike = "recordings", out: str | os.PathLike = "report"
+    study_id: str | list[str],
+    *,
+    root: str | os.PathLike = "recordings",
+    out: str | os.PathLike = "report",
 ) -> ReportResult:
     """Write a finished study's report (report.md, report.json, PNG figures) into ``out``;
-    every number comes from the SQL in queries/ over its recorded runs."""
+    every number comes from the SQL in queries/ over its recorded runs. Several study ids
+    (or the name given to ``study(seeds=...)``) make the multi-seed report."""
     from racelog.views.report import write_report
 
     path, data = write_report(root, study_id, out)
-    return ReportResult(path, data.findings)
+    if hasattr(data, "per_seed"):
+        findings = [{"verdict": f["overall"], "claim": f["claim"]} for f in data.findings]
+        return ReportResult(path, findings, data.smoke)
+    return ReportResult(path, data.findings, data.smoke)
 
 
 def config_sections(learner: str) -> dict[str, type]:

@@ -172,7 +172,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     """Run the paper's whole study on a map as parallel jobs: train every method, pick one
     agent per method on a validation seed, evaluate the picks beside expert and optimal."""
-    options = _pick(args, "map scale seed root name jobs backend ray_address resume argv")
+    options = _pick(args, "map scale seed seeds root name jobs backend ray_address resume argv")
     result = _api().study(**options, config=args.settings_, config_file=args.config)
     print(result.text())
     return 0
@@ -197,7 +197,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Write a finished study's report: report.md, report.json and PNG figures, every number
-    from the SQL in queries/ over its recorded runs."""
+    from the SQL in queries/ over its recorded runs. Over several studies that differ only
+    in their seed: the mean and 95% interval across seeds, each finding's verdict per seed
+    and overall, and paired (McNemar) comparisons."""
     print(_api().report(args.study, root=args.root, out=args.out).text())
     return 0
 
@@ -551,6 +553,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
     p.add_argument("--scale", default="small", help="paper, small or smoke (small)")
     p.add_argument("--seed", type=int, default=0, help="seed of every run in it (0)")
+    p.add_argument(
+        "--seeds",
+        help="one study per seed (0-4 or 0,2,5), named NAME-s0, NAME-s1, ...; "
+        "'racelog report NAME' reports over them",
+    )
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--name", help="study id to use instead of a generated one")
     p.add_argument("--jobs", type=int, help="jobs in parallel (local: CPU count; ray: its CPUs)")
@@ -595,7 +602,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "report", help="a study's report with the paper's figures", description=cmd_report.__doc__
     )
-    p.add_argument("study", help="study id (see ROOT/studies/)")
+    p.add_argument(
+        "study",
+        nargs="+",
+        help="study id (see ROOT/studies/); several ids, or the --name of 'study --seeds', "
+        "make the multi-seed report",
+    )
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--out", required=True, help="output folder for report.md and the figures")
     p.set_defaults(func=cmd_report)

@@ -451,3 +451,98 @@ def test_sigint_or_sigterm_to_the_study_stops_it_within_seconds(tmp_path, sig, c
     study = json.loads(manifest.read_text())
     assert study["status"] == "interrupted"
     assert _runs_still_running(tmp_path) == []
+
+
+# --- several seeds ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def seeds(tmp_path_factory):
+    """Two smoke studies of one design, seeds 0 and 1, and their multi-seed report."""
+    root = tmp_path_factory.mktemp("seeds")
+    result = racelog.study(
+        scale="smoke", map="barto-small", seeds="0-1", name="g", root=root, jobs=2, progress=False
+    )
+    assert [r.study_id for r in result.studies] == ["g-s0", "g-s1"]
+    assert "racelog report g" in result.text()
+    report = racelog.report("g", root=root, out=root / "report")
+    return root, report
+
+
+def _paired_by_hand(root: Path, run_id: str, a: str, b: str) -> dict[str, tuple[int, int]]:
+    """Episodes only a / only b finished, per setting, from the Parquet files with pyarrow."""
+    ep = _episodes(root, run_id)
+    goal = {
+        (agent, s, int(e)): o == "goal"
+        for agent, s, e, o in zip(
+            ep["agent"], ep["setting"], ep["episode"], ep["outcome"], strict=True
+        )
+    }
+    out: dict[str, list[int]] = {}
+    for (agent, s, e), g in goal.items():
+        if agent == a and (b, s, e) in goal:
+            counts = out.setdefault(s, [0, 0])
+            counts[0] += g and not goal[b, s, e]
+            counts[1] += goal[b, s, e] and not g
+    return {s: tuple(c) for s, c in out.items()}
+
+
+def test_multi_seed_report_numbers_come_from_each_seed(seeds):
+    from racelog.views.report import build
+
+    root, report = seeds
+    numbers = json.loads((root / "report" / "report.json").read_text())
+    per_seed = [build(root, s) for s in ("g-s0", "g-s1")]
+    rates = [_goal_rates(root, d.study["eval_run"]) for d in per_seed]
+    for row in numbers["summary"]:
+        key = (row["agent"], row["setting"])
+        values = [r[key] for r in rates]
+        assert row["seeds"] == 2 and row["goal_mean"] == pytest.approx(np.mean(values))
+        assert row["goal_worst"] == min(values) and row["goal_best"] == max(values)
+        assert 0.0 <= row["goal_lo"] <= row["goal_mean"] <= row["goal_hi"] <= 1.0
+    for f in numbers["findings"]:  # each seed's verdict is that study's own report's
+        mine = [
+            next(x["verdict"] for x in d.findings if x["claim"] == f["claim"]) for d in per_seed
+        ]
+        assert f["verdicts"] == mine
+        assert f["overall"].startswith(f"confirmed in {mine.count('confirmed')} of 2 seeds")
+    assert (
+        report.smoke
+        and "say nothing about the methods" in (root / "report" / "report.md").read_text()
+    )
+    assert (root / "report" / "fig_seeds_goal_rate.png").stat().st_size > 10_000
+
+
+def test_paired_comparisons_count_the_episodes_only_one_agent_finished(seeds):
+    from racelog.views.report import build
+
+    root, _ = seeds
+    numbers = json.loads((root / "report" / "report.json").read_text())
+    per_seed = {s: build(root, s) for s in ("g-s0", "g-s1")}
+    pooled = {}
+    for d in per_seed.values():
+        assert d.paired
+        for r in d.paired:
+            want = _paired_by_hand(root, d.study["eval_run"], r["a"], r["b"])[r["setting"]]
+            assert (r["only_a"], r["only_b"]) == want
+            sums = pooled.setdefault((r["a"], r["b"], r["setting"]), [0, 0])
+            sums[0] += want[0]
+            sums[1] += want[1]
+    for r in numbers["paired"]:
+        assert [r["only_a"], r["only_b"]] == pooled[r["a"], r["b"], r["setting"]]
+
+
+def test_mcnemar_is_the_exact_binomial_test():
+    from scipy.stats import binomtest
+
+    from racelog.views.report.paired import mcnemar
+
+    for b, c in [(0, 0), (5, 0), (10, 3), (3, 10), (100, 130), (4000, 3800), (7, 7)]:
+        want = binomtest(min(b, c), b + c, 0.5).pvalue if b + c else 1.0
+        assert mcnemar(b, c) == pytest.approx(want, rel=1e-9, abs=1e-300)
+
+
+def test_a_multi_seed_report_needs_one_design(seeds, tmp_path):
+    root, _ = seeds
+    with pytest.raises(racelog.errors.RacelogError, match="share a seed"):
+        racelog.report(["g-s0", "g-s0"], root=root, out=tmp_path / "r")

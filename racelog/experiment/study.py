@@ -339,8 +339,11 @@ class LocalBackend:
             self.pool.shutdown(wait=True)
             return
         workers = list(getattr(self.pool, "_processes", {}).values())
-        self.pool.shutdown(wait=False, cancel_futures=True)
-        for proc in workers:  # each closes its run as interrupted, then exits
+        self.pool.shutdown(wait=False, cancel_futures=True)  # idle workers exit on their own
+        deadline = time.monotonic() + 1.0
+        for proc in workers:
+            proc.join(max(0.0, deadline - time.monotonic()))
+        for proc in workers:  # a busy one closes its run as interrupted, then exits
             if proc.is_alive():
                 proc.terminate()
         deadline = time.monotonic() + grace
@@ -556,14 +559,22 @@ def study(
     config_file: str | os.PathLike | None = None,
     argv: list[str] | None = None,
     progress: bool = True,
-) -> StudyResult:
+    seeds: str | list[int] | None = None,
+) -> StudyResult | SeedsStudyResult:
     """Run the paper's whole study on a map as parallel jobs (or ``resume`` a stopped one):
     train every method, pick one agent per method on a validation seed, evaluate the picks
     beside expert and optimal. ``config`` / ``config_file`` set config keys of every job
-    (``dqn.tau``, ``bc.batch_size``, ``eval.max_steps``, ...); the scale's budgets win."""
+    (``dqn.tau``, ``bc.batch_size``, ``eval.max_steps``, ...); the scale's budgets win.
+    ``seeds`` ("0-4"): one study per seed, NAME-s0, NAME-s1, ... (see ``study_seeds``)."""
     from tqdm import tqdm
 
     check_backend(backend, jobs)
+    if seeds is not None:
+        return study_seeds(
+            seeds, name=name, resume=resume, map=map, scale=scale, root=root, jobs=jobs,
+            backend=backend, ray_address=ray_address, config=config, config_file=config_file,
+            argv=argv, progress=progress,
+        )  # fmt: skip
     if resume:
         st = Study.reopen(root, resume)
     else:
@@ -596,10 +607,62 @@ def study(
     try:
         with bar:
             run_study(st, runner, report)
-    finally:
+    except BaseException:
         runner.close(cancel=True)
+        raise
+    runner.close()
     table = run_query("_goal_rate_table", st.root, [st.manifest["eval_run"]])
     return StudyResult(st.study_id, st.dir, st.root, st.manifest["picks"], table)
+
+
+@dataclass
+class SeedsStudyResult:
+    """Studies of one design, one per seed, named NAME-sSEED."""
+
+    name: str
+    root: Path
+    studies: list[StudyResult]
+
+    def text(self) -> str:
+        lines = [f"{len(self.studies)} studies of {self.name}, one per seed:"]
+        lines += [f"  {r.study_id}  ({r.path / 'study.json'})" for r in self.studies]
+        lines.append(
+            f"report over the seeds: racelog report {self.name} --root {self.root} --out report/"
+        )
+        return "\n".join(lines)
+
+
+def study_seeds(
+    seeds: str | list[int], *, name: str | None = None, resume: str | None = None, **kwargs
+) -> SeedsStudyResult:
+    """The study at each seed, one after another, as studies NAME-s0, NAME-s1, ...;
+    ``resume`` names such a group: finished studies are kept, the others run or resume."""
+    from racelog.configs import parse_seeds
+    from racelog.store.studies import new_study_id, study_dir
+
+    seeds = parse_seeds(seeds)
+    group = resume or name or new_study_id()
+    root = kwargs.get("root", "recordings")
+    ray = None
+    if kwargs.get("backend") == "ray":  # one Ray for all the studies (it starts once)
+        import ray
+
+        if ray.is_initialized():
+            ray = None
+        else:
+            ray.init(address=kwargs.get("ray_address"), include_dashboard=False)
+    results = []
+    try:
+        for seed in seeds:
+            sid = f"{group}-s{seed}"
+            if study_dir(root, sid).is_dir():
+                results.append(study(resume=sid, **kwargs))
+            else:
+                results.append(study(seed=seed, name=sid, **kwargs))
+    finally:
+        if ray is not None:
+            ray.shutdown()
+    return SeedsStudyResult(group, Path(root), results)
 
 
 def command_line_of_study(call: dict[str, Any], settings: dict[str, Any]) -> list[str]:

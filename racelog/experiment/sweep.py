@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from racelog import configs
+from racelog.configs import parse_seeds
 from racelog.errors import RacelogError
 from racelog.experiment.study import Job, check_backend, make_backend, run_jobs, study_sections
 from racelog.model.settings import EVAL_SETTINGS
@@ -40,24 +41,6 @@ def parse_grid(items: list[str] | None) -> dict[str, list[str]]:
     if not grid:
         raise RacelogError("a sweep needs at least one --grid KEY=V1,V2,...")
     return grid
-
-
-def parse_seeds(text: str | int | list[int]) -> list[int]:
-    """Seeds from ``0-4``, ``0,2,5`` or a list."""
-    if isinstance(text, int):
-        return [text]
-    if not isinstance(text, str):
-        return [int(s) for s in text]
-    seeds: list[int] = []
-    try:
-        for part in text.split(","):
-            lo, dash, hi = part.strip().partition("-")
-            seeds += list(range(int(lo), int(hi) + 1)) if dash else [int(lo)]
-    except ValueError:
-        raise RacelogError(f"seeds are like 0-4 or 0,2,5, got {text!r}") from None
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise RacelogError(f"seeds are distinct and >= 0, got {text!r}")
-    return seeds
 
 
 @dataclass
@@ -182,8 +165,10 @@ def sweep(
     runner = make_backend(backend, jobs, ray_address)
     try:
         failed = run_jobs(st, trials(cfg, st.study_id), runner)
-    finally:
+    except BaseException:
         runner.close(cancel=True)
+        raise
+    runner.close()
     if failed:
         st.finish("failed")
         raise RacelogError(

@@ -15,13 +15,14 @@ import os
 from pathlib import Path
 
 from racelog.model.track import load_map
-from racelog.store.studies import Study
+from racelog.store.studies import Study, study_dir
 from racelog.views.report import figures
 from racelog.views.report.data import LEARNERS, ReportData, collect
 from racelog.views.report.findings import findings
 from racelog.views.report.markdown import markdown
+from racelog.views.report.seeds import SeedsData, collect_seeds, figure_seeds, markdown_seeds
 
-__all__ = ["LEARNERS", "ReportData", "build", "write_report"]
+__all__ = ["LEARNERS", "ReportData", "SeedsData", "build", "study_ids", "write_report"]
 
 
 def build(root: str | os.PathLike, study_id: str) -> ReportData:
@@ -32,13 +33,31 @@ def build(root: str | os.PathLike, study_id: str) -> ReportData:
     return data
 
 
+def study_ids(root: str | os.PathLike, given: str | list[str]) -> list[str]:
+    """The studies a report covers: the ids given, or for one name that is not a study
+    but the name of a multi-seed study (``study --seeds``), its studies NAME-sSEED."""
+    ids = [given] if isinstance(given, str) else list(given)
+    if len(ids) == 1 and not study_dir(root, ids[0]).is_dir():
+        found = sorted(
+            p.name
+            for p in Path(root).glob(f"studies/{ids[0]}-s*")
+            if p.name[len(ids[0]) + 2 :].isdigit()
+        )
+        if found:
+            return found
+    return ids
+
+
 def write_report(
-    root: str | os.PathLike, study_id: str, out: str | os.PathLike
-) -> tuple[Path, ReportData]:
-    """report.md, report.json and the PNG figures of a finished study into out/; the path of
-    report.md and the numbers."""
+    root: str | os.PathLike, study_id: str | list[str], out: str | os.PathLike
+) -> tuple[Path, ReportData | SeedsData]:
+    """report.md, report.json and the PNG figures of a finished study into out/ (of several
+    studies, one per seed: the multi-seed report); the path of report.md and the numbers."""
     root, out = Path(root), Path(out)
-    data = build(root, study_id)
+    ids = study_ids(root, study_id)
+    if len(ids) > 1:
+        return _write_seeds(root, ids, out)
+    data = build(root, ids[0])
     track = load_map(data.study["config"]["map"])
     out.mkdir(parents=True, exist_ok=True)
     figures.fig_success(data, out / "fig1_success.png")
@@ -52,4 +71,16 @@ def write_report(
     }
     (out / "report.json").write_text(json.dumps(numbers, indent=1, default=str))
     (out / "report.md").write_text(markdown(data, root))
+    return out / "report.md", data
+
+
+def _write_seeds(root: Path, ids: list[str], out: Path) -> tuple[Path, SeedsData]:
+    data = collect_seeds(root, [build(root, i) for i in ids])
+    out.mkdir(parents=True, exist_ok=True)
+    figure_seeds(data, out / "fig_seeds_goal_rate.png")
+    numbers = {k: v for k, v in vars(data).items() if k != "per_seed"}
+    (out / "report.json").write_text(json.dumps(numbers, indent=1, default=str))
+    text = markdown_seeds(data, root)
+    text += "\n![Goal rate over the seeds](fig_seeds_goal_rate.png)\n"
+    (out / "report.md").write_text(text)
     return out / "report.md", data

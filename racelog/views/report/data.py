@@ -17,6 +17,7 @@ from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_set
 from racelog.model.track import load_map
 from racelog.store.queries import run_query
 from racelog.store.studies import Study
+from racelog.views.report.paired import paired_goals
 
 ORDER = ("dqn", "dagger", "mlp", "lr", "lda", "expert", "optimal")
 LEARNERS = ("dqn", "dagger", "mlp", "lr", "lda")
@@ -63,7 +64,13 @@ class ReportData:
     traces: list[dict] = field(default_factory=list)
     training_curve: dict[str, list[dict]] = field(default_factory=dict)
     ceiling: list[dict] = field(default_factory=list)
+    paired: list[dict] = field(default_factory=list)  # McNemar on paired episodes
     findings: list[dict] = field(default_factory=list)
+
+    @property
+    def smoke(self) -> bool:
+        """A smoke-scale study: budgets that test the pipeline, not the methods."""
+        return self.study.get("config", {}).get("scale") == "smoke"
 
     def agents(self) -> list[str]:
         have = {r["agent"] for r in self.success}
@@ -101,7 +108,16 @@ def collect(root: Path, study: Study) -> ReportData:
         if name.startswith("dqn-") and job.get("run_id"):
             data.training_curve[name[4:]] = query("training_curve", root, [job["run_id"]])
     data.ceiling = ceiling(root, study, data)
+    data.paired = paired(root, m["eval_run"], data.agents())
     return data
+
+
+def paired(root: Path, eval_run: str, agents: list[str]) -> list[dict]:
+    """DQN against each other learner and DAgger against passive imitation, episode by
+    episode (McNemar's exact test on the episodes only one of the two finishes)."""
+    pairs = [("dqn", a) for a in LEARNERS if a != "dqn"] + [("dagger", a) for a in PASSIVE]
+    have = set(agents)
+    return [r for a, b in pairs if {a, b} <= have for r in paired_goals(root, eval_run, a, b)]
 
 
 def ceiling(root: Path, study: Study, data: ReportData) -> list[dict]:

@@ -50,6 +50,7 @@ def markdown(d: ReportData, root: Path) -> str:
         "(`racelog query NAME --root ROOT --run RUN`), except the ceiling, which is the exact "
         "oracle's maximal goal probability.",
         "",
+        *SMOKE_NOTE * d.smoke,
         "## Agents (one per method, picked on the validation seed)",
         "",
         _table(
@@ -71,6 +72,8 @@ def markdown(d: ReportData, root: Path) -> str:
     ]
     for f in d.findings:
         lines.append(f"- **{f['claim']}**: {f['verdict']}. {f['evidence']}.")
+    if d.paired:
+        lines += ["", *paired_section(d.paired)]
     cols = [
         "setting",
         "agent",
@@ -180,6 +183,39 @@ def markdown(d: ReportData, root: Path) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+SMOKE_NOTE = [
+    "> **Smoke scale.** These budgets test that the pipeline runs; the numbers and the "
+    "verdicts below say nothing about the methods.",
+    "",
+]
+
+
+def paired_section(rows: list[dict]) -> list[str]:
+    """The paired comparisons: per pair and setting, the episodes only one agent finished."""
+    table = [
+        {
+            "a vs b": f"{r['a']} vs {r['b']}",
+            "setting": r["setting"],
+            "n": r["n"],
+            "goal rate a": r["goal_rate_a"],
+            "goal rate b": r["goal_rate_b"],
+            "only a": r["only_a"],
+            "only b": r["only_b"],
+            "p (McNemar)": f"{r['p_value']:.2g}",
+        }
+        for r in rows
+    ]
+    return [
+        "### Paired comparisons (common random numbers)",
+        "",
+        "Both agents of a row meet the same initial state and noise in each episode; McNemar's "
+        "exact test asks whether the episodes only one of them brings to the goal split evenly "
+        "(query `_paired_goals`).",
+        "",
+        _table(table, list(table[0])),
+    ]
 
 
 def _merge(a: list[dict], b: list[dict]) -> list[dict]:
