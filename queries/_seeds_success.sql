@@ -1,8 +1,9 @@
 -- racelog's own: the final evaluations of several studies of one design, one per seed (the
 -- runs in view): per agent and setting each seed's goal and crash rate, their mean across
--- seeds and its 95% t-interval (cut to [0, 1]), the worst and best seed.
+-- seeds and its 95% t-interval (cut to [0, 1]), the worst and best seed. An agent saved in
+-- a run (RUN_ID:best) counts by its name (best).
 WITH per_seed AS (
-    SELECT run_id, agent, setting,
+    SELECT run_id, regexp_replace(agent, '^[^:]*:', '') AS agent, setting,
            avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) AS goal_rate,
            avg(CASE WHEN outcome = 'crash' THEN 1.0 ELSE 0.0 END) AS crash_rate
     FROM episodes WHERE phase = 'eval'

@@ -24,10 +24,12 @@ from racelog.experiment.protocols import (
     SUCCESS_COLUMNS,
     DatasetResult,
     RunResult,
+    SeedsRunResult,
     evaluate,
     make_dataset,
     record_dqn,
     record_imitation,
+    record_seeds,
 )
 from racelog.experiment.study import StudyResult, study
 from racelog.experiment.sweep import SweepResult, sweep
@@ -53,6 +55,7 @@ __all__ = [
     "Run",
     "RunResult",
     "StudyResult",
+    "SeedsRunResult",
     "RunDiff",
     "config_toml",
     "diff",
@@ -63,6 +66,7 @@ __all__ = [
     "open_run",
     "record_dqn",
     "record_imitation",
+    "record_seeds",
     "remove",
     "replay",
     "report",

@@ -116,12 +116,23 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
         num_envs=args.num_envs,
         eval_episodes=args.eval_episodes,
     )
+    if args.seeds:
+        print(_api().record_seeds("record_dqn", args.seeds, **given, **_seeds_kwargs(args)).text())
+        return 0
     result = _api().record_dqn(**given, **_run_kwargs(args))
     print(result.text())
     return 0
 
 
+def _seeds_kwargs(args: argparse.Namespace) -> dict:
+    """A recording command's keyword arguments for ``record_seeds`` (which sets the seed)."""
+    if args.seed is not None:
+        raise RacelogError("give --seed or --seeds, not both")
+    return _run_kwargs(args)
+
+
 _RESUME_CONFLICTS = [
+    "seeds",
     "mode",
     "episodes",
     "num_envs",
@@ -148,6 +159,13 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
         val_episodes=args.val_episodes,
         eval_episodes=args.eval_episodes,
     )
+    if args.seeds:
+        kwargs = given | _seeds_kwargs(args)
+        result = _api().record_seeds(
+            "record_imitation", args.seeds, args.learner, args.dataset, **kwargs
+        )
+        print(result.text())
+        return 0
     result = _api().record_imitation(args.learner, args.dataset, **given, **_run_kwargs(args))
     print(result.text())
     return 0
@@ -372,6 +390,11 @@ def _record_args(p: argparse.ArgumentParser) -> None:
         "--eval-episodes",
         type=int,
         help="evaluation episodes per setting (10000; 0 = train only, no evaluation)",
+    )
+    p.add_argument(
+        "--seeds",
+        help="one run per seed (0-4 or 0,2,5), named NAME-sSEED and tagged seeds=NAME, then "
+        "each agent's goal rate across the seeds",
     )
 
 

@@ -525,3 +525,29 @@ def test_learning_step_loss_is_the_textbook_target_and_double_dqn_changes_it(dou
     trainer.learn()
     ((_, loss, *_),) = trainer.signals
     assert loss == pytest.approx(want[double], rel=1e-4)
+
+
+def test_record_with_seeds_makes_a_run_per_seed_and_the_goal_rate_across_them(tmp_path, cli):
+    root = tmp_path / "rec"
+    args = ["record", "dqn", "--map", "barto-small", "--episodes", "200", "--eval-episodes"]
+    args += ["60", "--settings", "RS-ZV-D", "--root", root, "--name", "two"]
+    res = cli(*args, "--seeds", "3,5")
+    assert res.returncode == 0, res.stderr
+    runs = {}
+    for seed in (3, 5):
+        m = json.loads((root / f"two-s{seed}" / "run.json").read_text())
+        assert m["seed"] == seed and m["config"]["dqn"]["seed"] == seed
+        assert m["tags"] == {"seeds": "two"}
+        runs[seed] = m
+    rates = {
+        seed: run_query(
+            "SELECT avg((outcome = 'goal')::INT) FROM episodes WHERE phase = 'eval' "
+            f"AND agent = 'expert' AND run_id = 'two-s{seed}'",
+            root,
+        )[1][0][0]
+        for seed in (3, 5)
+    }
+    line = next(x for x in res.stdout.splitlines() if x.startswith("expert "))
+    assert float(line.split()[3]) == pytest.approx(np.mean(list(rates.values())), abs=5e-5)
+    both = cli(*args, "--seeds", "0-1", "--seed", "2")
+    assert both.returncode == 2 and "--seed or --seeds" in both.stderr

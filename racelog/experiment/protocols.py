@@ -704,3 +704,72 @@ def call(function: str, kwargs: dict[str, Any]):
     if function not in PROTOCOLS:
         raise RacelogError(f"unknown protocol {function!r}: use {', '.join(PROTOCOLS)}")
     return PROTOCOLS[function](**kwargs)
+
+
+# --- several seeds --------------------------------------------------------------------
+
+SEED_COLUMNS = [
+    "agent",
+    "setting",
+    "seeds",
+    "goal_mean",
+    "goal_lo",
+    "goal_hi",
+    "goal_worst",
+    "goal_best",
+]
+
+
+@dataclass
+class SeedsRunResult:
+    """The same run at several seeds: one recorded run each, and the goal rates across them."""
+
+    group: str
+    runs: list[RunResult]
+    across: list[dict[str, Any]] = field(default_factory=list)  # rows of _seeds_success
+
+    def text(self) -> str:
+        lines = [f"{len(self.runs)} runs of {self.group} (tag seeds={self.group}):"]
+        for r in self.runs:
+            lines.append(f"  {r.run_id}  {r.path}")
+        if self.across:
+            rows = [tuple(r[c] for c in SEED_COLUMNS) for r in self.across]
+            lines.append("goal rate across the seeds (mean, 95% t-interval, worst and best seed):")
+            lines.append(format_table(SEED_COLUMNS, rows))
+        return "\n".join(lines)
+
+
+def record_seeds(
+    function: str,
+    seeds: str | list[int],
+    *args: Any,
+    name: str | None = None,
+    tags: dict[str, str] | None = None,
+    **kwargs: Any,
+) -> SeedsRunResult:
+    """A protocol (``record_dqn``, ``record_imitation``, ``evaluate``) at each seed, one run
+    after another: runs NAME-sSEED (or generated ids) tagged ``seeds=NAME``, then each
+    agent's goal rate across the seeds (agents named by their label without the run id)."""
+    from racelog.configs import parse_seeds
+    from racelog.store.runs import new_run_id
+
+    if function not in PROTOCOLS:
+        raise RacelogError(f"unknown protocol {function!r}: use {', '.join(PROTOCOLS)}")
+    seeds = parse_seeds(seeds)
+    group = name or new_run_id("seeds")
+    runs = []
+    for seed in seeds:
+        runs.append(
+            PROTOCOLS[function](
+                *args,
+                seed=seed,
+                name=f"{group}-s{seed}",
+                tags=(tags or {}) | {"seeds": group},
+                **kwargs,
+            )
+        )
+    result = SeedsRunResult(group, runs)
+    if any(r.success for r in runs):
+        root = kwargs.get("root", "recordings")
+        result.across = query_rows("_seeds_success", root, [r.run_id for r in runs])
+    return result
