@@ -18,7 +18,7 @@ from racelog.agents.policy import Agent
 from racelog.agents.rollout import rollout
 from racelog.configs import setting
 from racelog.model.features import FeatureTable
-from racelog.model.oracles import oracle_for
+from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
 from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, Setting, parse_setting
 from racelog.model.track import Track
@@ -78,7 +78,7 @@ def run_setting(
     oracle = None if setting.noisy else oracle_for(track, cfg.speed_bound, cfg.noise_prob)
     n = cfg.episodes
     return rollout(
-        sim or Simulator(track),
+        sim or simulator_for(track, cfg.speed_bound, cfg.noise_prob),
         features or FeatureTable(track),
         agent.policy,
         initial_states(track, setting, k, n, cfg.seed),
@@ -95,7 +95,8 @@ def evaluate(
     track: Track, agents: Sequence[Agent], cfg: EvalConfig, recorder=None, progress=None
 ) -> dict[tuple[str, str], dict[str, np.ndarray]]:
     """Every agent on every setting; results keyed by (agent, setting)."""
-    sim, features = Simulator(track), FeatureTable(track)
+    sim = simulator_for(track, cfg.speed_bound, cfg.noise_prob)
+    features = FeatureTable(track)
     out = {}
     for name in cfg.settings:
         setting = parse_setting(name, cfg.speed_bound, cfg.noise_prob)

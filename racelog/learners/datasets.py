@@ -29,7 +29,7 @@ from racelog.agents.policy import expert_policy
 from racelog.agents.rollout import rollout
 from racelog.errors import RacelogError
 from racelog.model.features import FEATURE_NAMES, FeatureTable
-from racelog.model.oracles import oracle_for
+from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
 from racelog.model.planning import OPTIMAL, UNREACHABLE
 from racelog.model.settings import DEFAULT_SPEED_BOUND, parse_setting
@@ -71,7 +71,7 @@ def generate(
         raise RacelogError(f"--size must be positive, got {size}")
     oracle = oracle_for(track, speed_bound, noise_prob)
     setting = parse_setting(f"{recipe.start}-D", speed_bound, noise_prob)
-    sim, rng = Simulator(track), np.random.default_rng(seed)
+    sim, rng = simulator_for(track, speed_bound, noise_prob), np.random.default_rng(seed)
     counts = {"sampled": 0, "unsolvable_skipped": 0, "not_unique_skipped": 0}
     chunks, rows, sample_id = [], 0, 0
     while rows < size:

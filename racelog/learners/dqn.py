@@ -40,12 +40,12 @@ from racelog.agents.networks import QNetwork, input_scale
 from racelog.configs import setting
 from racelog.learners.rewards import TrainingReward
 from racelog.model.features import N_FEATURES, FeatureTable
+from racelog.model.oracles import simulator_for
 from racelog.model.physics import (
     GAMMA,
     GOAL_REACHED,
     NOISE_PROB,
     RUNNING,
-    Simulator,
     apply_noise,
     discounted_return,
 )
@@ -297,7 +297,7 @@ class DQNTrainer:
     def __init__(self, track: Track, cfg: DQNConfig):
         self.track, self.cfg = track, cfg
         self.setting = parse_setting(cfg.mode, cfg.speed_bound, cfg.noise_prob)
-        self.sim = Simulator(track)
+        self.sim = simulator_for(track, cfg.speed_bound, cfg.noise_prob)
         self.features = FeatureTable(track)
         self.rng = np.random.default_rng(cfg.seed)
         torch.manual_seed(cfg.seed)

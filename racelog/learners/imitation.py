@@ -27,8 +27,8 @@ from racelog.agents.networks import LinearPolicy, QNetwork, input_scale, net_pol
 from racelog.agents.rollout import rollout
 from racelog.configs import setting
 from racelog.model.features import FeatureTable
-from racelog.model.oracles import oracle_for
-from racelog.model.physics import ACTIONS, MAX_STEPS, Simulator
+from racelog.model.oracles import oracle_for, simulator_for
+from racelog.model.physics import ACTIONS, MAX_STEPS
 from racelog.model.planning import OPTIMAL, UNREACHABLE
 from racelog.model.settings import parse_setting
 from racelog.model.track import Track
@@ -167,7 +167,8 @@ class DAggerTrainer:
         self.track, self.bc, self.cfg = track, bc, cfg
         self.setting = parse_setting(f"{start}-D", speed_bound, noise_prob)
         self.oracle = oracle_for(track, speed_bound, noise_prob)
-        self.sim, self.features = Simulator(track), FeatureTable(track)
+        self.sim = simulator_for(track, speed_bound, noise_prob)
+        self.features = FeatureTable(track)
         self.rng = np.random.default_rng([seed, 4242])
         self.episodes = 0
 

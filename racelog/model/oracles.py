@@ -9,8 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from racelog.model.physics import NOISE_PROB, Simulator
 from racelog.model.planning import Oracle
-from racelog.model.settings import Setting, check_speed_bound, parse_setting
+from racelog.model.settings import (
+    DEFAULT_SPEED_BOUND,
+    Setting,
+    check_speed_bound,
+    parse_setting,
+)
 from racelog.model.track import Track
 
 _ORACLES: dict[tuple[str, int, float], Oracle] = {}
@@ -69,3 +75,23 @@ def map_facts(track: Track, setting_name: str, speed_bound: int, noise_prob: flo
             "steps_max": int(s.max()),
         }
     return facts
+
+
+_SIMULATORS: dict[tuple, Simulator] = {}
+
+
+def simulator_for(
+    track: Track, speed_bound: int = DEFAULT_SPEED_BOUND, noise_prob: float = NOISE_PROB
+) -> Simulator:
+    """A map's simulator with its transition table attached (from ``oracle_for``'s closure:
+    every state reachable from the evaluation starts), built once per process. States off
+    the table (other speed bounds, odd starts) take the direct path."""
+    from racelog.model.transitions import TransitionTable
+
+    key = (track.sha256, speed_bound, noise_prob)
+    if key not in _SIMULATORS:
+        if len(_SIMULATORS) >= _MAX_CACHED:
+            _SIMULATORS.pop(next(iter(_SIMULATORS)))
+        table = TransitionTable(oracle_for(track, speed_bound, noise_prob))
+        _SIMULATORS[key] = Simulator(track).attach(table)
+    return _SIMULATORS[key]

@@ -178,14 +178,35 @@ class Simulator:
         dy = round_half_up_div(i * vy, nn)
         return (dy * row + dx).astype(np.int64)
 
+    table = None  # a TransitionTable (racelog.model.transitions), if attached
+
+    def attach(self, table) -> Simulator:
+        """Use a transition table for the states it holds (the same outcomes, one gather)."""
+        self.table = table
+        return self
+
     def step(self, states: np.ndarray, actions: np.ndarray) -> StepBatch:
         """Move every car of an (N, 4) state array by its (applied) action index.
         Positions must lie on the map."""
         x, y = states[:, 0], states[:, 1]
         nvx = states[:, 2] + _AX[actions]  # contiguous columns: the outcome search is faster
         nvy = states[:, 3] + _AY[actions]
-        outcome = self.outcomes(x, y, nvx, nvy)
+        if self.table is None:
+            outcome = self.outcomes(x, y, nvx, nvy)
+        else:
+            outcome = self._table_outcomes(states, actions, x, y, nvx, nvy)
         return StepBatch(np.stack([x + nvx, y + nvy, nvx, nvy], axis=1), outcome)
+
+    def _table_outcomes(self, states, actions, x, y, nvx, nvy) -> np.ndarray:
+        """Outcomes from the table where it holds the state, computed elsewhere."""
+        idx = self.table.index(states)
+        if len(idx) and idx.min() >= 0:
+            return self.table.outcomes(idx, actions)
+        off = idx < 0
+        outcome = np.empty(len(idx), dtype=np.int8)
+        outcome[~off] = self.table.outcomes(idx[~off], actions[~off])
+        outcome[off] = self.outcomes(x[off], y[off], nvx[off], nvy[off])
+        return outcome
 
     def outcomes(
         self, x: np.ndarray, y: np.ndarray, nvx: np.ndarray, nvy: np.ndarray

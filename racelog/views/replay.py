@@ -24,8 +24,8 @@ from racelog.agents.evaluation import EvalConfig
 from racelog.agents.policy import expert_policy
 from racelog.agents.rollout import rollout
 from racelog.errors import RacelogError
-from racelog.model.oracles import oracle_for
-from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, Simulator, step_single
+from racelog.model.oracles import oracle_for, simulator_for
+from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, step_single
 from racelog.model.track import FREE, GOAL, START, WALL, Track
 from racelog.store import queries
 from racelog.store.runs import find_run, read_manifest, run_track
@@ -426,7 +426,8 @@ def expert_episode(
     cfg = EvalConfig()
     policy = expert_policy(oracle_for(track, cfg.speed_bound, cfg.noise_prob))
     start_state = np.array([start], dtype=np.int64)
-    run = rollout(Simulator(track), None, policy, start_state, cfg.max_steps, keep=True)
+    sim = simulator_for(track, cfg.speed_bound, cfg.noise_prob)
+    run = rollout(sim, None, policy, start_state, cfg.max_steps, keep=True)
     tr, ep = run.trajectory, run.episodes
     acc = ACTIONS[tr.actions]
     cols = {
