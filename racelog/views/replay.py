@@ -592,16 +592,29 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
             entity = f"training/{metric}/{who}".replace(":", "_")
             style = rr.SeriesLines(colors=[color], names=[f"{who} {metric}"])
             rec.log(entity, style, static=True)
+            index, value = _thinned(rows["index"][lo:i], rows["value"][lo:i])
             rec.send_columns(
                 entity,
-                [rr.TimeColumn("episode", sequence=rows["index"][lo:i])],
-                rr.Scalars.columns(scalars=rows["value"][lo:i]),
+                [rr.TimeColumn("episode", sequence=index)],
+                rr.Scalars.columns(scalars=value),
             )
             lo = i
     rec.flush()
     rec.disconnect()
     tmp.replace(path)
     return path
+
+
+MAX_POINTS = 5_000  # per training series: a curve of 100,000 episodes loads in a blink
+
+
+def _thinned(index: np.ndarray, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every k-th point of a long series (and its last), at most about MAX_POINTS."""
+    k = -(-len(index) // MAX_POINTS)
+    if k <= 1:
+        return index, value
+    keep = np.unique(np.append(np.arange(0, len(index), k), len(index) - 1))
+    return index[keep], value[keep]
 
 
 def _tmp_path(path: Path) -> Path:
