@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import uuid
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import duckdb
@@ -186,6 +187,9 @@ def _log_map(rec: rr.RecordingStream, track: Track) -> None:
     )
 
 
+APPLICATION = "racelog"
+TRAIL = 100  # positions in a car's trail (the whole route is drawn faint beside it)
+
 # Per-step panels of an episode file: panel -> its series (entity under plots/, colour).
 MOTION = [
     ("speed", (31, 119, 180)),  # max(|vx'|, |vy'|)
@@ -207,12 +211,28 @@ def _steps_axis(n: int) -> rrb.TimeAxis:
     )
 
 
-def _episode_blueprint(ep: Episode) -> rrb.Blueprint:
-    """Track on the left; reward, motion (and action classes) with their own axes, and the
-    episode's facts on the right."""
+def _episode_blueprint(ep: Episode):
+    """The blueprint of an episode file, as rerun's stored form (cached: building one
+    costs more than logging a short episode). Its axes cover the episode's length rounded
+    up to a power of two and its largest speed."""
     c = ep.cols
     n = len(c["x"])
-    vmax = float(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
+    span = 1 << max(3, (max(n, 1) - 1).bit_length())
+    vmax = int(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
+    return _stored_blueprint(has_classes(ep), span, vmax)
+
+
+@lru_cache(maxsize=64)
+def _stored_blueprint(with_classes: bool, n: int, vmax: int):
+    from rerun.blueprint.api import create_in_memory_blueprint
+
+    blueprint = _episode_layout(with_classes, n, vmax)
+    return create_in_memory_blueprint(application_id=APPLICATION, blueprint=blueprint).storage
+
+
+def _episode_layout(with_classes: bool, n: int, vmax: int) -> rrb.Blueprint:
+    """Track on the left; reward, motion (and action classes) with their own axes, and the
+    episode's facts on the right."""
     legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop)
     panels = [
         rrb.TimeSeriesView(
@@ -230,7 +250,7 @@ def _episode_blueprint(ep: Episode) -> rrb.Blueprint:
             plot_legend=legend,
         ),
     ]
-    if has_classes(ep):
+    if with_classes:
         panels.append(
             rrb.TimeSeriesView(
                 name="action class: 0 optimal, 1 secure, 2 fatal",
@@ -264,13 +284,19 @@ def _log_episode(
     color,
     trail_only: bool = False,
     width: float = 0.08,
+    path: bool = False,
 ):
-    """Columnar logging of one episode on the `step` timeline under entity `base`."""
+    """Columnar logging of one episode on the `step` timeline under entity `base`: the
+    car, its trail (the last TRAIL positions; with ``path`` also the whole route, faint
+    and static)."""
     c = ep.cols
     n = len(c["x"])
     pos = ep.positions(track)  # n + 1 rows
     t_all = np.arange(n + 1)
     times = [rr.TimeColumn("step", sequence=t_all)]
+    if path:
+        faint = tuple(int(v) for v in color) + (90,)
+        rec.log(f"{base}/path", rr.LineStrips2D([pos], colors=[faint], radii=[0.04]), static=True)
     # the car and its trail so far
     rec.send_columns(
         f"{base}/car",
@@ -279,12 +305,15 @@ def _log_episode(
             positions=pos, colors=np.tile(color, (n + 1, 1)), radii=np.full(n + 1, 0.35)
         ),
     )
-    trail = np.concatenate([pos[: k + 1] for k in range(n + 1)])
+    lo = np.maximum(np.arange(n + 1) - TRAIL, 0)  # strip k: positions lo[k] .. k
+    lengths = np.arange(n + 1) - lo + 1
+    first = np.cumsum(lengths) - lengths  # where strip k starts in the concatenation
+    trail = pos[np.repeat(lo - first, lengths) + np.arange(lengths.sum())]
     rec.send_columns(
         f"{base}/trail",
         times,
         rr.LineStrips2D.columns(
-            strips=np.split(trail, np.cumsum(np.arange(1, n + 1))),
+            strips=np.split(trail, np.cumsum(lengths)[:-1]),
             colors=np.tile(color, (n + 1, 1)),
             radii=np.full(n + 1, width),
         ),
@@ -402,18 +431,22 @@ def _log_speed(rec: rr.RecordingStream, ep: Episode, path: str) -> None:
 
 
 def _new_recording() -> rr.RecordingStream:
-    return rr.RecordingStream("racelog", recording_id=str(uuid.uuid4()), send_properties=False)
+    return rr.RecordingStream(APPLICATION, recording_id=str(uuid.uuid4()), send_properties=False)
 
 
 def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
+    from rerun import bindings
+
     rec = _new_recording()
     tmp = _tmp_path(path)
-    rec.save(tmp, default_blueprint=_episode_blueprint(ep))
+    # rec.save(tmp, default_blueprint=...) with the blueprint built once (see above)
+    bindings.save(
+        path=str(tmp), default_blueprint=_episode_blueprint(ep), recording=rec.to_native()
+    )
     _log_map(rec, track)
     rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
-    _log_episode(rec, ep, track, f"episodes/{ep.label}", AGENT_COLORS[0])
-    rec.flush()
+    _log_episode(rec, ep, track, f"episodes/{ep.label}", AGENT_COLORS[0], path=True)
     rec.disconnect()
     tmp.replace(path)
     return path
