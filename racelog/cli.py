@@ -116,6 +116,8 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
         num_envs=args.num_envs,
         eval_episodes=args.eval_episodes,
     )
+    if args.live:
+        given["live"] = args.live
     if args.seeds:
         print(_api().record_seeds("record_dqn", args.seeds, **given, **_seeds_kwargs(args)).text())
         return 0
@@ -132,6 +134,7 @@ def _seeds_kwargs(args: argparse.Namespace) -> dict:
 
 
 _RESUME_CONFLICTS = [
+    "live",
     "seeds",
     "mode",
     "episodes",
@@ -159,6 +162,8 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
         val_episodes=args.val_episodes,
         eval_episodes=args.eval_episodes,
     )
+    if args.live:
+        given["live"] = args.live
     if args.seeds:
         kwargs = given | _seeds_kwargs(args)
         result = _api().record_seeds(
@@ -184,6 +189,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     options = _pick(args, "root phase agent setting episode where limit out compare training")
     result = _api().replay(args.run, **options)
     print(result.text())
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    """Follow a run's recorded parts into a rerun viewer (spawned, or --connect URL) until
+    the run stops: its training curves and goal rate as they are written."""
+    from racelog.views.live import watch
+
+    parts = watch(args.root, args.run, connect=args.connect, poll=args.poll)
+    print(f"followed run {args.run}: {parts} parts sent to the viewer; the run has stopped")
     return 0
 
 
@@ -396,6 +411,15 @@ def _record_args(p: argparse.ArgumentParser) -> None:
         help="one run per seed (0-4 or 0,2,5), named NAME-sSEED and tagged seeds=NAME, then "
         "each agent's goal rate across the seeds",
     )
+    p.add_argument(
+        "--live",
+        nargs="?",
+        const=True,
+        default=False,
+        metavar="URL",
+        help="stream the training curves and every 100th training episode to a rerun viewer "
+        "while the run records: spawns one, or connects to URL (rerun+http://HOST:PORT/proxy)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -548,6 +572,15 @@ def build_parser() -> argparse.ArgumentParser:
         "(return, goal rate, epsilon, loss, Q, validation scores), a colour per run",
     )
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser(
+        "watch", help="follow a running run in a rerun viewer", description=cmd_watch.__doc__
+    )
+    p.add_argument("run", help="run id (see 'racelog runs')")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--connect", metavar="URL", help="a running viewer (default: spawn one)")
+    p.add_argument("--poll", type=float, default=1.0, help="seconds between looks (1.0)")
+    p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser(
         "dataset",

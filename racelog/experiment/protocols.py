@@ -15,6 +15,7 @@ result is what the command line prints. Defaults are the paper's budgets.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import time
 from collections.abc import Sequence
@@ -281,6 +282,7 @@ def record_dqn(
     config: Config = None,
     config_file: str | Path | None = None,
     resume: str | None = None,
+    live: bool | str = False,
     progress: bool = True,
 ) -> RunResult:
     """Train DQN as in the paper, record every episode, save `best` and `final`, and
@@ -292,7 +294,10 @@ def record_dqn(
 
     ``resume``: the id of a cut DQN run under ``root`` to continue from its last
     checkpoint, with the config it was started with (the other arguments are not used);
-    the result equals that of an uninterrupted run."""
+    the result equals that of an uninterrupted run.
+
+    ``live``: stream the training curves and every 100th training episode to a rerun
+    viewer (True spawns one; a ``rerun+http://...`` URL connects to a running one)."""
     import torch
 
     from racelog.learners.dqn import DQNConfig
@@ -342,7 +347,25 @@ def record_dqn(
     }
     with Recorder(root, "dqn", run_config, cfg.seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
-        return _train_dqn(rec, track, cfg, eval_cfg, opts.episodes, replays, progress)
+        with _live(rec, track, live):
+            return _train_dqn(rec, track, cfg, eval_cfg, opts.episodes, replays, progress)
+
+
+@contextlib.contextmanager
+def _live(rec: Recorder, track: Track, live: bool | str):
+    """A live view observing the run while it records (``live``: False, True or a URL)."""
+    if not live:
+        yield None
+        return
+    from racelog.views.live import LiveView
+
+    view = LiveView(rec.run_id, track, connect=live if isinstance(live, str) else None)
+    rec.observers = (view,)
+    try:
+        yield view
+    finally:
+        rec.observers = ()
+        view.close()
 
 
 def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
@@ -539,6 +562,7 @@ def record_imitation(
     tags: dict[str, str] | None = None,
     config: Config = None,
     config_file: str | Path | None = None,
+    live: bool | str = False,
     progress: bool = True,
 ) -> RunResult:
     """Train an imitation learner (lr, lda, mlp, dagger) on an expert data set (a file or a
@@ -602,7 +626,8 @@ def record_imitation(
         "validation": {"episodes": opts.validation_episodes, "seed": val_cfg.seed},
         "eval": {"settings": list(eval_cfg.settings), "episodes": eval_episodes},
     }
-    with Recorder(root, learner, run_config, seed, track, name=name, tags=tags) as rec:
+    recorder = Recorder(root, learner, run_config, seed, track, name=name, tags=tags)
+    with recorder as rec, _live(rec, track, live):
         rec.note(config_sources=sources)
         result = RunResult(rec.run_id, rec.path, learner, notes=notes)
         agents_dir = rec.path / "agents"

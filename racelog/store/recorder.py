@@ -178,6 +178,8 @@ class Recorder:
         if time.monotonic() - self._last_flush >= self.flush_seconds:
             self._enqueue()
 
+    observers: tuple = ()  # e.g. a live view: sees moves, episodes and metrics as recorded
+
     def steps(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
         self.add("steps", {"phase": phase, "agent": agent, "setting": setting}, columns)
 
@@ -198,6 +200,8 @@ class Recorder:
         the simulator's StepBatch, and optionally action class codes. The accelerations
         (ax, ay, applied_ax, applied_ay) are looked up by the writer process."""
         extra = {} if action_class is None else {"action_class": action_class}
+        for observer in self.observers:
+            observer.moves(phase, episode, states, result.states)
         self.steps(
             phase,
             agent,
@@ -220,11 +224,15 @@ class Recorder:
         )
 
     def episodes(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
+        for observer in self.observers:
+            observer.episodes(phase, columns)
         self.add("episodes", {"phase": phase, "agent": agent, "setting": setting}, columns)
 
     def metrics(self, agent: str, index, **values) -> None:
         """One or more metrics at progress index/indices (episode or iteration)."""
         idx = np.atleast_1d(np.asarray(index, dtype=np.int64))
+        for observer in self.observers:
+            observer.metrics(agent, idx, values)
         for metric, value in values.items():
             vals = np.broadcast_to(np.asarray(value, dtype=np.float64), idx.shape)
             self.add("metrics", {"agent": agent, "metric": metric}, {"index": idx, "value": vals})
