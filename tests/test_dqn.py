@@ -372,20 +372,22 @@ def test_checkpoints_keep_only_the_newest(tmp_path):
     assert checkpoints.read(left)[0]["done"] >= 120
 
 
-def test_learning_signals_are_logged_every_n_learning_steps(tmp_path):
+@pytest.mark.parametrize("mode, log_every", [("RS-D", 5), ("NS-N", 1)])
+def test_learning_signals_are_logged_every_n_learning_steps(tmp_path, mode, log_every):
+    """Also when several are taken between two finished episodes (NS-N: long episodes)."""
     track = load_map("barto-small")
     with Recorder(tmp_path, "dqn", {}, 0, track, name="t") as rec:
-        res = _train(0, rec, mode="RS-D", log_every=5)
+        res = _train(0, rec, mode=mode, log_every=log_every)
     sql = (
         "SELECT metric, count(*), min(value), max(value) FROM metrics "
         "WHERE metric IN ('learning_step', 'loss', 'q_mean', 'q_max', 'td_error') GROUP BY metric"
     )
     rows = {r[0]: r[1:] for r in run_query(sql, tmp_path)[1]}
-    n = res.learning_steps // 5
+    n = res.learning_steps // log_every
     assert n > 3 and {m: r[0] for m, r in rows.items()} == dict.fromkeys(
         ("learning_step", "loss", "q_mean", "q_max", "td_error"), n
     )
-    assert rows["learning_step"][1:] == (5.0, 5.0 * n)
+    assert rows["learning_step"][1:] == (log_every, log_every * n)
     assert rows["loss"][1] >= 0 and rows["td_error"][1] >= 0
     assert rows["q_max"][1] >= rows["q_mean"][1]
 

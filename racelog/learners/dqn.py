@@ -522,7 +522,7 @@ class DQNTrainer:
             if self.signals:  # at the episode count they were taken by
                 signals = np.array(self.signals)
                 values = dict(zip(("learning_step", *SIGNALS), signals.T, strict=True))
-                recorder.metrics(agent_name, loop.done, **values)
+                recorder.metrics(agent_name, np.full(len(signals), loop.done), **values)
         self.signals.clear()
         loop.train_return[fin] = 0.0
         return means
