@@ -46,11 +46,9 @@ from racelog.store.runs import (
     run_track,
     tag_run,
 )
-from racelog.views.replay import ReplayResult, replay
 
 __all__ = [
     "DatasetResult",
-    "ReplayResult",
     "ReportResult",
     "Run",
     "RunResult",
@@ -276,3 +274,20 @@ def config_toml(learner: str) -> str:
     from racelog import configs
 
     return configs.to_toml(config_sections(learner))
+
+
+def replay(run: str | list[str], **options: Any):
+    """Render recorded episodes to .rrd files: ``racelog.views.replay.replay`` (its
+    keywords: root, phase, agent, setting, episode, where, limit, out, compare, training,
+    progress), imported on first use so that commands without replays never load rerun."""
+    from racelog.views.replay import replay as render
+
+    return render(run, **options)
+
+
+def __getattr__(name: str):
+    if name == "ReplayResult":  # loaded with rerun, on first use
+        from racelog.views.replay import ReplayResult
+
+        return ReplayResult
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

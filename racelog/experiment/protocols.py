@@ -43,7 +43,6 @@ from racelog.model.settings import (
 from racelog.model.track import Track, load_map
 from racelog.store.queries import format_table, query_rows
 from racelog.store.recorder import Recorder
-from racelog.views import replay
 
 # settings of a run's config: {"learning_rate": 1e-3, "eval.episodes": 500} or ["key=value"]
 Config = dict[str, Any] | list[str] | None
@@ -181,6 +180,8 @@ def _evaluate_into(
 
 def _write_replays(rec: Recorder, track: Track, k: int) -> list[Path]:
     """Replays of the first k evaluation episodes per agent and setting into RUN/replays."""
+    from racelog.views import replay  # rerun loads only when replays are written
+
     if k <= 0:
         return []
     rec.flush()
