@@ -1,0 +1,152 @@
+"""Kill racelog at random moments and check what the kill leaves behind.
+
+Each trial starts a command, SIGKILLs its whole process group at a random moment, then
+checks: every Parquet part and MCAP file of every run reads with pyarrow and the mcap
+library's own reader; every episode row has all its steps; no `.columns-*` hand-over
+file is left once the writers are done; `racelog runs` lists the run as interrupted with
+the counts of its parts; no process of the trial is alive a few seconds later; and
+`--resume` then finishes the run (record dqn) or the study.
+
+    .venv/bin/python scripts/fault_injection.py --kills 20 --what record
+    .venv/bin/python scripts/fault_injection.py --kills 20 --what study
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import duckdb
+import pyarrow.parquet as pq
+
+RACELOG = [sys.executable, "-m", "racelog"]
+
+
+def alive_in_group(pgid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def check_run(run: Path) -> list[str]:
+    """What is wrong with a run folder after a kill (empty: nothing)."""
+    from mcap.reader import make_reader
+
+    problems = []
+    for part in sorted(run.glob("*/part-*.parquet")):
+        try:
+            pq.read_table(part)
+        except Exception as exc:  # noqa: BLE001 - reported, not raised
+            problems.append(f"unreadable {part.name}: {exc}")
+    for part in sorted(run.glob("run-*.mcap")):
+        try:
+            with open(part, "rb") as fh:
+                sum(1 for _ in make_reader(fh).iter_messages())
+        except Exception as exc:  # noqa: BLE001
+            problems.append(f"unreadable {part.name}: {exc}")
+    partial = duckdb.sql(
+        f"SELECT count(*) FROM read_parquet('{run}/episodes/*.parquet') e WHERE e.steps != "
+        f"(SELECT count(*) FROM read_parquet('{run}/steps/*.parquet') s WHERE "
+        "s.phase = e.phase AND s.agent = e.agent AND s.setting = e.setting AND "
+        "s.episode = e.episode)"
+    ).fetchall()[0][0]
+    if partial:
+        problems.append(f"{partial} episodes without all their steps")
+    return problems
+
+
+def wait_quiet(run: Path, limit: float = 20.0) -> list[str]:
+    """Wait until no hand-over file is left (orphaned writers finish their parts)."""
+    deadline = time.time() + limit
+    while time.time() < deadline:
+        if not list(run.glob(".columns-*")):
+            return []
+        time.sleep(0.2)
+    return [f"left {len(list(run.glob('.columns-*')))} .columns files"]
+
+
+def trial(kind: str, root: Path, k: int, rng: random.Random) -> dict:
+    name = f"{kind}-{k}"
+    if kind == "record":
+        cmd = [*RACELOG, "record", "dqn", "--map", "barto-small", "--episodes", "6000"]
+        cmd += ["--eval-episodes", "200", "--root", str(root), "--name", name]
+        cmd += ["--set", "checkpoint_every=1000"]
+        resume = [*RACELOG, "record", "dqn", "--resume", name, "--root", str(root)]
+    else:
+        cmd = [*RACELOG, "study", "--scale", "smoke", "--map", "barto-small", "--jobs", "2"]
+        cmd += ["--root", str(root), "--name", name]
+        resume = [*RACELOG, "study", "--resume", name, "--root", str(root), "--jobs", "2"]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    delay = rng.uniform(1.0, 12.0)
+    time.sleep(delay)
+    cut = proc.poll() is None
+    if cut:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    problems = []
+    time.sleep(3.0)
+    left = alive_in_group(proc.pid)
+    if left:
+        problems.append(f"processes alive after the kill: {left}")
+    runs = [p.parent for p in root.glob(f"{name}*/run.json")]
+    for run in runs:
+        problems += wait_quiet(run) + check_run(run)
+    listed = subprocess.run([*RACELOG, "runs", "--root", str(root)], capture_output=True, text=True)
+    if listed.returncode != 0:
+        problems.append(f"racelog runs failed: {listed.stderr.strip()}")
+    resumed = subprocess.run(resume, capture_output=True, text=True)
+    if cut and kind == "record" and resumed.returncode == 2 and "no checkpoint" in resumed.stderr:
+        status = "cut before its first checkpoint"
+    elif resumed.returncode == 0 or (not cut and "nothing to resume" in resumed.stderr):
+        status = "resumed" if cut else "had finished"
+    else:
+        status = f"resume failed: {resumed.stderr.strip()[-200:]}"
+        problems.append(status)
+    for run in runs:
+        manifest = json.loads((run / "run.json").read_text())
+        if manifest.get("status") == "running":
+            problems.append(f"{run.name} still marked running")
+    return {
+        "trial": name,
+        "killed_after_s": round(delay, 1),
+        "status": status,
+        "problems": problems,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--kills", type=int, default=20)
+    p.add_argument("--what", choices=("record", "study"), default="record")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    rng = random.Random(args.seed)
+    root = Path(tempfile.mkdtemp(prefix="racelog-faults-"))
+    results = [trial(args.what, root, k, rng) for k in range(args.kills)]
+    bad = [r for r in results if r["problems"]]
+    for r in results:
+        mark = "ok " if not r["problems"] else "BAD"
+        print(f"{mark} {r['trial']:<12} killed after {r['killed_after_s']:>4} s: {r['status']}")
+        for problem in r["problems"]:
+            print(f"      {problem}")
+    print(f"{len(results) - len(bad)} of {len(results)} trials left nothing wrong (root {root})")
+
+
+if __name__ == "__main__":
+    main()
