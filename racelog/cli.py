@@ -186,9 +186,10 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Render recorded episodes of a run to rerun .rrd files (open them with `rerun FILE.rrd`)."""
+    from racelog.views.replay import replay  # not through racelog.api: no torch to load
+
     options = _pick(args, "root phase agent setting episode where limit out compare training")
-    result = _api().replay(args.run, **options)
-    print(result.text())
+    print(replay(args.run, **options).text())
     return 0
 
 
