@@ -19,8 +19,10 @@ WITH per_seed AS (
            unnest([12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228]) AS t
 )
 SELECT g.agent, g.setting, g.seeds, g.goal_mean,
-       greatest(0.0, g.goal_mean - coalesce(t.t, 1.96) * g.goal_sd / sqrt(g.seeds)) AS goal_lo,
-       least(1.0, g.goal_mean + coalesce(t.t, 1.96) * g.goal_sd / sqrt(g.seeds)) AS goal_hi,
+       CASE WHEN g.seeds > 1 THEN greatest(0.0, g.goal_mean - coalesce(t.t, 1.96) * g.goal_sd
+            / sqrt(g.seeds)) END AS goal_lo,  -- over one seed the interval is undefined
+       CASE WHEN g.seeds > 1 THEN least(1.0, g.goal_mean + coalesce(t.t, 1.96) * g.goal_sd
+            / sqrt(g.seeds)) END AS goal_hi,
        g.goal_worst, g.goal_best, g.crash_mean
 FROM grouped g LEFT JOIN t975 t ON t.df = g.seeds - 1
 ORDER BY g.setting, g.agent;

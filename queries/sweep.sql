@@ -21,10 +21,11 @@ WITH trials AS (
            unnest([12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228]) AS t
 )
 SELECT s.sweep, s.params, count(*) AS seeds, avg(goal_rate) AS mean,
-       greatest(0.0, avg(goal_rate) - coalesce(t.t, 1.96) * stddev_samp(goal_rate)
-                / sqrt(count(*))) AS lo,  -- a rate: the interval is cut to [0, 1]
-       least(1.0, avg(goal_rate) + coalesce(t.t, 1.96) * stddev_samp(goal_rate)
-             / sqrt(count(*))) AS hi,
+       -- a rate: the interval is cut to [0, 1]; over one seed it is undefined (NULL)
+       CASE WHEN count(*) > 1 THEN greatest(0.0, avg(goal_rate) - coalesce(t.t, 1.96)
+            * stddev_samp(goal_rate) / sqrt(count(*))) END AS lo,
+       CASE WHEN count(*) > 1 THEN least(1.0, avg(goal_rate) + coalesce(t.t, 1.96)
+            * stddev_samp(goal_rate) / sqrt(count(*))) END AS hi,
        min(goal_rate) AS worst, max(goal_rate) AS best
 FROM scores s LEFT JOIN t975 t ON t.df = (SELECT count(*) FROM scores x
                                          WHERE x.sweep = s.sweep AND x.params = s.params) - 1

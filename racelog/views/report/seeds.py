@@ -213,9 +213,14 @@ def figure_seeds(d: SeedsData, path: Path) -> None:
     for i, agent in enumerate(agents):
         rows = {r["setting"]: r for r in d.summary if r["agent"] == agent}
         x = np.arange(len(settings)) + (i - (len(agents) - 1) / 2) * width
-        mean = np.array([rows[s]["goal_mean"] if s in rows else np.nan for s in settings])
-        lo = np.array([rows[s]["goal_lo"] if s in rows else np.nan for s in settings])
-        hi = np.array([rows[s]["goal_hi"] if s in rows else np.nan for s in settings])
+
+        def column(name, rows=rows):  # NaN where a setting is missing or undefined
+            return np.array(
+                [np.nan if rows.get(s, {}).get(name) is None else rows[s][name] for s in settings]
+            )
+
+        mean, lo, hi = column("goal_mean"), column("goal_lo"), column("goal_hi")
+        lo, hi = np.where(np.isnan(lo), mean, lo), np.where(np.isnan(hi), mean, hi)
         ax.bar(x, mean, width, color=COLORS.get(agent, "#888"), label=LABELS.get(agent, agent))
         ax.errorbar(x, mean, yerr=[mean - lo, hi - mean], fmt="none", ecolor="black", capsize=2)
     ax.set_xticks(np.arange(len(settings)), settings)
