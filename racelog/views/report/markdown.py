@@ -192,6 +192,11 @@ SMOKE_NOTE = [
 ]
 
 
+def _p(p: float) -> str:
+    """A p-value for a table (one below the smallest float shows as such, not as 0)."""
+    return "< 1e-300" if p < 1e-300 else f"{p:.2g}"
+
+
 def paired_section(rows: list[dict]) -> list[str]:
     """The paired comparisons: per pair and setting, the episodes only one agent finished."""
     table = [
@@ -203,7 +208,7 @@ def paired_section(rows: list[dict]) -> list[str]:
             "goal rate b": r["goal_rate_b"],
             "only a": r["only_a"],
             "only b": r["only_b"],
-            "p (McNemar)": f"{r['p_value']:.2g}",
+            "p (McNemar)": _p(r["p_value"]),
         }
         for r in rows
     ]

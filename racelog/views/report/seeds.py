@@ -11,7 +11,7 @@ from pathlib import Path
 from racelog.errors import RacelogError
 from racelog.model.settings import EVAL_SETTINGS
 from racelog.views.report.data import ORDER, ReportData, query
-from racelog.views.report.markdown import SMOKE_NOTE, _table
+from racelog.views.report.markdown import SMOKE_NOTE, _p, _table
 from racelog.views.report.paired import mcnemar
 
 SIGNIFICANT = 0.05
@@ -175,7 +175,7 @@ def markdown_seeds(d: SeedsData, root: Path) -> str:
                     "setting": r["setting"],
                     "only a": r["only_a"],
                     "only b": r["only_b"],
-                    "p (McNemar)": f"{r['p_value']:.2g}",
+                    "p (McNemar)": _p(r["p_value"]),
                     "seeds a ahead": f"{r['a_ahead']} of {r['seeds']}",
                     "seeds b ahead": f"{r['b_ahead']} of {r['seeds']}",
                 }
