@@ -111,7 +111,10 @@ def trial(kind: str, root: Path, k: int, rng: random.Random) -> dict:
     if listed.returncode != 0:
         problems.append(f"racelog runs failed: {listed.stderr.strip()}")
     resumed = subprocess.run(resume, capture_output=True, text=True)
-    if cut and kind == "record" and resumed.returncode == 2 and "no checkpoint" in resumed.stderr:
+    never = f"no run '{name}'" in resumed.stderr or f"no study '{name}'" in resumed.stderr
+    if cut and resumed.returncode == 2 and never and not runs:
+        status = "killed before it wrote anything"
+    elif cut and kind == "record" and resumed.returncode == 2 and "no checkpoint" in resumed.stderr:
         status = "cut before its first checkpoint"
     elif resumed.returncode == 0 or (not cut and "nothing to resume" in resumed.stderr):
         status = "resumed" if cut else "had finished"
