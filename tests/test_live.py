@@ -53,28 +53,37 @@ def _rows(root: Path, run_id: str, table: str) -> list[tuple]:
     return sorted(duckdb.connect().execute(sql).fetchall(), key=repr)
 
 
-def test_live_view_shows_curves_while_the_run_records_and_changes_nothing(viewer, tmp_path, cli):
+def test_live_view_shows_curves_while_the_run_records(viewer, tmp_path):
+    """A screenshot taken while a long run records shows its curves; the run is then
+    stopped with SIGTERM."""
     root = tmp_path / "rec"
-    args = ["record", "dqn", "--map", "barto-small", "--episodes", "4000", "--eval-episodes"]
-    args += ["0", "--root", str(root), "--seed", "4"]
+    args = ["record", "dqn", "--map", "barto-small", "--episodes", "200000", "--eval-episodes"]
+    args += ["0", "--root", str(root), "--name", "live", "--live", viewer.url]
     proc = subprocess.Popen(
-        [*RACELOG, *args, "--name", "live", "--live", viewer.url],
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "HOME": str(tmp_path)},
+        [*RACELOG, *args], stderr=subprocess.DEVNULL, env={**os.environ, "HOME": str(tmp_path)}
     )
-    deadline = time.monotonic() + 90
-    while not (root / "live" / "metrics" / "part-000002.parquet").is_file():
-        assert time.monotonic() < deadline and proc.poll() is None
-        time.sleep(0.05)
-    time.sleep(1.5)  # a send period of the live view
-    shot = tmp_path / "live.png"
-    viewer.save_screenshot(str(shot))
-    running = proc.poll() is None
-    assert proc.wait(timeout=120) == 0
-    assert running, "the run ended before the screenshot: nothing was tested live"
+    try:
+        deadline = time.monotonic() + 90
+        while not (root / "live" / "metrics" / "part-000002.parquet").is_file():
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.05)
+        time.sleep(1.5)  # a send period of the live view
+        shot = tmp_path / "live.png"
+        viewer.save_screenshot(str(shot))
+        assert proc.poll() is None, "the run ended before the screenshot: nothing tested live"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
     assert _coloured(shot) > 2000  # curves drawn in colour
+
+
+def test_recording_is_the_same_with_the_live_view(viewer, tmp_path, cli):
+    root = tmp_path / "rec"
+    args = ["record", "dqn", "--map", "barto-small", "--episodes", "1500", "--eval-episodes"]
+    args += ["50", "--root", root, "--seed", "4"]
+    assert cli(*args, "--name", "live", "--live", viewer.url, home=tmp_path).returncode == 0
     assert cli(*args, "--name", "quiet").returncode == 0
-    for table in ("episodes", "steps"):  # recording to disk is the same with the live view
+    for table in ("episodes", "steps"):
         assert _rows(root, "live", table) == _rows(root, "quiet", table)
 
 

@@ -227,3 +227,20 @@ def test_a_closed_pipe_ends_quietly(recorded):
     p = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True)
     assert p.stdout.startswith("run_id,phase,") and len(p.stdout.splitlines()) == 1
     assert p.stderr == "" and p.returncode == 0
+
+
+def test_a_connection_sees_the_files_of_its_moment(tmp_path, recorded):
+    """Parts committed after a connection was opened stay out of its views (a snapshot in
+    which every episode has its steps), and the next connection sees them."""
+    from racelog.store.queries import connect
+
+    root, rec, _ = recorded
+    shutil.copytree(rec.path, tmp_path / rec.run_id)
+    con = connect(tmp_path)
+    before = con.execute("SELECT count(*) FROM episodes").fetchall()[0][0]
+    episodes = tmp_path / rec.run_id / "episodes"
+    biggest = max(episodes.glob("part-*.parquet"), key=lambda p: p.stat().st_size)
+    shutil.copy(biggest, episodes / "part-999999.parquet")  # committed after the connect
+    assert con.execute("SELECT count(*) FROM episodes").fetchall()[0][0] == before
+    con.close()
+    assert run_query("SELECT count(*) FROM episodes", tmp_path)[1][0][0] > before

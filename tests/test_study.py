@@ -12,7 +12,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import run_cli
+from conftest import interruptible, run_cli
 
 import racelog
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
@@ -378,7 +378,11 @@ def _start_study(root: Path, name: str) -> tuple[subprocess.Popen, Path]:
     cmd = [sys.executable, "-m", "racelog", "study", "--scale", "smoke", "--map"]
     cmd += ["barto-small", "--root", str(root), "--name", name, "--jobs", "2"]
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+        preexec_fn=interruptible,  # a shell that started the tests in the background ignores SIGINT
     )
     manifest = root / "studies" / name / "study.json"
     deadline = time.time() + 90

@@ -85,14 +85,12 @@ def connect(
 
 
 def _views(con, base: Path, runs: list[str], skip: list[str] | None) -> None:
-    """The views runs, episodes, steps, metrics. With ``skip`` (a list) an unreadable
-    Parquet part is added to it with one warning line and left out, instead of failing."""
+    """The views runs, episodes, steps, metrics over the files on disk now (a snapshot:
+    see ``_views_without``). With ``skip`` (a list) an unreadable Parquet part is added
+    to it with one warning line and left out, instead of failing."""
     while True:
         try:
-            if skip:
-                _views_without(con, base, runs, set(skip))
-            else:
-                con.execute(sql_text("views"))
+            _views_without(con, base, runs, set(skip or ()))
             if skip is not None:  # bind every view now: an unreadable footer shows here
                 for table in ("episodes", "steps", "metrics"):
                     con.execute(f"SELECT * FROM {table} LIMIT 0")
@@ -117,7 +115,9 @@ def _listed(paths: list[str]) -> str:
 
 
 def _views_without(con, base: Path, runs: list[str], skip: set[str]) -> None:
-    """The views over explicit file lists, without the skipped parts."""
+    """The views over the files listed now, without the skipped parts. Episodes are
+    listed before steps: a writer commits a part's steps before its episodes, so every
+    episode row in view has its steps in view, however the queries run meanwhile."""
     manifests = [str(base / r / "run.json") for r in runs]
     con.execute(
         f"CREATE OR REPLACE VIEW runs AS SELECT * FROM read_json({_listed(manifests)}, "
