@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 
 class Terminated(KeyboardInterrupt):
@@ -25,12 +26,26 @@ def terminate_like_interrupt() -> None:
         signal.signal(signal.SIGTERM, _raise_terminated)
 
 
-def die_with_parent(parent_pid: int) -> None:
-    """In a worker process: SIGTERM when the parent dies (Linux), and exit at once if it
-    already has; SIGTERM then closes the worker's run as interrupted."""
+def die_with_parent(parent_pid: int, grace: float = 10.0) -> None:
+    """In a worker process: when the parent dies, SIGTERM to this process's main thread
+    (which closes its run as interrupted), and exit ``grace`` seconds later in any case.
+
+    The kernel's parent-death signal (Linux) may reach a thread other than the main one,
+    which then never wakes from a blocking read; a watcher thread therefore sends the
+    signal to the main thread itself."""
     terminate_like_interrupt()
     if sys.platform.startswith("linux"):
         pr_set_pdeathsig = 1
         ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
     if os.getppid() != parent_pid:  # the parent died before the call above
         os._exit(143)
+    main = threading.main_thread().ident
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.2)
+        signal.pthread_kill(main, signal.SIGTERM)
+        time.sleep(grace)
+        os._exit(143)
+
+    threading.Thread(target=watch, name="racelog-parent-watch", daemon=True).start()
