@@ -73,6 +73,7 @@ __all__ = [
     "sweep",
     "SweepResult",
     "tag",
+    "watch",
 ]
 
 
@@ -283,6 +284,20 @@ def replay(run: str | list[str], **options: Any):
     from racelog.views.replay import replay as render
 
     return render(run, **options)
+
+
+def watch(
+    run: str,
+    *,
+    root: str | os.PathLike = "recordings",
+    connect: str | None = None,
+    poll: float = 1.0,
+) -> int:
+    """Follow a run's recorded parts into a rerun viewer (spawned, or ``connect`` URL)
+    until the run stops; the number of parts sent."""
+    from racelog.views.live import watch as follow
+
+    return follow(root, run, connect=connect, poll=poll)
 
 
 def __getattr__(name: str):

@@ -196,9 +196,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_watch(args: argparse.Namespace) -> int:
     """Follow a run's recorded parts into a rerun viewer (spawned, or --connect URL) until
     the run stops: its training curves and goal rate as they are written."""
-    from racelog.views.live import watch
-
-    parts = watch(args.root, args.run, connect=args.connect, poll=args.poll)
+    parts = _api().watch(args.run, root=args.root, connect=args.connect, poll=args.poll)
     print(f"followed run {args.run}: {parts} parts sent to the viewer; the run has stopped")
     return 0
 

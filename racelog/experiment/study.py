@@ -643,14 +643,13 @@ def study_seeds(
     seeds = parse_seeds(seeds)
     group = resume or name or new_study_id()
     root = kwargs.get("root", "recordings")
-    ray = None
-    if kwargs.get("backend") == "ray":  # one Ray for all the studies (it starts once)
+    owned_ray = None  # one Ray for all the studies (it starts once per process)
+    if kwargs.get("backend") == "ray":
         import ray
 
-        if ray.is_initialized():
-            ray = None
-        else:
+        if not ray.is_initialized():
             ray.init(address=kwargs.get("ray_address"), include_dashboard=False)
+            owned_ray = ray
     results = []
     try:
         for seed in seeds:
@@ -660,8 +659,8 @@ def study_seeds(
             else:
                 results.append(study(seed=seed, name=sid, **kwargs))
     finally:
-        if ray is not None:
-            ray.shutdown()
+        if owned_ray is not None:
+            owned_ray.shutdown()
     return SeedsStudyResult(group, Path(root), results)
 
 

@@ -313,6 +313,8 @@ class DQNTrainer:
         self.buffer = ReplayBuffer(cfg.buffer_size)
         self.reward = TrainingReward(track, cfg)
         self.learning_steps = 0
+        self._t_start: float | None = None  # when this process began training
+        self._seconds_before = 0.0  # training time of the processes before a resume
         self.signals: list[tuple[float, ...]] = []  # (learning step, *SIGNALS) not yet recorded
 
     def learn(self) -> None:
@@ -474,7 +476,8 @@ class DQNTrainer:
 
     def seconds(self) -> float:
         """Training time so far, including that of the processes before a resume."""
-        return self._seconds_before + time.perf_counter() - self._t_start
+        running = 0.0 if self._t_start is None else time.perf_counter() - self._t_start
+        return self._seconds_before + running
 
     def _finish(self, loop, fin, outcome, reward_end, recorder, agent_name) -> list[float]:
         """Book the episodes that ended in slots ``fin``: epsilon, the best window, the
@@ -547,7 +550,7 @@ class DQNTrainer:
         n = len(self.buffer)
         meta = {name: getattr(loop, name) for name in LOOP_COUNTERS}
         meta |= {
-            "seconds": self.seconds() if hasattr(self, "_t_start") else loop.seconds,
+            "seconds": loop.seconds if self._t_start is None else self.seconds(),
             "window_best": loop.window.best,
             "learning_steps": self.learning_steps,
             "adam_steps": self.opt.steps,

@@ -22,11 +22,8 @@ class TransitionTable:
 
     def __init__(self, oracle: Oracle):
         self.oracle = oracle
-        nxt = oracle.next.reshape(-1)
-        self.next = nxt.astype(np.int32)
-        self.outcome = np.where(
-            nxt >= 0, RUNNING, np.where(nxt == NEXT_GOAL, GOAL_REACHED, CRASH)
-        ).astype(np.int8)
+        self.next = oracle.next.reshape(-1).astype(np.int32)
+        self.outcome = self.outcome_of(self.next)
         self.states = oracle.states
         self.n_states = oracle.n_states
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from racelog.errors import RacelogError
+from racelog.model.physics import CRASH, GOAL_REACHED
 from racelog.model.track import Track
 
 CURVES = {  # panel -> metrics
@@ -83,7 +83,7 @@ class LiveView:
             raise RacelogError(f"cannot reach a rerun viewer ({exc})") from None
         self.every, self.period = every, period
         self._pending: dict[str, tuple[list, list]] = {}
-        self._goals: deque[bool] = deque(maxlen=100)
+        self._goals = np.zeros(0, dtype=bool)  # the last 99 training episodes' goals
         self._paths: dict[int, list[np.ndarray]] = {}
         self._last = time.monotonic()
         self._count = 0
@@ -103,14 +103,16 @@ class LiveView:
     def episodes(self, phase: str, columns: dict[str, np.ndarray]) -> None:
         if phase != "train":
             return
-        goals = np.asarray(columns["outcome"]) == 1  # GOAL_REACHED
-        rates, index = [], []
-        for g in goals:
-            self._goals.append(bool(g))
-            self._count += 1
-            rates.append(sum(self._goals) / len(self._goals))
-            index.append(self._count)
-        self.metrics("", np.array(index), {"goal_rate_100": np.array(rates)})
+        goals = np.asarray(columns["outcome"]) == GOAL_REACHED
+        history = np.concatenate([self._goals, goals])  # up to 99 earlier episodes, then these
+        sums = np.concatenate([[0], np.cumsum(history)])
+        count = self._count + np.arange(1, len(goals) + 1)  # episodes seen after each
+        end = len(self._goals) + np.arange(1, len(goals) + 1)
+        window = np.minimum(count, 100)
+        rates = (sums[end] - sums[end - window]) / window
+        self._count += len(goals)
+        self._goals = history[-99:]
+        self.metrics("", count, {"goal_rate_100": rates})
         for ep in np.asarray(columns["episode"]).tolist():
             pts = self._paths.pop(int(ep), None)
             if pts is not None:
@@ -198,8 +200,8 @@ def _send_metrics(view: LiveView, cols: dict) -> None:
 
 
 def _send_episodes(view: LiveView, cols: dict) -> None:
-    phase = np.asarray(cols["phase"])
-    outcome = np.array([{"goal": 1, "crash": 2}.get(o, 0) for o in cols["outcome"]])
+    phase, names = np.asarray(cols["phase"]), np.asarray(cols["outcome"])
+    outcome = np.where(names == "goal", GOAL_REACHED, np.where(names == "crash", CRASH, 0))
     train = phase == "train"
     view.episodes(
         "train", {"outcome": outcome[train], "episode": np.asarray(cols["episode"])[train]}
