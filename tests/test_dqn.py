@@ -225,7 +225,7 @@ def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
         preexec_fn=interruptible,
     )
     deadline = time.time() + 120
-    while not list((tmp_path / "cc").glob("run-*.mcap")) if (tmp_path / "cc").exists() else True:
+    while len(list((tmp_path / "cc").glob("episodes/part-*.parquet"))) < 2:
         assert time.time() < deadline and proc.poll() is None
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
@@ -404,6 +404,21 @@ def _rows(root, run_id: str, table: str) -> list[tuple]:
     return sorted(duckdb.connect().execute(sql).fetchall(), key=repr)
 
 
+def _mcap_episodes(root, run_id: str) -> list[tuple]:
+    """A run's episode rows as its run.mcap holds them (read with mcap's reader), sorted."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    rows = []
+    with open(root / run_id / "run.mcap", "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for *_, m in reader.iter_decoded_messages(topics=["/episodes"]):
+            agent = m.agent.replace(f"{run_id}:", "")
+            columns = zip(m.episode, m.outcome, m.steps, strict=True)
+            rows += [(m.phase, agent, m.setting, *r) for r in columns]
+    return sorted(rows)
+
+
 def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path, cli):
     """`record dqn` killed with SIGKILL after its second checkpoint, then `--resume`: the
     same best.pt and final.pt bytes, the same episode and step rows, counts and status."""
@@ -432,6 +447,8 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path,
         assert whole == (root / "cut" / "agents" / agent).read_bytes(), agent
     for table in ("episodes", "steps"):
         assert _rows(root, "cut", table) == _rows(root, "whole", table), table
+    assert _mcap_episodes(root, "cut") == _mcap_episodes(root, "whole")
+    assert len(_mcap_episodes(root, "whole")) == len(_rows(root, "whole", "episodes"))
     whole, cut = (json.loads((root / r / "run.json").read_text()) for r in ("whole", "cut"))
     assert cut["status"] == "finished" and len(cut["resumed"]) == 1
     assert cut["counts"]["episodes"] == whole["counts"]["episodes"]

@@ -108,15 +108,14 @@ def test_timeout_episode_ends_with_a_running_step(tmp_path):
 def test_mcap_matches_parquet_message_for_message(recorded):
     root, rec, _ = recorded
     decoded = {"/steps": [], "/episodes": [], "/metrics": []}
-    parts = sorted(rec.path.glob("run-*.mcap"))
-    assert parts
-    for part in parts:
-        with open(part, "rb") as fh:
-            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-            topics = {c.topic for c in reader.get_summary().channels.values()}
-            assert topics == {"/steps", "/episodes", "/metrics"}
-            for _, channel, _, msg in reader.iter_decoded_messages():
-                decoded[channel.topic].append(msg)
+    assert [p.name for p in rec.path.glob("*.mcap")] == ["run.mcap"]
+    with open(rec.path / "run.mcap", "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()  # written when the run closed
+        assert {c.topic for c in summary.channels.values()} == {"/steps", "/episodes", "/metrics"}
+        assert summary.statistics.message_count == rec.messages > 0
+        for _, channel, _, msg in reader.iter_decoded_messages():
+            decoded[channel.topic].append(msg)
     cols = [
         "episode",
         "step",
@@ -153,6 +152,21 @@ def test_mcap_matches_parquet_message_for_message(recorded):
     assert np.array_equal(np.asarray(table["outcome"], dtype=str), names[outcome])
     n_episodes = sum(len(m.episode) for m in decoded["/episodes"])
     assert n_episodes == rec.counts["episodes"]
+    assert sum(len(m.index) for m in decoded["/metrics"]) == rec.counts["metrics"]
+
+
+def test_metrics_go_out_one_message_per_metric_and_part(tmp_path):
+    with Recorder(tmp_path, "train", {}, 0, flush_seconds=1e9) as rec:
+        for episode in range(300):  # interleaved, as a trainer logs them
+            rec.metrics("dqn", episode, epsilon=0.5, mean_return=1.0)
+            rec.metrics("dqn", episode, loss=2.0)
+    with open(rec.path / "run.mcap", "rb") as fh:
+        messages = [(c.topic, m) for _, c, _, m in make_reader(
+            fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]  # fmt: skip
+    metrics = [m for topic, m in messages if topic == "/metrics"]
+    assert sorted(m.metric for m in metrics) == ["epsilon", "loss", "mean_return"]
+    for m in metrics:
+        assert list(m.index) == list(range(300))
 
 
 WRITER = textwrap.dedent("""
@@ -177,7 +191,7 @@ WRITER = textwrap.dedent("""
 def _start_writer(root: Path) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-c", WRITER, str(root)], preexec_fn=interruptible)
     deadline = time.time() + 60
-    while len(list((root / "victim").glob("run-*.mcap"))) < 3:
+    while len(list((root / "victim").glob("steps/part-*.parquet"))) < 3:
         assert time.time() < deadline and proc.poll() is None
         time.sleep(0.05)
     return proc
@@ -220,12 +234,12 @@ def test_sigkill_keeps_earlier_data_readable(tmp_path):
         tmp_path,
     )
     assert partial[1] == [(0,)]
-    total = 0
-    for part in sorted(run.glob("run-*.mcap")):
-        with open(part, "rb") as fh:
-            for _, _, _msg in make_reader(fh).iter_messages():
-                total += 1
-    assert total > 0
+    with open(run / "run.mcap", "rb") as fh:  # the writer process completed it
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        assert reader.get_summary() is not None
+        rows = sum(len(m.episode) for _, c, _, m in reader.iter_decoded_messages()
+                   if c.topic == "/steps")  # fmt: skip
+    assert rows >= n_steps
     [m] = list_runs(tmp_path)
     assert m["status"] == "interrupted"
     proc = subprocess.run(
@@ -234,6 +248,82 @@ def test_sigkill_keeps_earlier_data_readable(tmp_path):
         text=True,
     )
     assert "victim" in proc.stdout and "interrupted" in proc.stdout
+
+
+def _mcap_step_rows(path: Path) -> int:
+    """Step rows in an MCAP file read with mcap's own stream reader (a file without a
+    summary ends with an error at its cut; every whole message before it counts)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
+
+    decoder, rows = DecoderFactory(), 0
+    with open(path, "rb") as fh:
+        try:
+            for schema, channel, message in NonSeekingReader(fh).iter_messages(
+                log_time_order=False
+            ):
+                if channel.topic == "/steps":
+                    decoded = decoder.decoder_for("protobuf", schema)(message.data)
+                    rows += len(decoded.episode)
+        except McapError:
+            pass
+    return rows
+
+
+def test_a_run_killed_with_its_writer_keeps_a_readable_mcap(tmp_path):
+    proc = _start_writer(tmp_path)
+    run = tmp_path / "victim"
+    writer = json.loads((run / "run.json").read_text())["writer_pid"]
+    os.kill(writer, signal.SIGKILL)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    [p] = run.glob("*.mcap")
+    assert p.name == "run.mcap"
+    n_steps = run_query("SELECT count(*) FROM steps", tmp_path)[1][0][0]
+    assert n_steps >= 5000
+    # every row a query sees was flushed to run.mcap before its Parquet part was renamed
+    assert _mcap_step_rows(p) >= n_steps
+
+
+def test_reading_a_cut_mcap_gives_the_messages_before_the_cut(tmp_path):
+    from racelog.store.writer import RunLog, read_messages
+
+    log = RunLog(tmp_path)
+    for i in range(6):
+        log.append([("MetricBatch", bytes([i]) * 50)])
+    log.close()
+    data = (tmp_path / "run.mcap").read_bytes()
+    with open(tmp_path / "run.mcap", "rb") as fh:
+        full = [m.data for _, _, m in read_messages(fh)]
+    assert full == [bytes([i]) * 50 for i in range(6)]
+    cut = tmp_path / "cut.mcap"
+    seen = set()
+    for n in range(0, len(data), 7):
+        cut.write_bytes(data[:n])
+        with open(cut, "rb") as fh:
+            got = [m.data for _, _, m in read_messages(fh)]
+        assert got == full[: len(got)]
+        seen.add(len(got))
+    assert seen == set(range(7))  # each part readable as soon as its chunk is whole
+
+
+def test_a_resumed_run_keeps_the_messages_of_its_checkpoint(tmp_path):
+    rec = Recorder(tmp_path, "train", {}, 0, name="r", flush_seconds=1e9)
+    for i in range(3):
+        rec.metrics("dqn", i, epsilon=float(i))
+        rec.flush()
+    kept, parts, counts = rec.messages, rec.parts, dict(rec.counts)
+    rec.metrics("dqn", 99, epsilon=99.0)  # after the "checkpoint": dropped on resume
+    rec.close()
+    with Recorder.resume(tmp_path, "r", parts, counts, kept) as rec:
+        rec.metrics("dqn", 3, epsilon=3.0)
+    with open(tmp_path / "r" / "run.mcap", "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        messages = [(m.sequence, list(d.index)) for _, _, m, d in reader.iter_decoded_messages()]
+    assert messages == [(1, [0]), (2, [1]), (3, [2]), (4, [3])]
+    assert run_query("SELECT list(index ORDER BY index) FROM metrics", tmp_path)[1] == [
+        ([0, 1, 2, 3],)
+    ]
 
 
 def test_ctrl_c_stops_cleanly_and_keeps_data(tmp_path):
@@ -407,7 +497,11 @@ def test_parts_handed_over_before_a_kill_are_all_written_and_counted(tmp_path):
     run = tmp_path / "queued"
     assert not list(run.glob(".columns-*")), "a handed-over part was left unwritten"
     assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(40_000,)]
-    assert len(list(run.glob("run-*.mcap"))) == 2
+    assert [p.name for p in run.glob("*.mcap")] == ["run.mcap"]
+    with open(run / "run.mcap", "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        rows = sum(len(m.episode) for _, _, _, m in reader.iter_decoded_messages())
+    assert rows == 40_000
     assert json.loads((run / "run.json").read_text())["counts"]["steps"] == 40_000
     assert "Traceback" not in proc.stderr
 

@@ -413,7 +413,9 @@ def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
         zero=True,
     )
     recorded = meta["recorder"]
-    with Recorder.resume(root, run_id, recorded["parts"], recorded["counts"]) as rec:
+    with Recorder.resume(
+        root, run_id, recorded["parts"], recorded["counts"], recorded.get("messages", 0)
+    ) as rec:
         result = _train_dqn(
             rec,
             track,

@@ -2,10 +2,11 @@
 continues to the same result as an uninterrupted one.
 
 A checkpoint is one ``.npz`` file in RUN/checkpoints/ (arrays, plus the counters, the
-random generator's state and the recorder's part count as JSON), written under a unique
-hidden name and renamed into place; only the newest is kept. Before it is written the
-recorder is flushed, so every row of the episodes it covers is on disk and the rows
-recorded after it (in parts numbered above ``parts``) can be dropped on resume.
+random generator's state and the recorder's part and message counts as JSON), written
+under a unique hidden name and renamed into place; only the newest is kept. Before it is
+written the recorder is flushed, so every row of the episodes it covers is on disk and
+the rows recorded after it (in parts numbered above ``parts``, MCAP messages after the
+first ``messages``) can be dropped on resume.
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ class Checkpoints:
         extra: dict[str, Any] = {}
         if self.recorder is not None:
             self.recorder.flush()
-            extra = {"parts": self.recorder.parts, "counts": dict(self.recorder.counts)}
+            rec = self.recorder
+            extra = {"parts": rec.parts, "counts": dict(rec.counts), "messages": rec.messages}
         meta, arrays = trainer.state(loop)
         path = write(self.folder, loop.done, meta | {"recorder": extra}, arrays)
         self.written += 1

@@ -3,16 +3,17 @@
 Layout of a run (the data contract; see README "Data contract"):
 
     <root>/<run_id>/run.json              manifest (status running/finished/failed/interrupted)
-    <root>/<run_id>/run-000001.mcap ...   MCAP parts, one per flush, each a complete file
+    <root>/<run_id>/run.mcap              every row as MCAP messages, a chunk per flush
     <root>/<run_id>/episodes/*.parquet    one row per episode
     <root>/<run_id>/steps/*.parquet       one row per step
     <root>/<run_id>/metrics/*.parquet     training metrics (long format)
     <root>/<run_id>/agents/  replays/
 
-Every file is written under a hidden temporary name and renamed into place, so
-a run killed at any moment leaves only complete files: it loses at most what
-was buffered since the last flush (``flush_seconds``). Parts are encoded by a
-writer process beside the recording one (racelog.store.writer).
+Every Parquet file is written under a hidden temporary name and renamed into place,
+and run.mcap is appended a whole chunk per part (its summary written at the end), so
+a run killed at any moment leaves only readable files: it loses at most what was
+buffered since the last flush (``flush_seconds``). Parts are encoded by a writer
+process beside the recording one (racelog.store.writer).
 """
 
 from __future__ import annotations
@@ -41,7 +42,16 @@ from racelog.store.runs import (
     write_atomic,
 )
 from racelog.store.schema import TABLES
-from racelog.store.writer import Arena, PartWriter, release_writer, take_writer, unpack
+from racelog.store.writer import (
+    Arena,
+    commit,
+    discard,
+    release_writer,
+    stage_tables,
+    take_writer,
+    unpack,
+    write_parquet,
+)
 
 
 class Recorder:
@@ -81,6 +91,7 @@ class Recorder:
         self._arenas: dict[str, Arena] = {}
         self.parts = 0
         self.counts = {t: 0 for t in TABLES}
+        self.messages = 0  # MCAP messages the writer process has written
         self._last_flush = time.monotonic()
         self.manifest: dict[str, Any] = {
             "run_id": self.run_id,
@@ -101,17 +112,22 @@ class Recorder:
             "tags": tags,
         }
         self._manifest_lock = threading.Lock()
-        self._files = PartWriter(self.path)
         for table, schema in TABLES.items():  # empty parts: SQL over the run binds from the start
-            self._files.write_parquet(table, schema.empty_table(), 0)
+            write_parquet(self.path, table, schema.empty_table(), 0)
         self._start_writer()
 
     @classmethod
     def resume(
-        cls, root: str | os.PathLike, run_id: str, parts: int, counts: dict[str, int]
+        cls,
+        root: str | os.PathLike,
+        run_id: str,
+        parts: int,
+        counts: dict[str, int],
+        messages: int = 0,
     ) -> Recorder:
         """Continue recording a cut run from a checkpoint: the parts numbered above
-        ``parts`` (recorded after it) are removed, and recording goes on from there."""
+        ``parts`` and the MCAP messages after the first ``messages`` (recorded after it)
+        are removed, and recording goes on from there."""
         self = cls.__new__(cls)
         self.root = Path(root)
         self.run_id = run_id
@@ -122,6 +138,7 @@ class Recorder:
         self._arenas = {}
         self.parts = parts
         self.counts = {t: int(counts.get(t, 0)) for t in TABLES}
+        self.messages = int(messages)
         self._last_flush = time.monotonic()
         for stray in self.path.glob(".*"):  # columns handed over and never written, temp files
             if stray.is_file():
@@ -130,9 +147,6 @@ class Recorder:
             for part in (self.path / table).glob("part-*.parquet"):
                 if int(part.stem.split("-")[1]) > parts:
                     part.unlink()
-        for part in self.path.glob("run-*.mcap"):
-            if int(part.stem.split("-")[1]) > parts:
-                part.unlink()
         resumed = self.manifest.setdefault("resumed", [])
         resumed.append({"at": now_iso(), "from_part": parts, "pid": os.getpid()})
         for key in ("finished_at", "error"):
@@ -145,11 +159,10 @@ class Recorder:
             heartbeat_at=now_iso(),
         )
         self._manifest_lock = threading.Lock()
-        self._files = PartWriter(self.path)
-        self._start_writer()
+        self._start_writer(keep=self.messages)
         return self
 
-    def _start_writer(self) -> None:
+    def _start_writer(self, keep: int | None = None) -> None:
         """Attach a writer process (its pid goes into the manifest) and its ack thread."""
         self._writer_error: str | None = None
         self._pending = 0  # frames sent to the writer process and not yet acknowledged
@@ -161,7 +174,7 @@ class Recorder:
             target=self._read_acks, name=f"racelog-acks-{self.run_id}", daemon=True
         )
         self._acks.start()
-        self._send({"path": str(self.path)})
+        self._send({"path": str(self.path), "keep": keep})
 
     # -- writing ---------------------------------------------------------------------------
     def add(self, table: str, constants: dict[str, str], columns: dict[str, Any]) -> None:
@@ -240,13 +253,28 @@ class Recorder:
     def flush(self) -> None:
         """Write everything recorded and wait until it is on disk.
 
-        The last part is written by this thread while the writer process finishes what
-        it was handed: waiting for it would leave this core idle.
+        This thread writes the last part's Parquet files while the writer process writes
+        its MCAP messages (after what it was handed): waiting for it would leave this
+        core idle. The files are renamed into place once the messages are written.
         """
         self._raise_writer_error()
         layout, rows = self._hand_over()
         if layout:
-            self._files.write_part(self.parts, unpack(layout))
+            merged = unpack(layout, take=False)  # mapped before the writer unlinks them
+            try:
+                self._send({"mcap": self.parts, "layout": layout})
+            except RacelogError:
+                for arena in layout.values():
+                    Path(arena["path"]).unlink(missing_ok=True)
+                raise
+            staged = []
+            try:
+                staged = stage_tables(self.path, self.parts, merged)
+                self._sync()
+            except BaseException:
+                discard(staged)
+                raise
+            commit(staged)
             self._count(rows)
         self._sync()
         self._heartbeat()
@@ -335,6 +363,7 @@ class Recorder:
             ack = json.loads(line)
             if ack.get("closed"):
                 with self._acked:
+                    self._writer_error = self._writer_error or ack.get("error")
                     self._pending -= 1
                     self._acked.notify_all()
                 return
@@ -343,6 +372,7 @@ class Recorder:
             else:
                 error = None
                 self._count(ack.get("rows", {}))
+                self.messages = ack.get("messages", self.messages)
                 try:
                     self._heartbeat()
                 except OSError as exc:  # a full or read-only disk: the run cannot go on
@@ -374,15 +404,17 @@ class Recorder:
         self._write_manifest()
 
     def close(self, status: str = "finished", error: str | None = None) -> None:
-        """Write what is buffered, end the writer's part of the run, finish the manifest
-        (``failed`` if the last data could not be written)."""
+        """Write what is buffered, end the writer's part of the run (which completes the
+        MCAP file), finish the manifest (``failed`` if the last data could not be written)."""
         try:
             self.flush()
         except Exception as exc:
             status, error = "failed", error or f"{type(exc).__name__}: {exc}"
             raise
         finally:
-            self._release_writer()
+            closing = self._release_writer()
+            if closing and status == "finished":
+                status, error = "failed", closing
             self.manifest["status"] = status
             self.manifest["finished_at"] = now_iso()
             if error:
@@ -392,9 +424,12 @@ class Recorder:
             except OSError:  # a full disk: run.json keeps its last heartbeat
                 if status == "finished":
                     raise
+        if closing:
+            raise RacelogError(f"writing run {self.run_id} failed: {closing}")
 
-    def _release_writer(self) -> None:
-        """End this run in the writer process; keep the process for the next run if healthy."""
+    def _release_writer(self) -> str | None:
+        """End this run in the writer process; keep the process for the next run if
+        healthy. The error of completing the run's files, if any."""
         healthy = self._writer_error is None
         if healthy:
             try:
@@ -405,11 +440,12 @@ class Recorder:
         if healthy and self._process.poll() is None:
             self._acks.join()
             release_writer(self._process)
-            return
+            return None
         with contextlib.suppress(OSError):  # end of input: the writer process exits
             self._process.stdin.close()
         self._process.wait()
         self._acks.join()
+        return self._writer_error
 
     def __enter__(self) -> Recorder:
         return self

@@ -1,24 +1,29 @@
-"""The writer process: a run's parts encoded into Parquet and MCAP files beside the
-recording process, so encoding never competes with it for Python's interpreter lock.
+"""The writer process: a run's parts encoded into Parquet files and the run's MCAP file
+beside the recording process, so encoding never competes with it for Python's
+interpreter lock.
 
 A recording process writes each part's columns to a hidden file of its run folder
 (.columns-PART-TABLE: the page cache holds it; the writer unlinks it as it maps it) and
 hands it to its own writer process with one JSON line on a pipe. Each line is
-acknowledged with one JSON line ({"rows": {...}} or {"error": "..."}). The process
-ignores Ctrl-C and ends at end of input, after writing every part it was handed: a
-killed recording process loses only what it had not handed over yet.
+acknowledged with one JSON line ({"rows": {...}, "messages": N} or {"error": "..."}).
+The process ignores Ctrl-C and ends at end of input, after writing every part it was
+handed and completing the MCAP file: a killed recording process loses only what it had
+not handed over yet. Only this process writes ``run.mcap``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import mmap
 import os
 import signal
+import struct
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -105,11 +110,14 @@ class Arena:
         self.rows, self.runs = 0, []
 
 
-def unpack(layout: dict[str, dict]) -> dict[str, list[tuple[dict[str, str], dict]]]:
-    """The tables of a handed-over part: runs of (constants, columns), read in place."""
+def unpack(
+    layout: dict[str, dict], take: bool = True
+) -> dict[str, list[tuple[dict[str, str], dict]]]:
+    """The tables of a handed-over part: runs of (constants, columns), read in place.
+    ``take`` unlinks each columns file once mapped (the last reader does)."""
     merged = {}
     for table, arena in layout.items():
-        body = _taken(Path(arena["path"]))
+        body = _mapped(Path(arena["path"]), unlink=take)
         rows = arena["runs"][-1][2]
         where = {name: (np.dtype(dt), off) for name, dt, off in arena["columns"]}
         runs = []
@@ -172,48 +180,67 @@ def release_writer(proc: subprocess.Popen) -> None:
         _IDLE_WRITERS.append(proc)
 
 
-class PartWriter:
-    """Writes the files of one run's parts: a Parquet file per table and one MCAP file.
+def arrow_table(table: str, constants: dict[str, str], cols: dict[str, np.ndarray]) -> pa.Table:
+    """A run of rows of one table (shared string ``constants``, numpy columns) as Arrow."""
+    schema = TABLES[table]
+    n = len(next(iter(cols.values())))
+    arrays = []
+    for f in schema:
+        if f.name in constants:
+            arrays.append(_constant(constants[f.name], n))
+        elif f.name == "outcome":
+            names = MOVE_OUTCOMES if table == "steps" else EPISODE_OUTCOMES
+            arrays.append(_coded(cols["outcome"], names))
+        elif f.name == "action_class":
+            arrays.append(_coded(cols.get("action_class", np.full(n, -1)), ACTION_CLASSES))
+        else:
+            arrays.append(pa.array(np.asarray(cols[f.name]), type=f.type))
+    return pa.Table.from_arrays(arrays, schema=schema)
 
-    Runs in the writer process (``writer_main``); every file goes under a hidden
-    temporary name first and is renamed into place, steps before episodes.
-    """
 
-    def __init__(self, path: Path):
-        self.path = path
-        self._schema_bytes = mcapcodec.file_descriptor_set()
+def write_parquet(run_path: Path, table: str, arrow: pa.Table, part: int, commit: bool = True):
+    """A table's part file, under a hidden name of this process until ``commit``; returns
+    (temporary, final) paths."""
+    path = run_path / table / f"part-{part:06d}.parquet"
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    strings = [f.name for f in arrow.schema if pa.types.is_dictionary(f.type)]
+    pq.write_table(
+        arrow, tmp, compression="lz4", use_dictionary=strings, write_statistics=STATISTICS
+    )
+    if commit:
+        os.replace(tmp, path)
+    return tmp, path
 
-    def write_part(self, part: int, merged: dict) -> None:
-        """One part: ``merged`` maps each table to runs of (constants, columns)."""
-        staged = []
-        for table, chunks in merged.items():
-            arrow = pa.concat_tables([self._arrow(table, c, cols) for c, cols in chunks])
-            staged.append(self.write_parquet(table, arrow, part, commit=False))
-        messages = [m for table, chunks in merged.items() for m in self._messages(table, chunks)]
-        staged.append(self.write_mcap(messages, part, commit=False))
-        # Commit steps before episodes: an episode row never shows without its steps.
-        for tmp, final in staged:
-            os.replace(tmp, final)
 
-    def _arrow(self, table: str, constants: dict[str, str], cols: dict[str, np.ndarray]):
-        schema = TABLES[table]
-        n = len(next(iter(cols.values())))
-        arrays = []
-        for f in schema:
-            if f.name in constants:
-                arrays.append(_constant(constants[f.name], n))
-            elif f.name == "outcome":
-                names = MOVE_OUTCOMES if table == "steps" else EPISODE_OUTCOMES
-                arrays.append(_coded(cols["outcome"], names))
-            elif f.name == "action_class":
-                arrays.append(_coded(cols.get("action_class", np.full(n, -1)), ACTION_CLASSES))
-            else:
-                arrays.append(pa.array(np.asarray(cols[f.name]), type=f.type))
-        return pa.Table.from_arrays(arrays, schema=schema)
+def stage_tables(run_path: Path, part: int, merged: dict) -> list[tuple[Path, Path]]:
+    """Each table of a part written under its hidden name, steps first (see ``commit``)."""
+    staged = []
+    for table, chunks in merged.items():
+        arrow = pa.concat_tables([arrow_table(table, c, cols) for c, cols in chunks])
+        staged.append(write_parquet(run_path, table, arrow, part, commit=False))
+    return staged
 
-    def _messages(self, table: str, chunks) -> list[tuple[str, bytes]]:
+
+def commit(staged: list[tuple[Path, Path]]) -> None:
+    """Rename staged files into place in order: an episode row never shows without its
+    steps (the arenas hand over steps before episodes)."""
+    for tmp, final in staged:
+        os.replace(tmp, final)
+
+
+def discard(staged: list[tuple[Path, Path]]) -> None:
+    for tmp, _ in staged:
+        tmp.unlink(missing_ok=True)
+
+
+def mcap_messages(merged: dict) -> list[tuple[str, bytes]]:
+    """A part's rows as MCAP messages: steps and episodes in batches of up to
+    MAX_MESSAGE_ROWS rows per (phase, agent, setting), metrics one batch per (agent, metric)."""
+    out = []
+    for table, chunks in merged.items():
         msg = MCAP_MESSAGE[table]
-        out = []
+        if table == "metrics":
+            chunks = _grouped(chunks)
         for constants, cols in chunks:
             n = len(next(iter(cols.values())))
             if table == "steps":  # the only message with action classes; 3 = not computed
@@ -222,78 +249,171 @@ class PartWriter:
             for lo in range(0, n, MAX_MESSAGE_ROWS):
                 part = {k: np.asarray(v)[lo : lo + MAX_MESSAGE_ROWS] for k, v in cols.items()}
                 out.append((msg, mcapcodec.encode(msg, {**constants, **part})))
-        return out
+    return out
 
-    def write_parquet(self, table: str, arrow: pa.Table, part: int, commit: bool = True):
-        path = self.path / table / f"part-{part:06d}.parquet"
-        tmp = path.with_name(f".{path.name}.tmp")
-        strings = [f.name for f in arrow.schema if pa.types.is_dictionary(f.type)]
-        pq.write_table(
-            arrow, tmp, compression="lz4", use_dictionary=strings, write_statistics=STATISTICS
-        )
-        if commit:
-            os.replace(tmp, path)
-        return tmp, path
 
-    def write_mcap(self, messages: list[tuple[str, bytes]], part: int, commit: bool = True):
+def _grouped(chunks) -> list[tuple[dict[str, str], dict[str, np.ndarray]]]:
+    """Runs with equal constants joined, in order of first appearance (metrics come as
+    many short runs, a few rows per metric)."""
+    groups: dict[tuple, list] = {}
+    for constants, cols in chunks:
+        groups.setdefault(tuple(sorted(constants.items())), []).append((constants, cols))
+    return [
+        (runs[0][0], {k: np.concatenate([c[k] for _, c in runs]) for k in runs[0][1]})
+        for runs in groups.values()
+    ]
+
+
+class PartWriter:
+    """The writer process's side of one run: each part's Parquet files and its messages
+    in the run's MCAP file. The MCAP chunks are flushed before the Parquet files are
+    renamed into place, so every row a query sees is in ``run.mcap`` too."""
+
+    def __init__(self, path: Path, keep_messages: int | None = None):
+        self.path = path
+        self.log = RunLog(path, keep_messages)
+
+    def write_part(self, part: int, merged: dict, tables: bool = True) -> None:
+        """One part: ``merged`` maps each table to runs of (constants, columns);
+        ``tables=False`` writes only its messages (the recording process writes the tables)."""
+        staged = stage_tables(self.path, part, merged) if tables else []
+        try:
+            self.log.append(mcap_messages(merged))
+        except BaseException:
+            discard(staged)
+            raise
+        commit(staged)
+
+    def close(self) -> None:
+        self.log.close()
+
+
+class RunLog:
+    """A run's one MCAP file, ``run.mcap``, appended part by part by the writer process.
+
+    Each part goes out as whole chunks and is flushed, so after any kill every part written
+    so far is readable (mcap's ``NonSeekingReader`` reads a file without a summary up to
+    its last whole record); the summary and index are written when the run closes.
+    A resumed run keeps the first ``keep`` messages of the file it finds.
+    """
+
+    NAME = "run.mcap"
+
+    def __init__(self, run_path: Path, keep: int | None = None):
         from mcap.writer import CompressionType, Writer
 
-        path = self.path / f"run-{part:06d}.mcap"
-        tmp = path.with_name(f".{path.name}.tmp")
-        with open(tmp, "wb") as fh:
-            writer = Writer(fh, compression=CompressionType.LZ4, chunk_size=4 << 20)
-            writer.start(profile="", library=f"racelog {__version__}")
-            channels = {}
-            for msg in mcapcodec.MESSAGES:
-                schema_id = writer.register_schema(
-                    name=f"{mcapcodec.PACKAGE}.{msg}", encoding="protobuf", data=self._schema_bytes
-                )
-                channels[msg] = writer.register_channel(
-                    topic=mcapcodec.TOPICS[msg], message_encoding="protobuf", schema_id=schema_id
-                )
-            stamp = time.time_ns()
-            for seq, (msg, data) in enumerate(messages):
-                writer.add_message(
-                    channels[msg], log_time=stamp, data=data, publish_time=stamp, sequence=seq
-                )
-            writer.finish()
-        if commit:
-            os.replace(tmp, path)
-        return tmp, path
+        self.path = run_path / self.NAME
+        self.messages = 0
+        old = self.path if keep is not None and self.path.exists() else None
+        target = self.path.with_name(f".{self.NAME}.{os.getpid()}.tmp") if old else self.path
+        self._fh = open(target, "wb" if old else "xb")  # noqa: SIM115 - open while the run is
+        self._mcap = Writer(self._fh, compression=CompressionType.LZ4, chunk_size=4 << 20)
+        self._mcap.start(profile="", library=f"racelog {__version__}")
+        schema_bytes = mcapcodec.file_descriptor_set()
+        self._channels = {}
+        for msg in mcapcodec.MESSAGES:
+            schema_id = self._mcap.register_schema(
+                name=f"{mcapcodec.PACKAGE}.{msg}", encoding="protobuf", data=schema_bytes
+            )
+            self._channels[msg] = self._mcap.register_channel(
+                topic=mcapcodec.TOPICS[msg], message_encoding="protobuf", schema_id=schema_id
+            )
+        if old is not None:
+            self._carry_over(old, keep)
+            os.replace(target, self.path)
+        self._mcap.flush()
+
+    def _carry_over(self, old: Path, keep: int) -> None:
+        """Copy the first ``keep`` messages of ``old`` (finished or cut short)."""
+        by_topic = {mcapcodec.TOPICS[msg]: msg for msg in mcapcodec.MESSAGES}
+        with open(old, "rb") as fh:
+            for _schema, channel, m in read_messages(fh):
+                if self.messages >= keep:
+                    break
+                self._add(by_topic[channel.topic], m.data, m.log_time)
+
+    def _add(self, msg: str, data: bytes, stamp: int) -> None:
+        self.messages += 1
+        self._mcap.add_message(
+            self._channels[msg], log_time=stamp, data=data, publish_time=stamp,
+            sequence=self.messages,
+        )  # fmt: skip
+
+    def append(self, messages: list[tuple[str, bytes]]) -> None:
+        """Write one part's messages as whole chunks and flush them to the file."""
+        stamp = time.time_ns()
+        for msg, data in messages:
+            self._add(msg, data, stamp)
+        self._mcap.flush()
+
+    def close(self) -> None:
+        """Write the summary and the index: the file is complete."""
+        if self._fh.closed:
+            return
+        try:
+            self._mcap.finish()
+        finally:
+            self._fh.close()
 
 
-def _taken(path: Path) -> mmap.mmap:
-    """A read-only mapping of a handed-over columns file, which is unlinked at once."""
+def read_messages(fh) -> Iterator[tuple[Any, Any, Any]]:
+    """(schema, channel, message) of an MCAP file in file order, through mcap's own
+    ``NonSeekingReader``; a file cut short (a killed writer) ends at its last whole record."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
+
+    try:
+        yield from NonSeekingReader(fh).iter_messages(log_time_order=False)
+    except (McapError, struct.error):
+        return
+
+
+def _mapped(path: Path, unlink: bool) -> mmap.mmap:
+    """A read-only mapping of a handed-over columns file (unlinked at once if ``unlink``:
+    the mapping keeps its pages)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         return mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
     finally:
         os.close(fd)
-        os.unlink(path)
+        if unlink:
+            os.unlink(path)
 
 
 def writer_main() -> None:
     """Entry point of the writer process: requests from stdin, acknowledgements to stdout.
 
+    Requests: ``path`` starts a run (``keep``: messages of its MCAP file to carry over),
+    ``part`` writes a part, ``mcap`` writes only a part's messages, ``close`` ends the run.
     If the recording process dies (its end of the pipes closes), every part it had
-    handed over is still written, and the run's manifest counts them."""
+    handed over is still written, the MCAP file is completed, and the run's manifest
+    counts them."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     writer, failed, orphaned = None, None, False
     unacked: dict[str, int] = {}  # rows written that the recording process never counted
     for line in sys.stdin:
         header = json.loads(line)
         if header.get("close"):  # the run is over; the process waits for the next one
-            writer, failed = None, None
             ack: dict[str, Any] = {"closed": True}
+            try:
+                if writer is not None:
+                    writer.close()
+            except Exception as exc:
+                ack["error"] = failed or f"{type(exc).__name__}: {exc}"
+            writer, failed = None, None
         else:
             try:
                 if failed:
                     raise RuntimeError(failed)
                 if "path" in header:
-                    writer = PartWriter(Path(header["path"]))
+                    writer = PartWriter(Path(header["path"]), header.get("keep"))
                 elif "part" in header:
                     writer.write_part(header["part"], unpack(header["layout"]))
+                elif "mcap" in header:
+                    writer.write_part(header["mcap"], unpack(header["layout"]), tables=False)
                 ack = {"rows": header.get("rows", {})}
+                if writer is not None:
+                    ack["messages"] = writer.log.messages
             except Exception as exc:  # reported to the recording process, which raises it
                 failed = failed or f"{type(exc).__name__}: {exc}"
                 ack = {"error": failed}
@@ -302,6 +422,9 @@ def writer_main() -> None:
         if orphaned:
             for table, n in ack.get("rows", {}).items():
                 unacked[table] = unacked.get(table, 0) + n
+    if writer is not None:  # a full disk: the file stays readable up to its last chunk
+        with contextlib.suppress(Exception):
+            writer.close()
     if orphaned and writer is not None and unacked:
         _count_in_manifest(writer.path / "run.json", unacked)
 
