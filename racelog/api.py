@@ -38,6 +38,7 @@ from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND
 from racelog.model.track import map_summaries
 from racelog.store.queries import query_arrow
+from racelog.store.repair import Repair, repair_run
 from racelog.store.runs import (
     find_run,
     find_runs,
@@ -209,6 +210,12 @@ def remove(run_id: str, root: str | os.PathLike = "recordings", purge: bool = Fa
     """Move a run that is not running to ``root/trash/`` (``purge``: delete it); the new
     place, or None when purged."""
     return remove_run(root, run_id, purge)
+
+
+def repair(run_id: str, root: str | os.PathLike = "recordings") -> Repair:
+    """Repair a run whose processes died: write the parts it had handed over and never
+    written, complete its ``run.mcap``, correct its counts and status."""
+    return repair_run(find_run(root, run_id))
 
 
 def maps() -> list[dict[str, Any]]:

@@ -281,6 +281,11 @@ def cmd_runs(args: argparse.Namespace) -> int:
     for m in runs:
         if m["status"] == "corrupt":
             print(f"corrupt: {m['error']}")
+        if m.get("unwritten_parts"):
+            print(
+                f"{m['run_id']}: {m['unwritten_parts']} parts handed over and never written; "
+                f"`racelog repair {m['run_id']}` writes them"
+            )
     return 0
 
 
@@ -337,6 +342,26 @@ def cmd_rm(args: argparse.Namespace) -> int:
     """Remove a run that is not running: moved to ROOT/trash/ (kept), or deleted with --purge."""
     where = _api().remove(args.run, root=args.root, purge=args.purge)
     print(f"deleted run {args.run}" if where is None else f"moved run {args.run} to {where}")
+    return 0
+
+
+def cmd_repair(args: argparse.Namespace) -> int:
+    """Repair a run whose processes were killed: write the parts it had handed to its
+    writer process and that were never written (left as hidden .columns-* files), complete
+    run.mcap with its summary and index, and correct the counts and status in run.json.
+    Refused while the run or its writer process is alive."""
+    done = _api().repair(args.run, root=args.root)
+    for part in done.parts_written:
+        print(f"wrote the Parquet files of part {part}")
+    if done.parts_logged:
+        print(f"added the messages of parts {', '.join(map(str, done.parts_logged))} to run.mcap")
+    if done.mcap_completed:
+        print("completed run.mcap (summary and index)")
+    if done.dropped:
+        print(f"removed {len(done.dropped)} unusable hidden files: {', '.join(done.dropped)}")
+    counts = ", ".join(f"{v:,} {k}" for k, v in done.counts.items())
+    verb = "repaired" if done.changed else "nothing to repair in"
+    print(f"{verb} run {done.run_id} ({done.status}; {counts})")
     return 0
 
 
@@ -703,6 +728,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--purge", action="store_true", help="delete it instead of moving it")
     p.set_defaults(func=cmd_rm)
+
+    p = sub.add_parser(
+        "repair", help="finish the files of a run whose processes were killed",
+        description=cmd_repair.__doc__,
+    )  # fmt: skip
+    p.add_argument("run", help="run id")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.set_defaults(func=cmd_repair)
 
     p = sub.add_parser(
         "query", help="run a DuckDB query over recorded runs", description=cmd_query.__doc__

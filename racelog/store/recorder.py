@@ -46,10 +46,12 @@ from racelog.store.writer import (
     Arena,
     commit,
     discard,
+    handover_path,
     release_writer,
     stage_tables,
     take_writer,
     unpack,
+    write_handover,
     write_parquet,
 )
 
@@ -258,24 +260,19 @@ class Recorder:
         core idle. The files are renamed into place once the messages are written.
         """
         self._raise_writer_error()
-        layout, rows = self._hand_over()
-        if layout:
-            merged = unpack(layout, take=False)  # mapped before the writer unlinks them
-            try:
-                self._send({"mcap": self.parts, "layout": layout})
-            except RacelogError:
-                for arena in layout.values():
-                    Path(arena["path"]).unlink(missing_ok=True)
-                raise
+        handover = self._hand_over()
+        if handover:
+            merged = unpack(self.path, handover["layout"])  # mapped before the writer releases it
+            self._send({"mcap": handover})
             staged = []
             try:
-                staged = stage_tables(self.path, self.parts, merged)
+                staged = stage_tables(self.path, handover["part"], merged)
                 self._sync()
             except BaseException:
                 discard(staged)
                 raise
             commit(staged)
-            self._count(rows)
+            self._count(handover["rows"])
         self._sync()
         self._heartbeat()
 
@@ -284,41 +281,36 @@ class Recorder:
             for table, n in rows.items():
                 self.counts[table] += n
 
-    def _hand_over(self) -> tuple[dict[str, dict], dict[str, int]]:
-        """Close the current part: its layout and row counts (empty if it has no rows)."""
+    def _hand_over(self) -> dict | None:
+        """Close the current part: its hand-over (``write_handover``), None if it has no rows."""
         tables = [t for t, arena in self._arenas.items() if arena.rows]
         if not tables:
-            return {}, {}
-        paths = {t: self.path / f".columns-{self.parts + 1:06d}-{t}" for t in tables}
+            return None
+        part = self.parts + 1
+        paths = {t: self.path / f".columns-{part:06d}-{t}" for t in tables}
+        rows = {t: self._arenas[t].rows for t in tables}
         try:
             layout = {t: self._arenas[t].write_to(paths[t]) for t in tables}
+            handover = write_handover(self.path, part, layout, rows)
         except BaseException as exc:  # Ctrl-C or a full disk: the rows stay for the next try
-            for path in paths.values():
+            for path in [*paths.values(), handover_path(self.path, part)]:
                 path.unlink(missing_ok=True)
             if isinstance(exc, OSError):
                 kept = f"{self.counts['episodes']:,} episodes kept"
                 raise RacelogError(f"{_os_error(exc)} in run {self.run_id} ({kept})") from None
             raise
-        self.parts += 1
-        rows = {t: self._arenas[t].rows for t in tables}
+        self.parts = part
         for t in tables:
             self._arenas[t].clear()
-        return layout, rows
+        return handover
 
     def _enqueue(self) -> None:
-        """Hand the current part to the writer process (a heartbeat if there is none)."""
+        """Hand the current part to the writer process (a heartbeat if there is none).
+        If the writer is gone, the part's files stay for ``racelog repair``."""
         self._last_flush = time.monotonic()
         self._raise_writer_error()
-        layout, rows = self._hand_over()
-        if not layout:
-            self._send({"beat": True})
-            return
-        try:
-            self._send({"part": self.parts, "layout": layout, "rows": rows})
-        except RacelogError:
-            for arena in layout.values():
-                Path(arena["path"]).unlink(missing_ok=True)
-            raise
+        handover = self._hand_over()
+        self._send({"part": handover} if handover else {"beat": True})
 
     def _send(self, header: dict[str, Any]) -> None:
         """One request to the writer process; at most two wait there (bounded memory)."""

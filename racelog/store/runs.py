@@ -137,7 +137,8 @@ def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> st
 def list_runs(root: str | os.PathLike) -> list[dict[str, Any]]:
     """Manifests of all runs under root, oldest first, as they stand now: a 'running' run
     whose process is gone shows as interrupted, with its counts taken from the parts on
-    disk; an unreadable run.json shows as 'corrupt' with the reason. Nothing is written."""
+    disk (and ``unwritten_parts``, hand-overs its writer left); an unreadable run.json
+    shows as 'corrupt' with the reason. Nothing is written."""
     root = Path(root)
     runs = []
     for path in sorted(root.glob("*/run.json")):
@@ -151,6 +152,8 @@ def list_runs(root: str | os.PathLike) -> list[dict[str, Any]]:
             continue
         if status == "interrupted" and m.get("status") == "running":
             m["counts"] = counts_on_disk(path.parent) or m.get("counts")
+        if status == "interrupted":  # parts its writer never wrote: `racelog repair` writes them
+            m["unwritten_parts"] = len(list(path.parent.glob(".columns-*.json")))
         m["status"] = status
         runs.append(m)
     return sorted(runs, key=lambda m: (m.get("started_at") or "", m["run_id"]))

@@ -2,9 +2,10 @@
 beside the recording process, so encoding never competes with it for Python's
 interpreter lock.
 
-A recording process writes each part's columns to a hidden file of its run folder
-(.columns-PART-TABLE: the page cache holds it; the writer unlinks it as it maps it) and
-hands it to its own writer process with one JSON line on a pipe. Each line is
+A recording process writes each part's columns to hidden files of its run folder
+(.columns-PART-TABLE, with the hand-over .columns-PART.json: the page cache holds them;
+the writer removes them once the part is written) and hands it to its own writer process
+with one JSON line on a pipe. Each line is
 acknowledged with one JSON line ({"rows": {...}, "messages": N} or {"error": "..."}).
 The process ignores Ctrl-C and ends at end of input, after writing every part it was
 handed and completing the MCAP file: a killed recording process loses only what it had
@@ -96,7 +97,7 @@ class Arena:
     def write_to(self, path: Path) -> dict[str, Any]:
         """Write the rows so far to a new file ``path``; their layout, for ``unpack``."""
         used = {name for run in self.runs for name in run[3]}
-        layout = {"path": str(path), "columns": [], "runs": self.runs}
+        layout = {"path": path.name, "columns": [], "runs": self.runs}
         offset = 0
         with open(path, "xb") as fh:
             for name, column in self._columns.items():
@@ -110,14 +111,33 @@ class Arena:
         self.rows, self.runs = 0, []
 
 
-def unpack(
-    layout: dict[str, dict], take: bool = True
-) -> dict[str, list[tuple[dict[str, str], dict]]]:
-    """The tables of a handed-over part: runs of (constants, columns), read in place.
-    ``take`` unlinks each columns file once mapped (the last reader does)."""
+def write_handover(run_path: Path, part: int, layout: dict, rows: dict[str, int]) -> dict:
+    """Record a part's hand-over in the run folder (``.columns-PART.json`` beside its
+    columns files), so a part whose writer died can still be written (``racelog repair``).
+    ``stamp`` becomes the log time of its MCAP messages, which tells whether they are in."""
+    handover = {"part": part, "stamp": time.time_ns(), "rows": rows, "layout": layout}
+    with open(handover_path(run_path, part), "x") as fh:
+        json.dump(handover, fh)
+    return handover
+
+
+def handover_path(run_path: Path, part: int) -> Path:
+    return run_path / f".columns-{part:06d}.json"
+
+
+def release(run_path: Path, handover: dict) -> None:
+    """Remove a written part's columns files and its hand-over record."""
+    for arena in handover["layout"].values():
+        (run_path / arena["path"]).unlink(missing_ok=True)
+    handover_path(run_path, handover["part"]).unlink(missing_ok=True)
+
+
+def unpack(run_path: Path, layout: dict[str, dict]) -> dict[str, list[tuple[dict[str, str], dict]]]:
+    """The tables of a handed-over part: runs of (constants, columns), read in place (the
+    mappings keep their pages after ``release``)."""
     merged = {}
     for table, arena in layout.items():
-        body = _mapped(Path(arena["path"]), unlink=take)
+        body = _mapped(run_path / arena["path"])
         rows = arena["runs"][-1][2]
         where = {name: (np.dtype(dt), off) for name, dt, off in arena["columns"]}
         runs = []
@@ -273,16 +293,18 @@ class PartWriter:
         self.path = path
         self.log = RunLog(path, keep_messages)
 
-    def write_part(self, part: int, merged: dict, tables: bool = True) -> None:
-        """One part: ``merged`` maps each table to runs of (constants, columns);
+    def write_part(self, handover: dict, tables: bool = True) -> None:
+        """One handed-over part (see ``write_handover``), then its files released;
         ``tables=False`` writes only its messages (the recording process writes the tables)."""
-        staged = stage_tables(self.path, part, merged) if tables else []
+        merged = unpack(self.path, handover["layout"])
+        staged = stage_tables(self.path, handover["part"], merged) if tables else []
         try:
-            self.log.append(mcap_messages(merged))
+            self.log.append(mcap_messages(merged), handover["stamp"])
         except BaseException:
             discard(staged)
             raise
         commit(staged)
+        release(self.path, handover)
 
     def close(self) -> None:
         self.log.close()
@@ -339,9 +361,8 @@ class RunLog:
             sequence=self.messages,
         )  # fmt: skip
 
-    def append(self, messages: list[tuple[str, bytes]]) -> None:
-        """Write one part's messages as whole chunks and flush them to the file."""
-        stamp = time.time_ns()
+    def append(self, messages: list[tuple[str, bytes]], stamp: int) -> None:
+        """Write one part's messages (log time ``stamp``) as whole chunks and flush them."""
         for msg, data in messages:
             self._add(msg, data, stamp)
         self._mcap.flush()
@@ -368,23 +389,20 @@ def read_messages(fh) -> Iterator[tuple[Any, Any, Any]]:
         return
 
 
-def _mapped(path: Path, unlink: bool) -> mmap.mmap:
-    """A read-only mapping of a handed-over columns file (unlinked at once if ``unlink``:
-    the mapping keeps its pages)."""
+def _mapped(path: Path) -> mmap.mmap:
+    """A read-only mapping of a handed-over columns file."""
     fd = os.open(path, os.O_RDONLY)
     try:
         return mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
     finally:
         os.close(fd)
-        if unlink:
-            os.unlink(path)
 
 
 def writer_main() -> None:
     """Entry point of the writer process: requests from stdin, acknowledgements to stdout.
 
     Requests: ``path`` starts a run (``keep``: messages of its MCAP file to carry over),
-    ``part`` writes a part, ``mcap`` writes only a part's messages, ``close`` ends the run.
+    ``part`` writes a hand-over, ``mcap`` only its messages, ``close`` ends the run.
     If the recording process dies (its end of the pipes closes), every part it had
     handed over is still written, the MCAP file is completed, and the run's manifest
     counts them."""
@@ -408,10 +426,10 @@ def writer_main() -> None:
                 if "path" in header:
                     writer = PartWriter(Path(header["path"]), header.get("keep"))
                 elif "part" in header:
-                    writer.write_part(header["part"], unpack(header["layout"]))
+                    writer.write_part(header["part"])
                 elif "mcap" in header:
-                    writer.write_part(header["mcap"], unpack(header["layout"]), tables=False)
-                ack = {"rows": header.get("rows", {})}
+                    writer.write_part(header["mcap"], tables=False)
+                ack = {"rows": header["part"]["rows"] if "part" in header else {}}
                 if writer is not None:
                     ack["messages"] = writer.log.messages
             except Exception as exc:  # reported to the recording process, which raises it
