@@ -45,6 +45,7 @@ def alive_in_group(pgid: int) -> list[int]:
 def check_run(run: Path) -> list[str]:
     """What is wrong with a run folder after a kill (empty: nothing)."""
     from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
 
     problems = []
     for part in sorted(run.glob("*/part-*.parquet")):
@@ -52,12 +53,21 @@ def check_run(run: Path) -> list[str]:
             pq.read_table(part)
         except Exception as exc:  # noqa: BLE001 - reported, not raised
             problems.append(f"unreadable {part.name}: {exc}")
-    for part in sorted(run.glob("run-*.mcap")):
-        try:
-            with open(part, "rb") as fh:
-                sum(1 for _ in make_reader(fh).iter_messages())
-        except Exception as exc:  # noqa: BLE001
-            problems.append(f"unreadable {part.name}: {exc}")
+    mcap_episodes = 0
+    try:  # complete (the writer process finishes it after the recording one is killed)
+        with open(run / "run.mcap", "rb") as fh:
+            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+            if reader.get_summary() is None:
+                problems.append("run.mcap has no summary")
+            for *_, m in reader.iter_decoded_messages(topics=["/episodes"]):
+                mcap_episodes += len(m.episode)
+    except Exception as exc:  # noqa: BLE001
+        problems.append(f"unreadable run.mcap: {exc}")
+    parquet_episodes = duckdb.sql(
+        f"SELECT count(*) FROM read_parquet('{run}/episodes/*.parquet')"
+    ).fetchall()[0][0]
+    if mcap_episodes < parquet_episodes:
+        problems.append(f"run.mcap holds {mcap_episodes} of {parquet_episodes} episode rows")
     partial = duckdb.sql(
         f"SELECT count(*) FROM read_parquet('{run}/episodes/*.parquet') e WHERE e.steps != "
         f"(SELECT count(*) FROM read_parquet('{run}/steps/*.parquet') s WHERE "
