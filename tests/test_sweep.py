@@ -106,3 +106,16 @@ def test_ray_backend_gives_the_same_sweep(tmp_path):
     assert out["local"]["table"] == out["ray"]["table"] and len(out["local"]["table"]) == 2
     assert out["local"]["agents"] == out["ray"]["agents"] and len(out["local"]["agents"]) == 8
     assert run_query("sweep", tmp_path / "ray")[1] == [tuple(r) for r in out["ray"]["table"]]
+    # the ray trials ran under Ray Tune: its experiment state and each trial's reported
+    # metric (the trial's goal rate) are in the sweep's folder
+    tune = tmp_path / "ray" / "sweeps" / "s" / "tune"
+    assert list(tune.glob("experiment_state-*.json"))
+    reported = [json.loads(f.read_text().splitlines()[-1]) for f in tune.glob("*/result.json")]
+    assert len(reported) == 4 and all(r["exit_code"] == 0 for r in reported)
+    rates = sorted(r["RS-ZV-N"] for r in reported)
+    per_seed = run_query(
+        "SELECT avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) FROM episodes "
+        "WHERE phase = 'eval' AND agent = run_id || ':best' GROUP BY run_id",
+        tmp_path / "ray",
+    )[1]
+    assert rates == pytest.approx(sorted(r[0] for r in per_seed))

@@ -399,10 +399,11 @@ def resumable(study: Study, job: Job) -> bool:
     return (run / "run.json").is_file() and latest(run / FOLDER) is not None
 
 
-def run_jobs(
-    study: Study, jobs: list[Job], backend, progress: Callable[[str, dict], None] | None = None
-) -> list[str]:
-    """Run the jobs not done yet, respecting needs, longest first; names that failed."""
+def pending_jobs(
+    study: Study, jobs: list[Job], progress: Callable[[str, dict], None] | None = None
+) -> dict[str, Job]:
+    """Record every job in the study's manifest; the ones not done yet, by name (a cut DQN
+    run to be continued from its checkpoint, any other unfinished run set aside)."""
     state = study.manifest["jobs"]
     todo = {}
     for job in jobs:
@@ -427,6 +428,15 @@ def run_jobs(
             entry.update(status="pending", log=str(study.log_path(job.name)))
             todo[job.name] = job
     study.save()
+    return todo
+
+
+def run_jobs(
+    study: Study, jobs: list[Job], backend, progress: Callable[[str, dict], None] | None = None
+) -> list[str]:
+    """Run the jobs not done yet, respecting needs, longest first; names that failed."""
+    state = study.manifest["jobs"]
+    todo = pending_jobs(study, jobs, progress)
     running: dict[Future, Job] = {}
     failed: list[str] = []
     try:

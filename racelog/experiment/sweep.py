@@ -3,8 +3,9 @@
 A sweep of ``dqn`` is the product of its grid (``learning_rate=2.5e-4,5e-4``,
 ``batch_size=256,512``) and its seeds; each trial is a ``record_dqn`` call with those
 config values, evaluated on the metric's setting and tagged ``sweep=ID``,
-``params=...`` and ``metric=...``. Trials run as a study's jobs do (worker processes or
-Ray tasks) and a stopped sweep resumes with the trials that are missing. The table
+``params=...`` and ``metric=...``. Trials run in worker processes (``local``) or as
+Ray Tune trials (``ray``: a grid search over the trials, one CPU each, its experiment
+state in the sweep's folder); a stopped sweep resumes with the trials that are missing. The table
 (query ``sweep``): per parameter combination, the mean of the metric (the `best`
 agent's goal rate in the metric's setting) over the seeds and its 95% t-interval.
 """
@@ -12,6 +13,7 @@ agent's goal rate in the metric's setting) over the seeds and its 95% t-interval
 from __future__ import annotations
 
 import itertools
+import logging
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -20,10 +22,20 @@ from typing import Any
 from racelog import configs
 from racelog.configs import parse_seeds
 from racelog.errors import RacelogError
-from racelog.experiment.study import Job, check_backend, make_backend, run_jobs, study_sections
+from racelog.experiment.study import (
+    Job,
+    check_backend,
+    is_done,
+    make_backend,
+    pending_jobs,
+    run_job,
+    run_jobs,
+    study_sections,
+)
 from racelog.model.settings import EVAL_SETTINGS
 from racelog.model.track import load_map
 from racelog.store.queries import format_table, run_query
+from racelog.store.runs import now_iso
 from racelog.store.studies import Study
 
 LEARNERS = ("dqn",)
@@ -162,13 +174,16 @@ def sweep(
     st.manifest["backend"] = backend
     st.mark_running()
     st.save()
-    runner = make_backend(backend, jobs, ray_address)
-    try:
-        failed = run_jobs(st, trials(cfg, st.study_id), runner)
-    except BaseException:
-        runner.close(cancel=True)
-        raise
-    runner.close()
+    if backend == "ray":
+        failed = run_on_tune(st, trials(cfg, st.study_id), cfg.metric, jobs, ray_address)
+    else:
+        runner = make_backend(backend, jobs, ray_address)
+        try:
+            failed = run_jobs(st, trials(cfg, st.study_id), runner)
+        except BaseException:
+            runner.close(cancel=True)
+            raise
+        runner.close()
     if failed:
         st.finish("failed")
         raise RacelogError(
@@ -178,3 +193,80 @@ def sweep(
     st.finish("finished")
     table = run_query("sweep", root, variables={"sweep": st.study_id})
     return SweepResult(st.study_id, st.dir, table)
+
+
+def run_on_tune(
+    st: Study, jobs: list[Job], metric: str, slots: int | None, address: str | None
+) -> list[str]:
+    """The sweep's pending trials as one Ray Tune grid search (one CPU per trial, at most
+    ``slots`` at once); each Tune trial records its run and reports the metric. Names of
+    the trials that failed."""
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # verbose=0: no tables on the terminal
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        raise RacelogError("--backend ray needs Ray Tune: pip install 'racelog[ray]'") from None
+    todo = pending_jobs(st, jobs)
+    state = st.manifest["jobs"]
+    if not todo:
+        return []
+    for name in todo:
+        state[name].update(status="running", started_at=now_iso())
+    st.save()
+    logs = {name: str(Path(state[name]["log"]).resolve()) for name in todo}
+
+    def trial(config: dict) -> None:  # runs in a Ray worker, its own folder as cwd
+        job = todo[config["trial"]]
+        rc, seconds = run_job(job.function, job.kwargs, logs[job.name])
+        tune.report({"exit_code": rc, "seconds": seconds, metric: _score(job, metric)})
+
+    owns_ray = not ray.is_initialized()  # a Ray instance the caller started is left running
+    if owns_ray:
+        ray.init(
+            address=address, include_dashboard=False, log_to_driver=False,
+            logging_level=logging.WARNING,
+        )  # fmt: skip
+    try:
+        tuner = tune.Tuner(
+            tune.with_resources(trial, {"cpu": 1}),
+            param_space={"trial": tune.grid_search(sorted(todo))},
+            tune_config=tune.TuneConfig(
+                max_concurrent_trials=slots or max(1, int(ray.cluster_resources()["CPU"]))
+            ),
+            run_config=tune.RunConfig(
+                name="tune", storage_path=str(st.dir.resolve()), verbose=0,
+                failure_config=tune.FailureConfig(max_failures=0),
+            ),
+        )  # fmt: skip
+        results = tuner.fit()
+    finally:
+        if owns_ray:
+            ray.shutdown()
+    failed = []
+    for result in results:
+        name = result.config["trial"]
+        rc = (result.metrics or {}).get("exit_code", -1)
+        entry = state[name]
+        entry.update(exit_code=rc, finished_at=now_iso())
+        entry["seconds"] = round((result.metrics or {}).get("seconds", 0.0), 2)
+        if result.error is not None:
+            entry["error"] = f"{type(result.error).__name__}: {result.error}"
+        entry["status"] = "finished" if rc == 0 and is_done(st, todo[name]) else "failed"
+        if entry["status"] == "failed":
+            failed.append(name)
+    st.save()
+    return failed
+
+
+def _score(job: Job, metric: str) -> float | None:
+    """A finished trial's metric: its `best` agent's goal rate in the metric's setting."""
+    run_id, root = job.run_id, job.kwargs["root"]
+    sql = (
+        "SELECT avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) FROM episodes "
+        f"WHERE phase = 'eval' AND agent = '{run_id}:best' AND setting = '{metric}'"
+    )
+    try:
+        return run_query(sql, root, runs=[run_id])[1][0][0]
+    except RacelogError:
+        return None
