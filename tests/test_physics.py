@@ -14,6 +14,7 @@ from racelog.model.physics import (
     apply_noise,
     line_points,
     step_single,
+    visited_cells,
 )
 from racelog.model.track import load_map, shipped_maps
 
@@ -109,6 +110,17 @@ def test_batched_equals_single(case):
         got = (int(r.x[0]), int(r.y[0]), int(r.vx[0]), int(r.vy[0]), int(r.outcome[0]))
         assert got == (m.x, m.y, m.vx, m.vy, m.outcome)
         assert sim.visited(state[0], state[1], m.vx, m.vy) == list(m.visited)
+
+
+@given(st.lists(map_state_action(), min_size=1, max_size=8).filter(
+    lambda cases: len({name for name, _, _ in cases}) == 1))  # fmt: skip
+def test_batched_visited_cells_equal_the_single_moves(cases):
+    t = MAPS[cases[0][0]]
+    moves = [step_single(t, *s, *(int(v) for v in ACTIONS[a])) for _, s, a in cases]
+    x, y = ([s[k] for _, s, _ in cases] for k in (0, 1))
+    points, counts = visited_cells(t, x, y, [m.vx for m in moves], [m.vy for m in moves])
+    assert counts.tolist() == [len(m.visited) for m in moves]
+    assert [tuple(p) for p in points.tolist()] == [p for m in moves for p in m.visited]
 
 
 @pytest.mark.parametrize("name", ["barto-big", "barto-small", "ring", "halves"])

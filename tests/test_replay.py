@@ -174,8 +174,8 @@ def test_compare_labels_and_coinciding_traces(run, tmp_path, cli):
     chunks = _chunks(out)
     widths = {}
     for label in ("expert", "again", "random"):
-        (trail,) = chunks[f"/episodes/{label}/trail"]
-        widths[label] = trail["LineStrips2D:radii"][0][0]
+        style = [c for c in chunks[f"/episodes/{label}/trail"] if "LineStrips2D:radii" in c]
+        widths[label] = style[0]["LineStrips2D:radii"][0][0]
     assert widths["expert"] > widths["again"] > widths["random"]
     text = chunks["/facts/compare"][0]["TextDocument:text"][0][0]
     assert "**again**" in text and "the expert's optimal path" in text

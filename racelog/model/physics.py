@@ -244,6 +244,30 @@ class Simulator:
         return points
 
 
+def visited_cells(
+    track: Track, x: np.ndarray, y: np.ndarray, nvx: np.ndarray, nvy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The points each of a batch of moves visits, up to and including the wall or goal
+    cell where it ends (``step_single``'s ``visited``, for many moves at once): an (M, 2)
+    array of the moves' points back to back, and each move's count."""
+    x, y, nvx, nvy = (np.asarray(a, dtype=np.int64) for a in (x, y, nvx, nvy))
+    if len(x) == 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    n = np.maximum(np.abs(nvx), np.abs(nvy))
+    nn = np.maximum(n, 1)[:, None]
+    i = np.arange(int(n.max()) + 1)[None, :]
+    px = x[:, None] + round_half_up_div(i * nvx[:, None], nn)
+    py = y[:, None] + round_half_up_div(i * nvy[:, None], nn)
+    inside = (px >= 0) & (px < track.width) & (py >= 0) & (py < track.height)
+    code = np.full(px.shape, WALL, dtype=track.grid.dtype)
+    code[inside] = track.grid[py[inside], px[inside]]
+    ends = (code == WALL) | (code == GOAL)
+    ends[np.arange(len(x)), n] = True  # a running move ends at its last point
+    count = np.argmax(ends, axis=1) + 1
+    keep = i < count[:, None]
+    return np.stack([px[keep], py[keep]], axis=1), count
+
+
 def _first_hit(cells: np.ndarray) -> np.ndarray:
     """Per row, the code of the first non-zero cell, or RUNNING if none."""
     first = np.argmax(cells != 0, axis=1)

@@ -26,7 +26,7 @@ from racelog.agents.policy import expert_policy
 from racelog.agents.rollout import rollout
 from racelog.errors import RacelogError
 from racelog.model.oracles import oracle_for, simulator_for
-from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, step_single
+from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, visited_cells
 from racelog.model.track import FREE, GOAL, START, WALL, Track
 from racelog.store import queries
 from racelog.store.runs import find_run, read_manifest, run_track
@@ -97,14 +97,15 @@ class Episode:
         pts[0] = c["x"][0], c["y"][0]
         pts[1:, 0], pts[1:, 1] = c["next_x"], c["next_y"]  # p + v' of running moves
         if len(c["x"]) and c["outcome"][-1] != "running":
-            pts[-1] = self.move_cells(len(c["x"]) - 1, track)[-1]  # where the last move ended
+            pts[-1] = self.move_cells(track, last=True)[0][-1]  # where the last move ended
         return pts
 
-    def move_cells(self, i: int, track: Track) -> list[tuple[int, int]]:
-        """Cells move i visits, up to where it ended (goal or crash cell included)."""
+    def move_cells(self, track: Track, last: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Cells each move visits up to where it ended (goal or crash cell included), back
+        to back, and their counts per move (``last``: the last move only)."""
         c = self.cols
-        x, y, vx, vy = (int(c[k][i]) for k in ("x", "y", "next_vx", "next_vy"))
-        return list(step_single(track, x, y, vx, vy, 0, 0).visited)  # same line as v' = v
+        at = slice(len(c["x"]) - 1, None) if last else slice(None)
+        return visited_cells(track, *(c[k][at] for k in ("x", "y", "next_vx", "next_vy")))
 
 
 def select_episodes(
@@ -176,15 +177,19 @@ def episode_range(root, run_id: str, phase=None, agent=None, setting=None) -> st
 
 def _log_map(rec: rr.RecordingStream, track: Track) -> None:
     """The map as an image, one pixel per cell, shifted so cell (x, y) is centred on (x, y)."""
-    palette = np.array([CELL_COLORS[c] for c in range(4)], dtype=np.uint8)
-    rec.log("map", rr.Transform3D(translation=[-0.5, -0.5, 0.0]), static=True)
-    rec.log(
-        "map/cells",
-        rr.Image(
+    entities = _MAP_ENTITIES.get(track.sha256)
+    if entities is None:  # built once per map: building the image costs more than logging it
+        palette = np.array([CELL_COLORS[c] for c in range(4)], dtype=np.uint8)
+        image = rr.Image(
             palette[track.grid], color_model="RGB", draw_order=-10.0, magnification_filter="Nearest"
-        ),
-        static=True,
-    )
+        )
+        entities = [("map", rr.Transform3D(translation=[-0.5, -0.5, 0.0])), ("map/cells", image)]
+        _MAP_ENTITIES[track.sha256] = entities
+    for path, archetype in entities:
+        rec.log(path, archetype, static=True)
+
+
+_MAP_ENTITIES: dict[str, list[tuple[str, object]]] = {}  # by map sha256
 
 
 APPLICATION = "racelog"
@@ -294,66 +299,54 @@ def _log_episode(
     pos = ep.positions(track)  # n + 1 rows
     t_all = np.arange(n + 1)
     times = [rr.TimeColumn("step", sequence=t_all)]
+    color = tuple(int(v) for v in color)
     if path:
-        faint = tuple(int(v) for v in color) + (90,)
+        faint = color + (90,)
         rec.log(f"{base}/path", rr.LineStrips2D([pos], colors=[faint], radii=[0.04]), static=True)
-    # the car and its trail so far
-    rec.send_columns(
-        f"{base}/car",
-        times,
-        rr.Points2D.columns(
-            positions=pos, colors=np.tile(color, (n + 1, 1)), radii=np.full(n + 1, 0.35)
-        ),
-    )
+    # the car and its trail so far; colours and sizes once, static (built once per style)
+    rec.log(f"{base}/car", _style("points", color, 0.35), static=True)
+    rec.send_columns(f"{base}/car", times, rr.Points2D.columns(positions=pos))
     lo = np.maximum(np.arange(n + 1) - TRAIL, 0)  # strip k: positions lo[k] .. k
     lengths = np.arange(n + 1) - lo + 1
     first = np.cumsum(lengths) - lengths  # where strip k starts in the concatenation
     trail = pos[np.repeat(lo - first, lengths) + np.arange(lengths.sum())]
+    rec.log(f"{base}/trail", _style("strips", color, width), static=True)
     rec.send_columns(
         f"{base}/trail",
         times,
-        rr.LineStrips2D.columns(
-            strips=np.split(trail, np.cumsum(lengths)[:-1]),
-            colors=np.tile(color, (n + 1, 1)),
-            radii=np.full(n + 1, width),
-        ),
+        rr.LineStrips2D.columns(strips=np.split(trail, np.cumsum(lengths)[:-1])),
     )
     if trail_only:
         return
     t_moves = [rr.TimeColumn("step", sequence=np.arange(1, n + 1))]
-    cells = [ep.move_cells(i, track) for i in range(n)]
-    flat = np.array([p for cs in cells for p in cs], dtype=np.float32)
+    cells, counts = ep.move_cells(track)
+    rec.log(f"{base}/visited", _style("points", (250, 200, 0), 0.2), static=True)
     rec.send_columns(
         f"{base}/visited",
         t_moves,
-        rr.Points2D.columns(
-            positions=flat,
-            colors=np.tile((250, 200, 0), (len(flat), 1)),
-            radii=np.full(len(flat), 0.2),
-        ).partition([len(cs) for cs in cells]),
+        rr.Points2D.columns(positions=cells.astype(np.float32)).partition(counts),
     )
     start = np.stack([c["x"], c["y"]], axis=1).astype(np.float32)
     t_dec = [rr.TimeColumn("step", sequence=np.arange(n))]
+    rec.log(f"{base}/velocity", _style("arrows", (30, 30, 200)), static=True)
     rec.send_columns(
         f"{base}/velocity",
         t_moves,
         rr.Arrows2D.columns(
             origins=pos[1:],
             vectors=np.stack([c["next_vx"], c["next_vy"]], axis=1).astype(np.float32),
-            colors=np.tile((30, 30, 200), (n, 1)),
         ),
     )
     for name, ax, ay, col in (
         ("chosen_acceleration", "ax", "ay", (0, 160, 220)),
         ("applied_acceleration", "applied_ax", "applied_ay", (230, 60, 0)),
     ):
+        rec.log(f"{base}/{name}", _style("arrows", col), static=True)
         rec.send_columns(
             f"{base}/{name}",
             t_dec,
             rr.Arrows2D.columns(
-                origins=start,
-                vectors=np.stack([c[ax], c[ay]], axis=1).astype(np.float32),
-                colors=np.tile(col, (n, 1)),
+                origins=start, vectors=np.stack([c[ax], c[ay]], axis=1).astype(np.float32)
             ),
         )
     if ep.outcome in ("goal", "crash"):
@@ -368,6 +361,25 @@ def _log_episode(
     _log_step_plots(rec, ep, t_moves)
 
 
+@lru_cache(maxsize=256)
+def _style(kind: str, color: tuple[int, ...], size: float | None = None):
+    """The static colour (and radius) of an entity's points, strips or arrows: built once,
+    logged in every file (building an archetype costs more than logging it)."""
+    if kind == "points":
+        return rr.Points2D.from_fields(colors=[color], radii=[size])
+    if kind == "strips":
+        return rr.LineStrips2D.from_fields(colors=[color], radii=[size])
+    return rr.Arrows2D.from_fields(colors=[color])
+
+
+@lru_cache(maxsize=64)
+def _series(kind: str, color: tuple[int, ...], name: str):
+    """The static style of a per-step series (a line, or points for action classes)."""
+    if kind == "points":
+        return rr.SeriesPoints(colors=[color], names=[name], marker_sizes=[4.0])
+    return rr.SeriesLines(colors=[color], names=[name])
+
+
 def has_classes(ep: Episode) -> bool:
     """Whether the episode's steps carry action classes (deterministic settings)."""
     return bool(any(ep.cols["action_class"]))
@@ -376,25 +388,21 @@ def has_classes(ep: Episode) -> bool:
 def _log_step_plots(rec: rr.RecordingStream, ep: Episode, t_moves) -> None:
     """The per-step series: reward, speed and velocity, and the action classes if any."""
     c = ep.cols
-    rec.log("plots/reward", rr.SeriesLines(colors=[REWARD_COLOR], names=["reward"]), static=True)
+    rec.log("plots/reward", _series("lines", REWARD_COLOR, "reward"), static=True)
     rec.send_columns("plots/reward", t_moves, rr.Scalars.columns(scalars=c["reward"]))
     speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"]))
     values = {"speed": speed, "vx": c["next_vx"], "vy": c["next_vy"]}
     for name, color in MOTION:
         path = f"plots/motion/{name}"
         label = "speed max(|vx|, |vy|)" if name == "speed" else name
-        rec.log(path, rr.SeriesLines(colors=[color], names=[label]), static=True)
+        rec.log(path, _series("lines", color, label), static=True)
         rec.send_columns(path, t_moves, rr.Scalars.columns(scalars=values[name].astype(float)))
     if not has_classes(ep):
         return
     for name, code in CLASS_CODES.items():
         at = np.flatnonzero(c["action_class"] == name)
         path = f"plots/action_class/{name}"
-        rec.log(
-            path,
-            rr.SeriesPoints(colors=[CLASS_COLORS[name]], names=[name], marker_sizes=[4.0]),
-            static=True,
-        )
+        rec.log(path, _series("points", CLASS_COLORS[name], name), static=True)
         if len(at):
             rec.send_columns(
                 path,
