@@ -290,7 +290,7 @@ def test_reading_a_cut_mcap_gives_the_messages_before_the_cut(tmp_path):
 
     log = RunLog(tmp_path)
     for i in range(6):
-        log.append([("MetricBatch", bytes([i]) * 50)])
+        log.append([("MetricBatch", bytes([i]) * 50)], stamp=i)
     log.close()
     data = (tmp_path / "run.mcap").read_bytes()
     with open(tmp_path / "run.mcap", "rb") as fh:
