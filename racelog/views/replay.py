@@ -18,8 +18,11 @@ from pathlib import Path
 
 import duckdb
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.components import LineStrip2DBatch
+from rerun.encodings import Vec2DBatch
 
 from racelog.agents.evaluation import EvalConfig
 from racelog.agents.policy import expert_policy
@@ -311,11 +314,8 @@ def _log_episode(
     first = np.cumsum(lengths) - lengths  # where strip k starts in the concatenation
     trail = pos[np.repeat(lo - first, lengths) + np.arange(lengths.sum())]
     rec.log(f"{base}/trail", _style("strips", color, width), static=True)
-    rec.send_columns(
-        f"{base}/trail",
-        times,
-        rr.LineStrips2D.columns(strips=np.split(trail, np.cumsum(lengths)[:-1])),
-    )
+    strips = rr.LineStrips2D.columns(strips=_strips(trail, lengths))
+    rec.send_columns(f"{base}/trail", times, strips)
     if trail_only:
         return
     t_moves = [rr.TimeColumn("step", sequence=np.arange(1, n + 1))]
@@ -359,6 +359,15 @@ def _log_episode(
             ),
         )
     _log_step_plots(rec, ep, t_moves)
+
+
+def _strips(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
+    """Line strips of ``lengths`` points each, back to back in ``points``, as one Arrow
+    array (rerun converts a list of strips one strip at a time: 1,001 conversions for the
+    trail of a 1,000-step episode)."""
+    offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
+    inner = Vec2DBatch(np.asarray(points, dtype=np.float32)).as_arrow_array()
+    return pa.ListArray.from_arrays(offsets, inner, type=LineStrip2DBatch._ARROW_DATATYPE)
 
 
 @lru_cache(maxsize=256)
