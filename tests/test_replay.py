@@ -63,7 +63,7 @@ def test_episode_replay_matches_recorded_episode(run, tmp_path, cli):
     )
     assert verify.returncode == 0, verify.stderr
     chunks = _chunks(out)
-    base = f"/episodes/eval-expert-NS-ZV-N-ep{i}"
+    base = "/episodes/episode"
     car = chunks[f"{base}/car"][0]
     assert car["step"] == list(range(int(ep["steps"][i]) + 1))
     assert car["Points2D:positions"][0] == [[float(ep["start_x"][i]), float(ep["start_y"][i])]]
@@ -97,7 +97,7 @@ def test_goal_marker_sits_on_a_goal_cell_and_trail_follows_model(run, tmp_path, 
     )
     assert p.returncode == 0, p.stderr
     chunks = _chunks(out)
-    base = f"/episodes/eval-optimal-RS-ZV-D-ep{i}"
+    base = "/episodes/episode"
     ((gx, gy),) = chunks[f"{base}/goal"][0]["Points2D:positions"][0]
     track = load_map("barto-big")
     assert track.cell(int(gx), int(gy)) == GOAL
@@ -108,6 +108,13 @@ def test_goal_marker_sits_on_a_goal_cell_and_trail_follows_model(run, tmp_path, 
         assert track.cell(int(x1), int(y1)) not in (WALL, GOAL)  # running moves stay on track
         assert max(abs(x1 - x0), abs(y1 - y0)) < 30
     assert step_single(track, int(pos[0][0]), int(pos[0][1]), 0, 0, 0, 0).outcome == 0
+    # the trail: move k's segment (position k-1 to k) at step k, nothing more (the file's
+    # blueprint shows the last 100 of them)
+    (trail,) = [c for c in chunks[f"{base}/trail"] if "LineStrips2D:strips" in c]
+    assert trail["step"] == list(range(1, len(pos)))
+    assert [s[0] for s in trail["LineStrips2D:strips"]] == [
+        [a, b] for a, b in zip(pos[:-1], pos[1:], strict=True)
+    ]
 
 
 def test_many_episodes_and_compare(run, tmp_path, cli):

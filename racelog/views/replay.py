@@ -196,7 +196,9 @@ _MAP_ENTITIES: dict[str, list[tuple[str, object]]] = {}  # by map sha256
 
 
 APPLICATION = "racelog"
-TRAIL = 100  # positions in a car's trail (the whole route is drawn faint beside it)
+TRAIL = 100  # moves in a car's trail (the whole route is drawn faint beside it)
+EPISODE_BASE = "episodes/episode"  # one entity path in every episode file: one cached blueprint
+EXPERT_BASE = "episodes/expert-optimal-path"
 
 # Per-step panels of an episode file: panel -> its series (entity under plots/, colour).
 MOTION = [
@@ -269,13 +271,32 @@ def _episode_layout(with_classes: bool, n: int, vmax: int) -> rrb.Blueprint:
             )
         )
     panels.append(rrb.TextDocumentView(name="episode", origin="/facts"))
-    return _track_beside(rrb.Vertical(*panels, row_shares=[2] * (len(panels) - 1) + [3]))
+    vertical = rrb.Vertical(*panels, row_shares=[2] * (len(panels) - 1) + [3])
+    return _track_beside(vertical, [EPISODE_BASE])
 
 
-def _track_beside(right) -> rrb.Blueprint:
+def _trail_ranges(bases: list[str]) -> dict[str, rrb.VisibleTimeRanges]:
+    """Per trail entity, the visible time range of its last TRAIL segments."""
+    last = rrb.VisibleTimeRanges(
+        rrb.VisibleTimeRange(
+            "step",
+            start=rrb.TimeRangeBoundary.cursor_relative(seq=-(TRAIL - 1)),
+            end=rrb.TimeRangeBoundary.cursor_relative(),
+        )
+    )
+    return {f"{base}/trail": last for base in bases}
+
+
+def _track_beside(right, bases: list[str]) -> rrb.Blueprint:
+    """The track (with the trails of the episodes under ``bases``) left of ``right``."""
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(name="track", origin="/", contents=["map/**", "episodes/**"]),
+            rrb.Spatial2DView(
+                name="track",
+                origin="/",
+                contents=["map/**", "episodes/**"],
+                overrides=_trail_ranges(bases),
+            ),
             right,
             column_shares=[3, 2],
         ),
@@ -295,7 +316,7 @@ def _log_episode(
     path: bool = False,
 ):
     """Columnar logging of one episode on the `step` timeline under entity `base`: the
-    car, its trail (the last TRAIL positions; with ``path`` also the whole route, faint
+    car, its trail (the last TRAIL moves; with ``path`` also the whole route, faint
     and static)."""
     c = ep.cols
     n = len(c["x"])
@@ -309,16 +330,15 @@ def _log_episode(
     # the car and its trail so far; colours and sizes once, static (built once per style)
     rec.log(f"{base}/car", _style("points", color, 0.35), static=True)
     rec.send_columns(f"{base}/car", times, rr.Points2D.columns(positions=pos))
-    lo = np.maximum(np.arange(n + 1) - TRAIL, 0)  # strip k: positions lo[k] .. k
-    lengths = np.arange(n + 1) - lo + 1
-    first = np.cumsum(lengths) - lengths  # where strip k starts in the concatenation
-    trail = pos[np.repeat(lo - first, lengths) + np.arange(lengths.sum())]
+    # the trail: move k's segment at step k; the blueprint shows the last TRAIL of them
+    # (a visible time range on `trail`, see _trail_ranges), so the data grows with n only
+    t_moves = [rr.TimeColumn("step", sequence=np.arange(1, n + 1))]
     rec.log(f"{base}/trail", _style("strips", color, width), static=True)
-    strips = rr.LineStrips2D.columns(strips=_strips(trail, lengths))
-    rec.send_columns(f"{base}/trail", times, strips)
+    segments = np.stack([pos[:-1], pos[1:]], axis=1).reshape(-1, 2)
+    strips = rr.LineStrips2D.columns(strips=_strips(segments, np.full(n, 2)))
+    rec.send_columns(f"{base}/trail", t_moves, strips)
     if trail_only:
         return
-    t_moves = [rr.TimeColumn("step", sequence=np.arange(1, n + 1))]
     cells, counts = ep.move_cells(track)
     rec.log(f"{base}/visited", _style("points", (250, 200, 0), 0.2), static=True)
     rec.send_columns(
@@ -453,6 +473,12 @@ def _new_recording() -> rr.RecordingStream:
 
 def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
+    _write_episode(path, track, ep)
+    release_recordings()
+    return path
+
+
+def _write_episode(path: Path, track: Track, ep: Episode) -> None:
     from rerun import bindings
 
     rec = _new_recording()
@@ -463,10 +489,18 @@ def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     )
     _log_map(rec, track)
     rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
-    _log_episode(rec, ep, track, f"episodes/{ep.label}", AGENT_COLORS[0], path=True)
+    _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
     rec.disconnect()
     tmp.replace(path)
-    return path
+
+
+def release_recordings() -> None:
+    """Free the recordings nothing refers to any more: rerun keeps each one's two threads
+    and buffers until asked (rerun-io/rerun#2116), about 0.4 MB a file, so a process that
+    wrote 1,000 replays held 500 MB and 2,000 threads."""
+    from rerun import bindings
+
+    bindings.flush_and_cleanup_orphaned_recordings()
 
 
 def expert_episode(
@@ -547,7 +581,8 @@ def write_compare(
         rrb.TextDocumentView(name="traces", origin="/facts"),
         row_shares=[1, 1],
     )
-    rec.save(tmp, default_blueprint=_track_beside(right))
+    bases = [f"episodes/{label}" for label in labels] + [EXPERT_BASE] * (expert is not None)
+    rec.save(tmp, default_blueprint=_track_beside(right, bases))
     _log_map(rec, track)
     lines = ["### traces from one initial state\n"]
     n = len(episodes)
@@ -563,8 +598,7 @@ def write_compare(
             f"steps, discounted return {ep.discounted_return:.3f}"
         )
     if expert is not None:
-        base = "episodes/expert-optimal-path"
-        _log_episode(rec, expert, track, base, EXPERT_COLOR, trail_only=True, width=0.05)
+        _log_episode(rec, expert, track, EXPERT_BASE, EXPERT_COLOR, trail_only=True, width=0.05)
         lines.append(
             f"- **the expert's optimal path** (thin black line, deterministic, from the "
             f"same start): {expert.outcome} in {expert.steps} steps"
