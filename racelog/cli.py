@@ -393,7 +393,7 @@ def _run_args(p: argparse.ArgumentParser) -> None:
         "--settings",
         help="comma-separated evaluation settings (all six)",
     )
-    p.add_argument("--seed", type=int, help="seed of the run (0)")
+    p.add_argument("--seed", type=seed_value, help="seed of the run (0)")
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--name", help="run id to use instead of a generated one")
     p.add_argument("--tag", action="append", metavar="KEY=VALUE", help="tag the run, repeatable")
@@ -402,7 +402,7 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     _config_args(p)
     p.add_argument(
         "--replays",
-        type=int,
+        type=count_value,
         default=0,
         metavar="K",
         help="write .rrd replays of the first K eval episodes per agent and setting",
@@ -446,8 +446,40 @@ def _record_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+MAX_SEED = 2**31 - 1  # seeds derived from it (validation, per setting) stay within int64
+
+
+def seed_value(text: str) -> int:
+    """A seed from the command line: an integer in [0, MAX_SEED]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed is an integer, got {text!r}") from None
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"a seed is in [0, {MAX_SEED}], got {value}")
+    return value
+
+
+def count_value(text: str) -> int:
+    """A count from the command line: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a count is an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a count is at least 0, got {value}")
+    return value
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with racelog's errors: one line and exit 2 (the usage is one --help away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="racelog",
         description="Run, record, query and replay learning experiments on the Racetrack "
         "benchmark (deep Q-learning vs imitation of an optimal A* expert).",
@@ -614,7 +646,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recipe", help="RS-RV, NS-ZV-T, RS-ZV-T, RS-RV-T, RS-RV-E or RS-RV-U")
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
     p.add_argument("--size", type=int, default=100_000, help="rows (100000)")
-    p.add_argument("--seed", type=int, default=0, help="seed (0)")
+    p.add_argument("--seed", type=seed_value, default=0, help="seed (0)")
     p.add_argument("--root", default="recordings", help="default output under ROOT/datasets")
     p.add_argument("--out", help="output .parquet file (a .json sidecar goes beside it)")
     p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
@@ -632,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--map", default="barto-big", help="shipped name or path (barto-big)")
     p.add_argument("--scale", default="small", help="paper, small or smoke (small)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every run in it (0)")
+    p.add_argument("--seed", type=seed_value, default=0, help="seed of every run in it (0)")
     p.add_argument(
         "--seeds",
         help="one study per seed (0-4 or 0,2,5), named NAME-s0, NAME-s1, ...; "

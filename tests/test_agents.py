@@ -95,3 +95,55 @@ def test_linear_agents_match_scikit_learn_and_roundtrip(kind, tmp_path):
     save_linear(tmp_path / "a", lin, TRACK, name="a")
     agent = resolve_agent(str(tmp_path / "a.npz"), TRACK, tmp_path, 5, 0.1, 0)
     assert np.array_equal(agent.policy(x, None, 0), lin.act(x, None, 0))
+
+
+def _tampered_mlp(tmp_path, meta=None, nan=False):
+    track = TRACK
+    net = QNetwork(input_scale(track))
+    if nan:
+        with torch.no_grad():
+            net.net[0].weight[0, 0] = float("nan")
+    pt = save_agent(tmp_path / "a", net, track)
+    js = pt.with_suffix(".json")
+    js.write_text(json.dumps(json.loads(js.read_text()) | (meta or {})))
+    return pt
+
+
+@pytest.mark.parametrize(
+    "meta, nan, message",
+    [
+        ({"layers": [15, 200_000, 9]}, False, "'layers' must be"),
+        ({"layers": [15, 64, 64, 4]}, False, "'layers' must be"),
+        ({"layers": "64"}, False, "'layers' must be"),
+        ({"input_scale": 0}, False, "'input_scale' must be a positive number"),
+        ({"input_scale": "big"}, False, "'input_scale' must be a positive number"),
+        (None, True, "agent weights are not all finite numbers"),
+    ],
+)
+def test_a_tampered_network_file_is_refused_with_one_line(tmp_path, meta, nan, message):
+    pt = _tampered_mlp(tmp_path, meta, nan)
+    with pytest.raises(RacelogError, match=message):
+        load_agent(pt)
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        ({"classes": -3}, "classes must be action indices 0-8"),
+        ({"classes": 9}, "classes must be action indices 0-8"),
+        ({"scale": 0.0}, "'scale' has zeros"),
+        ({"coef": float("nan")}, "not all finite numbers"),
+    ],
+)
+def test_a_tampered_linear_file_is_refused_with_one_line(tmp_path, edit, message):
+    cols, _ = datasets.generate(TRACK, datasets.parse_recipe("RS-RV"), 500, seed=2)
+    x = np.stack([cols[c] for c in FEATURE_NAMES], axis=1).astype(np.float32)
+    policy = train_linear("lr", x, cols["action"].astype(np.int64), seed=0)
+    npz = save_linear(tmp_path / "lin", policy, TRACK)
+    with np.load(npz) as z:
+        arrays = dict(z)
+    for key, value in edit.items():
+        arrays[key] = np.full_like(arrays[key], value)
+    np.savez(npz, **arrays)
+    with pytest.raises(RacelogError, match=message):
+        load_agent(npz)

@@ -83,6 +83,12 @@ def test_bad_keys_and_types_are_one_clear_error(settings, message):
         (["--config", "missing.toml"], "missing.toml: no such config file"),
         (["--config", "BAD"], "not valid TOML"),
         (["--set", "eval.max_steps=0"], "eval.max_steps must be positive"),
+        (["--seed", "-1"], "a seed is in [0, 2147483647], got -1"),
+        (["--seed", str(2**64)], "a seed is in [0, 2147483647]"),
+        (["--episodes", "1e20"], "argument --episodes: invalid int value: '1e20'"),
+        (["--replays", "-1"], "a count is at least 0, got -1"),
+        (["--name", ""], "invalid run name ''"),
+        (["--name", "datasets"], "datasets, studies, sweeps, trash are folders of a root"),
     ],
 )
 def test_bad_config_on_the_command_line_is_one_line(tmp_path, args, message, cli):

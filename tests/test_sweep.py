@@ -63,6 +63,7 @@ def test_a_sweep_records_every_trial_and_tabulates_them(tmp_path, cli):
         (["--grid", "tau=1", "--seeds", "x"], "seeds are like 0-4"),
         (["--grid", "tau=1", "--metric", "RS-N"], "the metric is an evaluation setting"),
         (["--resume", "nothing"], "no sweep 'nothing'"),
+        (["--grid", "tau=1", "--name", "x" * 75], "is 75 characters: at most 56"),
     ],
 )
 def test_bad_sweeps_are_one_line(tmp_path, args, message, cli):

@@ -107,14 +107,57 @@ def load_agent(path: Path, name: str | None = None):
             raise RacelogError(
                 f"{weights}: cannot load agent arrays ({type(exc).__name__})"
             ) from None
+        _check_linear(lin, weights)
         return SavedLinear(name or weights.stem, lin, meta)
-    net = QNetwork(meta["input_scale"], tuple(meta["layers"][1:-1]))
+    hidden, scale = _network_shape(meta, js)
+    net = QNetwork(scale, hidden)
     try:
         state = torch.load(weights, weights_only=True, map_location="cpu")
         net.load_state_dict(state)
     except Exception as exc:  # torch raises many types for bad files
         raise RacelogError(f"{weights}: cannot load agent weights ({type(exc).__name__})") from None
+    if not all(bool(torch.isfinite(t).all()) for t in net.state_dict().values()):
+        raise RacelogError(f"{weights}: agent weights are not all finite numbers")
     return SavedAgent(name or weights.stem, net, meta)
+
+
+MAX_WIDTH, MAX_HIDDEN_LAYERS = 4096, 8  # a saved network larger than this is refused
+
+
+def _network_shape(meta: dict[str, Any], js: Path) -> tuple[tuple[int, ...], float]:
+    """Hidden widths and input scale of a saved network, checked before anything is built."""
+    layers, scale = meta.get("layers"), meta.get("input_scale")
+    ok_layers = (
+        isinstance(layers, list)
+        and 2 <= len(layers) <= MAX_HIDDEN_LAYERS + 2
+        and all(isinstance(w, int) and not isinstance(w, bool) for w in layers)
+        and layers[0] == len(FEATURE_NAMES)
+        and layers[-1] == len(ACTIONS)
+        and all(1 <= w <= MAX_WIDTH for w in layers[1:-1])
+    )
+    if not ok_layers:
+        raise RacelogError(
+            f"{js}: 'layers' must be [{len(FEATURE_NAMES)}, up to {MAX_HIDDEN_LAYERS} widths in "
+            f"[1, {MAX_WIDTH}], {len(ACTIONS)}], got {layers!r}"[:300]
+        )
+    if not isinstance(scale, int | float) or isinstance(scale, bool) or not 0 < scale < 1e9:
+        raise RacelogError(f"{js}: 'input_scale' must be a positive number, got {scale!r}")
+    return tuple(layers[1:-1]), float(scale)
+
+
+def _check_linear(lin: LinearPolicy, weights: Path) -> None:
+    """Shapes, finite values and action indices of a saved linear agent."""
+    k, n = len(lin.classes), len(FEATURE_NAMES)
+    shapes = (lin.coef.shape, lin.intercept.shape, lin.mean.shape, lin.scale.shape)
+    if shapes != ((k, n), (k,), (n,), (n,)) or lin.classes.ndim != 1 or k == 0:
+        raise RacelogError(f"{weights}: agent arrays of the wrong shapes {shapes}")
+    if not all(np.isfinite(a).all() for a in (lin.coef, lin.intercept, lin.mean, lin.scale)):
+        raise RacelogError(f"{weights}: agent arrays are not all finite numbers")
+    if (lin.scale == 0).any():
+        raise RacelogError(f"{weights}: agent 'scale' has zeros")
+    classes = lin.classes
+    if classes.dtype.kind not in "iu" or classes.min() < 0 or classes.max() >= len(ACTIONS):
+        raise RacelogError(f"{weights}: agent classes must be action indices 0-8")
 
 
 @dataclass

@@ -779,12 +779,12 @@ def record_seeds(
     after another: runs NAME-sSEED (or generated ids) tagged ``seeds=NAME``, then each
     agent's goal rate across the seeds (agents named by their label without the run id)."""
     from racelog.configs import parse_seeds
-    from racelog.store.runs import new_run_id
+    from racelog.store.runs import new_run_id, validate_name
 
     if function not in PROTOCOLS:
         raise RacelogError(f"unknown protocol {function!r}: use {', '.join(PROTOCOLS)}")
     seeds = parse_seeds(seeds)
-    group = name or new_run_id("seeds")
+    group = validate_name(name) if name is not None else new_run_id("seeds")
     runs = []
     for seed in seeds:
         runs.append(

@@ -80,7 +80,7 @@ class Recorder:
         tags = check_tags(tags or {})
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        self.run_id = validate_name(name) if name else new_run_id(kind)
+        self.run_id = validate_name(name) if name is not None else new_run_id(kind)
         self.path = self.root / self.run_id
         try:
             self.path.mkdir()  # atomic: two runs never share a folder

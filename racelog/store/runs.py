@@ -34,12 +34,18 @@ def new_run_id(kind: str) -> str:
     return f"{kind}-{stamp}-{secrets.token_hex(3)}"
 
 
+RESERVED = ("datasets", "studies", "sweeps", "trash")  # folders of a recordings root
+
+
 def validate_name(name: str) -> str:
     if not NAME_RE.match(name):
         raise RacelogError(
             f"invalid run name {name!r}: use 1-80 letters, digits, '.', '_' or '-', "
             "starting with a letter or digit"
         )
+    if name in RESERVED:
+        folders = ", ".join(RESERVED)
+        raise RacelogError(f"invalid run name {name!r}: {folders} are folders of a root")
     return name
 
 

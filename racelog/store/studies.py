@@ -28,6 +28,7 @@ def new_study_id(prefix: str = "study") -> str:
     return f"{prefix}-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
 
 
+MAX_STUDY_NAME = 56  # room for a run suffix such as -dagger-RS-RV-s1234 within 80
 MANIFESTS = {"studies": "study.json", "sweeps": "sweep.json"}  # folder -> manifest file
 
 
@@ -67,7 +68,12 @@ class Study:
         folder: str = "studies",
     ) -> Study:
         prefix = "study" if folder == "studies" else "sweep"
-        study_id = validate_name(name) if name else new_study_id(prefix)
+        if name is not None and len(name) > MAX_STUDY_NAME:
+            raise RacelogError(
+                f"{prefix} name {name[:20]}... is {len(name)} characters: at most "
+                f"{MAX_STUDY_NAME} (its runs are named NAME-JOB, at most 80)"
+            )
+        study_id = validate_name(name) if name is not None else new_study_id(prefix)
         path = study_dir(root, study_id, folder)
         if path.exists():
             raise RacelogError(f"study {study_id!r} already exists in {path.parent}")

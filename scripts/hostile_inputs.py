@@ -1,0 +1,255 @@
+"""Hostile inputs: commands a user or a script could type, each checked for a clear end.
+
+Every trial runs one racelog command in a fresh process (60 s limit) against a scratch
+root and classifies how it ended: `ok` (exit 0 where success is right), `error` (exit 2,
+one line on stderr, no traceback), or a failure (traceback, hang, other exit, several
+lines). Some trials prepare hostile files first (a garbled run.json, a truncated Parquet
+part, a huge map, tampered agent files). Prints one line per trial and a summary.
+
+    .venv/bin/python scripts/hostile_inputs.py
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+RACELOG = [sys.executable, "-m", "racelog"]
+
+
+def run(args: list[str], expect: str, timeout: float = 60.0) -> tuple[str, str]:
+    """(verdict, detail) of one command; expect is 'ok' or 'error'."""
+    t0 = time.monotonic()
+    try:
+        p = subprocess.run(
+            [*RACELOG, *map(str, args)], capture_output=True, text=True, timeout=timeout
+        )
+    except subprocess.TimeoutExpired:
+        return "HANG", f"no end within {timeout:.0f} s"
+    secs = time.monotonic() - t0
+    err = p.stderr.strip().splitlines()
+    last = err[-1] if err else ""
+    if "Traceback" in p.stderr:
+        return "TRACEBACK", last
+    if expect == "error":
+        if p.returncode == 2 and len(err) == 1:
+            return "ok", f"exit 2 in {secs:.1f} s: {last}"
+        return "WRONG", f"exit {p.returncode}, {len(err)} stderr lines: {' | '.join(err)}"
+    if p.returncode == 0:
+        return "ok", f"exit 0 in {secs:.1f} s"
+    return "WRONG", f"exit {p.returncode}: {last}"
+
+
+def trials(root: Path) -> list[tuple[str, list[str], str]]:
+    """(name, arguments, expected end)."""
+    ev = ["eval", "--agent", "expert", "--episodes", "5", "--map", "barto-small", "--root", root]
+    dqn = ["record", "dqn", "--map", "barto-small", "--episodes", "20", "--root", root]
+    big = root.parent / "big.track"
+    big.write_text("dim: 4000 4000\n" + "\n".join(["s" + "." * 3998 + "g"] * 4000) + "\n")
+    quote = root.parent / "it's"
+    return [
+        ("eval, a working baseline", [*ev, "--name", "base"], "ok"),
+        ("seed -1", [*dqn, "--seed", "-1"], "error"),
+        ("seed 2^64", [*dqn, "--seed", str(2**64)], "error"),
+        ("num-envs 0", [*dqn, "--num-envs", "0"], "error"),
+        ("num-envs -5", [*dqn, "--num-envs", "-5"], "error"),
+        ("episodes 1e20", [*dqn[:-2], "--episodes", "1e20", "--root", root], "error"),
+        ("settings ','", [*ev, "--settings", ","], "error"),
+        ("unknown setting", [*ev, "--settings", "XX-YY-Z"], "error"),
+        ("replays -1", [*ev, "--replays", "-1"], "error"),
+        ("noise -1", [*ev, "--noise", "-1"], "error"),
+        ("noise nan", [*ev, "--noise", "nan"], "error"),
+        ("noise inf", [*ev, "--noise", "inf"], "error"),
+        ("noise 2", [*ev, "--noise", "2"], "error"),
+        ("speed-bound 0", [*ev, "--speed-bound", "0"], "error"),
+        ("speed-bound 1000", [*ev, "--speed-bound", "1000"], "error"),
+        ("name ''", [*ev, "--name", ""], "error"),
+        ("name datasets", [*ev, "--name", "datasets"], "error"),
+        ("name with a slash", [*ev, "--name", "a/b"], "error"),
+        (
+            "study name of 75 characters",
+            [
+                "study",
+                "--scale",
+                "smoke",
+                "--map",
+                "barto-small",
+                "--root",
+                root,
+                "--name",
+                "x" * 75,
+            ],
+            "error",
+        ),
+        (
+            "study --jobs 1000",
+            ["study", "--scale", "smoke", "--root", root, "--jobs", "1000"],
+            "error",
+        ),
+        ("unknown agent", [*ev[:1], "--agent", "nobody", *ev[3:]], "error"),
+        ("agent label with a slash", [*ev[:1], "--agent", "a/b=expert", *ev[3:]], "error"),
+        ("agent of a missing run", [*ev[:1], "--agent", "nope:best", *ev[3:]], "error"),
+        (
+            "a 4000 x 4000 map",
+            ["eval", "--agent", "expert", "--episodes", "5", "--map", big, "--root", root],
+            "error",
+        ),
+        (
+            "a missing map file",
+            ["eval", "--agent", "expert", "--map", root / "none.track", "--root", root],
+            "error",
+        ),
+        (
+            "a root with a quote",
+            [
+                "eval",
+                "--agent",
+                "expert",
+                "--episodes",
+                "5",
+                "--map",
+                "barto-small",
+                "--root",
+                quote,
+                "--name",
+                "q",
+                "--replays",
+                "1",
+            ],
+            "ok",
+        ),
+        (
+            "replay from a root with a quote",
+            ["replay", "q", "--root", quote, "--limit", "1", "--out", quote / "out"],
+            "ok",
+        ),
+        ("empty SQL", ["query", "", "--root", root], "error"),
+        ("SQL ';'", ["query", ";", "--root", root], "error"),
+        ("bad SQL", ["query", "SELEC 1", "--root", root], "error"),
+        (
+            "SQL reading /etc/passwd",
+            ["query", "SELECT * FROM read_text('/etc/passwd')", "--root", root, "--run", "base"],
+            "error",
+        ),
+        (
+            "SQL COPY TO",
+            ["query", "COPY (SELECT 1) TO '/tmp/racelog-x.csv'", "--root", root],
+            "error",
+        ),
+        ("SQL ATTACH", ["query", "ATTACH '/tmp/racelog-x.db'", "--root", root], "error"),
+        ("SQL INSTALL", ["query", "INSTALL httpfs", "--root", root], "error"),
+        (
+            "--where adding a statement",
+            ["replay", "base", "--root", root, "--where", "1=1; DROP TABLE x", "--out", root / "w"],
+            "error",
+        ),
+        (
+            "--where reading a file",
+            [
+                "replay",
+                "base",
+                "--root",
+                root,
+                "--where",
+                "(SELECT count(*) FROM read_text('/etc/passwd')) > 0",
+                "--out",
+                root / "w",
+            ],
+            "error",
+        ),
+        ("a run that does not exist", ["show", "nope", "--root", root], "error"),
+        ("repair a run that does not exist", ["repair", "nope", "--root", root], "error"),
+        ("runs over a root with a garbled run.json", ["runs", "--root", root], "ok"),
+        ("success_rate over a truncated part", ["query", "success_rate", "--root", root], "ok"),
+        (
+            "success_rate of the run with the truncated part",
+            ["query", "success_rate", "--root", root, "--run", "trunc"],
+            "error",
+        ),
+        (
+            "agent file: sidecar without fields",
+            [*ev[:1], "--agent", root / "bad1.pt", *ev[3:]],
+            "error",
+        ),
+        ("agent file: NaN weights", [*ev[:1], "--agent", root / "bad2.pt", *ev[3:]], "error"),
+        (
+            "agent file: npz with action -3",
+            [*ev[:1], "--agent", root / "bad3.npz", *ev[3:]],
+            "error",
+        ),
+        (
+            "agent file: 200,000 hidden units",
+            [*ev[:1], "--agent", root / "bad4.pt", *ev[3:]],
+            "error",
+        ),
+        ("agent file: input_scale 0", [*ev[:1], "--agent", root / "bad5.pt", *ev[3:]], "error"),
+    ]
+
+
+def prepare(root: Path) -> None:
+    """Hostile files beside good runs: a garbled run.json, a truncated Parquet part, a
+    folder without run.json, tampered copies of a saved agent."""
+    for name in ("garbled", "trunc"):
+        subprocess.run([*RACELOG, "eval", "--agent", "expert", "--episodes", "5", "--map",
+                        "barto-small", "--root", root, "--name", name], capture_output=True,
+                       check=True)  # fmt: skip
+    (root / "garbled" / "run.json").write_text('{"run_id": "garbled", ')
+    part = sorted((root / "trunc" / "episodes").glob("part-*.parquet"))[-1]
+    part.write_bytes(part.read_bytes()[:100])
+    (root / "orphan" / "episodes").mkdir(parents=True)
+    subprocess.run([*RACELOG, "record", "dqn", "--map", "barto-small", "--episodes", "30",
+                    "--eval-episodes", "5", "--root", root, "--name", "agentsrc"],
+                   capture_output=True, check=True)  # fmt: skip
+    src = root / "agentsrc" / "agents"
+    for i, edit in ((1, "fields"), (2, "nan")):
+        dst = root / f"bad{i}.pt"
+        meta = json.loads((src / "best.json").read_text())
+        if edit == "fields":
+            meta = {"kind": meta.get("kind")}
+            dst.write_bytes((src / "best.pt").read_bytes())
+        else:
+            import torch
+
+            state = torch.load(src / "best.pt", weights_only=True)
+            for v in state.values():
+                v.fill_(float("nan"))
+            torch.save(state, dst)
+        dst.with_suffix(".json").write_text(json.dumps(meta))
+    for i, edit in ((4, {"layers": [15, 200_000, 9]}), (5, {"input_scale": 0})):
+        meta = json.loads((src / "best.json").read_text()) | edit
+        (root / f"bad{i}.pt").write_bytes((src / "best.pt").read_bytes())
+        (root / f"bad{i}.json").write_text(json.dumps(meta))
+    subprocess.run([*RACELOG, "record", "lr", "--dataset", "RS-RV", "--size", "2000", "--map",
+                    "barto-small", "--eval-episodes", "5", "--root", root, "--name", "linsrc"],
+                   capture_output=True, check=True)  # fmt: skip
+    lin = next((root / "linsrc" / "agents").glob("*.npz"))
+    with np.load(lin) as z:
+        arrays = dict(z)
+    arrays["classes"] = np.full_like(arrays["classes"], -3)
+    np.savez(root / "bad3.npz", **arrays)
+    (root / "bad3.json").write_text(lin.with_suffix(".json").read_text())
+
+
+def main() -> int:
+    with tempfile.TemporaryDirectory(prefix="racelog-hostile-") as tmp:
+        root = Path(tmp) / "root"
+        prepare(root)
+        counts: dict[str, int] = {}
+        for name, args, expect in trials(root):
+            verdict, detail = run(args, expect)
+            counts[verdict] = counts.get(verdict, 0) + 1
+            print(f"{verdict:<9} {name:<48} {detail}"[:220], flush=True)
+        print(", ".join(f"{n} {v}" for v, n in sorted(counts.items())))
+        return 0 if set(counts) == {"ok"} else 1
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("HOME", tempfile.gettempdir())
+    sys.exit(main())
