@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 from datetime import datetime
 
-from racelog import __version__
+from racelog import __version__, configs
 from racelog.errors import RacelogError
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND
@@ -446,18 +446,14 @@ def _record_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-MAX_SEED = 2**31 - 1  # seeds derived from it (validation, per setting) stay within int64
-
-
 def seed_value(text: str) -> int:
-    """A seed from the command line: an integer in [0, MAX_SEED]."""
+    """A seed from the command line (configs.check_seed's range)."""
     try:
-        value = int(text)
+        return configs.check_seed(int(text))
     except ValueError:
         raise argparse.ArgumentTypeError(f"a seed is an integer, got {text!r}") from None
-    if not 0 <= value <= MAX_SEED:
-        raise argparse.ArgumentTypeError(f"a seed is in [0, {MAX_SEED}], got {value}")
-    return value
+    except RacelogError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def count_value(text: str) -> int:

@@ -190,6 +190,16 @@ def _toml_value(value: Any) -> str:
     return repr(value)
 
 
+MAX_SEED = 2**31 - 1  # seeds derived from a run's seed (validation, per setting) stay in int64
+
+
+def check_seed(value: int) -> int:
+    """A run's seed: an integer in [0, MAX_SEED]."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        raise RacelogError(f"a seed is in [0, {MAX_SEED}], got {value}")
+    return value
+
+
 def parse_seeds(text: str | int | list[int]) -> list[int]:
     """Seeds from ``0-4``, ``0,2,5`` or a list."""
     if isinstance(text, int):

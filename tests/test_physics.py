@@ -109,7 +109,8 @@ def test_batched_equals_single(case):
         r = _batched(sim, [state], [a])
         got = (int(r.x[0]), int(r.y[0]), int(r.vx[0]), int(r.vy[0]), int(r.outcome[0]))
         assert got == (m.x, m.y, m.vx, m.vy, m.outcome)
-        assert sim.visited(state[0], state[1], m.vx, m.vy) == list(m.visited)
+        points, _ = visited_cells(t, [state[0]], [state[1]], [m.vx], [m.vy])
+        assert [tuple(p) for p in points.tolist()] == list(m.visited)
 
 
 @given(st.lists(map_state_action(), min_size=1, max_size=8).filter(

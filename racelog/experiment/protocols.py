@@ -128,6 +128,7 @@ def eval_settings(settings: str | Sequence[str]) -> list[str]:
 
 def _eval_config(opts: EvalOptions, seed: int, speed_bound: int, noise: float, zero: bool):
     """The evaluation protocol's config from a run's options (0 episodes: no evaluation)."""
+    configs.check_seed(seed)
     _positive("eval.episodes", opts.episodes, allow_zero=zero)
     _positive("eval.max_steps", opts.max_steps)
     return EvalConfig(
@@ -244,6 +245,7 @@ def evaluate(
     track = load_map(map)
     _check_model(track, speed_bound, noise)
     cfg = _eval_config(opts, seed, speed_bound, noise, zero=False)
+    _positive("replays", replays, allow_zero=True)
     resolved = [resolve_agent(a, track, Path(root), speed_bound, noise, seed) for a in agents]
     run_config = {
         "map": track.name,
@@ -614,6 +616,7 @@ def record_imitation(
     track = load_map(map)
     _check_model(track, speed_bound, noise)
     eval_cfg = _eval_config(opts, seed, speed_bound, noise, zero=True)
+    _positive("replays", replays, allow_zero=True)
     eval_episodes = opts.episodes
     notes: list[str] = []
     data = _dataset(str(dataset), track, size, seed, speed_bound, noise, root, notes)

@@ -458,18 +458,15 @@ def run_jobs(
             done, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for fut in done:
                 job = running.pop(fut)
-                entry = state[job.name]
+                error = None
                 try:
                     rc, secs = fut.result()
                 except Exception as exc:  # a worker that died
-                    rc, secs = -1, 0.0
-                    entry["error"] = f"{type(exc).__name__}: {exc}"
-                entry.update(exit_code=rc, seconds=round(secs, 2), finished_at=now_iso())
-                entry["status"] = "finished" if rc == 0 and is_done(study, job) else "failed"
-                if entry["status"] == "failed":
+                    rc, secs, error = -1, 0.0, exc
+                if not job_ended(study, job, rc, secs, error):
                     failed.append(job.name)
                 if progress:
-                    progress(job.name, entry)
+                    progress(job.name, state[job.name])
             study.save()
     except KeyboardInterrupt:
         for job in running.values():
@@ -478,6 +475,18 @@ def run_jobs(
         study.save()
         raise
     return failed
+
+
+def job_ended(
+    study: Study, job: Job, rc: int, seconds: float, error: BaseException | None = None
+) -> bool:
+    """Record how a job ended in the study's manifest; whether it finished."""
+    entry = study.manifest["jobs"][job.name]
+    if error is not None:
+        entry["error"] = f"{type(error).__name__}: {error}"
+    entry.update(exit_code=rc, seconds=round(seconds, 2), finished_at=now_iso())
+    entry["status"] = "finished" if rc == 0 and is_done(study, job) else "failed"
+    return entry["status"] == "finished"
 
 
 def _done(state: dict, name: str) -> bool:

@@ -25,7 +25,7 @@ from racelog.errors import RacelogError
 from racelog.experiment.study import (
     Job,
     check_backend,
-    is_done,
+    job_ended,
     make_backend,
     pending_jobs,
     run_job,
@@ -245,15 +245,9 @@ def run_on_tune(
             ray.shutdown()
     failed = []
     for result in results:
-        name = result.config["trial"]
-        rc = (result.metrics or {}).get("exit_code", -1)
-        entry = state[name]
-        entry.update(exit_code=rc, finished_at=now_iso())
-        entry["seconds"] = round((result.metrics or {}).get("seconds", 0.0), 2)
-        if result.error is not None:
-            entry["error"] = f"{type(result.error).__name__}: {result.error}"
-        entry["status"] = "finished" if rc == 0 and is_done(st, todo[name]) else "failed"
-        if entry["status"] == "failed":
+        name, metrics = result.config["trial"], result.metrics or {}
+        rc, seconds = metrics.get("exit_code", -1), metrics.get("seconds", 0.0)
+        if not job_ended(st, todo[name], rc, seconds, result.error):
             failed.append(name)
     st.save()
     return failed
@@ -261,12 +255,12 @@ def run_on_tune(
 
 def _score(job: Job, metric: str) -> float | None:
     """A finished trial's metric: its `best` agent's goal rate in the metric's setting."""
-    run_id, root = job.run_id, job.kwargs["root"]
     sql = (
         "SELECT avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) FROM episodes "
-        f"WHERE phase = 'eval' AND agent = '{run_id}:best' AND setting = '{metric}'"
+        "WHERE phase = 'eval' AND agent = $agent AND setting = $setting"
     )
+    params = {"agent": f"{job.run_id}:best", "setting": metric}
     try:
-        return run_query(sql, root, runs=[run_id])[1][0][0]
+        return run_query(sql, job.kwargs["root"], runs=[job.run_id], params=params)[1][0][0]
     except RacelogError:
         return None

@@ -234,15 +234,6 @@ class Simulator:
         cells[inside] = self.hits[py[inside], px[inside]]
         return _first_hit(cells)
 
-    def visited(self, x: int, y: int, nvx: int, nvy: int) -> list[tuple[int, int]]:
-        """Points a move visits up to where it ends (for replays)."""
-        points = []
-        for px, py in line_points(x, y, nvx, nvy):
-            points.append((px, py))
-            if self.track.cell(px, py) in (WALL, GOAL):
-                break
-        return points
-
 
 def visited_cells(
     track: Track, x: np.ndarray, y: np.ndarray, nvx: np.ndarray, nvy: np.ndarray

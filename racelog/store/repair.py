@@ -83,13 +83,9 @@ def repair_run(path: Path) -> Repair:
             commit(stage_tables(path, h["part"], unpack(path, h["layout"])))
             done.parts_written.append(h["part"])
         release(path, h)
-    for stray in path.glob(".*.tmp"):
+    for stray in [*path.glob(".*.tmp"), *(p for t in TABLES for p in (path / t).glob(".*.tmp"))]:
         stray.unlink()
-        done.dropped.append(stray.name)
-    for sub in TABLES:
-        for stray in (path / sub).glob(".*.tmp"):
-            stray.unlink()
-            done.dropped.append(f"{sub}/{stray.name}")
+        done.dropped.append(stray.relative_to(path).as_posix())
     done.counts = counts_on_disk(path) or manifest.get("counts") or {}
     done.status = "interrupted" if manifest.get("status") == "running" else manifest["status"]
     if done.changed or done.counts != manifest.get("counts") or done.status != manifest["status"]:

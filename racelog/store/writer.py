@@ -5,11 +5,11 @@ interpreter lock.
 A recording process writes each part's columns to hidden files of its run folder
 (.columns-PART-TABLE, with the hand-over .columns-PART.json: the page cache holds them;
 the writer removes them once the part is written) and hands it to its own writer process
-with one JSON line on a pipe. Each line is
-acknowledged with one JSON line ({"rows": {...}, "messages": N} or {"error": "..."}).
-The process ignores Ctrl-C and ends at end of input, after writing every part it was
-handed and completing the MCAP file: a killed recording process loses only what it had
-not handed over yet. Only this process writes ``run.mcap``.
+with one JSON line on a pipe. Each line is acknowledged with one JSON line
+({"rows": {...}, "messages": N} or {"error": "..."}). The process ignores Ctrl-C and
+ends at end of input, after writing every part it was handed and completing the MCAP
+file: a killed recording process loses only what it had not handed over yet. Only this
+process writes ``run.mcap``.
 """
 
 from __future__ import annotations
@@ -328,7 +328,7 @@ class RunLog:
         self.messages = 0
         old = self.path if keep is not None and self.path.exists() else None
         target = self.path.with_name(f".{self.NAME}.{os.getpid()}.tmp") if old else self.path
-        self._fh = open(target, "wb" if old else "xb")  # noqa: SIM115 - open while the run is
+        self._fh = open(target, "wb" if old else "xb")  # noqa: SIM115 - open until close()
         self._mcap = Writer(self._fh, compression=CompressionType.LZ4, chunk_size=4 << 20)
         self._mcap.start(profile="", library=f"racelog {__version__}")
         schema_bytes = mcapcodec.file_descriptor_set()
