@@ -49,3 +49,32 @@ def die_with_parent(parent_pid: int, grace: float = 10.0) -> None:
         os._exit(143)
 
     threading.Thread(target=watch, name="racelog-parent-watch", daemon=True).start()
+
+
+def live_in_group(pgid: int) -> set[int]:
+    """Pids of the live (not zombie) processes of a process group, from /proc (Linux)."""
+    from pathlib import Path
+
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[2]) == pgid and fields[0] not in ("Z", "X"):
+            out.add(int(stat.parent.name))
+    return out
+
+
+def kill_group(pgid: int, timeout: float = 30.0) -> set[int]:
+    """SIGKILL a process group and wait until none of it is alive; what is left after
+    ``timeout`` seconds. A killed process takes a moment to die: a pid still counts as
+    alive (and its run as being written) until the kernel has torn it down."""
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except ProcessLookupError:
+        return set()
+    deadline = time.monotonic() + timeout
+    while (left := live_in_group(pgid)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return left

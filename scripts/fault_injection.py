@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import random
-import signal
 import subprocess
 import sys
 import tempfile
@@ -27,19 +25,9 @@ from pathlib import Path
 import duckdb
 import pyarrow.parquet as pq
 
+from racelog.signals import kill_group, live_in_group
+
 RACELOG = [sys.executable, "-m", "racelog"]
-
-
-def alive_in_group(pgid: int) -> list[int]:
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            out.append(int(stat.parent.name))
-    return out
 
 
 def check_run(run: Path) -> list[str]:
@@ -106,12 +94,9 @@ def trial(kind: str, root: Path, k: int, rng: random.Random) -> dict:
     delay = rng.uniform(1.0, 12.0)
     time.sleep(delay)
     cut = proc.poll() is None
-    if cut:
-        os.killpg(proc.pid, signal.SIGKILL)
+    left = kill_group(proc.pid) if cut else live_in_group(proc.pid)
     proc.wait()
     problems = []
-    time.sleep(3.0)
-    left = alive_in_group(proc.pid)
     if left:
         problems.append(f"processes alive after the kill: {left}")
     runs = [p.parent for p in root.glob(f"{name}*/run.json")]

@@ -19,6 +19,7 @@ from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.cli import main
 from racelog.experiment.study import METHODS, SCALES, Job, command_line, run_jobs
 from racelog.model.settings import EVAL_SETTINGS
+from racelog.signals import kill_group, live_in_group
 from racelog.store.queries import run_query
 from racelog.store.studies import Study
 from racelog.views.report import LEARNERS
@@ -203,7 +204,7 @@ def test_resume_after_sigkill_reruns_only_what_is_missing(tmp_path):
             if len(finished) >= 3 and midway:  # some jobs done, one run half recorded
                 break
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
+    assert kill_group(proc.pid) == set()  # a killed run's pid counts as writing until gone
     proc.wait()
     assert 3 <= len(finished) < 36, "kill came too late to test a resume"
     before = json.loads(manifest.read_text())
@@ -399,7 +400,7 @@ def _start_study(root: Path, name: str) -> tuple[subprocess.Popen, Path]:
         if running and (root / running[0]["run_id"] / "run.json").is_file():
             return proc, manifest
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
+    kill_group(proc.pid)
     raise AssertionError("no job started recording within 90 s")
 
 
@@ -424,20 +425,7 @@ def test_a_study_killed_with_sigkill_leaves_no_process_and_no_run_running(tmp_pa
         time.sleep(0.1)
     assert not _alive(family)
     assert _runs_still_running(tmp_path) == []
-    assert _group(proc.pid) == set()  # nothing left of the study's process group
-
-
-def _group(pgid: int) -> set[int]:
-    """Live (not zombie) processes of a process group."""
-    out = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            out.add(int(stat.parent.name))
-    return out
+    assert live_in_group(proc.pid) == set()  # nothing left of the study's process group
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
