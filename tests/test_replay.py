@@ -139,6 +139,8 @@ def test_many_episodes_and_compare(run, tmp_path, cli):
     assert len(files) == 5
     ids = {rrc.RrdReader(f).recordings()[0].recording_id for f in files}
     assert len(ids) == 5  # one recording id per file
+    # each file carries its layout, not only the first one a process writes
+    assert [len(rrc.RrdReader(f).blueprints()) for f in files] == [1] * 5
     out = tmp_path / "cmp.rrd"
     p = cli(
         "replay",

@@ -3,14 +3,15 @@
 One file per episode (each with its own recording id, so the viewer keeps them
 apart), or one file overlaying several agents from the same initial state
 (the paper's traces figure, with the expert's optimal trajectory in black).
-Everything is sent with rerun's columnar ``send_columns``: a handful of calls
-per episode, not one per step. Coordinates: x = column, y = row (pointing
+Everything is sent as columns (``rerun_columns``): a handful of chunks per
+episode, not one per step. Coordinates: x = column, y = row (pointing
 down, as in the map file), one cell = one unit.
 """
 
 from __future__ import annotations
 
 import os
+import tempfile
 import uuid
 from dataclasses import dataclass
 from functools import lru_cache
@@ -18,11 +19,8 @@ from pathlib import Path
 
 import duckdb
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
-from rerun.components import LineStrip2DBatch
-from rerun.encodings import Vec2DBatch
 
 from racelog.agents.evaluation import EvalConfig
 from racelog.agents.policy import expert_policy
@@ -34,6 +32,7 @@ from racelog.model.track import FREE, GOAL, START, WALL, Track
 from racelog.store import queries
 from racelog.store.runs import find_run, read_manifest, run_track
 from racelog.store.schema import EPISODE_OUTCOMES
+from racelog.views import rerun_columns as cols
 
 CELL_COLORS = {
     WALL: (60, 60, 60),
@@ -186,10 +185,11 @@ def _log_map(rec: rr.RecordingStream, track: Track) -> None:
         image = rr.Image(
             palette[track.grid], color_model="RGB", draw_order=-10.0, magnification_filter="Nearest"
         )
-        entities = [("map", rr.Transform3D(translation=[-0.5, -0.5, 0.0])), ("map/cells", image)]
+        shift = rr.Transform3D(translation=[-0.5, -0.5, 0.0])
+        entities = [("map", cols.converted(shift)), ("map/cells", cols.converted(image))]
         _MAP_ENTITIES[track.sha256] = entities
-    for path, archetype in entities:
-        rec.log(path, archetype, static=True)
+    for path, components in entities:
+        cols.log_static(rec, path, components)
 
 
 _MAP_ENTITIES: dict[str, list[tuple[str, object]]] = {}  # by map sha256
@@ -221,10 +221,10 @@ def _steps_axis(n: int) -> rrb.TimeAxis:
     )
 
 
-def _episode_blueprint(ep: Episode):
-    """The blueprint of an episode file, as rerun's stored form (cached: building one
-    costs more than logging a short episode). Its axes cover the episode's length rounded
-    up to a power of two and its largest speed."""
+def _episode_blueprint(ep: Episode) -> bytes:
+    """The blueprint of an episode file as .rbl bytes (cached: building one costs more
+    than logging a short episode). Its axes cover the episode's length rounded up to a
+    power of two and its largest speed."""
     c = ep.cols
     n = len(c["x"])
     span = 1 << max(3, (max(n, 1) - 1).bit_length())
@@ -233,11 +233,13 @@ def _episode_blueprint(ep: Episode):
 
 
 @lru_cache(maxsize=64)
-def _stored_blueprint(with_classes: bool, n: int, vmax: int):
-    from rerun.blueprint.api import create_in_memory_blueprint
-
-    blueprint = _episode_layout(with_classes, n, vmax)
-    return create_in_memory_blueprint(application_id=APPLICATION, blueprint=blueprint).storage
+def _stored_blueprint(with_classes: bool, n: int, vmax: int) -> bytes:
+    """A layout saved as a blueprint file once, for rerun's loader to copy into each
+    episode file (an in-memory blueprint can be written into one file only)."""
+    with tempfile.TemporaryDirectory(prefix="racelog-blueprint-") as folder:
+        path = Path(folder) / "episode.rbl"
+        _episode_layout(with_classes, n, vmax).save(APPLICATION, path)
+        return path.read_bytes()
 
 
 def _episode_layout(with_classes: bool, n: int, vmax: int) -> rrb.Blueprint:
@@ -321,73 +323,52 @@ def _log_episode(
     c = ep.cols
     n = len(c["x"])
     pos = ep.positions(track)  # n + 1 rows
-    t_all = np.arange(n + 1)
-    times = [rr.TimeColumn("step", sequence=t_all)]
+    moves, decisions = np.arange(1, n + 1), np.arange(n)
     color = tuple(int(v) for v in color)
+    P, A = rr.Points2D, rr.Arrows2D
     if path:
         faint = color + (90,)
         rec.log(f"{base}/path", rr.LineStrips2D([pos], colors=[faint], radii=[0.04]), static=True)
-    # the car and its trail so far; colours and sizes once, static (built once per style)
-    rec.log(f"{base}/car", _style("points", color, 0.35), static=True)
-    rec.send_columns(f"{base}/car", times, rr.Points2D.columns(positions=pos))
+    # the car and its trail so far; colours and sizes once, static (converted once per style)
+    cols.log_static(rec, f"{base}/car", _style("points", color, 0.35))
+    car = {cols.descriptor(P, "positions"): cols.vec2(pos)}
+    cols.send(rec, f"{base}/car", np.arange(n + 1), car)
     # the trail: move k's segment at step k; the blueprint shows the last TRAIL of them
     # (a visible time range on `trail`, see _trail_ranges), so the data grows with n only
-    t_moves = [rr.TimeColumn("step", sequence=np.arange(1, n + 1))]
-    rec.log(f"{base}/trail", _style("strips", color, width), static=True)
+    cols.log_static(rec, f"{base}/trail", _style("strips", color, width))
     segments = np.stack([pos[:-1], pos[1:]], axis=1).reshape(-1, 2)
-    strips = rr.LineStrips2D.columns(strips=_strips(segments, np.full(n, 2)))
-    rec.send_columns(f"{base}/trail", t_moves, strips)
+    strips = {cols.descriptor(rr.LineStrips2D, "strips"): cols.strips2(segments, np.full(n, 2))}
+    cols.send(rec, f"{base}/trail", moves, strips)
     if trail_only:
         return
     cells, counts = ep.move_cells(track)
-    rec.log(f"{base}/visited", _style("points", (250, 200, 0), 0.2), static=True)
-    rec.send_columns(
-        f"{base}/visited",
-        t_moves,
-        rr.Points2D.columns(positions=cells.astype(np.float32)).partition(counts),
-    )
-    start = np.stack([c["x"], c["y"]], axis=1).astype(np.float32)
-    t_dec = [rr.TimeColumn("step", sequence=np.arange(n))]
-    rec.log(f"{base}/velocity", _style("arrows", (30, 30, 200)), static=True)
-    rec.send_columns(
-        f"{base}/velocity",
-        t_moves,
-        rr.Arrows2D.columns(
-            origins=pos[1:],
-            vectors=np.stack([c["next_vx"], c["next_vy"]], axis=1).astype(np.float32),
-        ),
-    )
-    for name, ax, ay, col in (
-        ("chosen_acceleration", "ax", "ay", (0, 160, 220)),
-        ("applied_acceleration", "applied_ax", "applied_ay", (230, 60, 0)),
-    ):
-        rec.log(f"{base}/{name}", _style("arrows", col), static=True)
-        rec.send_columns(
-            f"{base}/{name}",
-            t_dec,
-            rr.Arrows2D.columns(
-                origins=start, vectors=np.stack([c[ax], c[ay]], axis=1).astype(np.float32)
-            ),
-        )
+    cols.log_static(rec, f"{base}/visited", _style("points", (250, 200, 0), 0.2))
+    visited = {cols.descriptor(P, "positions"): cols.vec2(cells, counts)}
+    cols.send(rec, f"{base}/visited", moves, visited)
+    start = np.stack([c["x"], c["y"]], axis=1)
+    arrows = [
+        ("velocity", moves, pos[1:], ("next_vx", "next_vy"), (30, 30, 200)),
+        ("chosen_acceleration", decisions, start, ("ax", "ay"), (0, 160, 220)),
+        ("applied_acceleration", decisions, start, ("applied_ax", "applied_ay"), (230, 60, 0)),
+    ]
+    for name, steps, origins, (kx, ky), col in arrows:
+        cols.log_static(rec, f"{base}/{name}", _style("arrows", col))
+        vectors = np.stack([c[kx], c[ky]], axis=1)
+        arrays = {
+            cols.descriptor(A, "origins"): cols.vec2(origins),
+            cols.descriptor(A, "vectors"): cols.vec2(vectors),
+        }
+        cols.send(rec, f"{base}/{name}", steps, arrays)
     if ep.outcome in ("goal", "crash"):
         marker = (40, 200, 60) if ep.outcome == "goal" else (220, 20, 20)
-        rec.send_columns(
-            f"{base}/{ep.outcome}",
-            [rr.TimeColumn("step", sequence=[n])],
-            rr.Points2D.columns(
-                positions=pos[-1:], colors=[marker], radii=[0.6], labels=[ep.outcome]
-            ),
-        )
-    _log_step_plots(rec, ep, t_moves)
-
-
-def _strips(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
-    """Line strips of ``lengths`` points each, back to back in ``points``, as one Arrow
-    array (rerun converts a list of strips one strip at a time: 1,001 conversions for the
-    trail of a 1,000-step episode)."""
-    offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
-    inner = Vec2DBatch(np.asarray(points, dtype=np.float32)).as_arrow_array()
-    return pa.ListArray.from_arrays(offsets, inner, type=LineStrip2DBatch._ARROW_DATATYPE)
+        arrays = {
+            cols.descriptor(P, "positions"): cols.vec2(pos[-1:]),
+            cols.descriptor(P, "colors"): cols.colors([marker]),
+            cols.descriptor(P, "radii"): cols.floats([0.6], "float32"),
+            cols.descriptor(P, "labels"): cols.texts([ep.outcome]),
+        }
+        cols.send(rec, f"{base}/{ep.outcome}", [n], arrays)
+    _log_step_plots(rec, ep, moves)
 
 
 @lru_cache(maxsize=256)
@@ -395,18 +376,18 @@ def _style(kind: str, color: tuple[int, ...], size: float | None = None):
     """The static colour (and radius) of an entity's points, strips or arrows: built once,
     logged in every file (building an archetype costs more than logging it)."""
     if kind == "points":
-        return rr.Points2D.from_fields(colors=[color], radii=[size])
+        return cols.converted(rr.Points2D.from_fields(colors=[color], radii=[size]))
     if kind == "strips":
-        return rr.LineStrips2D.from_fields(colors=[color], radii=[size])
-    return rr.Arrows2D.from_fields(colors=[color])
+        return cols.converted(rr.LineStrips2D.from_fields(colors=[color], radii=[size]))
+    return cols.converted(rr.Arrows2D.from_fields(colors=[color]))
 
 
 @lru_cache(maxsize=64)
 def _series(kind: str, color: tuple[int, ...], name: str):
     """The static style of a per-step series (a line, or points for action classes)."""
     if kind == "points":
-        return rr.SeriesPoints(colors=[color], names=[name], marker_sizes=[4.0])
-    return rr.SeriesLines(colors=[color], names=[name])
+        return cols.converted(rr.SeriesPoints(colors=[color], names=[name], marker_sizes=[4.0]))
+    return cols.converted(rr.SeriesLines(colors=[color], names=[name]))
 
 
 def has_classes(ep: Episode) -> bool:
@@ -414,30 +395,27 @@ def has_classes(ep: Episode) -> bool:
     return bool(any(ep.cols["action_class"]))
 
 
-def _log_step_plots(rec: rr.RecordingStream, ep: Episode, t_moves) -> None:
+def _log_step_plots(rec: rr.RecordingStream, ep: Episode, moves: np.ndarray) -> None:
     """The per-step series: reward, speed and velocity, and the action classes if any."""
     c = ep.cols
-    rec.log("plots/reward", _series("lines", REWARD_COLOR, "reward"), static=True)
-    rec.send_columns("plots/reward", t_moves, rr.Scalars.columns(scalars=c["reward"]))
+    scalars = cols.descriptor(rr.Scalars, "scalars")
+    cols.log_static(rec, "plots/reward", _series("lines", REWARD_COLOR, "reward"))
+    cols.send(rec, "plots/reward", moves, {scalars: cols.floats(c["reward"])})
     speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"]))
     values = {"speed": speed, "vx": c["next_vx"], "vy": c["next_vy"]}
     for name, color in MOTION:
         path = f"plots/motion/{name}"
         label = "speed max(|vx|, |vy|)" if name == "speed" else name
-        rec.log(path, _series("lines", color, label), static=True)
-        rec.send_columns(path, t_moves, rr.Scalars.columns(scalars=values[name].astype(float)))
+        cols.log_static(rec, path, _series("lines", color, label))
+        cols.send(rec, path, moves, {scalars: cols.floats(values[name].astype(np.float64))})
     if not has_classes(ep):
         return
     for name, code in CLASS_CODES.items():
         at = np.flatnonzero(c["action_class"] == name)
         path = f"plots/action_class/{name}"
-        rec.log(path, _series("points", CLASS_COLORS[name], name), static=True)
+        cols.log_static(rec, path, _series("points", CLASS_COLORS[name], name))
         if len(at):
-            rec.send_columns(
-                path,
-                [rr.TimeColumn("step", sequence=np.arange(len(c["x"]))[at])],
-                rr.Scalars.columns(scalars=np.full(len(at), float(code))),
-            )
+            cols.send(rec, path, at, {scalars: cols.floats(np.full(len(at), float(code)))})
 
 
 def _facts(ep: Episode) -> str:
@@ -463,8 +441,8 @@ def _log_speed(rec: rr.RecordingStream, ep: Episode, path: str) -> None:
     """The speed max(|vx'|, |vy'|) after each move, on the `step` timeline."""
     c = ep.cols
     speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"])).astype(np.float64)
-    t_moves = [rr.TimeColumn("step", sequence=np.arange(1, len(speed) + 1))]
-    rec.send_columns(path, t_moves, rr.Scalars.columns(scalars=speed))
+    scalars = {cols.descriptor(rr.Scalars, "scalars"): cols.floats(speed)}
+    cols.send(rec, path, np.arange(1, len(speed) + 1), scalars)
 
 
 def _new_recording() -> rr.RecordingStream:
@@ -479,14 +457,10 @@ def write_episode(path: Path, track: Track, ep: Episode) -> Path:
 
 
 def _write_episode(path: Path, track: Track, ep: Episode) -> None:
-    from rerun import bindings
-
     rec = _new_recording()
     tmp = _tmp_path(path)
-    # rec.save(tmp, default_blueprint=...) with the blueprint built once (see above)
-    bindings.save(
-        path=str(tmp), default_blueprint=_episode_blueprint(ep), recording=rec.to_native()
-    )
+    rec.save(tmp)
+    rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
     _log_map(rec, track)
     rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
     _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
