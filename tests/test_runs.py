@@ -87,3 +87,38 @@ def test_tag_and_rm(tmp_path, root, cli):
     (mine / "live" / "run.json").write_text(json.dumps(manifest))
     p = cli("rm", "live", "--root", mine)
     assert p.returncode == 2 and "is running" in p.stderr and (mine / "live").exists()
+
+
+def test_a_run_or_study_cut_while_being_created_leaves_nothing_in_the_way(tmp_path, monkeypatch):
+    """A kill while a run's (or a study's) folder is being made: no folder under its name,
+    nothing listed; the same name works next time. A folder left by such a cut without
+    a manifest is named in one line."""
+    from racelog.errors import RacelogError
+    from racelog.model.track import load_map
+    from racelog.store import recorder, studies
+    from racelog.store.recorder import Recorder
+    from racelog.store.runs import list_runs
+    from racelog.store.studies import Study
+
+    def cut(*args, **kwargs):
+        raise KeyboardInterrupt  # where a kill would land
+
+    track = load_map("barto-small")
+    with monkeypatch.context() as m:
+        m.setattr(recorder, "write_parquet", cut)
+        with pytest.raises(KeyboardInterrupt):
+            Recorder(tmp_path, "eval", {}, 1, track, name="r")
+    assert not (tmp_path / "r").exists() and list_runs(tmp_path) == []
+    with Recorder(tmp_path, "eval", {}, 1, track, name="r"):
+        pass
+    assert [r["run_id"] for r in list_runs(tmp_path)] == ["r"]
+
+    with monkeypatch.context() as m:
+        m.setattr(studies, "write_atomic", cut)
+        with pytest.raises(KeyboardInterrupt):
+            Study.create(tmp_path, {}, 1, [], name="s")
+    assert not (tmp_path / "studies" / "s").exists()
+    assert Study.create(tmp_path, {}, 1, [], name="s").file.is_file()
+    (tmp_path / "studies" / "old" / "logs").mkdir(parents=True)
+    with pytest.raises(RacelogError, match="holds no study.json"):
+        Study.create(tmp_path, {}, 1, [], name="old")

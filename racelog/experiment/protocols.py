@@ -181,10 +181,10 @@ def _evaluate_into(
 
 def _write_replays(rec: Recorder, track: Track, k: int) -> list[Path]:
     """Replays of the first k evaluation episodes per agent and setting into RUN/replays."""
-    from racelog.views import replay  # rerun loads only when replays are written
-
     if k <= 0:
         return []
+    from racelog.views import replay  # rerun loads only when replays are written
+
     rec.flush()
     episodes = replay.select_episodes(rec.root, rec.run_id, "eval", where=f"episode < {int(k)}")
     jobs = [(rec.path / "replays" / f"{ep.label}.rrd", ep) for ep in episodes]

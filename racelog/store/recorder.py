@@ -21,6 +21,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import secrets
+import shutil
 import socket
 import sys
 import threading
@@ -81,13 +83,14 @@ class Recorder:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.run_id = validate_name(name) if name is not None else new_run_id(kind)
-        self.path = self.root / self.run_id
-        try:
-            self.path.mkdir()  # atomic: two runs never share a folder
-        except FileExistsError:
-            raise RacelogError(f"run {self.run_id!r} already exists in {self.root}") from None
+        final = self.root / self.run_id
+        if final.exists():
+            raise RacelogError(f"run {self.run_id!r} already exists in {self.root}")
+        # built under a hidden name, then renamed into place whole (with its run.json):
+        # a kill at any moment leaves either no run or one that `racelog runs` lists
+        self.path = self.root / f".{self.run_id}.{os.getpid()}-{secrets.token_hex(3)}.tmp"
         for sub in (*TABLES, "agents", "replays"):
-            (self.path / sub).mkdir()
+            (self.path / sub).mkdir(parents=True)
         self.flush_seconds = flush_seconds
         self.max_rows = max_rows
         self._arenas: dict[str, Arena] = {}
@@ -116,6 +119,13 @@ class Recorder:
         self._manifest_lock = threading.Lock()
         for table, schema in TABLES.items():  # empty parts: SQL over the run binds from the start
             write_parquet(self.path, table, schema.empty_table(), 0)
+        self._write_manifest()
+        try:
+            os.rename(self.path, final)  # atomic: two runs never share a folder
+        except OSError:
+            shutil.rmtree(self.path, ignore_errors=True)
+            raise RacelogError(f"run {self.run_id!r} already exists in {self.root}") from None
+        self.path = final
         self._start_writer()
 
     @classmethod

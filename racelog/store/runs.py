@@ -140,14 +140,18 @@ def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> st
     return "running"
 
 
+def run_manifests(root: str | os.PathLike) -> list[Path]:
+    """Every RUN/run.json under root; a hidden folder (a run being created) is none."""
+    return sorted(p for p in Path(root).glob("*/run.json") if not p.parent.name.startswith("."))
+
+
 def list_runs(root: str | os.PathLike) -> list[dict[str, Any]]:
     """Manifests of all runs under root, oldest first, as they stand now: a 'running' run
     whose process is gone shows as interrupted, with its counts taken from the parts on
     disk (and ``unwritten_parts``, hand-overs its writer left); an unreadable run.json
     shows as 'corrupt' with the reason. Nothing is written."""
-    root = Path(root)
     runs = []
-    for path in sorted(root.glob("*/run.json")):
+    for path in run_manifests(root):
         try:
             m = read_manifest(path)
             if not isinstance(m, dict) or "run_id" not in m:
@@ -183,7 +187,7 @@ def counts_on_disk(run: Path) -> dict[str, int] | None:
 def readable_runs(root: str | os.PathLike) -> list[str]:
     """Ids of the runs under root whose run.json can be read (what queries cover)."""
     out = []
-    for path in sorted(Path(root).glob("*/run.json")):
+    for path in run_manifests(root):
         try:
             if isinstance(json.loads(path.read_text()), dict):
                 out.append(path.parent.name)

@@ -37,6 +37,15 @@ def _what(manifest: dict[str, Any]) -> str:
     return "sweep" if manifest.get("kind") == "sweep" else "study"
 
 
+def _taken(path: Path, what: str, manifest: str) -> str:
+    if (path / manifest).is_file():
+        return f"{what} {path.name!r} already exists in {path.parent}"
+    return (
+        f"{path} exists but holds no {manifest} (a start that was cut short): "
+        "remove it or choose another name"
+    )
+
+
 def study_dir(root: str | os.PathLike, study_id: str, folder: str = "studies") -> Path:
     return Path(root) / folder / study_id
 
@@ -76,9 +85,7 @@ class Study:
         study_id = validate_name(name) if name is not None else new_study_id(prefix)
         path = study_dir(root, study_id, folder)
         if path.exists():
-            raise RacelogError(f"study {study_id!r} already exists in {path.parent}")
-        path.mkdir(parents=True)
-        (path / "logs").mkdir()
+            raise RacelogError(_taken(path, prefix, MANIFESTS[folder]))
         manifest = {
             "study_id": study_id,
             "kind": prefix,
@@ -95,7 +102,16 @@ class Study:
             "eval_run": None,
         }
         study = cls(root, study_id, manifest, folder)
-        study.save()
+        # the folder appears whole, with its manifest, or not at all: a kill at any moment
+        # leaves no folder that blocks the name without saying what it is
+        tmp = path.with_name(f".{study_id}.{os.getpid()}-{secrets.token_hex(3)}.tmp")
+        (tmp / "logs").mkdir(parents=True)
+        write_atomic(tmp / MANIFESTS[folder], study.encoded())
+        try:
+            os.rename(tmp, path)  # fails if a folder of that name has appeared meanwhile
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise RacelogError(_taken(path, prefix, MANIFESTS[folder])) from None
         return study
 
     @classmethod
@@ -103,7 +119,8 @@ class Study:
         path = study_dir(root, study_id, folder) / MANIFESTS[folder]
         what = "study" if folder == "studies" else "sweep"
         if not path.is_file():
-            have = sorted(p.parent.name for p in Path(root).glob(f"{folder}/*/{MANIFESTS[folder]}"))
+            found = Path(root).glob(f"{folder}/*/{MANIFESTS[folder]}")
+            have = sorted(p.parent.name for p in found if not p.parent.name.startswith("."))
             raise RacelogError(
                 f"no {what} {study_id!r} under {root} ({folder} there: {', '.join(have) or 'none'})"
             )
@@ -148,8 +165,11 @@ class Study:
         """This process runs the study now: its pid and host, for check_stopped."""
         self.manifest.update(pid=os.getpid(), host=socket.gethostname())
 
+    def encoded(self) -> bytes:
+        return json.dumps(self.manifest, indent=2, default=str).encode()
+
     def save(self) -> None:
-        write_atomic(self.file, json.dumps(self.manifest, indent=2, default=str).encode())
+        write_atomic(self.file, self.encoded())
 
     def log_path(self, job: str) -> Path:
         return self.dir / "logs" / f"{job}.log"
