@@ -147,3 +147,56 @@ def test_a_tampered_linear_file_is_refused_with_one_line(tmp_path, edit, message
     np.savez(npz, **arrays)
     with pytest.raises(RacelogError, match=message):
         load_agent(npz)
+
+
+def test_torch_files_read_without_torch_give_torch_s_own_tensors(tmp_path):
+    """What ``torch.load(weights_only=True)`` gives, for a saved agent and for tensors
+    that are strided views of a shared storage."""
+    from racelog.agents.torchfile import read_tensors
+
+    torch.manual_seed(0)
+    pt = save_agent(tmp_path / "a", QNetwork(35.0), TRACK)
+    base = torch.randn(5, 6, dtype=torch.float64)
+    torch.save({"t": base.t(), "part": base[1:, ::2], "ints": torch.arange(7)}, tmp_path / "v.pt")
+    for path in (pt, tmp_path / "v.pt"):
+        ours, theirs = read_tensors(path), torch.load(path, weights_only=True)
+        assert set(ours) == set(theirs)
+        for k, v in theirs.items():
+            assert ours[k].dtype == v.numpy().dtype and np.array_equal(ours[k], v.numpy()), k
+
+
+class _Code:
+    def __reduce__(self):
+        return (print, ("this ran",))
+
+
+def test_a_torch_file_holding_code_or_bad_tensors_is_refused(tmp_path, capsys):
+    from racelog.agents.torchfile import NotATensorFile, _rebuild_tensor, read_tensors
+
+    torch.save({"w": torch.zeros(2), "x": _Code()}, tmp_path / "code.pt")
+    with pytest.raises(NotATensorFile, match="refuses .*print"):
+        read_tensors(tmp_path / "code.pt")
+    assert "this ran" not in capsys.readouterr().out
+    storage = np.zeros(4, np.float32)
+    with pytest.raises(NotATensorFile, match="outside its storage"):
+        _rebuild_tensor(storage, 2, (3,), (1,), False, {})
+    with pytest.raises(NotATensorFile, match="negative"):
+        _rebuild_tensor(storage, 0, (2,), (-1,), False, {})
+
+
+def test_a_saved_network_acts_as_the_network_it_was_saved_from(tmp_path):
+    """Q-values in numpy equal torch's to float32 rounding, and so do greedy actions
+    (on features of states the agent meets)."""
+    torch.manual_seed(1)
+    net = QNetwork(input_scale(TRACK))
+    loaded = load_agent(save_agent(tmp_path / "a", net, TRACK))
+    rng = np.random.default_rng(0)
+    x = (rng.random((5000, 15), dtype=np.float32) * 40).astype(np.float32)
+    with torch.no_grad():
+        q = net(torch.from_numpy(x)).numpy()
+    ours = loaded.mlp.q_values(x)
+    np.testing.assert_allclose(ours, q, rtol=1e-5, atol=1e-5)
+    gap = np.sort(q, axis=1)[:, -1] - np.sort(q, axis=1)[:, -2]
+    clear = gap > 1e-4  # not a near-tie that rounding could flip
+    assert clear.mean() > 0.99
+    assert np.array_equal(ours.argmax(1)[clear], q.argmax(1)[clear])

@@ -1,7 +1,8 @@
 """Saved agents: their safe on-disk format, and turning any agent spec into an Agent.
 
-A saved agent is two files side by side: ``NAME.pt`` (a torch state_dict, loaded
-with ``weights_only=True``, no pickle) and ``NAME.json`` (what it needs to run:
+A saved agent is two files side by side: ``NAME.pt`` (a torch state_dict of tensors,
+read without torch and without running any code it might hold, ``torchfile``) or
+``NAME.npz`` (a linear agent's arrays) and ``NAME.json`` (what it needs to run:
 kind, feature layout, network shape, input scale, map name and sha256, and
 provenance). Specs users type: ``random``, ``expert``, ``optimal``,
 ``RUN_ID:NAME`` (an agent saved in a run of the recordings root) or a path.
@@ -16,10 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from racelog.agents.networks import HIDDEN, LinearPolicy, QNetwork, net_policy
+from racelog.agents.greedy import MLP, LinearPolicy, greedy_policy
 from racelog.agents.policy import BUILTIN, Agent, builtin_agent
+from racelog.agents.torchfile import NotATensorFile, read_tensors
 from racelog.errors import RacelogError
 from racelog.model.features import FEATURE_NAMES, N_FEATURES
 from racelog.model.physics import ACTIONS
@@ -28,12 +29,30 @@ from racelog.model.track import Track
 
 @dataclass
 class SavedAgent:
+    """A saved network: its layers as arrays (``greedy.MLP``) and its metadata."""
+
     name: str
-    network: QNetwork
+    mlp: MLP
     meta: dict[str, Any]
 
     def policy(self, track: Track | None = None):
-        return net_policy(self.network, track)
+        return greedy_policy(self.mlp, track)
+
+    @property
+    def network(self):
+        """The network as a torch module (imports torch), e.g. to train it further."""
+        import torch
+
+        from racelog.agents.networks import QNetwork
+
+        hidden = tuple(len(b) for b in self.mlp.biases[:-1])
+        net = QNetwork(float(self.mlp.input_scale), hidden)
+        linears = [m for m in net.net if isinstance(m, torch.nn.Linear)]
+        with torch.no_grad():
+            for m, w, b in zip(linears, self.mlp.weights, self.mlp.biases, strict=True):
+                m.weight.copy_(torch.from_numpy(w))
+                m.bias.copy_(torch.from_numpy(b))
+        return net.eval()
 
 
 def save_linear(path_stem: Path, policy: LinearPolicy, track: Track, **meta: Any) -> Path:
@@ -59,8 +78,12 @@ def save_linear(path_stem: Path, policy: LinearPolicy, track: Track, **meta: Any
     return npz
 
 
-def save_agent(path_stem: Path, network: QNetwork, track: Track, **meta: Any) -> Path:
-    """Write NAME.pt and NAME.json; returns the .pt path."""
+def save_agent(path_stem: Path, network, track: Track, **meta: Any) -> Path:
+    """Write NAME.pt and NAME.json of a ``QNetwork``; returns the .pt path."""
+    import torch
+
+    from racelog.agents.networks import HIDDEN
+
     path_stem.parent.mkdir(parents=True, exist_ok=True)
     pt, js = path_stem.with_suffix(".pt"), path_stem.with_suffix(".json")
     torch.save({k: v.detach().clone() for k, v in network.state_dict().items()}, pt)
@@ -109,16 +132,39 @@ def load_agent(path: Path, name: str | None = None):
             ) from None
         _check_linear(lin, weights)
         return SavedLinear(name or weights.stem, lin, meta)
-    hidden, scale = _network_shape(meta, js)
-    net = QNetwork(scale, hidden)
+    hidden, _ = _network_shape(meta, js)
     try:
-        state = torch.load(weights, weights_only=True, map_location="cpu")
-        net.load_state_dict(state)
-    except Exception as exc:  # torch raises many types for bad files
-        raise RacelogError(f"{weights}: cannot load agent weights ({type(exc).__name__})") from None
-    if not all(bool(torch.isfinite(t).all()) for t in net.state_dict().values()):
+        tensors = read_tensors(weights)
+    except NotATensorFile as exc:
+        raise RacelogError(f"{weights}: cannot load agent weights ({exc})") from None
+    return SavedAgent(name or weights.stem, _mlp(tensors, hidden, weights), meta)
+
+
+def _mlp(tensors: dict[str, np.ndarray], hidden: tuple[int, ...], weights: Path) -> MLP:
+    """A QNetwork's state (net.0.weight, net.0.bias, net.2..., input_scale) as an MLP,
+    its shapes those the metadata gives and every number finite."""
+    widths = [len(FEATURE_NAMES), *hidden, len(ACTIONS)]
+    shapes = {"input_scale": ()}
+    for i, (n_in, n_out) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
+        shapes[f"net.{2 * i}.weight"], shapes[f"net.{2 * i}.bias"] = (n_out, n_in), (n_out,)
+    got = {k: v.shape for k, v in tensors.items()}
+    if got != shapes or any(v.dtype != np.float32 for v in tensors.values()):
+        raise RacelogError(
+            f"{weights}: cannot load agent weights (tensors {got} of a network of layers {widths})"[
+                :300
+            ]
+        )
+    if not all(np.isfinite(v).all() for v in tensors.values()):
         raise RacelogError(f"{weights}: agent weights are not all finite numbers")
-    return SavedAgent(name or weights.stem, net, meta)
+    scale = np.float32(tensors["input_scale"])
+    if not scale > 0:
+        raise RacelogError(f"{weights}: agent 'input_scale' must be a positive number")
+    n = len(widths) - 1
+    return MLP(
+        [tensors[f"net.{2 * i}.weight"] for i in range(n)],
+        [tensors[f"net.{2 * i}.bias"] for i in range(n)],
+        scale,
+    )
 
 
 MAX_WIDTH, MAX_HIDDEN_LAYERS = 4096, 8  # a saved network larger than this is refused

@@ -28,7 +28,6 @@ import numpy as np
 from racelog import configs
 from racelog.agents.evaluation import EvalConfig, EvalOptions, pick_best
 from racelog.agents.evaluation import evaluate as run_evaluation
-from racelog.agents.networks import net_policy
 from racelog.agents.policy import Agent
 from racelog.agents.saved import resolve_agent, save_agent, save_linear
 from racelog.errors import RacelogError
@@ -578,6 +577,7 @@ def record_imitation(
     a bare key names the learner's own section)."""
     import torch
 
+    from racelog.agents.networks import net_policy
     from racelog.learners.imitation import (
         BCConfig,
         BCTrainer,
@@ -642,7 +642,7 @@ def record_imitation(
 
         def snapshot(snap: str, net) -> None:
             save_agent(agents_dir / snap, net, track, name=snap, **meta)
-            snapshots.append(Agent(snap, net_policy(_frozen(net), track)))
+            snapshots.append(Agent(snap, net_policy(net, track)))  # arrays as they are now
 
         if learner in ("lr", "lda"):
             lin = train_linear(
@@ -686,12 +686,6 @@ def _record_scores(rec: Recorder, learner: str, scores: dict[str, float]) -> Non
         kind, _, number = snap.partition("-")
         metric = "val_goal_rate_iteration" if kind == "iter" else "val_goal_rate"
         rec.metrics(learner, int(number) if number.isdigit() else 0, **{metric: score})
-
-
-def _frozen(net):
-    import copy
-
-    return copy.deepcopy(net).eval()
 
 
 class _Bars:
