@@ -1,6 +1,7 @@
 """Finding runs: filters, sorting, tags, show, diff and rm, as a user types them."""
 
 import json
+import os
 
 import pytest
 
@@ -93,6 +94,8 @@ def test_a_run_or_study_cut_while_being_created_leaves_nothing_in_the_way(tmp_pa
     """A kill while a run's (or a study's) folder is being made: no folder under its name,
     nothing listed; the same name works next time. A folder left by such a cut without
     a manifest is named in one line."""
+    from mcap.reader import make_reader
+
     from racelog.errors import RacelogError
     from racelog.model.track import load_map
     from racelog.store import recorder, studies
@@ -112,6 +115,17 @@ def test_a_run_or_study_cut_while_being_created_leaves_nothing_in_the_way(tmp_pa
     with Recorder(tmp_path, "eval", {}, 1, track, name="r"):
         pass
     assert [r["run_id"] for r in list_runs(tmp_path)] == ["r"]
+    # cut once the run has appeared, before its writer process took over: listed (as
+    # running while this process lives), with a complete run.mcap holding no message
+    with monkeypatch.context() as m:
+        m.setattr(recorder, "take_writer", cut)
+        with pytest.raises(KeyboardInterrupt):
+            Recorder(tmp_path, "eval", {}, 1, track, name="early")
+    (early,) = [r for r in list_runs(tmp_path) if r["run_id"] == "early"]
+    assert early["status"] == "running" and early["pid"] == os.getpid()
+    with open(tmp_path / "early" / "run.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_summary() is not None and list(reader.iter_messages()) == []
 
     with monkeypatch.context() as m:
         m.setattr(studies, "write_atomic", cut)

@@ -46,6 +46,7 @@ from racelog.store.runs import (
 from racelog.store.schema import TABLES
 from racelog.store.writer import (
     Arena,
+    RunLog,
     commit,
     discard,
     handover_path,
@@ -119,6 +120,7 @@ class Recorder:
         self._manifest_lock = threading.Lock()
         for table, schema in TABLES.items():  # empty parts: SQL over the run binds from the start
             write_parquet(self.path, table, schema.empty_table(), 0)
+        RunLog(self.path).close()  # a complete, empty run.mcap until the writer takes it over
         self._write_manifest()
         try:
             os.rename(self.path, final)  # atomic: two runs never share a folder

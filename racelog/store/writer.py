@@ -326,7 +326,8 @@ class RunLog:
 
         self.path = run_path / self.NAME
         self.messages = 0
-        old = self.path if keep is not None and self.path.exists() else None
+        # the file found is a resumed run's, or the empty one its run was created with
+        old = self.path if self.path.exists() else None
         target = self.path.with_name(f".{self.NAME}.{os.getpid()}.tmp") if old else self.path
         self._fh = open(target, "wb" if old else "xb")  # noqa: SIM115 - open until close()
         self._mcap = Writer(self._fh, compression=CompressionType.LZ4, chunk_size=4 << 20)
@@ -341,7 +342,7 @@ class RunLog:
                 topic=mcapcodec.TOPICS[msg], message_encoding="protobuf", schema_id=schema_id
             )
         if old is not None:
-            self._carry_over(old, keep)
+            self._carry_over(old, keep or 0)
             os.replace(target, self.path)
         self._mcap.flush()
 
