@@ -74,6 +74,19 @@ def test_action_memo_runs_the_policy_once_per_new_state():
     assert asked == [3]  # once, for the first call's states (duplicates included)
     fast = np.array([[1, 2, 99, 0]])  # a velocity beyond the table: asked directly
     assert memo.act(policy, feats[:1], fast, 2).tolist() == [1] and asked == [3, 1]
+    # through a rollout: features are computed only for states the memo has not seen
+    from racelog.agents.greedy import Remembered
+
+    featured = []
+
+    def features_of(s):
+        featured.append(len(s))
+        return np.zeros((len(s), 15), dtype=np.float32)
+
+    lazy = Remembered(policy, ActionMemo(track))
+    assert lazy.lazily(features_of, states, 0).tolist() == [1, 3, 1]
+    assert lazy.lazily(features_of, states[:2], 1).tolist() == [1, 3]
+    assert featured == [3]
 
 
 @pytest.mark.parametrize("kind", ["lr", "lda"])

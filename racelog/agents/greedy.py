@@ -37,11 +37,32 @@ class MLP:
 
 
 def greedy_policy(mlp: MLP, track: Track | None = None):
-    """The MLP's argmax action; with ``track``, remembered per state (``ActionMemo``)."""
-    if track is None or ActionMemo.entries(track) > ActionMemo.MAX_ENTRIES:
-        return mlp.act
-    memo = ActionMemo(track)
-    return lambda features, states, t: memo.act(mlp.act, features, states, t)
+    """The MLP's argmax action; with ``track``, remembered per state (``remembered``)."""
+    return mlp.act if track is None else remembered(mlp.act, track)
+
+
+def remembered(policy, track: Track):
+    """A fixed policy (of the state alone) with its actions remembered per state of the
+    map (``ActionMemo``), or the policy itself on a map too large for the table."""
+    if ActionMemo.entries(track) > ActionMemo.MAX_ENTRIES:
+        return policy
+    return Remembered(policy, ActionMemo(track))
+
+
+class Remembered:
+    """A policy whose actions ``memo`` remembers. Called like any policy; ``lazily``
+    takes a features function instead, so a rollout computes features only for the
+    states the memo has not seen (a car at rest needs them once, not 1,000 times)."""
+
+    def __init__(self, policy, memo: ActionMemo):
+        self.policy, self.memo = policy, memo
+
+    def __call__(self, features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
+        return self.memo.act(self.policy, features, states, t)
+
+    def lazily(self, features_of, states: np.ndarray, t: int) -> np.ndarray:
+        """Actions for ``states``; ``features_of(states)`` gives features when needed."""
+        return self.memo.act_lazily(self.policy, lambda rows: features_of(states[rows]), states, t)
 
 
 class ActionMemo:
@@ -69,7 +90,10 @@ class ActionMemo:
         return track.width * track.height * span**2
 
     def keys(self, states: np.ndarray) -> np.ndarray | None:
-        """Table index of each state, or None if some state lies outside the table."""
+        """Table index of each state, or None if some state lies outside the table (or
+        no states are given: a policy asked on features alone)."""
+        if states is None:
+            return None
         x, y, vx, vy = (states[:, i].astype(np.int64, copy=False) for i in range(4))
         inside = (x >= 0) & (x < self.width) & (y >= 0) & (y < self.height)
         inside &= (np.abs(vx) <= self.vmax) & (np.abs(vy) <= self.vmax)
@@ -79,13 +103,18 @@ class ActionMemo:
 
     def act(self, policy, features: np.ndarray, states: np.ndarray, t: int) -> np.ndarray:
         """``policy``'s actions, computed only for states not seen before."""
+        return self.act_lazily(policy, lambda rows: features[rows], states, t)
+
+    def act_lazily(self, policy, features_of, states: np.ndarray, t: int) -> np.ndarray:
+        """As ``act``, with ``features_of(rows)`` giving the features of ``states[rows]``
+        (rows a boolean mask, or all of them) only for the states not seen before."""
         key = self.keys(states)
         if key is None:
-            return np.asarray(policy(features, states, t))
+            return np.asarray(policy(features_of(slice(None)), states, t))
         actions = self.actions[key]
         miss = actions < 0
         if miss.any():
-            actions[miss] = policy(features[miss], states[miss], t)
+            actions[miss] = policy(features_of(miss), states[miss], t)
             self.actions[key[miss]] = actions[miss]
         return actions.astype(np.int64)
 

@@ -71,8 +71,11 @@ def rollout(
         if len(active) == 0:
             break
         s = state[active]
-        f = None if features is None else features.of_states(s)
-        actions = np.asarray(policy(f, s, t), dtype=np.int64)
+        if features is not None and hasattr(policy, "lazily"):  # features of new states only
+            actions = np.asarray(policy.lazily(features.of_states, s, t), dtype=np.int64)
+        else:
+            f = None if features is None else features.of_states(s)
+            actions = np.asarray(policy(f, s, t), dtype=np.int64)
         applied = actions if noise is None else apply_noise(actions, noise(t)[active], noise_prob)
         res = sim.step(s, applied)
         if recorder is not None:

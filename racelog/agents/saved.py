@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from racelog.agents.greedy import MLP, LinearPolicy, greedy_policy
+from racelog.agents.greedy import MLP, LinearPolicy, greedy_policy, remembered
 from racelog.agents.policy import BUILTIN, Agent, builtin_agent
 from racelog.agents.torchfile import NotATensorFile, read_tensors
 from racelog.errors import RacelogError
@@ -213,7 +213,7 @@ class SavedLinear:
     meta: dict[str, Any]
 
     def policy(self, track: Track | None = None):
-        return self.linear.act
+        return self.linear.act if track is None else remembered(self.linear.act, track)
 
 
 def validate_label(label: str) -> str:
