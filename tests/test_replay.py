@@ -331,3 +331,17 @@ def test_real_viewer_screenshot_is_not_blank(run, tmp_path, cli):
     green = (img[..., 1] > 0.55) & (img[..., 0] < 0.3) & (img[..., 2] < 0.4)
     purple = (img[..., 0] > 0.45) & (img[..., 2] > 0.6) & (img[..., 1] < 0.4)
     assert green.sum() > 500 and purple.sum() > 500  # goal and start lines are drawn
+
+
+def test_many_replays_through_worker_processes(run, tmp_path, cli):
+    """From 64 files on, worker processes and this one share the work: every file is
+    written once, whole, with its layout."""
+    root, _ = run
+    out = tmp_path / "pool"
+    p = cli("replay", "r", "--root", root, "--limit", "70", "--out", out, home=tmp_path)
+    assert p.returncode == 0, p.stderr
+    files = sorted(out.glob("*.rrd"))
+    assert len(files) == 70 and not list(out.glob(".*"))
+    readers = [rrc.RrdReader(f) for f in files]
+    assert [len(r.blueprints()) for r in readers] == [1] * 70
+    assert len({r.recordings()[0].recording_id for r in readers}) == 70

@@ -222,54 +222,36 @@ def _steps_axis(n: int) -> rrb.TimeAxis:
 
 
 def _episode_blueprint(ep: Episode) -> bytes:
-    """The blueprint of an episode file as .rbl bytes (cached: building one costs more
-    than logging a short episode). Its axes cover the episode's length rounded up to a
-    power of two and its largest speed."""
-    c = ep.cols
-    n = len(c["x"])
-    span = 1 << max(3, (max(n, 1) - 1).bit_length())
-    vmax = int(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
-    return _stored_blueprint(has_classes(ep), span, vmax)
+    """The blueprint of an episode file as .rbl bytes, one per kind of episode (with or
+    without action classes) and process: building one costs more than a short episode."""
+    return _stored_blueprint(has_classes(ep))
 
 
-@lru_cache(maxsize=64)
-def _stored_blueprint(with_classes: bool, n: int, vmax: int) -> bytes:
+@lru_cache(maxsize=2)
+def _stored_blueprint(with_classes: bool) -> bytes:
     """A layout saved as a blueprint file once, for rerun's loader to copy into each
     episode file (an in-memory blueprint can be written into one file only)."""
     with tempfile.TemporaryDirectory(prefix="racelog-blueprint-") as folder:
         path = Path(folder) / "episode.rbl"
-        _episode_layout(with_classes, n, vmax).save(APPLICATION, path)
+        _episode_layout(with_classes).save(APPLICATION, path)
         return path.read_bytes()
 
 
-def _episode_layout(with_classes: bool, n: int, vmax: int) -> rrb.Blueprint:
+def _episode_layout(with_classes: bool) -> rrb.Blueprint:
     """Track on the left; reward, motion (and action classes) with their own axes, and the
-    episode's facts on the right."""
-    legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop)
+    episode's facts on the right. The plots' defaults show the whole episode, scaled to
+    its values; only the action classes get a fixed axis (three categories). Each view
+    property is a chunk of every file, so the layout sets no more than it needs."""
     panels = [
-        rrb.TimeSeriesView(
-            name="reward of each move",
-            origin="/plots/reward",
-            axis_x=_steps_axis(n),
-            axis_y=rrb.ScalarAxis(range=(-55.0, 105.0)),
-            plot_legend=legend,
-        ),
-        rrb.TimeSeriesView(
-            name="speed and velocity after each move",
-            origin="/plots/motion",
-            axis_x=_steps_axis(n),
-            axis_y=rrb.ScalarAxis(range=(-vmax - 0.5, vmax + 0.5)),
-            plot_legend=legend,
-        ),
+        rrb.TimeSeriesView(name="reward of each move", origin="/plots/reward"),
+        rrb.TimeSeriesView(name="speed and velocity after each move", origin="/plots/motion"),
     ]
     if with_classes:
         panels.append(
             rrb.TimeSeriesView(
                 name="action class: 0 optimal, 1 secure, 2 fatal",
                 origin="/plots/action_class",
-                axis_x=_steps_axis(n),
                 axis_y=rrb.ScalarAxis(range=(-0.5, 2.5), zoom_lock=True),
-                plot_legend=legend,
             )
         )
     panels.append(rrb.TextDocumentView(name="episode", origin="/facts"))
@@ -523,11 +505,17 @@ def write_episodes(
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        size = max(1, min(64, len(jobs) // (4 * workers)))
+        size = max(1, min(32, len(jobs) // (4 * workers)))
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
             futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
-            for fut in as_completed(futures):
+            # this process writes chunks from the end while the workers start and work,
+            # until it reaches one a worker has taken
+            for chunk, fut in zip(reversed(chunks), reversed(futures), strict=True):
+                if not fut.cancel():
+                    break
+                bar.update(_write_chunk(track, chunk))
+            for fut in as_completed([f for f in futures if not f.cancelled()]):
                 bar.update(fut.result())
 
 
