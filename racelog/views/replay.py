@@ -223,28 +223,38 @@ def _steps_axis(n: int) -> rrb.TimeAxis:
 
 def _episode_blueprint(ep: Episode) -> bytes:
     """The blueprint of an episode file as .rbl bytes, one per kind of episode (with or
-    without action classes) and process: building one costs more than a short episode."""
-    return _stored_blueprint(has_classes(ep))
+    without action classes, largest speed) and process: building one costs more than a
+    short episode."""
+    c = ep.cols
+    vmax = int(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
+    return _stored_blueprint(has_classes(ep), vmax)
 
 
-@lru_cache(maxsize=2)
-def _stored_blueprint(with_classes: bool) -> bytes:
+@lru_cache(maxsize=64)
+def _stored_blueprint(with_classes: bool, vmax: int) -> bytes:
     """A layout saved as a blueprint file once, for rerun's loader to copy into each
     episode file (an in-memory blueprint can be written into one file only)."""
     with tempfile.TemporaryDirectory(prefix="racelog-blueprint-") as folder:
         path = Path(folder) / "episode.rbl"
-        _episode_layout(with_classes).save(APPLICATION, path)
+        _episode_layout(with_classes, vmax).save(APPLICATION, path)
         return path.read_bytes()
 
 
-def _episode_layout(with_classes: bool) -> rrb.Blueprint:
-    """Track on the left; reward, motion (and action classes) with their own axes, and the
-    episode's facts on the right. The plots' defaults show the whole episode, scaled to
-    its values; only the action classes get a fixed axis (three categories). Each view
-    property is a chunk of every file, so the layout sets no more than it needs."""
+def _episode_layout(with_classes: bool, vmax: int) -> rrb.Blueprint:
+    """Track on the left; reward, motion (and action classes) with their own fixed value
+    axes, and the episode's facts on the right. Time axes and legends are the viewer's
+    defaults (the whole episode; each view property is a chunk of every file)."""
     panels = [
-        rrb.TimeSeriesView(name="reward of each move", origin="/plots/reward"),
-        rrb.TimeSeriesView(name="speed and velocity after each move", origin="/plots/motion"),
+        rrb.TimeSeriesView(
+            name="reward of each move",
+            origin="/plots/reward",
+            axis_y=rrb.ScalarAxis(range=(-55.0, 105.0)),
+        ),
+        rrb.TimeSeriesView(
+            name="speed and velocity after each move",
+            origin="/plots/motion",
+            axis_y=rrb.ScalarAxis(range=(-vmax - 0.5, vmax + 0.5)),
+        ),
     ]
     if with_classes:
         panels.append(
