@@ -8,7 +8,7 @@ the counts of its parts; no process of the trial is alive a few seconds later; a
 `--resume` then finishes the run (record dqn) or the study.
 
     .venv/bin/python scripts/fault_injection.py --kills 20 --what record
-    .venv/bin/python scripts/fault_injection.py --kills 20 --what study
+    .venv/bin/python scripts/fault_injection.py --kills 20 --what study --within 8
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def wait_quiet(run: Path, limit: float = 20.0) -> list[str]:
     return [f"left {len(list(run.glob('.columns-*')))} .columns files"]
 
 
-def trial(kind: str, root: Path, k: int, rng: random.Random) -> dict:
+def trial(kind: str, root: Path, k: int, rng: random.Random, within: float = 12.0) -> dict:
     name = f"{kind}-{k}"
     if kind == "record":
         cmd = [*RACELOG, "record", "dqn", "--map", "barto-small", "--episodes", "6000"]
@@ -91,7 +91,7 @@ def trial(kind: str, root: Path, k: int, rng: random.Random) -> dict:
     proc = subprocess.Popen(
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )
-    delay = rng.uniform(1.0, 12.0)
+    delay = rng.uniform(1.0, within)
     time.sleep(delay)
     cut = proc.poll() is None
     left = kill_group(proc.pid) if cut else live_in_group(proc.pid)
@@ -133,10 +133,13 @@ def main() -> None:
     p.add_argument("--kills", type=int, default=20)
     p.add_argument("--what", choices=("record", "study"), default="record")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--within", type=float, default=12.0, help="kill at a uniform moment in 1..WITHIN s"
+    )
     args = p.parse_args()
     rng = random.Random(args.seed)
     root = Path(tempfile.mkdtemp(prefix="racelog-faults-"))
-    results = [trial(args.what, root, k, rng) for k in range(args.kills)]
+    results = [trial(args.what, root, k, rng, args.within) for k in range(args.kills)]
     bad = [r for r in results if r["problems"]]
     for r in results:
         mark = "ok " if not r["problems"] else "BAD"
