@@ -26,6 +26,7 @@ import duckdb
 import pyarrow.parquet as pq
 
 from racelog.signals import kill_group, live_in_group
+from racelog.store.runs import pid_alive
 
 RACELOG = [sys.executable, "-m", "racelog"]
 
@@ -68,12 +69,16 @@ def check_run(run: Path) -> list[str]:
 
 
 def wait_quiet(run: Path, limit: float = 20.0) -> list[str]:
-    """Wait until no hand-over file is left (orphaned writers finish their parts)."""
+    """Wait until the run's writer process has ended (an orphaned writer finishes the
+    parts it was handed and completes run.mcap) and no hand-over file is left."""
+    writer = int(json.loads((run / "run.json").read_text()).get("writer_pid") or -1)
     deadline = time.time() + limit
     while time.time() < deadline:
-        if not list(run.glob(".columns-*")):
+        if not pid_alive(writer) and not list(run.glob(".columns-*")):
             return []
         time.sleep(0.2)
+    if pid_alive(writer):
+        return [f"writer process {writer} still alive after {limit:.0f} s"]
     return [f"left {len(list(run.glob('.columns-*')))} .columns files"]
 
 
