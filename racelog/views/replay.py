@@ -146,22 +146,16 @@ def _select(root, run_id, phase, agent, setting, episodes, where, limit):
         con.close()
     if not rows:
         return [], 0
-    keys = list(
-        zip(steps["phase"], steps["agent"], steps["setting"], steps["episode"], strict=True)
-    )
-    out, lo = [], 0
-    bounds = {}
-    for i in range(1, len(keys) + 1):
-        if i == len(keys) or keys[i] != keys[lo]:
-            bounds[
-                tuple(str(v) if not isinstance(v, (int, np.integer)) else int(v) for v in keys[lo])
-            ] = (lo, i)
-            lo = i
+    k = steps["k"]
+    starts = np.searchsorted(k, np.arange(len(rows) + 1))  # steps are ordered by k
+    # the codes of _replay_steps.sql
+    outcomes, classes = np.array(OUTCOMES), np.array(["", "optimal", "secure", "fatal"])
+    out = []
     for r in rows:
-        lo, hi = bounds[(r[1], r[2], r[3], int(r[4]))]
+        lo, hi = starts[r[10]], starts[r[10] + 1]
         cols = {c: np.asarray(steps[c][lo:hi]) for c in STEP_COLUMNS}
-        cols["outcome"] = np.asarray(cols["outcome"], dtype=str)
-        cols["action_class"] = np.array(["" if v is None else str(v) for v in cols["action_class"]])
+        cols["outcome"] = outcomes[cols["outcome"]]
+        cols["action_class"] = classes[cols["action_class"]]
         out.append(
             Episode(
                 r[0], r[1], r[2], r[3], int(r[4]), r[5], int(r[6]), float(r[7]), float(r[8]), cols
