@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-import duckdb
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -29,7 +28,6 @@ from racelog.errors import RacelogError
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, visited_cells
 from racelog.model.track import FREE, GOAL, START, WALL, Track
-from racelog.store import queries
 from racelog.store.runs import find_run, read_manifest, run_track
 from racelog.store.schema import EPISODE_OUTCOMES
 from racelog.views import rerun_columns as cols
@@ -133,6 +131,10 @@ def _select(root, run_id, phase, agent, setting, episodes, where, limit):
         "episodes": list(episodes) if episodes else None,
         "limit": None if limit is None else int(limit),
     }
+    import duckdb  # not in the worker processes, which only write files
+
+    from racelog.store import queries
+
     if where is not None:
         queries.check_condition(where)
     con = queries.connect(root, [run_id])
@@ -167,6 +169,8 @@ def _select(root, run_id, phase, agent, setting, episodes, where, limit):
 def episode_range(root, run_id: str, phase=None, agent=None, setting=None) -> str:
     """'lo..hi' of the episode numbers matching the filters, or 'none'."""
     params = {"phase": phase, "agent": agent, "setting": setting}
+    from racelog.store import queries
+
     row = queries.query_rows("_episode_range", root, [run_id], params)[0]
     return f"{row['lo']}..{row['hi']}" if row["n"] else "none"
 
@@ -595,6 +599,8 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
     metrics): a panel per quantity, a colour per run, the whole run in view."""
     if isinstance(run_ids, str):
         run_ids = [run_ids]
+    from racelog.store import queries
+
     rows = queries.query_numpy("_training_metrics", root, run_ids)
     if len(rows["index"]) == 0:
         raise RacelogError(f"run {', '.join(run_ids)} has no training metrics")
