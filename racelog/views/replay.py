@@ -496,16 +496,22 @@ def expert_episode(
 
 
 def write_episodes(
-    track: Track, jobs: list[tuple[Path, Episode]], workers: int = 2, progress: bool = False
+    track: Track,
+    jobs: list[tuple[Path, Episode]],
+    workers: int | None = None,
+    progress: bool = False,
 ) -> None:
-    """Many episode files, split over worker processes (rerun's per-file cost is
-    Python-bound), with a progress bar from 64 files on if ``progress``."""
+    """Many episode files, split between this process and worker processes (rerun's
+    per-file cost is Python-bound; by default one worker less than the CPUs, as this
+    process writes too), with a progress bar from 64 files on if ``progress``."""
     from tqdm import tqdm
 
+    if workers is None:
+        workers = max(1, (os.cpu_count() or 2) - 1)
     with tqdm(
         total=len(jobs), desc="replay", unit="file", disable=not progress or len(jobs) < 64
     ) as bar:
-        if len(jobs) < 64 or workers <= 1:
+        if len(jobs) < 64 or workers < 1:
             for path, ep in jobs:
                 write_episode(path, track, ep)
                 bar.update()
@@ -513,7 +519,7 @@ def write_episodes(
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        size = max(1, min(32, len(jobs) // (4 * workers)))
+        size = max(1, min(32, len(jobs) // (4 * (workers + 1))))
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
             futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
