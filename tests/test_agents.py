@@ -195,6 +195,21 @@ def test_a_torch_file_holding_code_or_bad_tensors_is_refused(tmp_path, capsys):
         _rebuild_tensor(storage, 2, (3,), (1,), False, {})
     with pytest.raises(NotATensorFile, match="negative"):
         _rebuild_tensor(storage, 0, (2,), (-1,), False, {})
+    with pytest.raises(NotATensorFile, match="outside its storage"):  # no 4 GB from 16 bytes
+        _rebuild_tensor(storage, 0, (10**9,), (0,), False, {})
+    # a damaged file, at 40 places: a clean refusal (or the untouched agent), nothing else
+    pt = save_agent(tmp_path / "a", QNetwork(35.0), TRACK)
+    good = pt.read_bytes()
+    (tmp_path / "b.json").write_text(pt.with_suffix(".json").read_text())
+    refused = 0
+    for at in range(0, len(good) - 16, len(good) // 40):
+        (tmp_path / "b.pt").write_bytes(good[:at] + b"\x5a" * 16 + good[at + 16 :])
+        try:
+            load_agent(tmp_path / "b")
+        except RacelogError as exc:
+            refused += 1
+            assert "b.pt: " in str(exc) and "\n" not in str(exc)
+    assert refused >= 30
 
 
 def test_a_saved_network_acts_as_the_network_it_was_saved_from(tmp_path):

@@ -44,9 +44,12 @@ def read_tensors(path: Path) -> dict[str, np.ndarray]:
             order = f"{prefix}/byteorder"
             if order in names and archive.read(order).strip() != b"little":
                 raise NotATensorFile("not little-endian")
-            state = _Unpickler(archive, prefix).load()
-    except (zipfile.BadZipFile, OSError, EOFError, pickle.UnpicklingError) as exc:
-        raise NotATensorFile(str(exc)) from None
+            with archive.open(pickles[0]) as data:
+                state = _Unpickler(data, archive, prefix).load()
+    except NotATensorFile:
+        raise
+    except Exception as exc:  # a damaged or crafted pickle fails in many ways
+        raise NotATensorFile(f"{type(exc).__name__}: {exc}"[:200]) from None
     if not isinstance(state, dict) or not all(
         isinstance(k, str) and isinstance(v, np.ndarray) for k, v in state.items()
     ):
@@ -55,8 +58,8 @@ def read_tensors(path: Path) -> dict[str, np.ndarray]:
 
 
 class _Unpickler(pickle.Unpickler):
-    def __init__(self, archive: zipfile.ZipFile, prefix: str):
-        super().__init__(_Member(archive, f"{prefix}/data.pkl"))
+    def __init__(self, data, archive: zipfile.ZipFile, prefix: str):
+        super().__init__(data)
         self.archive, self.prefix = archive, prefix
         self.storages: dict[str, np.ndarray] = {}
 
@@ -94,23 +97,10 @@ def _rebuild_tensor(storage, offset, size, stride, requires_grad, hooks, *metada
     if any(s == 0 for s in size):
         return np.zeros(size, dtype=storage.dtype)
     last = offset + sum((n - 1) * s for n, s in zip(size, stride, strict=True))
-    if last >= len(storage):
+    if last >= len(storage) or int(np.prod(size, dtype=np.float64)) > len(storage):
         raise NotATensorFile("a tensor reaching outside its storage")
     items = storage.itemsize
     view = np.lib.stride_tricks.as_strided(
         storage[offset:], shape=size, strides=[s * items for s in stride], writeable=False
     )
     return np.array(view, dtype=storage.dtype.newbyteorder("="))
-
-
-class _Member:
-    """A file-like view of one archive member for the unpickler."""
-
-    def __init__(self, archive: zipfile.ZipFile, name: str):
-        self._file = archive.open(name)
-
-    def read(self, n: int = -1) -> bytes:
-        return self._file.read(n)
-
-    def readline(self) -> bytes:
-        return self._file.readline()
