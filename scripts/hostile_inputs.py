@@ -190,7 +190,25 @@ def trials(root: Path) -> list[tuple[str, list[str], str]]:
             "error",
         ),
         ("agent file: input_scale 0", [*ev[:1], "--agent", root / "bad5.pt", *ev[3:]], "error"),
+        (
+            "agent file: a .pt whose pickle runs code",
+            [*ev[:1], "--agent", root / "bad6.pt", *ev[3:]],
+            "error",
+        ),
+        ("agent file: a truncated .pt", [*ev[:1], "--agent", root / "bad7.pt", *ev[3:]], "error"),
     ]
+
+
+RAN_CODE = "/tmp/racelog-hostile-ran-code"
+
+
+class _Code:
+    """Pickled as a call of os.system: a loader that runs it would create a file."""
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {RAN_CODE}",))
 
 
 def prepare(root: Path) -> None:
@@ -226,6 +244,16 @@ def prepare(root: Path) -> None:
         meta = json.loads((src / "best.json").read_text()) | edit
         (root / f"bad{i}.pt").write_bytes((src / "best.pt").read_bytes())
         (root / f"bad{i}.json").write_text(json.dumps(meta))
+    meta = (src / "best.json").read_text()
+    import torch
+
+    state = torch.load(src / "best.pt", weights_only=True)
+    state["net.0.weight"] = _Code()  # unpickling would call os.system
+    torch.save(state, root / "bad6.pt")
+    (root / "bad6.json").write_text(meta)
+    whole = (src / "best.pt").read_bytes()
+    (root / "bad7.pt").write_bytes(whole[: len(whole) // 2])
+    (root / "bad7.json").write_text(meta)
     subprocess.run([*RACELOG, "record", "lr", "--dataset", "RS-RV", "--size", "2000", "--map",
                     "barto-small", "--eval-episodes", "5", "--root", root, "--name", "linsrc"],
                    capture_output=True, check=True)  # fmt: skip
@@ -238,6 +266,7 @@ def prepare(root: Path) -> None:
 
 
 def main() -> int:
+    Path(RAN_CODE).unlink(missing_ok=True)
     with tempfile.TemporaryDirectory(prefix="racelog-hostile-") as tmp:
         root = Path(tmp) / "root"
         prepare(root)
@@ -246,6 +275,9 @@ def main() -> int:
             verdict, detail = run(args, expect)
             counts[verdict] = counts.get(verdict, 0) + 1
             print(f"{verdict:<9} {name:<48} {detail}"[:220], flush=True)
+        if Path(RAN_CODE).exists():
+            counts["code ran"] = 1
+            print(f"BAD       a tampered agent file ran code: {RAN_CODE} exists")
         print(", ".join(f"{n} {v}" for v, n in sorted(counts.items())))
         return 0 if set(counts) == {"ok"} else 1
 
