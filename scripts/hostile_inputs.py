@@ -173,29 +173,18 @@ def trials(root: Path) -> list[tuple[str, list[str], str]]:
             ["query", "success_rate", "--root", root, "--run", "trunc"],
             "error",
         ),
-        (
-            "agent file: sidecar without fields",
-            [*ev[:1], "--agent", root / "bad1.pt", *ev[3:]],
-            "error",
+        *(
+            (f"agent file: {what}", [*ev[:1], "--agent", root / file, *ev[3:]], "error")
+            for what, file in (
+                ("sidecar without fields", "bad1.pt"),
+                ("NaN weights", "bad2.pt"),
+                ("npz with action -3", "bad3.npz"),
+                ("200,000 hidden units", "bad4.pt"),
+                ("input_scale 0", "bad5.pt"),
+                ("a .pt whose pickle runs code", "bad6.pt"),
+                ("a truncated .pt", "bad7.pt"),
+            )
         ),
-        ("agent file: NaN weights", [*ev[:1], "--agent", root / "bad2.pt", *ev[3:]], "error"),
-        (
-            "agent file: npz with action -3",
-            [*ev[:1], "--agent", root / "bad3.npz", *ev[3:]],
-            "error",
-        ),
-        (
-            "agent file: 200,000 hidden units",
-            [*ev[:1], "--agent", root / "bad4.pt", *ev[3:]],
-            "error",
-        ),
-        ("agent file: input_scale 0", [*ev[:1], "--agent", root / "bad5.pt", *ev[3:]], "error"),
-        (
-            "agent file: a .pt whose pickle runs code",
-            [*ev[:1], "--agent", root / "bad6.pt", *ev[3:]],
-            "error",
-        ),
-        ("agent file: a truncated .pt", [*ev[:1], "--agent", root / "bad7.pt", *ev[3:]], "error"),
     ]
 
 

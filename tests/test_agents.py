@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from racelog.agents.networks import ActionMemo, QNetwork, input_scale, net_policy
+from racelog.agents.greedy import ActionMemo
+from racelog.agents.networks import QNetwork, input_scale, net_policy
 from racelog.agents.saved import load_agent, resolve_agent, save_agent, save_linear
 from racelog.errors import RacelogError
 from racelog.learners import datasets

@@ -2,7 +2,8 @@
 
 ``QNetwork`` is the paper's 15x64x64x9 MLP (DQN's Q-network and the imitation
 MLP); ``net_policy`` acts greedily on it as it stands, in numpy (``greedy``), which
-also holds ``ActionMemo`` and ``LinearPolicy`` (LR or LDA as plain arrays).
+also holds ``ActionMemo`` and ``LinearPolicy`` (LR or LDA as plain arrays);
+``mlp_of`` and ``network_of`` turn a network into its arrays and back.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from racelog.agents.greedy import MLP, ActionMemo, LinearPolicy, greedy_policy
+from racelog.agents.greedy import MLP, greedy_policy
 from racelog.model.features import N_FEATURES
 from racelog.model.physics import ACTIONS
 from racelog.model.track import Track
@@ -50,20 +51,19 @@ def mlp_of(net: QNetwork) -> MLP:
     )
 
 
+def network_of(mlp: MLP) -> QNetwork:
+    """A torch network with the arrays' layers (the inverse of ``mlp_of``)."""
+    net = QNetwork(float(mlp.input_scale), tuple(len(b) for b in mlp.biases[:-1]))
+    linears = [m for m in net.net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for m, w, b in zip(linears, mlp.weights, mlp.biases, strict=True):
+            m.weight.copy_(torch.from_numpy(w))
+            m.bias.copy_(torch.from_numpy(b))
+    return net.eval()
+
+
 def net_policy(net: QNetwork, track: Track | None = None):
     """Greedy policy of a Q-network (or of the imitation MLP) as it is now: argmax over its
     9 outputs, computed in numpy like a saved agent's (``greedy.MLP``). With ``track``,
     actions are remembered per state (``ActionMemo``)."""
     return greedy_policy(mlp_of(net), track)
-
-
-__all__ = [
-    "HIDDEN",
-    "MLP",
-    "ActionMemo",
-    "LinearPolicy",
-    "QNetwork",
-    "input_scale",
-    "mlp_of",
-    "net_policy",
-]

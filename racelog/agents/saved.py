@@ -41,18 +41,9 @@ class SavedAgent:
     @property
     def network(self):
         """The network as a torch module (imports torch), e.g. to train it further."""
-        import torch
+        from racelog.agents.networks import network_of
 
-        from racelog.agents.networks import QNetwork
-
-        hidden = tuple(len(b) for b in self.mlp.biases[:-1])
-        net = QNetwork(float(self.mlp.input_scale), hidden)
-        linears = [m for m in net.net if isinstance(m, torch.nn.Linear)]
-        with torch.no_grad():
-            for m, w, b in zip(linears, self.mlp.weights, self.mlp.biases, strict=True):
-                m.weight.copy_(torch.from_numpy(w))
-                m.bias.copy_(torch.from_numpy(b))
-        return net.eval()
+        return network_of(self.mlp)
 
 
 def save_linear(path_stem: Path, policy: LinearPolicy, track: Track, **meta: Any) -> Path:
@@ -149,11 +140,8 @@ def _mlp(tensors: dict[str, np.ndarray], hidden: tuple[int, ...], weights: Path)
         shapes[f"net.{2 * i}.weight"], shapes[f"net.{2 * i}.bias"] = (n_out, n_in), (n_out,)
     got = {k: v.shape for k, v in tensors.items()}
     if got != shapes or any(v.dtype != np.float32 for v in tensors.values()):
-        raise RacelogError(
-            f"{weights}: cannot load agent weights (tensors {got} of a network of layers {widths})"[
-                :300
-            ]
-        )
+        shape = f"tensors {got} of a network of layers {widths}"
+        raise RacelogError(f"{weights}: cannot load agent weights ({shape})"[:300])
     if not all(np.isfinite(v).all() for v in tensors.values()):
         raise RacelogError(f"{weights}: agent weights are not all finite numbers")
     scale = np.float32(tensors["input_scale"])

@@ -15,8 +15,6 @@ columns ``sample`` and ``t``) with a JSON sidecar ``FILE.json``.
 from __future__ import annotations
 
 import json
-import os
-import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,7 +32,7 @@ from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
 from racelog.model.planning import OPTIMAL, UNREACHABLE
 from racelog.model.settings import DEFAULT_SPEED_BOUND, parse_setting
 from racelog.model.track import Track
-from racelog.store.runs import write_atomic
+from racelog.store.runs import temp_twin, write_atomic
 
 RECIPES = ("RS-RV", "NS-ZV-T", "RS-ZV-T", "RS-RV-T", "RS-RV-E", "RS-RV-U")
 FORMAT = "racelog-dataset-1"
@@ -145,7 +143,7 @@ def make(
 def write(path: Path, cols: dict[str, np.ndarray], meta: dict) -> Path:
     """The Parquet file and its JSON sidecar, each written whole under a temporary name."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(3)}.tmp")
+    tmp = temp_twin(path)
     try:
         pq.write_table(pa.table(cols), tmp, compression="zstd")
         side = json.dumps({"format": FORMAT, "racelog": __version__, **meta}, indent=2).encode()

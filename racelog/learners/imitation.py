@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from racelog.agents.networks import LinearPolicy, QNetwork, input_scale, net_policy
+from racelog.agents.greedy import LinearPolicy
+from racelog.agents.networks import QNetwork, input_scale, net_policy
 from racelog.agents.rollout import rollout
 from racelog.configs import setting
 from racelog.model.features import FeatureTable

@@ -21,8 +21,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import secrets
-import shutil
 import socket
 import sys
 import threading
@@ -39,6 +37,8 @@ from racelog.store.runs import (
     new_run_id,
     now_iso,
     read_manifest,
+    rename_into_place,
+    temp_twin,
     validate_name,
     versions,
     write_atomic,
@@ -89,7 +89,7 @@ class Recorder:
             raise RacelogError(f"run {self.run_id!r} already exists in {self.root}")
         # built under a hidden name, then renamed into place whole (with its run.json):
         # a kill at any moment leaves either no run or one that `racelog runs` lists
-        self.path = self.root / f".{self.run_id}.{os.getpid()}-{secrets.token_hex(3)}.tmp"
+        self.path = temp_twin(final)
         for sub in (*TABLES, "agents", "replays"):
             (self.path / sub).mkdir(parents=True)
         self.flush_seconds = flush_seconds
@@ -122,11 +122,8 @@ class Recorder:
             write_parquet(self.path, table, schema.empty_table(), 0)
         RunLog(self.path).close()  # a complete, empty run.mcap until the writer takes it over
         self._write_manifest()
-        try:
-            os.rename(self.path, final)  # atomic: two runs never share a folder
-        except OSError:
-            shutil.rmtree(self.path, ignore_errors=True)
-            raise RacelogError(f"run {self.run_id!r} already exists in {self.root}") from None
+        if not rename_into_place(self.path, final):  # two runs never share a folder
+            raise RacelogError(f"run {self.run_id!r} already exists in {self.root}")
         self.path = final
         self._start_writer()
 

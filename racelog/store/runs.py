@@ -8,6 +8,7 @@ import os
 import platform
 import re
 import secrets
+import shutil
 import socket
 import subprocess
 from datetime import UTC, datetime
@@ -83,9 +84,26 @@ def git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
+def temp_twin(path: Path) -> Path:
+    """A hidden name beside ``path`` that no other process uses, to write under before a
+    rename puts the file (or folder) in place."""
+    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(3)}.tmp")
+
+
+def rename_into_place(tmp: Path, final: Path) -> bool:
+    """Rename a folder built under ``tmp`` to ``final`` (atomic); if a folder of that name
+    is there, False and ``tmp`` removed."""
+    try:
+        os.rename(tmp, final)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        return False
+    return True
+
+
 def write_atomic(path: Path, data: bytes) -> None:
     """Write a file whole or not at all (a temporary name of this process, then a rename)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(3)}.tmp")
+    tmp = temp_twin(path)
     with open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()

@@ -18,6 +18,8 @@ from racelog.store.runs import (
     now_iso,
     pid_alive,
     read_manifest,
+    rename_into_place,
+    temp_twin,
     validate_name,
     versions,
     write_atomic,
@@ -104,14 +106,11 @@ class Study:
         study = cls(root, study_id, manifest, folder)
         # the folder appears whole, with its manifest, or not at all: a kill at any moment
         # leaves no folder that blocks the name without saying what it is
-        tmp = path.with_name(f".{study_id}.{os.getpid()}-{secrets.token_hex(3)}.tmp")
+        tmp = temp_twin(path)
         (tmp / "logs").mkdir(parents=True)
         write_atomic(tmp / MANIFESTS[folder], study.encoded())
-        try:
-            os.rename(tmp, path)  # fails if a folder of that name has appeared meanwhile
-        except OSError:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise RacelogError(_taken(path, prefix, MANIFESTS[folder])) from None
+        if not rename_into_place(tmp, path):  # a folder of that name appeared meanwhile
+            raise RacelogError(_taken(path, prefix, MANIFESTS[folder]))
         return study
 
     @classmethod

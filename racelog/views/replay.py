@@ -28,7 +28,7 @@ from racelog.errors import RacelogError
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, visited_cells
 from racelog.model.track import FREE, GOAL, START, WALL, Track
-from racelog.store.runs import find_run, read_manifest, run_track
+from racelog.store.runs import find_run, read_manifest, run_track, temp_twin
 from racelog.store.schema import EPISODE_OUTCOMES
 from racelog.views import rerun_columns as cols
 
@@ -448,7 +448,7 @@ def write_episode(path: Path, track: Track, ep: Episode) -> Path:
 
 def _write_episode(path: Path, track: Track, ep: Episode) -> None:
     rec = _new_recording()
-    tmp = _tmp_path(path)
+    tmp = temp_twin(path)
     rec.save(tmp)
     rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
     _log_map(rec, track)
@@ -551,7 +551,7 @@ def write_compare(
     around it. The expert's optimal path is the thin black line."""
     labels = labels or [ep.agent for ep in episodes]
     rec = _new_recording()
-    tmp = _tmp_path(path)
+    tmp = temp_twin(path)
     right = rrb.Vertical(
         rrb.TimeSeriesView(name="speed after each move", origin="/plots/speed"),
         rrb.TextDocumentView(name="traces", origin="/facts"),
@@ -611,7 +611,7 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
     if len(rows["index"]) == 0:
         raise RacelogError(f"run {', '.join(run_ids)} has no training metrics")
     rec = _new_recording()
-    tmp = _tmp_path(path)
+    tmp = temp_twin(path)
     metrics = set(rows["metric"].tolist())
     top = max(int(rows["index"].max()), 1)
     shown = {m for ms in TRAINING_PANELS.values() for m in ms} | {"learning_step"}
@@ -677,11 +677,6 @@ def _thinned(index: np.ndarray, value: np.ndarray) -> tuple[np.ndarray, np.ndarr
         return index, value
     keep = np.unique(np.append(np.arange(0, len(index), k), len(index) - 1))
     return index[keep], value[keep]
-
-
-def _tmp_path(path: Path) -> Path:
-    """A temporary name beside ``path`` that no other process uses."""
-    return path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:6]}.tmp")
 
 
 # --- what `racelog replay` does ----------------------------------------------------------

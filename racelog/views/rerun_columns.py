@@ -27,17 +27,18 @@ def descriptor(archetype: type, field: str):
 
 def vec2(points: np.ndarray, counts: np.ndarray | None = None) -> pa.ListArray:
     """Rows of 2-D vectors: one per row, or ``counts[i]`` in row i (back to back)."""
-    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1))
-    values = pa.FixedSizeListArray.from_arrays(flat, type=VEC2)
-    return _rows(values, len(points) if counts is None else counts)
+    return _rows(_points(points), len(points) if counts is None else counts)
 
 
 def strips2(points: np.ndarray, lengths: np.ndarray) -> pa.ListArray:
     """One line strip per row, of ``lengths[i]`` points, the points back to back."""
+    strips = pa.ListArray.from_arrays(_offsets(lengths), _points(points), type=STRIP2)
+    return _rows(strips, len(lengths))
+
+
+def _points(points: np.ndarray) -> pa.FixedSizeListArray:
     flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1))
-    values = pa.FixedSizeListArray.from_arrays(flat, type=VEC2)
-    offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
-    return _rows(pa.ListArray.from_arrays(offsets, values, type=STRIP2), len(lengths))
+    return pa.FixedSizeListArray.from_arrays(flat, type=VEC2)
 
 
 def floats(values, dtype: str = "float64") -> pa.ListArray:
@@ -56,11 +57,14 @@ def colors(rgb: list[tuple[int, ...]]) -> pa.ListArray:
 
 
 def _rows(values: pa.Array, counts: int | np.ndarray) -> pa.ListArray:
+    """Rows of ``counts[i]`` values each (one each if ``counts`` is a number of rows)."""
+    return pa.ListArray.from_arrays(_offsets(counts), values)
+
+
+def _offsets(counts: int | np.ndarray) -> pa.Array:
     if isinstance(counts, int):
-        offsets = np.arange(counts + 1, dtype=np.int32)
-    else:
-        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-    return pa.ListArray.from_arrays(pa.array(offsets), values)
+        return pa.array(np.arange(counts + 1, dtype=np.int32))
+    return pa.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32))
 
 
 def send(rec: rr.RecordingStream, entity: str, steps: np.ndarray, columns: dict) -> None:
