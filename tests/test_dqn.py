@@ -60,6 +60,43 @@ def test_training_is_recorded(tmp_path, mode):
     assert len(curve) == 150
 
 
+def test_exploring_starts_are_recorded_as_random_starts_and_not_judged(tmp_path):
+    """explore_starts=0.5 from the start line: about half the training episodes start on
+    random cells and are recorded as RS-D; `best`'s window (here holding every episode)
+    averages only the NS-D episodes' discounted returns."""
+    track = load_map("barto-small")
+    with Recorder(tmp_path, "dqn", {}, 0, track, name="t") as rec:
+        res = _train(0, rec, mode="NS-D", explore_starts=0.5, best_window=1000)
+    by = dict(
+        (r[0], r[1:])
+        for r in run_query(
+            "SELECT setting, count(*), avg(discounted_return), sum((outcome = 'goal')::int) "
+            "FROM episodes WHERE phase = 'train' GROUP BY setting",
+            tmp_path,
+        )[1]
+    )
+    assert set(by) == {"NS-D", "RS-D"} and by["NS-D"][0] + by["RS-D"][0] == 150
+    assert 50 <= by["RS-D"][0] <= 100
+    assert by["RS-D"][2] > 0 and res.goals == by["RS-D"][2] + by["NS-D"][2]
+    start_line = {tuple(c) for c in track.start_cells.tolist()}
+    starts = run_query(
+        "SELECT setting, start_x, start_y FROM episodes WHERE phase = 'train'", tmp_path
+    )[1]
+    assert all(((x, y) in start_line) == (s == "NS-D") for s, x, y in starts if s == "NS-D")
+    assert any((x, y) not in start_line for s, x, y in starts if s == "RS-D")
+    last = run_query(
+        "SELECT value FROM metrics WHERE metric = 'mean_return_100' ORDER BY index DESC LIMIT 1",
+        tmp_path,
+    )[1][0][0]
+    assert last == pytest.approx(by["NS-D"][1])
+    steps = run_query(
+        "SELECT s.setting = e.setting, count(*) FROM steps s JOIN episodes e "
+        "USING (phase, episode) GROUP BY 1",
+        tmp_path,
+    )[1]
+    assert steps == [(True, res.transitions)]
+
+
 def test_progress_reports_the_goal_rate_of_the_window():
     calls = []
     cfg = DQNConfig(mode="RS-D", seed=0, best_window=1000, **TINY)  # the window holds every episode
@@ -177,6 +214,7 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path, cli):
         (["record", "dqn", "--mode", "XX-N"], "unknown setting 'XX-N'"),
         (["record", "dqn", "--mode", "NS-ZV-N"], "unknown mode 'NS-ZV-N'"),
         (["record", "dqn", "--episodes", "-5"], "episodes must be positive"),
+        (["record", "dqn", "--set", "explore_starts=1"], "explore_starts must be in [0, 1)"),
         (["record", "dqn", "--map", "nowhere"], "nowhere: no such map"),
         (["eval", "--agent", "nobody"], "unknown agent 'nobody'"),
         (["eval", "--agent", "expert", "--settings", "NS-ZV-Q"], "unknown setting 'NS-ZV-Q'"),
@@ -316,14 +354,20 @@ def _weights(result):
     return [t.clone() for net in (result.final, result.best) for t in net.state_dict().values()]
 
 
-@pytest.mark.parametrize("mode, shaping", [("RS-N", "none"), ("NS-D", "value")])
-def test_a_restored_checkpoint_continues_to_the_uninterrupted_result(tmp_path, mode, shaping):
+@pytest.mark.parametrize(
+    "mode, shaping, explore", [("RS-N", "none", 0.0), ("NS-D", "value", 0.0), ("NS-N", "none", 0.5)]
+)
+def test_a_restored_checkpoint_continues_to_the_uninterrupted_result(
+    tmp_path, mode, shaping, explore
+):
     """Train straight through; train again, stop after the checkpoint at 60 episodes, and
     continue a fresh trainer from the file: the same networks, counters and `best`."""
     from racelog.learners import checkpoints
 
     torch.set_num_threads(1)
-    cfg = DQNConfig(mode=mode, seed=5, shaping=shaping, log_every=3, **TINY)
+    cfg = DQNConfig(
+        mode=mode, seed=5, shaping=shaping, explore_starts=explore, log_every=3, **TINY
+    )
     track = load_map("barto-small")
     straight = DQNTrainer(track, cfg).train()
     saver = checkpoints.Checkpoints(tmp_path, every=60)

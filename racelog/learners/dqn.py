@@ -90,6 +90,11 @@ class DQNConfig:
         "none", "potential-based shaping from the exact oracle: none, distance, value, goal_prob"
     )
     shaping_scale: float = setting(1.0, "factor of the shaping potential")
+    explore_starts: float = setting(
+        0.0,
+        "share of training episodes started on a random cell of the map (exploring starts) "
+        "instead of the mode's start; `best` is judged on the others",
+    )
     noise_prob: float = setting(NOISE_PROB, "probability that the acceleration is not applied")
     speed_bound: int = setting(DEFAULT_SPEED_BOUND, "B of random-velocity starts")
     log_every: int = setting(100, "learning steps between logged learning signals (loss, Q)")
@@ -267,6 +272,7 @@ class TrainingLoop:
     episode: np.ndarray  # each slot's episode number
     steps: np.ndarray  # each slot's steps so far
     idle: np.ndarray  # each slot's consecutive steps at rest on one cell
+    explored: np.ndarray  # each slot's episode began at an exploring start
     train_return: np.ndarray  # each slot's undiscounted training reward so far
     active: np.ndarray  # slots still running (the budget is not spent)
     window: BestWindow
@@ -282,7 +288,17 @@ class TrainingLoop:
     seconds: float = 0.0  # training time before this process (resumed runs)
 
 
-SLOT_ARRAYS = ("states", "starts", "observed", "episode", "steps", "idle", "train_return", "active")
+SLOT_ARRAYS = (
+    "states",
+    "starts",
+    "observed",
+    "episode",
+    "steps",
+    "idle",
+    "explored",
+    "train_return",
+    "active",
+)
 LOOP_COUNTERS = ("eps", "launched", "done", "transitions", "pending", "goals", "best_episode")
 
 # Learning signals logged every ``log_every`` learning steps, of that step's batch.
@@ -297,6 +313,10 @@ class DQNTrainer:
     def __init__(self, track: Track, cfg: DQNConfig):
         self.track, self.cfg = track, cfg
         self.setting = parse_setting(cfg.mode, cfg.speed_bound, cfg.noise_prob)
+        # Exploring starts: RS with the mode's noise and zero velocity, as the RS modes.
+        self.explore_setting = parse_setting(
+            "RS-" + cfg.mode.split("-")[-1], cfg.speed_bound, cfg.noise_prob
+        )
         self.sim = simulator_for(track, cfg.speed_bound, cfg.noise_prob)
         self.features = FeatureTable(track)
         self.rng = np.random.default_rng(cfg.seed)
@@ -353,7 +373,7 @@ class DQNTrainer:
         """The loop before the first move: ``num_envs`` episodes from fresh starts."""
         cfg = self.cfg
         n_envs = min(cfg.num_envs, cfg.episodes)
-        states = self.setting.sample(self.track, n_envs, self.rng)
+        states, explored = self._starts(n_envs)
         return TrainingLoop(
             states=states,
             starts=states.copy(),
@@ -361,6 +381,7 @@ class DQNTrainer:
             episode=np.arange(n_envs),
             steps=np.zeros(n_envs, dtype=np.int64),
             idle=np.zeros(n_envs, dtype=np.int64),
+            explored=explored,
             train_return=np.zeros(n_envs),
             active=np.ones(n_envs, dtype=bool),
             window=BestWindow(cfg.best_window),
@@ -413,17 +434,18 @@ class DQNTrainer:
                     obs, actions, reward, loop.observed[idx], np.where(terminal, 0.0, cfg.gamma)
                 )
                 if recorder is not None:
-                    recorder.moves(
-                        "train",
-                        agent_name,
-                        cfg.mode,
-                        loop.episode[idx],
-                        loop.steps[idx],
-                        s,
-                        actions,
-                        applied,
-                        res,
-                    )
+                    for setting, rows in self._by_start(loop.explored[idx]):
+                        recorder.moves(
+                            "train",
+                            agent_name,
+                            setting,
+                            loop.episode[idx[rows]],
+                            loop.steps[idx[rows]],
+                            s[rows],
+                            actions[rows],
+                            applied[rows],
+                            res[rows],
+                        )
                 loop.states[idx] = nxt
                 loop.steps[idx] += 1
                 loop.transitions += len(idx)
@@ -484,31 +506,33 @@ class DQNTrainer:
         episode rows and metrics; the window's means after each."""
         cfg = self.cfg
         reached = outcome == GOAL_REACHED
+        judged = ~loop.explored[fin]  # episodes from the mode's own start
         loop.goals += int(np.count_nonzero(reached))
-        loop.recent_goals.extend(reached.tolist())
+        loop.recent_goals.extend(reached[judged].tolist())
         disc = discounted_return(reward_end, loop.steps[fin])
         if recorder is not None:
             starts = loop.starts[fin]
-            recorder.episodes(
-                "train",
-                agent_name,
-                cfg.mode,
-                episode=loop.episode[fin],
-                start_x=starts[:, 0],
-                start_y=starts[:, 1],
-                start_vx=starts[:, 2],
-                start_vy=starts[:, 3],
-                outcome=outcome,
-                steps=loop.steps[fin],
-                total_reward=reward_end,
-                discounted_return=disc,
-            )
+            for setting, rows in self._by_start(loop.explored[fin]):
+                recorder.episodes(
+                    "train",
+                    agent_name,
+                    setting,
+                    episode=loop.episode[fin[rows]],
+                    start_x=starts[rows, 0],
+                    start_y=starts[rows, 1],
+                    start_vx=starts[rows, 2],
+                    start_vy=starts[rows, 3],
+                    outcome=outcome[rows],
+                    steps=loop.steps[fin[rows]],
+                    total_reward=reward_end[rows],
+                    discounted_return=disc[rows],
+                )
         means, epsilons = [], []
-        for g in disc:  # in finishing order, as if sequential
+        for g, judge in zip(disc, judged, strict=True):  # in finishing order, as if sequential
             loop.done += 1
             loop.eps = max(loop.eps * cfg.eps_decay, cfg.eps_end)
             epsilons.append(loop.eps)
-            if loop.window.add(float(g)):
+            if judge and loop.window.add(float(g)):
                 loop.best_episode = loop.done
                 loop.best_state = copy.deepcopy(self.q.state_dict())
             means.append(loop.window.mean)
@@ -535,7 +559,7 @@ class DQNTrainer:
         k = min(len(fin), self.cfg.episodes - loop.launched)
         reuse, stop = fin[:k], fin[k:]
         if k:
-            fresh = self.setting.sample(self.track, k, self.rng)
+            fresh, loop.explored[reuse] = self._starts(k)
             loop.states[reuse], loop.starts[reuse] = fresh, fresh
             loop.observed[reuse] = self._observe(fresh)
             loop.episode[reuse] = loop.launched + np.arange(k)
@@ -543,6 +567,24 @@ class DQNTrainer:
             loop.idle[reuse] = 0
             loop.launched += k
         loop.active[stop] = False
+
+    def _starts(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` initial states and which of them are exploring starts (drawn only when
+        ``explore_starts`` is set, so runs without it draw the same numbers as before)."""
+        states = self.setting.sample(self.track, n, self.rng)
+        explored = np.zeros(n, dtype=bool)
+        if self.cfg.explore_starts > 0:
+            explored = self.rng.random(n) < self.cfg.explore_starts
+            states[explored] = self.explore_setting.sample(self.track, int(explored.sum()), self.rng)
+        return states, explored
+
+    def _by_start(self, explored: np.ndarray):
+        """(setting name, row mask) of the rows from the mode's starts and from exploring
+        starts: each group is recorded under the setting it was played in."""
+        if not explored.any():
+            return ((self.cfg.mode, slice(None)),)
+        name = self.explore_setting.name.replace("-ZV", "")
+        return ((self.cfg.mode, ~explored), (name, explored))
 
     # -- checkpoints -------------------------------------------------------------------------
     def state(self, loop: TrainingLoop) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -576,11 +618,13 @@ class DQNTrainer:
     def restore(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> TrainingLoop:
         """Put a checkpoint's state back (into a trainer made with the same config); the
         loop to pass to ``train``."""
-        if meta["config"] != self.cfg.as_dict():
+        saved = {**asdict(DQNConfig()), **meta["config"]}  # fields added since: defaults
+        if saved != self.cfg.as_dict():
             raise ValueError("the checkpoint was written with another DQN config")
         loop = self.start()  # shapes and the window's size; every value is overwritten
         for name in SLOT_ARRAYS:
-            setattr(loop, name, arrays[name].copy())
+            if name in arrays:  # "explored" is absent from older checkpoints: all False
+                setattr(loop, name, arrays[name].copy())
         for name in LOOP_COUNTERS:
             setattr(loop, name, meta[name])
         loop.seconds = meta["seconds"]

@@ -107,6 +107,10 @@ class StepBatch:
     states: np.ndarray
     outcome: np.ndarray
 
+    def __getitem__(self, rows) -> StepBatch:
+        """The moves of some cars (a mask, indices or a slice)."""
+        return StepBatch(self.states[rows], self.outcome[rows])
+
     @property
     def x(self) -> np.ndarray:
         return self.states[:, 0]
