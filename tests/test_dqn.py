@@ -365,9 +365,7 @@ def test_a_restored_checkpoint_continues_to_the_uninterrupted_result(
     from racelog.learners import checkpoints
 
     torch.set_num_threads(1)
-    cfg = DQNConfig(
-        mode=mode, seed=5, shaping=shaping, explore_starts=explore, log_every=3, **TINY
-    )
+    cfg = DQNConfig(mode=mode, seed=5, shaping=shaping, explore_starts=explore, log_every=3, **TINY)
     track = load_map("barto-small")
     straight = DQNTrainer(track, cfg).train()
     saver = checkpoints.Checkpoints(tmp_path, every=60)

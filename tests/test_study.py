@@ -63,8 +63,9 @@ def test_every_job_recorded_a_finished_run(smoke):
     m = study.manifest
     assert m["status"] == "finished" and m["config"]["scale"] == "smoke"
     jobs = m["jobs"]
-    # 6 data sets, 4 DQN modes, 4 imitation learners x 6 data sets, validation, evaluation
-    assert len(jobs) == 6 + 4 + 24 + 2
+    # 6 data sets, 4 DQN modes, 2 NS modes with exploring starts, 4 imitation learners x 6
+    # data sets, validation, evaluation
+    assert len(jobs) == 6 + 4 + 2 + 24 + 2
     assert all(j["status"] == "finished" for j in jobs.values())
     for j in jobs.values():
         if j["run_id"]:
@@ -74,6 +75,13 @@ def test_every_job_recorded_a_finished_run(smoke):
             assert Path(j["output"]).is_file()
     dqn = json.loads((root / "s-dqn-RS-N" / "run.json").read_text())
     assert dqn["counts"]["episodes"] == SMOKE.dqn_episodes
+    for mode in ("NS-D", "NS-N"):
+        paper = json.loads((root / f"s-dqn-{mode}" / "run.json").read_text())["config"]["dqn"]
+        x = json.loads((root / f"s-dqnx-{mode}" / "run.json").read_text())["config"]["dqn"]
+        assert paper["explore_starts"] == 0 and x["explore_starts"] == 0.5
+        assert {k: v for k, v in x.items() if k != "explore_starts"} == {
+            k: v for k, v in paper.items() if k != "explore_starts"
+        }
 
 
 def test_final_evaluation_covers_every_method_and_setting(smoke):
@@ -103,7 +111,8 @@ def test_picks_are_the_best_candidates_on_validation(smoke):
     for (a, _s), r in rates.items():
         mean.setdefault(a, []).append(r)
     mean = {a: float(np.mean(v)) for a, v in mean.items()}
-    assert len(mean) == 4 * 2 + 4 * 6  # DQN best+final per mode, each imitation run's best
+    # DQN best+final per mode and per NS mode with exploring starts, each imitation run's best
+    assert len(mean) == 4 * 2 + 2 * 2 + 4 * 6
     for method, pick in study.manifest["picks"].items():
         mine = {a: v for a, v in mean.items() if a.split(".")[0] == method}
         assert pick["validation_goal_rate"] == pytest.approx(max(mine.values()))
@@ -118,7 +127,7 @@ def test_report_numbers_are_the_queries_numbers(smoke):
     cols, rows = run_query("success_rate", root, [study.manifest["eval_run"]])
     from_sql = {(r[cols.index("agent")], r[cols.index("setting")]): r for r in rows}
     independent = _goal_rates(root, study.manifest["eval_run"])
-    assert len(report["success"]) == len(from_sql) == 7 * 6
+    assert len(report["success"]) == len(from_sql) == 8 * 6
     md = (out / "report.md").read_text()
     for row in report["success"]:
         key = (row["agent"], row["setting"])
@@ -142,7 +151,7 @@ def test_findings_follow_from_the_numbers(smoke):
     report = json.loads((out / "report.json").read_text())
     rates = _goal_rates(root, study.manifest["eval_run"])
     by_claim = {f["claim"]: f["verdict"] for f in report["findings"]}
-    assert len(by_claim) == 6
+    assert len(by_claim) == 7
     others = [a for a in LEARNERS if a != "dqn"]
     wins = sum(all(rates["dqn", s] >= rates[a, s] for a in others) for s in EVAL_SETTINGS)
     verdict = by_claim["DQN reaches the goal most often of the learned agents in every setting"]
@@ -150,6 +159,10 @@ def test_findings_follow_from_the_numbers(smoke):
     assert verdict.startswith(expected)
     g, h = rates["dqn", "NS-ZV-N"], rates["dagger", "NS-ZV-N"]
     ratio_claim = "DQN reaches the goal more than 1.5 times as often as DAgger in NS-ZV-N"
+    wanted = "confirmed" if g > 0 and (h == 0 or g / h > 1.5) else "not confirmed"
+    assert by_claim[ratio_claim] == wanted
+    g = rates["dqnx", "NS-ZV-N"]
+    ratio_claim = ratio_claim.replace("DQN", "DQN trained from the start line")
     wanted = "confirmed" if g > 0 and (h == 0 or g / h > 1.5) else "not confirmed"
     assert by_claim[ratio_claim] == wanted
 

@@ -34,8 +34,12 @@ from racelog.store.runs import now_iso
 from racelog.store.studies import Study
 
 DQN_MODES = ("NS-D", "NS-N", "RS-D", "RS-N")
+# "dqnx": DQN from the start line with exploring starts (DQNConfig.explore_starts), beside
+# the paper's DQN, whose NS runs learn to stand still on barto-big.
+EXPLORE_MODES = ("NS-D", "NS-N")
+EXPLORE_STARTS = 0.5
 IMITATION = ("lr", "lda", "mlp", "dagger")
-METHODS = ("dqn", *IMITATION)
+METHODS = ("dqn", "dqnx", *IMITATION)
 
 
 @dataclass(frozen=True)
@@ -172,7 +176,8 @@ class Job:
 
 
 def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
-    """Data sets, DQN in the four modes, and the imitation learners on the six data sets."""
+    """Data sets, DQN in the four modes (and from the start line with exploring starts),
+    and the imitation learners on the six data sets."""
     b = cfg.budgets()
     root = str(Path(cfg.root).resolve())
     common = {"map": cfg.map, "seed": cfg.seed, "root": root}
@@ -183,14 +188,16 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
         out = str(default_path(Path(root), track, recipe, b.dataset_size, cfg.seed))
         kwargs = {"recipe": recipe, "size": b.dataset_size, "out": out, **common}
         jobs.append(Job(f"dataset-{recipe}", "make_dataset", kwargs, output=out, cost=0.5))
-    for mode in DQN_MODES:
-        run_id = f"{study_id}-dqn-{mode}"
+    dqn_runs = [("dqn", mode, None) for mode in DQN_MODES]
+    dqn_runs += [("dqnx", mode, {"dqn.explore_starts": EXPLORE_STARTS}) for mode in EXPLORE_MODES]
+    for method, mode, extra in dqn_runs:
+        run_id = f"{study_id}-{method}-{mode}"
         kwargs = {"mode": mode, "episodes": b.dqn_episodes, "eval_episodes": 0, "name": run_id}
-        kwargs["config"] = cfg.settings_for(("dqn", "eval"))
-        # from NS starts the agent learns to stand still and episodes run to the cap
-        cost = 40.0 if mode.startswith("NS") else 15.0
+        kwargs["config"] = {**(extra or {}), **(cfg.settings_for(("dqn", "eval")) or {})} or None
+        # from NS starts the paper's agent learns to stand still and episodes run to the cap
+        cost = 40.0 if method == "dqn" and mode.startswith("NS") else 15.0
         kwargs |= common | tagged | quiet
-        jobs.append(Job(f"dqn-{mode}", "record_dqn", kwargs, run_id, cost=cost))
+        jobs.append(Job(f"{method}-{mode}", "record_dqn", kwargs, run_id, cost=cost))
     for learner in IMITATION:
         for recipe in RECIPES:
             run_id = f"{study_id}-{learner}-{recipe}"
@@ -218,7 +225,7 @@ def candidates(jobs: list[Job]) -> dict[str, str]:
     """Validation label -> agent spec: DQN's best and final of each mode, each run's best."""
     out = {}
     for job in jobs:
-        if job.name.startswith("dqn-"):
+        if job.function == "record_dqn":
             for agent in ("best", "final"):
                 out[f"{job.name.replace('-', '.', 1)}.{agent}"] = f"{job.run_id}:{agent}"
         elif job.run_id:

@@ -434,11 +434,11 @@ class DQNTrainer:
                     obs, actions, reward, loop.observed[idx], np.where(terminal, 0.0, cfg.gamma)
                 )
                 if recorder is not None:
-                    for setting, rows in self._by_start(loop.explored[idx]):
+                    for played, rows in self._by_start(loop.explored[idx]):
                         recorder.moves(
                             "train",
                             agent_name,
-                            setting,
+                            played,
                             loop.episode[idx[rows]],
                             loop.steps[idx[rows]],
                             s[rows],
@@ -512,11 +512,11 @@ class DQNTrainer:
         disc = discounted_return(reward_end, loop.steps[fin])
         if recorder is not None:
             starts = loop.starts[fin]
-            for setting, rows in self._by_start(loop.explored[fin]):
+            for played, rows in self._by_start(loop.explored[fin]):
                 recorder.episodes(
                     "train",
                     agent_name,
-                    setting,
+                    played,
                     episode=loop.episode[fin[rows]],
                     start_x=starts[rows, 0],
                     start_y=starts[rows, 1],
@@ -575,7 +575,9 @@ class DQNTrainer:
         explored = np.zeros(n, dtype=bool)
         if self.cfg.explore_starts > 0:
             explored = self.rng.random(n) < self.cfg.explore_starts
-            states[explored] = self.explore_setting.sample(self.track, int(explored.sum()), self.rng)
+            states[explored] = self.explore_setting.sample(
+                self.track, int(explored.sum()), self.rng
+            )
         return states, explored
 
     def _by_start(self, explored: np.ndarray):

@@ -19,11 +19,12 @@ from racelog.store.queries import run_query
 from racelog.store.studies import Study
 from racelog.views.report.paired import paired_goals
 
-ORDER = ("dqn", "dagger", "mlp", "lr", "lda", "expert", "optimal")
-LEARNERS = ("dqn", "dagger", "mlp", "lr", "lda")
+ORDER = ("dqn", "dqnx", "dagger", "mlp", "lr", "lda", "expert", "optimal")
+LEARNERS = ("dqn", "dagger", "mlp", "lr", "lda")  # the paper's; its findings are about these
 PASSIVE = ("mlp", "lr", "lda")
 LABELS = {
     "dqn": "DQN (deep RL)",
+    "dqnx": "DQN, NS modes with exploring starts",
     "dagger": "DAgger (active IL)",
     "mlp": "MLP (passive IL)",
     "lr": "LR (passive IL)",
@@ -33,6 +34,7 @@ LABELS = {
 }
 COLORS = {
     "dqn": "#1f77b4",
+    "dqnx": "#17becf",
     "dagger": "#ff7f0e",
     "mlp": "#2ca02c",
     "lr": "#d62728",
@@ -62,7 +64,7 @@ class ReportData:
     action_quality: list[dict] = field(default_factory=list)
     start_cells: list[dict] = field(default_factory=list)
     traces: list[dict] = field(default_factory=list)
-    training_curve: dict[str, list[dict]] = field(default_factory=dict)
+    training_curve: dict[str, list[dict]] = field(default_factory=dict)  # by job: dqn-NS-D
     ceiling: list[dict] = field(default_factory=list)
     paired: list[dict] = field(default_factory=list)  # McNemar on paired episodes
     findings: list[dict] = field(default_factory=list)
@@ -105,17 +107,19 @@ def collect(root: Path, study: Study) -> ReportData:
     data.start_cells = query("start_cells", root, run)
     data.traces = query("traces", root, run)
     for name, job in sorted(m["jobs"].items()):
-        if name.startswith("dqn-") and job.get("run_id"):
-            data.training_curve[name[4:]] = query("training_curve", root, [job["run_id"]])
+        if name.startswith(("dqn-", "dqnx-")) and job.get("run_id"):
+            data.training_curve[name] = query("training_curve", root, [job["run_id"]])
     data.ceiling = ceiling(root, study, data)
     data.paired = paired(root, m["eval_run"], data.agents())
     return data
 
 
 def paired(root: Path, eval_run: str, agents: list[str]) -> list[dict]:
-    """DQN against each other learner and DAgger against passive imitation, episode by
-    episode (McNemar's exact test on the episodes only one of the two finishes)."""
-    pairs = [("dqn", a) for a in LEARNERS if a != "dqn"] + [("dagger", a) for a in PASSIVE]
+    """DQN against each other learner, DQN with exploring starts against DQN and DAgger,
+    and DAgger against passive imitation, episode by episode (McNemar's exact test on the
+    episodes only one of the two finishes)."""
+    pairs = [("dqn", a) for a in LEARNERS if a != "dqn"]
+    pairs += [("dqnx", "dqn"), ("dqnx", "dagger")] + [("dagger", a) for a in PASSIVE]
     have = set(agents)
     return [r for a, b in pairs if {a, b} <= have for r in paired_goals(root, eval_run, a, b)]
 

@@ -187,27 +187,23 @@ def fig_traces(d: ReportData, track: Track, path: Path) -> None:
 
 def fig_training(d: ReportData, path: Path) -> None:
     plt = _plt()
-    modes = [m for m in ("RS-N", "NS-D", "RS-D", "NS-N") if m in d.training_curve]
+    modes = [m for m in ("RS-N", "NS-D", "RS-D", "NS-N") if f"dqn-{m}" in d.training_curve]
     fig, axes = plt.subplots(2, 2, figsize=(13, 8), squeeze=False)
     for ax, mode in zip(axes.flat, modes, strict=False):
-        rows = d.training_curve[mode]
-        ep = np.array([r["episode"] for r in rows])
-        ax.plot(
-            ep,
-            [r["mean_reward_100"] for r in rows],
-            color=COLORS["dqn"],
-            lw=1,
-            label="mean reward, last 100 episodes",
-        )
         ax2 = ax.twinx()
-        ax2.plot(
-            ep,
-            [r["goal_rate_100"] for r in rows],
-            color="#2ca02c",
-            lw=0.8,
-            alpha=0.7,
-            label="goal rate, last 100 episodes",
-        )
+        for method, what in (("dqn", ""), ("dqnx", ", exploring starts")):
+            # episodes from exploring starts (an RS setting) are not the mode's curve
+            rows = [r for r in d.training_curve.get(f"{method}-{mode}", []) if r["setting"] == mode]
+            if not rows:
+                continue
+            ep = np.array([r["episode"] for r in rows])
+            reward = [r["mean_reward_100"] for r in rows]
+            label = f"mean reward, last 100 episodes{what}"
+            ax.plot(ep, reward, color=COLORS[method], lw=1, label=label)
+            goal = [r["goal_rate_100"] for r in rows]
+            label = f"goal rate, last 100 episodes{what}"
+            ax2.plot(ep, goal, color="#2ca02c" if method == "dqn" else "#bcbd22", lw=0.8,
+                     alpha=0.7, label=label)  # fmt: skip
         ax2.set_ylim(0, 1)
         ax.set_title(
             f"DQN training mode {mode}"
@@ -217,17 +213,11 @@ def fig_training(d: ReportData, path: Path) -> None:
         ax.set_ylabel("reward (+100 goal, -50 crash)")
         ax2.set_ylabel("goal rate")
         ax.set_ylim(-55, 105)
-        if mode == modes[0]:
-            ax.legend(
-                *[
-                    sum(z, [])
-                    for z in zip(
-                        ax.get_legend_handles_labels(), ax2.get_legend_handles_labels(), strict=True
-                    )
-                ],
-                fontsize=8,
-                loc="lower right",
+        if ax.get_lines() and (mode == modes[0] or mode.startswith("NS")):
+            pairs = zip(
+                ax.get_legend_handles_labels(), ax2.get_legend_handles_labels(), strict=True
             )
+            ax.legend(*[sum(z, []) for z in pairs], fontsize=8, loc="lower right")
     for ax in axes.flat[len(modes) :]:
         ax.axis("off")
     fig.tight_layout()

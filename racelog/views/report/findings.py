@@ -80,17 +80,19 @@ def findings(d: ReportData) -> list[dict]:
                 "DQN reaches the goal most often of the learned agents in every setting",
             )
         )
-    if {"dqn", "dagger"} <= agents and "NS-ZV-N" in settings:
-        g = d.value("success", "dqn", "NS-ZV-N", "goal_rate")
-        h = d.value("success", "dagger", "NS-ZV-N", "goal_rate")
-        ratio = g / h if h > 0 else math.inf
-        out.append(
-            {
-                "claim": "DQN reaches the goal more than 1.5 times as often as DAgger in NS-ZV-N",
-                "evidence": f"DQN {g:.4f}, DAgger {h:.4f}: ratio {ratio:.2f}",
-                "verdict": _verdict(int(g > 0 and ratio > 1.5), 1),
-            }
-        )
+    for dqn, who in (("dqn", "DQN"), ("dqnx", "DQN trained from the start line")):
+        if {dqn, "dagger"} <= agents and "NS-ZV-N" in settings:
+            g = d.value("success", dqn, "NS-ZV-N", "goal_rate")
+            h = d.value("success", "dagger", "NS-ZV-N", "goal_rate")
+            ratio = g / h if h > 0 else math.inf
+            out.append(
+                {
+                    "claim": f"{who} reaches the goal more than 1.5 times as often as DAgger "
+                    "in NS-ZV-N",
+                    "evidence": f"{who} {g:.4f}, DAgger {h:.4f}: ratio {ratio:.2f}",
+                    "verdict": _verdict(int(g > 0 and ratio > 1.5), 1),
+                }
+            )
     passive = [a for a in PASSIVE if a in agents]
     if "dagger" in agents and passive:
         out.append(

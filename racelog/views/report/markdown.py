@@ -139,7 +139,9 @@ def markdown(d: ReportData, root: Path) -> str:
         "",
         f"![{FIGURES['fig5_training.png']}](fig5_training.png)",
         "",
-        "Query `training_curve` over the four DQN runs (mean over the last 100 training episodes).",
+        "Query `training_curve` over the DQN runs (mean over the last 100 training episodes "
+        "started as the mode starts); in the NS panels the runs with exploring starts "
+        "(`explore_starts`) beside the paper's.",
         "",
         "## 6. Where agents lose: goal rate by start cell",
         "",
