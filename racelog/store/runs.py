@@ -3,6 +3,8 @@ finding and listing the runs of a recordings root."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import platform
@@ -99,6 +101,18 @@ def rename_into_place(tmp: Path, final: Path) -> bool:
         shutil.rmtree(tmp, ignore_errors=True)
         return False
     return True
+
+
+@contextlib.contextmanager
+def folder_lock(folder: Path):
+    """An exclusive advisory lock on a folder (flock on its descriptor: nothing to clean
+    up, released when the process dies), for renames that must happen together."""
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def write_atomic(path: Path, data: bytes) -> None:

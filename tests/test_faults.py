@@ -1,0 +1,132 @@
+"""Faults from outside: a read-only recordings root and writers that race each other.
+
+(Kills, a full disk and damaged files are tested beside the code they hit: test_dqn,
+test_study, test_recording, test_runs, test_queries.)"""
+
+import json
+import os
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from conftest import RACELOG
+
+from racelog.learners import datasets
+from racelog.model.track import load_map
+from racelog.store.queries import run_query
+
+EVAL = ["eval", "--agent", "expert", "--episodes", "200", "--map", "barto-small"]
+
+
+def _one_line_error(p: subprocess.CompletedProcess, *words: str) -> None:
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+    (line,) = [x for x in p.stderr.splitlines() if x.startswith("racelog: error:")]
+    assert all(w in line for w in words), line
+
+
+@pytest.fixture
+def read_only_root(tmp_path):
+    """A root holding one recorded run, then remounted read-only (root can write through
+    permission bits, not through a read-only mount)."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    root = tmp_path / "ro"
+    root.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(root)]).returncode:
+        pytest.skip("this machine does not let root mount a tmpfs")
+    try:
+        done = subprocess.run([*RACELOG, *EVAL, "--root", root, "--name", "base"], text=True,
+                              capture_output=True)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        subprocess.run(["mount", "-o", "remount,ro", str(root)], check=True)
+        yield root
+    finally:
+        subprocess.run(["umount", "-l", str(root)])
+
+
+def test_read_commands_work_on_a_read_only_root_and_writes_fail_in_one_line(
+    read_only_root, tmp_path, cli
+):
+    root = read_only_root
+    before = sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+    runs = cli("runs", "--root", root)
+    assert runs.returncode == 0 and "base" in runs.stdout and "finished" in runs.stdout
+    rates = cli("query", "success_rate", "--root", root, "--run", "base")
+    assert rates.returncode == 0 and "NS-ZV-D" in rates.stdout
+    assert cli("show", "base", "--root", root).returncode == 0
+    out = tmp_path / "replays"
+    replay = cli("replay", "base", "--root", root, "--limit", "2", "--out", out)
+    assert replay.returncode == 0 and len(list(out.glob("*.rrd"))) == 2
+    for args in (
+        [*EVAL, "--root", root, "--name", "two"],
+        ["record", "dqn", "--map", "barto-small", "--episodes", "20", "--root", root],
+        ["dataset", "NS-ZV-T", "--size", "100", "--map", "barto-small", "--root", root],
+    ):
+        _one_line_error(cli(*args), "Read-only file system")
+    assert sorted(str(p.relative_to(root)) for p in root.rglob("*")) == before
+
+
+def test_two_runs_of_one_name_at_once_one_wins_whole(tmp_path):
+    """Both processes start; one records the run, the other refuses in one line."""
+    args = [*RACELOG, *EVAL, "--root", tmp_path, "--name", "same"]
+    procs = [subprocess.Popen(args, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    ends = [(p.wait(timeout=120), p.stderr.read()) for p in procs]
+    assert sorted(code for code, _ in ends) == [0, 2], ends
+    loser = next(err for code, err in ends if code == 2)
+    assert "Traceback" not in loser and "run 'same' already exists" in loser
+    manifest = json.loads((tmp_path / "same" / "run.json").read_text())
+    assert manifest["status"] == "finished"
+    n = run_query("SELECT count(*) FROM episodes", tmp_path, ["same"])[1][0][0]
+    assert n == 6 * 200 == manifest["counts"]["episodes"]  # the expert in six settings
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_two_data_sets_racing_for_one_file_leave_one_writers_pair(tmp_path):
+    """Seeds 1 and 2 written to one name at once, three times: the file is whole and is
+    the data set its sidecar describes (the seed's own table, made apart beforehand)."""
+    track = load_map("barto-small")
+    alone = {}
+    for seed in (1, 2):
+        path = datasets.default_path(tmp_path / "apart", track, "NS-ZV-T", 3000, seed)
+        datasets.make(track, datasets.parse_recipe("NS-ZV-T"), 3000, seed, path)
+        alone[seed] = pq.read_table(path)
+    assert not alone[1].equals(alone[2])
+    out = tmp_path / "same.parquet"
+    args = [*RACELOG, "dataset", "NS-ZV-T", "--size", "3000", "--map", "barto-small",
+            "--root", tmp_path, "--out", out]  # fmt: skip
+    for _ in range(3):
+        procs = [
+            subprocess.Popen([*args, "--seed", seed], stderr=subprocess.PIPE, text=True)
+            for seed in ("1", "2")
+        ]
+        ends = [(p.wait(timeout=120), p.stderr.read()) for p in procs]
+        assert all(code == 0 and "Traceback" not in err for code, err in ends), ends
+        seed = json.loads(datasets.sidecar(out).read_text())["seed"]
+        assert pq.read_table(out).equals(alone[seed])
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_a_data_set_writer_that_stalls_between_its_renames_keeps_its_pair(tmp_path, monkeypatch):
+    """The interleaving that mixed two writers' files: writer 1 stalls after its sidecar
+    while writer 2 writes both of its files; then writer 1 finishes. The pair on disk must
+    be one writer's (writer 2 waits for the folder's lock)."""
+    real = datasets.write_atomic
+
+    def stalling(path, data):
+        real(path, data)
+        if b'"seed": 1' in data:
+            time.sleep(0.5)
+
+    monkeypatch.setattr(datasets, "write_atomic", stalling)
+    out = tmp_path / "same.parquet"
+    tables = {s: {"x": np.full(10, s, dtype=np.float32)} for s in (1, 2)}
+    one = threading.Thread(target=datasets.write, args=(out, tables[1], {"seed": 1}))
+    one.start()
+    time.sleep(0.1)
+    datasets.write(out, tables[2], {"seed": 2})
+    one.join()
+    seed = json.loads(datasets.sidecar(out).read_text())["seed"]
+    assert pq.read_table(out).column("x").to_pylist() == [float(seed)] * 10
