@@ -545,7 +545,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--mode",
         help="training mode RS-N, RS-D, NS-D, NS-N (RS-N, random starts: learns the map in "
         "minutes); the paper trains all four; from the start line (NS) on barto-big the "
-        "paper's reward never meets the goal and the agent learns to stand still",
+        "paper's setup never meets the goal and the agent learns to stand still, while "
+        "--set explore_starts=0.5 (half the training episodes start on random cells) "
+        "learns",
     )
     p.add_argument("--episodes", type=int, help="training episodes (100000)")
     p.add_argument("--num-envs", type=int, help="episodes stepped together (32)")

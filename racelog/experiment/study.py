@@ -633,6 +633,13 @@ def study(
     try:
         with bar:
             run_study(st, runner, report)
+    except OSError as exc:  # a full or read-only disk under the study's own files
+        runner.close(cancel=True)
+        where = exc.filename or st.dir
+        raise RacelogError(
+            f"study {st.study_id}: {exc.strerror or exc} writing {where}; the finished jobs "
+            f"are kept: free space and continue with --resume {st.study_id}"
+        ) from None
     except BaseException:
         runner.close(cancel=True)
         raise

@@ -152,6 +152,9 @@ def write(path: Path, cols: dict[str, np.ndarray], meta: dict) -> Path:
         with folder_lock(path.parent):
             write_atomic(sidecar(path), side)
             tmp.replace(path)
+    except OSError as exc:  # pyarrow's errors name no file
+        reason = str(exc).rpartition("] ")[2]  # "Error writing ... [errno 28] No space left"
+        raise RacelogError(f"cannot write the data set {path}: {reason}") from None
     finally:
         tmp.unlink(missing_ok=True)
     return path

@@ -449,13 +449,19 @@ def write_episode(path: Path, track: Track, ep: Episode) -> Path:
 def _write_episode(path: Path, track: Track, ep: Episode) -> None:
     rec = _new_recording()
     tmp = temp_twin(path)
-    rec.save(tmp)
-    rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
-    _log_map(rec, track)
-    rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
-    _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
-    rec.disconnect()
-    tmp.replace(path)
+    try:
+        rec.save(tmp)
+        rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
+        _log_map(rec, track)
+        rec.log(
+            "facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True
+        )
+        _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
+        rec.disconnect()
+        tmp.replace(path)
+    except (OSError, RuntimeError) as exc:  # rerun's sink reports a full disk as RuntimeError
+        tmp.unlink(missing_ok=True)
+        raise RacelogError(f"cannot write the replay {path}: {str(exc).splitlines()[0]}") from None
 
 
 def release_recordings() -> None:
