@@ -130,3 +130,31 @@ def test_a_data_set_writer_that_stalls_between_its_renames_keeps_its_pair(tmp_pa
     one.join()
     seed = json.loads(datasets.sidecar(out).read_text())["seed"]
     assert pq.read_table(out).column("x").to_pylist() == [float(seed)] * 10
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MB tmpfs (root only)."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)]).returncode:
+        pytest.skip("this machine does not let root mount a tmpfs")
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", "-l", str(disk)])
+
+
+def test_a_full_disk_under_a_data_set_or_replays_is_one_line_naming_the_file(
+    small_disk, tmp_path, cli
+):
+    big = cli("dataset", "RS-RV", "--size", "100000", "--root", small_disk)
+    _one_line_error(big, "cannot write the data set", str(small_disk), "No space left on device")
+    assert [p.name for p in (small_disk / "datasets").iterdir()] == []  # no partial file
+    assert cli(*EVAL, "--root", tmp_path, "--name", "src").returncode == 0
+    out = small_disk / "replays"
+    p = cli("replay", "src", "--root", tmp_path, "--limit", "200", "--out", out)
+    _one_line_error(p, "cannot write the replay", str(out), "No space left on device")
+    assert not [f for f in out.iterdir() if f.name.startswith(".")]  # no temporary left
