@@ -11,6 +11,7 @@ from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.model.physics import step_single
 from racelog.model.track import GOAL, WALL, load_map
+from racelog.store.queries import run_query
 from racelog.store.recorder import Recorder
 
 RERUN = Path(sys.executable).with_name("rerun")
@@ -73,6 +74,21 @@ def test_episode_replay_matches_recorded_episode(run, tmp_path, cli):
     track = load_map("barto-big")
     assert track.cell(int(cx), int(cy)) == WALL  # the marker sits on the wall it hit
     assert car["Points2D:positions"][-1] == [[cx, cy]]  # the trail ends there too
+    # arrows at each step, from the car: velocity, chosen and applied acceleration (the
+    # steps table read on its own); after the last move the velocity only
+    (arrows,) = chunks[f"{base}/arrows"]
+    steps = run_query(
+        "SELECT vx, vy, ax, ay, applied_ax, applied_ay, next_vx, next_vy FROM steps "
+        f"WHERE agent = 'expert' AND setting = 'NS-ZV-N' AND episode = {i} ORDER BY step",
+        root,
+    )[1]
+    n = len(steps)
+    assert arrows["step"] == list(range(n + 1))
+    for k, (vx, vy, ax, ay, bx, by, _, _) in enumerate(steps):
+        assert arrows["Arrows2D:vectors"][k] == [[vx, vy], [ax, ay], [bx, by]]
+        assert arrows["Arrows2D:origins"][k] == car["Points2D:positions"][k] * 3
+    assert arrows["Arrows2D:vectors"][n] == [[steps[-1][6], steps[-1][7]]]
+    assert len({c for row in arrows["Arrows2D:colors"][:n] for c in row}) == 3
 
 
 def test_goal_marker_sits_on_a_goal_cell_and_trail_follows_model(run, tmp_path, cli):

@@ -313,9 +313,9 @@ def _log_episode(
     c = ep.cols
     n = len(c["x"])
     pos = ep.positions(track)  # n + 1 rows
-    moves, decisions = np.arange(1, n + 1), np.arange(n)
+    moves = np.arange(1, n + 1)
     color = tuple(int(v) for v in color)
-    P, A = rr.Points2D, rr.Arrows2D
+    P = rr.Points2D
     if path:
         faint = color + (90,)
         rec.log(f"{base}/path", rr.LineStrips2D([pos], colors=[faint], radii=[0.04]), static=True)
@@ -335,20 +335,7 @@ def _log_episode(
     cols.log_static(rec, f"{base}/visited", _style("points", (250, 200, 0), 0.2))
     visited = {cols.descriptor(P, "positions"): cols.vec2(cells, counts)}
     cols.send(rec, f"{base}/visited", moves, visited)
-    start = np.stack([c["x"], c["y"]], axis=1)
-    arrows = [
-        ("velocity", moves, pos[1:], ("next_vx", "next_vy"), (30, 30, 200)),
-        ("chosen_acceleration", decisions, start, ("ax", "ay"), (0, 160, 220)),
-        ("applied_acceleration", decisions, start, ("applied_ax", "applied_ay"), (230, 60, 0)),
-    ]
-    for name, steps, origins, (kx, ky), col in arrows:
-        cols.log_static(rec, f"{base}/{name}", _style("arrows", col))
-        vectors = np.stack([c[kx], c[ky]], axis=1)
-        arrays = {
-            cols.descriptor(A, "origins"): cols.vec2(origins),
-            cols.descriptor(A, "vectors"): cols.vec2(vectors),
-        }
-        cols.send(rec, f"{base}/{name}", steps, arrays)
+    _log_arrows(rec, ep, f"{base}/arrows", pos)
     if ep.outcome in ("goal", "crash"):
         marker = (40, 200, 60) if ep.outcome == "goal" else (220, 20, 20)
         arrays = {
@@ -361,15 +348,42 @@ def _log_episode(
     _log_step_plots(rec, ep, moves)
 
 
+ARROW_COLORS = [(30, 30, 200), (0, 160, 220), (230, 60, 0)]  # velocity, chosen, applied
+
+
+def _log_arrows(rec: rr.RecordingStream, ep: Episode, path: str, pos: np.ndarray) -> None:
+    """At each step, from the car's position: its velocity, and the chosen and the applied
+    acceleration of the decision taken there (none after the last move); one entity with a
+    colour per arrow, so one chunk."""
+    c = ep.cols
+    n = len(c["x"])
+    velocity = np.empty((n + 1, 2), dtype=np.float32)
+    velocity[0] = c["vx"][0], c["vy"][0]
+    velocity[1:, 0], velocity[1:, 1] = c["next_vx"], c["next_vy"]
+    chosen = np.stack([c["ax"], c["ay"]], axis=1)
+    applied = np.stack([c["applied_ax"], c["applied_ay"]], axis=1)
+    vectors = np.concatenate([np.stack([velocity[:n], chosen, applied], 1).reshape(-1, 2),
+                              velocity[n:]])  # fmt: skip
+    origins = np.concatenate([np.repeat(pos[:n], 3, axis=0), pos[n:]])
+    counts = np.full(n + 1, 3)
+    counts[n] = 1
+    arrays = {
+        cols.descriptor(rr.Arrows2D, "origins"): cols.vec2(origins, counts),
+        cols.descriptor(rr.Arrows2D, "vectors"): cols.vec2(vectors, counts),
+        cols.descriptor(rr.Arrows2D, "colors"): cols.colors(
+            ARROW_COLORS * n + ARROW_COLORS[:1], counts
+        ),  # fmt: skip
+    }
+    cols.send(rec, path, np.arange(n + 1), arrays)
+
+
 @lru_cache(maxsize=256)
 def _style(kind: str, color: tuple[int, ...], size: float | None = None):
-    """The static colour (and radius) of an entity's points, strips or arrows: built once,
-    logged in every file (building an archetype costs more than logging it)."""
+    """The static colour and radius of an entity's points or strips: built once, logged in
+    every file (building an archetype costs more than logging it)."""
     if kind == "points":
         return cols.converted(rr.Points2D.from_fields(colors=[color], radii=[size]))
-    if kind == "strips":
-        return cols.converted(rr.LineStrips2D.from_fields(colors=[color], radii=[size]))
-    return cols.converted(rr.Arrows2D.from_fields(colors=[color]))
+    return cols.converted(rr.LineStrips2D.from_fields(colors=[color], radii=[size]))
 
 
 @lru_cache(maxsize=64)

@@ -50,10 +50,11 @@ def texts(values: list[str]) -> pa.ListArray:
     return _rows(pa.array(values, type=pa.utf8()), len(values))
 
 
-def colors(rgb: list[tuple[int, ...]]) -> pa.ListArray:
-    """One RGB(A) colour per row, packed as rerun packs them (0xRRGGBBAA)."""
+def colors(rgb: list[tuple[int, ...]], counts: np.ndarray | None = None) -> pa.ListArray:
+    """RGB(A) colours packed as rerun packs them (0xRRGGBBAA): one per row, or
+    ``counts[i]`` in row i (back to back)."""
     packed = [(r << 24) | (g << 16) | (b << 8) | (a[0] if a else 255) for r, g, b, *a in rgb]
-    return _rows(pa.array(packed, type=pa.uint32()), len(packed))
+    return _rows(pa.array(packed, type=pa.uint32()), len(packed) if counts is None else counts)
 
 
 def _rows(values: pa.Array, counts: int | np.ndarray) -> pa.ListArray:
