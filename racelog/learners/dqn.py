@@ -16,6 +16,12 @@ discounted return (gamma 0.99) of an episode. To use the batched
 simulator, `num_envs` episodes run side by side (as with vectorised envs in
 CleanRL / SB3); epsilon still decays once per finished episode.
 
+From the start line (NS modes) of barto-big the paper's setup never meets the goal and
+learns to stand still. ``explore_starts`` (off by default, an addition to the paper)
+starts that share of the training episodes on a random cell, as RS does (exploring
+starts, Sutton and Barto 5.3); they are recorded under their RS setting and left out of
+`best`'s window, which judges the start-line episodes only.
+
 The learning step is the textbook one (Adam on the MSE against the target
 network, soft update) written out for speed on a CPU: gradients by hand, Adam
 on one flat parameter vector, replay rows gathered in one go
