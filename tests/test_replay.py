@@ -361,3 +361,25 @@ def test_many_replays_through_worker_processes(run, tmp_path, cli):
     readers = [rrc.RrdReader(f) for f in files]
     assert [len(r.blueprints()) for r in readers] == [1] * 70
     assert len({r.recordings()[0].recording_id for r in readers}) == 70
+
+
+def test_writing_replays_leaves_pandas_unimported_and_importable(run, tmp_path):
+    """pyarrow would import pandas (0.2 s) for the first arrays of a replay; it is hidden
+    while replays are written, and importable again afterwards."""
+    pytest.importorskip("pandas")  # installed with the ray extra
+    root, _ = run
+    code = f"""
+import sys
+from racelog.model.track import load_map
+from racelog.views.replay import select_episodes, write_episodes
+from pathlib import Path
+eps = select_episodes({str(root)!r}, "r", limit=70)
+write_episodes(load_map("barto-big"), [(Path({str(tmp_path)!r}) / f"{{i}}.rrd", e)
+               for i, e in enumerate(eps)], workers=1)
+assert "pandas" not in sys.modules, "pandas was imported"
+import pandas
+print("ok", len(list(Path({str(tmp_path)!r}).glob("*.rrd"))))
+"""
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["ok", "70"]

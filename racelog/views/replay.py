@@ -10,7 +10,10 @@ down, as in the map file), one cell = one unit.
 
 from __future__ import annotations
 
+import contextlib
+import importlib.abc
 import os
+import sys
 import tempfile
 import uuid
 from dataclasses import dataclass
@@ -528,9 +531,12 @@ def write_episodes(
 
     if workers is None:
         workers = max(1, (os.cpu_count() or 2) - 1)
-    with tqdm(
-        total=len(jobs), desc="replay", unit="file", disable=not progress or len(jobs) < 64
-    ) as bar:
+    with (
+        tqdm(
+            total=len(jobs), desc="replay", unit="file", disable=not progress or len(jobs) < 64
+        ) as bar,
+        _pandas_hidden(),
+    ):
         if len(jobs) < 64 or workers < 1:
             for path, ep in jobs:
                 write_episode(path, track, ep)
@@ -541,7 +547,9 @@ def write_episodes(
 
         size = max(1, min(32, len(jobs) // (4 * (workers + 1))))
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_hide_pandas
+        ) as pool:
             futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
             # this process writes chunks from the end while the workers start and work,
             # until it reaches one a worker has taken
@@ -551,6 +559,37 @@ def write_episodes(
                 bar.update(_write_chunk(track, chunk))
             for fut in as_completed([f for f in futures if not f.cancelled()]):
                 bar.update(fut.result())
+
+
+class _NoPandas(importlib.abc.MetaPathFinder):
+    """An import finder for which pandas is not installed."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("pandas is hidden while replays are written")
+        return None
+
+
+def _hide_pandas() -> _NoPandas | None:
+    """pyarrow imports pandas, where it is installed, at its first array conversion and
+    tries again on later ones while it is missing (0.2 s a process here, with the ray
+    extra); writing replays never converts to pandas. (Replay workers call this once.)"""
+    if "pandas" in sys.modules:  # imported already: nothing to save
+        return None
+    finder = _NoPandas()
+    sys.meta_path.insert(0, finder)
+    return finder
+
+
+@contextlib.contextmanager
+def _pandas_hidden():
+    """pandas hidden from this process while it writes replays (see _hide_pandas)."""
+    finder = _hide_pandas()
+    try:
+        yield
+    finally:
+        if finder is not None:
+            sys.meta_path.remove(finder)
 
 
 def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]]) -> int:
