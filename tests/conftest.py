@@ -1,3 +1,4 @@
+import contextlib
 import os
 import signal
 import subprocess
@@ -54,3 +55,20 @@ def interruptible() -> None:
 def cli():
     """Run racelog's command line as a shell would: ``cli("runs", "--root", path)``."""
     return run_cli
+
+
+@contextlib.contextmanager
+def tmpfs(folder, size: str):
+    """A tmpfs of ``size`` (``"8m"``) mounted on ``folder`` (made) while the block runs;
+    the test is skipped where mounting is not allowed (not root, or no permission)."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    folder.mkdir(parents=True, exist_ok=True)
+    if subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)]
+    ).returncode:
+        pytest.skip("this machine does not let root mount a tmpfs")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", "-l", str(folder)])

@@ -4,7 +4,6 @@
 test_study, test_recording, test_runs, test_queries.)"""
 
 import json
-import os
 import subprocess
 import threading
 import time
@@ -12,7 +11,7 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import RACELOG
+from conftest import RACELOG, tmpfs
 
 from racelog.learners import datasets
 from racelog.model.track import load_map
@@ -31,20 +30,12 @@ def _one_line_error(p: subprocess.CompletedProcess, *words: str) -> None:
 def read_only_root(tmp_path):
     """A root holding one recorded run, then remounted read-only (root can write through
     permission bits, not through a read-only mount)."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    root = tmp_path / "ro"
-    root.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(root)]).returncode:
-        pytest.skip("this machine does not let root mount a tmpfs")
-    try:
+    with tmpfs(tmp_path / "ro", "64m") as root:
         done = subprocess.run([*RACELOG, *EVAL, "--root", root, "--name", "base"], text=True,
                               capture_output=True)  # fmt: skip
         assert done.returncode == 0, done.stderr
         subprocess.run(["mount", "-o", "remount,ro", str(root)], check=True)
         yield root
-    finally:
-        subprocess.run(["umount", "-l", str(root)])
 
 
 def test_read_commands_work_on_a_read_only_root_and_writes_fail_in_one_line(
@@ -134,17 +125,8 @@ def test_a_data_set_writer_that_stalls_between_its_renames_keeps_its_pair(tmp_pa
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 1 MB tmpfs (root only)."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)]).returncode:
-        pytest.skip("this machine does not let root mount a tmpfs")
-    try:
+    with tmpfs(tmp_path / "disk", "1m") as disk:
         yield disk
-    finally:
-        subprocess.run(["umount", "-l", str(disk)])
 
 
 def test_a_full_disk_under_a_data_set_or_replays_is_one_line_naming_the_file(

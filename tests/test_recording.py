@@ -10,7 +10,7 @@ from pathlib import Path
 import duckdb
 import numpy as np
 import pytest
-from conftest import SETTINGS, interruptible
+from conftest import SETTINGS, interruptible, tmpfs
 from hypothesis import given
 from hypothesis import strategies as st
 from mcap.reader import make_reader
@@ -506,14 +506,8 @@ def test_parts_handed_over_before_a_kill_are_all_written_and_counted(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="mounting a small tmpfs needs root")
 def test_a_full_disk_ends_the_run_within_seconds_with_one_line(tmp_path, cli):
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(disk)])
-    if mounted.returncode != 0:
-        pytest.skip("this machine does not let root mount a tmpfs")
-    try:
+    with tmpfs(tmp_path / "disk", "8m") as disk:
         t0 = time.time()
         p = cli(
             "eval",
@@ -534,5 +528,3 @@ def test_a_full_disk_ends_the_run_within_seconds_with_one_line(tmp_path, cli):
         manifest = json.loads((disk / "full" / "run.json").read_text())
         assert manifest["status"] == "failed"
         assert not list((disk / "full").rglob(".*tmp")), "a temporary file was left behind"
-    finally:
-        subprocess.run(["umount", "-l", str(disk)])
