@@ -9,6 +9,7 @@ keys are ``section.field``, and a bare ``field`` means the first (the learner's)
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -28,6 +29,36 @@ def setting(default: Any, help: str) -> Any:  # noqa: A002 - the word users read
             default_factory=lambda: type(default)(default), metadata={"help": help}
         )
     return dataclasses.field(default=default, metadata={"help": help})
+
+
+def in_range(
+    config: Any,
+    field: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> None:
+    """One clear error if a config field is not a finite number in its range (an unset
+    optional field passes): the checks of a config's ``check``."""
+    value = getattr(config, field)
+    if value is None:
+        return
+    ok = math.isfinite(value)
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value < hi if hi_open else value <= hi
+    if ok:
+        return
+    if lo is None and hi is None:
+        want = "a finite number"
+    elif hi is None:
+        want = "positive" if (lo, lo_open) in ((1, False), (0, True)) else f">= {lo:g}"
+    else:
+        low = "-inf" if lo is None else f"{lo:g}"
+        want = f"in {'(' if lo_open else '['}{low}, {hi:g}{')' if hi_open else ']'}"
+    raise RacelogError(f"{field} must be {want}, got {value}")
 
 
 def describe(cls: type) -> list[tuple[str, Any, str, str]]:
@@ -105,6 +136,11 @@ def resolve(
     out = {}
     for section, cls in sections.items():
         out[section] = cls(**values[section])
+        if hasattr(out[section], "check"):  # ranges, before any run folder exists
+            try:
+                out[section].check()
+            except RacelogError as exc:
+                raise RacelogError(f"{section}.{exc}") from None
         for f in dataclasses.fields(cls):
             sources.setdefault(f"{section}.{f.name}", DEFAULT)
     return out, dict(sorted(sources.items()))

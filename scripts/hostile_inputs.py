@@ -59,6 +59,8 @@ def trials(root: Path) -> list[tuple[str, list[str], str]]:
         ("seed -1", [*dqn, "--seed", "-1"], "error"),
         ("seed 2^64", [*dqn, "--seed", str(2**64)], "error"),
         ("num-envs 0", [*dqn, "--num-envs", "0"], "error"),
+        ("explore_starts 1", [*dqn, "--set", "explore_starts=1"], "error"),
+        ("explore_starts -0.5", [*dqn, "--set", "explore_starts=-0.5"], "error"),
         ("num-envs -5", [*dqn, "--num-envs", "-5"], "error"),
         ("episodes 1e20", [*dqn[:-2], "--episodes", "1e20", "--root", root], "error"),
         ("settings ','", [*ev, "--settings", ","], "error"),

@@ -54,6 +54,52 @@ def test_precedence_and_sources(tmp_path):
 @pytest.mark.parametrize(
     "settings, message",
     [
+        ({"gamma": "1.5"}, "dqn.gamma must be in [0, 1], got 1.5"),
+        ({"buffer_size": "0"}, "dqn.buffer_size must be positive, got 0"),
+        ({"train_every": "0"}, "dqn.train_every must be positive, got 0"),  # looped forever
+        ({"best_window": "0"}, "dqn.best_window must be positive, got 0"),
+        ({"tau": "0"}, "dqn.tau must be in (0, 1], got 0.0"),
+        ({"eps_decay": "1.01"}, "dqn.eps_decay must be in (0, 1], got 1.01"),
+        ({"learning_rate": "-1e-3"}, "dqn.learning_rate must be positive, got -0.001"),
+        ({"explore_starts": "1"}, "dqn.explore_starts must be in [0, 1), got 1.0"),
+        ({"reward_goal": "inf"}, "dqn.reward_goal must be a finite number, got inf"),
+        ({"shaping_scale": "nan"}, "dqn.shaping_scale must be a finite number, got nan"),
+        ({"max_idle": "0"}, "dqn.max_idle must be positive, got 0"),
+        ({"learning_starts": "-1"}, "dqn.learning_starts must be >= 0, got -1"),
+        ({"eval.episodes": "-1"}, "eval.episodes must be >= 0, got -1"),
+        ({"eval.validation_episodes": "0"}, "eval.validation_episodes must be positive"),
+    ],
+)
+def test_values_outside_their_range_are_one_clear_error(settings, message):
+    with pytest.raises(RacelogError) as err:
+        configs.resolve({"dqn": DQNConfig, "eval": EvalOptions}, settings=settings)
+    assert str(err.value).startswith(message) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "section, settings, message",
+    [
+        (BCConfig, {"epochs": "0"}, "bc.epochs must be positive, got 0"),
+        (BCConfig, {"batch_size": "-3"}, "bc.batch_size must be positive, got -3"),
+        (DAggerConfig, {"states_per_iteration": "0"}, "dagger.states_per_iteration must be"),
+        (DAggerConfig, {"iterations": "-1"}, "dagger.iterations must be >= 0, got -1"),
+        (LinearConfig, {"max_iter": "0"}, "linear.max_iter must be positive, got 0"),
+    ],
+)
+def test_imitation_values_outside_their_range_are_one_clear_error(section, settings, message):
+    name = {BCConfig: "bc", DAggerConfig: "dagger", LinearConfig: "linear"}[section]
+    with pytest.raises(RacelogError, match="^" + message.replace(".", "[.]").replace("(", "[(]")):
+        configs.resolve({name: section}, settings=settings)
+
+
+def test_the_defaults_are_in_range():
+    for cls in (DQNConfig, EvalOptions, BCConfig, DAggerConfig, LinearConfig):
+        cls().check()
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
         ({"nope": "1"}, "unknown config key 'nope': valid keys are dqn.mode, dqn.episodes"),
         ({"eval.nope": "1"}, "unknown config key 'eval.nope'"),
         ({"learning_rate": "fast"}, "dqn.learning_rate takes a number, got 'fast'"),

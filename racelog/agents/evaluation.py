@@ -16,7 +16,7 @@ import numpy as np
 
 from racelog.agents.policy import Agent
 from racelog.agents.rollout import rollout
-from racelog.configs import setting
+from racelog.configs import in_range, setting
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
@@ -51,6 +51,12 @@ class EvalOptions:
     validation_episodes: int = setting(
         1000, "episodes per setting that score each snapshot on the validation seed"
     )
+
+    def check(self) -> None:
+        """One clear error for a value outside its range."""
+        in_range(self, "episodes", 0)
+        in_range(self, "max_steps", 1)
+        in_range(self, "validation_episodes", 1)
 
 
 def initial_states(track: Track, setting: Setting, k: int, n: int, seed: int) -> np.ndarray:

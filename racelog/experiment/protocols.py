@@ -322,13 +322,7 @@ def record_dqn(
         {"dqn": DQNConfig, "eval": EvalOptions}, given, config, config_file
     )
     cfg, opts = sections["dqn"], sections["eval"]
-    _positive("episodes", cfg.episodes)
-    _positive("num_envs", cfg.num_envs)
-    _positive("log_every", cfg.log_every)
-    _positive("checkpoint_every", cfg.checkpoint_every, allow_zero=True)
     _positive("replays", replays, allow_zero=True)
-    if not 0.0 <= cfg.explore_starts < 1.0:
-        raise RacelogError(f"explore_starts must be in [0, 1), got {cfg.explore_starts}")
     setting = parse_setting(cfg.mode)
     if setting.random_velocity or len(cfg.mode.split("-")) != 2:
         raise RacelogError(f"unknown mode {cfg.mode!r}: use {', '.join(TRAIN_MODES)}")

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from racelog.agents.networks import QNetwork, input_scale
-from racelog.configs import setting
+from racelog.configs import in_range, setting
 from racelog.learners.rewards import TrainingReward
 from racelog.model.features import N_FEATURES, FeatureTable
 from racelog.model.oracles import simulator_for
@@ -110,6 +110,26 @@ class DQNConfig:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+    def check(self) -> None:
+        """One clear error for a value outside its range."""
+        for field in ("episodes", "num_envs", "buffer_size", "batch_size", "train_every"):
+            in_range(self, field, 1)
+        for field in ("max_steps", "max_idle", "best_window", "log_every"):
+            in_range(self, field, 1)
+        in_range(self, "learning_starts", 0)
+        in_range(self, "checkpoint_every", 0)
+        in_range(self, "learning_rate", 0, lo_open=True)
+        in_range(self, "gamma", 0, 1)
+        in_range(self, "tau", 0, 1, lo_open=True)
+        for field in ("eps_start", "eps_end"):
+            in_range(self, field, 0, 1)
+        in_range(self, "eps_decay", 0, 1, lo_open=True)
+        in_range(self, "explore_starts", 0, 1, hi_open=True)
+        for field in ("reward_goal", "reward_crash", "reward_step", "reward_rest"):
+            in_range(self, field)
+        in_range(self, "shaping_scale")
+        in_range(self, "q_init")
 
 
 def flatten_parameters(module: torch.nn.Module) -> torch.Tensor:

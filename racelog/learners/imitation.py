@@ -26,7 +26,7 @@ from torch import nn
 from racelog.agents.greedy import LinearPolicy
 from racelog.agents.networks import QNetwork, input_scale, net_policy
 from racelog.agents.rollout import rollout
-from racelog.configs import setting
+from racelog.configs import in_range, setting
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import ACTIONS, MAX_STEPS
@@ -80,6 +80,12 @@ class BCConfig:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+    def check(self) -> None:
+        """One clear error for a value outside its range."""
+        in_range(self, "epochs", 1)
+        in_range(self, "batch_size", 1)
+        in_range(self, "learning_rate", 0, lo_open=True)
 
 
 class BCTrainer:
@@ -144,12 +150,21 @@ class DAggerConfig:
     epochs_per_iteration: int = setting(8, "epochs on the aggregate data after each round")
     max_steps: int = setting(MAX_STEPS, "step cap of a collection episode")
 
+    def check(self) -> None:
+        """One clear error for a value outside its range."""
+        in_range(self, "iterations", 0)
+        for field in ("states_per_iteration", "epochs_per_iteration", "max_steps"):
+            in_range(self, field, 1)
+
 
 @dataclass
 class LinearConfig:
     """LR and LDA (scikit-learn) on standardised features."""
 
     max_iter: int = setting(1000, "LR: iterations of the solver")
+
+    def check(self) -> None:
+        in_range(self, "max_iter", 1)
 
 
 class DAggerTrainer:
