@@ -61,6 +61,32 @@ def trials(root: Path) -> list[tuple[str, list[str], str]]:
         ("num-envs 0", [*dqn, "--num-envs", "0"], "error"),
         ("explore_starts 1", [*dqn, "--set", "explore_starts=1"], "error"),
         ("explore_starts -0.5", [*dqn, "--set", "explore_starts=-0.5"], "error"),
+        ("train_every 0 (looped forever)", [*dqn, "--set", "train_every=0"], "error"),
+        ("buffer_size 0", [*dqn, "--set", "buffer_size=0"], "error"),
+        ("best_window 0", [*dqn, "--set", "best_window=0"], "error"),
+        ("gamma 2", [*dqn, "--set", "gamma=2"], "error"),
+        ("reward_goal nan", [*dqn, "--set", "reward_goal=nan"], "error"),
+        (
+            "mlp epochs 0",
+            [
+                "record",
+                "mlp",
+                "--dataset",
+                "NS-ZV-T",
+                "--map",
+                "barto-small",
+                "--set",
+                "epochs=0",
+                "--root",
+                root,
+            ],
+            "error",
+        ),  # fmt: skip
+        (
+            "study dqn.tau 0",
+            ["study", "--scale", "smoke", "--root", root, "--set", "dqn.tau=0"],
+            "error",
+        ),  # fmt: skip
         ("num-envs -5", [*dqn, "--num-envs", "-5"], "error"),
         ("episodes 1e20", [*dqn[:-2], "--episodes", "1e20", "--root", root], "error"),
         ("settings ','", [*ev, "--settings", ","], "error"),
