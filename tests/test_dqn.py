@@ -403,6 +403,22 @@ def test_a_checkpoint_refuses_another_config(tmp_path):
         other.restore(*checkpoints.read(checkpoints.latest(tmp_path)))
 
 
+def test_a_checkpoint_from_before_exploring_starts_still_restores(tmp_path):
+    """A checkpoint written without the explore_starts field and the explored slots (as
+    before they existed) restores into a trainer with the default config."""
+    from racelog.learners import checkpoints
+
+    track = load_map("barto-small")
+    cfg = DQNConfig(mode="NS-N", seed=0, **TINY)
+    trainer = DQNTrainer(track, cfg)
+    loop = trainer.start()
+    meta, arrays = trainer.state(loop)
+    del meta["config"]["explore_starts"], arrays["explored"]
+    checkpoints.write(tmp_path, 0, meta, arrays)
+    restored = DQNTrainer(track, cfg).restore(*checkpoints.read(checkpoints.latest(tmp_path)))
+    assert not restored.explored.any() and np.array_equal(restored.states, loop.states)
+
+
 def test_checkpoints_keep_only_the_newest(tmp_path):
     from racelog.learners import checkpoints
 
