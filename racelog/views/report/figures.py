@@ -202,7 +202,7 @@ def fig_training(d: ReportData, path: Path) -> None:
             ax.plot(ep, reward, color=COLORS[method], lw=1, label=label)
             goal = [r["goal_rate_100"] for r in rows]
             label = f"goal rate, last 100 episodes{what}"
-            ax2.plot(ep, goal, color="#2ca02c" if method == "dqn" else "#bcbd22", lw=0.8,
+            ax2.plot(ep, goal, color="#2ca02c" if method == "dqn" else "#e377c2", lw=0.8,
                      alpha=0.7, label=label)  # fmt: skip
         ax2.set_ylim(0, 1)
         ax.set_title(
