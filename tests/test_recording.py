@@ -461,6 +461,53 @@ def test_unknown_column_is_a_clear_error(tmp_path):
         rec.steps("eval", "a", "NS-ZV-D", episode=np.zeros(3), speed=np.zeros(3))
 
 
+KILLED_BETWEEN_HANDOVER_AND_SEND = textwrap.dedent("""
+    import os, signal, sys
+    import numpy as np
+    from racelog.store.recorder import Recorder
+    rec = Recorder(sys.argv[1], "stress", {}, 0, name="cut", flush_seconds=1e9)
+    z = np.zeros(20000, dtype=np.int64)
+    rec.steps("eval", "a", "NS-ZV-D", episode=z, step=z, x=z, y=z, vx=z, vy=z,
+              action=z, ax=z, ay=z, applied_ax=z, applied_ay=z, next_x=z, next_y=z,
+              next_vx=z, next_vy=z, reward=np.zeros(len(z)), outcome=z)
+    rec._hand_over()  # the part's files are written; the writer never hears of them
+    print(rec._process.pid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+""")
+
+
+def _wait_gone(pid: int, limit: float = 30.0) -> None:
+    deadline = time.time() + limit
+    while time.time() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"process {pid} did not finish")
+
+
+def test_a_part_not_yet_handed_over_at_a_kill_is_written_by_the_orphaned_writer(tmp_path):
+    """A kill between writing a part's hand-over files and telling the writer: the writer
+    process, left alone, repairs the run (the fault-injection script found such a part)."""
+    proc = subprocess.run(
+        [sys.executable, "-c", KILLED_BETWEEN_HANDOVER_AND_SEND, str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == -signal.SIGKILL
+    _wait_gone(int(proc.stdout.split()[0]))
+    run = tmp_path / "cut"
+    assert not list(run.glob(".columns-*")), "a hand-over was left behind"
+    assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(20_000,)]
+    with open(run / "run.mcap", "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        rows = sum(len(m.episode) for _, _, _, m in reader.iter_decoded_messages())
+    assert rows == 20_000
+    manifest = json.loads((run / "run.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["counts"]["steps"] == 20_000
+
+
 KILLED_WITH_PARTS_QUEUED = textwrap.dedent("""
     import os, signal, sys
     import numpy as np

@@ -53,15 +53,17 @@ class Repair:
         return bool(self.parts_written or self.parts_logged or self.dropped or self.mcap_completed)
 
 
-def repair_run(path: Path) -> Repair:
-    """Repair the run folder ``path`` (refused while its process or its writer is alive)."""
+def repair_run(path: Path, by_its_writer: bool = False) -> Repair:
+    """Repair the run folder ``path`` (refused while its process or its writer is alive;
+    ``by_its_writer``: called by that writer, which has finished)."""
     manifest = read_manifest(path / "run.json")
     status = effective_status(manifest)
     if status == "running":
         pid = manifest.get("pid")
         raise RacelogError(f"run {path.name} is running (pid {pid}); nothing to repair")
     writer = int(manifest.get("writer_pid") or -1)
-    if manifest.get("status") == "running" and pid_alive(writer) and _writes(writer, path):
+    busy = not by_its_writer and pid_alive(writer) and _writes(writer, path)
+    if manifest.get("status") == "running" and busy:
         raise RacelogError(
             f"run {path.name}: its writer process {writer} is still writing; try again when it ends"
         )

@@ -406,7 +406,9 @@ def writer_main() -> None:
     ``part`` writes a hand-over, ``mcap`` only its messages, ``close`` ends the run.
     If the recording process dies (its end of the pipes closes), every part it had
     handed over is still written, the MCAP file is completed, and the run's manifest
-    counts them."""
+    counts them; then the run is repaired (``racelog repair``): a part whose files it
+    had written but not yet handed over, or whose Parquet files it was writing itself,
+    is written too, and the run is marked interrupted."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     writer, failed, orphaned = None, None, False
     unacked: dict[str, int] = {}  # rows written that the recording process never counted
@@ -441,11 +443,28 @@ def writer_main() -> None:
         if orphaned:
             for table, n in ack.get("rows", {}).items():
                 unacked[table] = unacked.get(table, 0) + n
-    if writer is not None:  # a full disk: the file stays readable up to its last chunk
-        with contextlib.suppress(Exception):
-            writer.close()
-    if orphaned and writer is not None and unacked:
+    if writer is None:  # the last run was closed: nothing left behind
+        return
+    with contextlib.suppress(Exception):  # a full disk: readable up to its last chunk
+        writer.close()
+    if unacked:
         _count_in_manifest(writer.path / "run.json", unacked)
+    _repair_orphaned(writer.path)
+
+
+def _repair_orphaned(path: Path, wait: float = 10.0) -> None:
+    """Complete the run a dead recording process left open (see ``writer_main``). Its
+    pipes close while the kernel is still tearing it down, so this waits until it is
+    gone (repair refuses a run whose process lives)."""
+    from racelog.store.repair import repair_run
+    from racelog.store.runs import pid_alive, read_manifest
+
+    with contextlib.suppress(Exception):  # racelog repair RUN can still do it later
+        pid = int(read_manifest(path / "run.json").get("pid") or -1)
+        deadline = time.monotonic() + wait
+        while pid_alive(pid) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        repair_run(path, by_its_writer=True)
 
 
 def _acknowledge(ack: dict[str, Any]) -> bool:
