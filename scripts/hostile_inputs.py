@@ -61,7 +61,7 @@ def trials(root: Path) -> list[tuple[str, list[str], str]]:
         ("num-envs 0", [*dqn, "--num-envs", "0"], "error"),
         ("explore_starts 1", [*dqn, "--set", "explore_starts=1"], "error"),
         ("explore_starts -0.5", [*dqn, "--set", "explore_starts=-0.5"], "error"),
-        ("train_every 0 (looped forever)", [*dqn, "--set", "train_every=0"], "error"),
+        ("train_every 0 (would loop forever)", [*dqn, "--set", "train_every=0"], "error"),
         ("buffer_size 0", [*dqn, "--set", "buffer_size=0"], "error"),
         ("best_window 0", [*dqn, "--set", "best_window=0"], "error"),
         ("gamma 2", [*dqn, "--set", "gamma=2"], "error"),

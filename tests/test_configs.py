@@ -56,7 +56,7 @@ def test_precedence_and_sources(tmp_path):
     [
         ({"gamma": "1.5"}, "dqn.gamma must be in [0, 1], got 1.5"),
         ({"buffer_size": "0"}, "dqn.buffer_size must be positive, got 0"),
-        ({"train_every": "0"}, "dqn.train_every must be positive, got 0"),  # looped forever
+        ({"train_every": "0"}, "dqn.train_every must be positive, got 0"),  # would loop forever
         ({"best_window": "0"}, "dqn.best_window must be positive, got 0"),
         ({"tau": "0"}, "dqn.tau must be in (0, 1], got 0.0"),
         ({"eps_decay": "1.01"}, "dqn.eps_decay must be in (0, 1], got 1.01"),
