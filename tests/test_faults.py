@@ -54,9 +54,10 @@ def test_read_commands_work_on_a_read_only_root_and_writes_fail_in_one_line(
     for args in (
         [*EVAL, "--root", root, "--name", "two"],
         ["record", "dqn", "--map", "barto-small", "--episodes", "20", "--root", root],
-        ["dataset", "NS-ZV-T", "--size", "100", "--map", "barto-small", "--root", root],
     ):
-        _one_line_error(cli(*args), "Read-only file system")
+        _one_line_error(cli(*args), "cannot create run", f"in {root}:", "Read-only file system")
+    data = ["dataset", "NS-ZV-T", "--size", "100", "--map", "barto-small", "--root", root]
+    _one_line_error(cli(*data), "Read-only file system", str(root))
     assert sorted(str(p.relative_to(root)) for p in root.rglob("*")) == before
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import socket
 import sys
 import threading
@@ -82,7 +83,6 @@ class Recorder:
     ):
         tags = check_tags(tags or {})
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
         self.run_id = validate_name(name) if name is not None else new_run_id(kind)
         final = self.root / self.run_id
         if final.exists():
@@ -90,8 +90,13 @@ class Recorder:
         # built under a hidden name, then renamed into place whole (with its run.json):
         # a kill at any moment leaves either no run or one that `racelog runs` lists
         self.path = temp_twin(final)
-        for sub in (*TABLES, "agents", "replays"):
-            (self.path / sub).mkdir(parents=True)
+        try:
+            for sub in (*TABLES, "agents", "replays"):
+                (self.path / sub).mkdir(parents=True)
+        except OSError as exc:  # a read-only or full disk: say where, leave nothing
+            shutil.rmtree(self.path, ignore_errors=True)
+            why = exc.strerror or type(exc).__name__
+            raise RacelogError(f"cannot create run {self.run_id} in {self.root}: {why}") from None
         self.flush_seconds = flush_seconds
         self.max_rows = max_rows
         self._arenas: dict[str, Arena] = {}
