@@ -113,9 +113,8 @@ class DQNConfig:
 
     def check(self) -> None:
         """One clear error for a value outside its range."""
-        for field in ("episodes", "num_envs", "buffer_size", "batch_size", "train_every"):
-            in_range(self, field, 1)
-        for field in ("max_steps", "max_idle", "best_window", "log_every"):
+        counts = ("episodes", "num_envs", "buffer_size", "batch_size", "train_every")
+        for field in (*counts, "max_steps", "max_idle", "best_window", "log_every"):
             in_range(self, field, 1)
         in_range(self, "learning_starts", 0)
         in_range(self, "checkpoint_every", 0)

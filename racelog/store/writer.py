@@ -447,24 +447,27 @@ def writer_main() -> None:
         return
     with contextlib.suppress(Exception):  # a full disk: readable up to its last chunk
         writer.close()
-    if unacked:
+    if not _repair_orphaned(writer.path) and unacked:  # repair counts the parts itself
         _count_in_manifest(writer.path / "run.json", unacked)
-    _repair_orphaned(writer.path)
 
 
-def _repair_orphaned(path: Path, wait: float = 10.0) -> None:
-    """Complete the run a dead recording process left open (see ``writer_main``). Its
-    pipes close while the kernel is still tearing it down, so this waits until it is
-    gone (repair refuses a run whose process lives)."""
+def _repair_orphaned(path: Path, wait: float = 10.0) -> bool:
+    """Complete the run a dead recording process left open (see ``writer_main``); False
+    if that failed (``racelog repair RUN`` can still do it). Its pipes close while the
+    kernel is still tearing it down, so this waits until it is gone (repair refuses a run
+    whose process lives)."""
     from racelog.store.repair import repair_run
     from racelog.store.runs import pid_alive, read_manifest
 
-    with contextlib.suppress(Exception):  # racelog repair RUN can still do it later
+    try:
         pid = int(read_manifest(path / "run.json").get("pid") or -1)
         deadline = time.monotonic() + wait
         while pid_alive(pid) and time.monotonic() < deadline:
             time.sleep(0.02)
         repair_run(path, by_its_writer=True)
+    except Exception:  # noqa: BLE001 - a full disk, a recording process that lingers
+        return False
+    return True
 
 
 def _acknowledge(ack: dict[str, Any]) -> bool:
