@@ -18,6 +18,7 @@ from racelog.errors import RacelogError
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND
 from racelog.signals import Terminated, terminate_like_interrupt
+from racelog.store import RUN_KINDS, RUN_STATUSES
 
 
 def _api():
@@ -103,7 +104,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_record_dqn(args: argparse.Namespace) -> int:
     """Train DQN as in the paper, record every episode, evaluate it beside expert and optimal."""
-    if args.resume:
+    if args.resume is not None:
         others = [k for k, v in vars(args).items() if k in _RESUME_CONFLICTS and v not in (None, 0)]
         if others or args.map != "barto-big":
             flags = ", ".join(f"--{k.rstrip('_').replace('_', '-')}" for k in others or ["map"])
@@ -118,7 +119,7 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
     )
     if args.live:
         given["live"] = args.live
-    if args.seeds:
+    if args.seeds is not None:
         print(_api().record_seeds("record_dqn", args.seeds, **given, **_seeds_kwargs(args)).text())
         return 0
     result = _api().record_dqn(**given, **_run_kwargs(args))
@@ -164,7 +165,7 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
     )
     if args.live:
         given["live"] = args.live
-    if args.seeds:
+    if args.seeds is not None:
         kwargs = given | _seeds_kwargs(args)
         result = _api().record_seeds(
             "record_imitation", args.seeds, args.learner, args.dataset, **kwargs
@@ -260,9 +261,14 @@ def cmd_runs(args: argparse.Namespace) -> int:
     """List the runs under a recordings root: filter, sort, and the headline goal rate (the
     run's own agent, mean over the evaluated settings)."""
     from racelog.store.runs import find_runs, parse_tags
+    from racelog.store.studies import Study
 
     # racelog.api.runs without loading the learners (a quick answer over many runs)
     tags = parse_tags(args.tag) | ({"sweep": args.sweep} if args.sweep else {})
+    _check_root(args.root)
+    for folder, name in (("studies", args.study), ("sweeps", args.sweep)):
+        if name is not None:
+            Study.load(args.root, name, folder)  # one line if there is no such study or sweep
     runs = find_runs(args.root, tags=tags, **_pick(args, "kind status study since sort limit"))
     if not runs:
         print(f"no runs under {args.root}" + (" match" if args.kind or args.tag else ""))
@@ -371,7 +377,17 @@ def cmd_query(args: argparse.Namespace) -> int:
     warning (or, with --run, named in the error)."""
     from racelog.store.queries import format_table, run_query
 
-    variables = {"sweep": args.sweep} if args.sweep else None
+    _check_root(args.root)
+    variables = None
+    if args.sweep is not None:
+        if args.name != "sweep":
+            raise RacelogError(
+                "--sweep goes with the query 'sweep' (racelog query sweep --sweep ID)"
+            )
+        from racelog.store.studies import Study
+
+        Study.load(args.root, args.sweep, "sweeps")
+        variables = {"sweep": args.sweep}
     columns, rows = run_query(
         args.name, args.root, args.run, variables=variables, unsafe=args.unsafe
     )
@@ -384,6 +400,12 @@ def cmd_query(args: argparse.Namespace) -> int:
     else:
         print(format_table(columns, rows))
     return 0
+
+
+def _check_root(root: str) -> None:
+    """A root to read from exists (a mistyped --root is not an empty one)."""
+    if not os.path.isdir(root):
+        raise RacelogError(f"no recordings root {root!r} here (record a run first, or give --root)")
 
 
 def _run_args(p: argparse.ArgumentParser) -> None:
@@ -465,6 +487,39 @@ def count_value(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"a count is at least 0, got {value}")
     return value
+
+
+def positive_value(text: str) -> int:
+    """A count from the command line that must be at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a count is an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"a positive integer, got {value}")
+    return value
+
+
+def seconds_value(text: str) -> float:
+    """A positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seconds are a number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"seconds are positive and finite, got {text!r}")
+    return value
+
+
+def empty_argument(argv: Sequence[str]) -> str | None:
+    """The complaint about an empty value in ``argv`` (no racelog option takes one)."""
+    for i, arg in enumerate(argv):
+        if arg == "":
+            before = argv[i - 1] if i and argv[i - 1].startswith("-") else None
+            return f"argument {before}: an empty value" if before else "an empty argument"
+        if arg.startswith("--") and arg.endswith("="):
+            return f"argument {arg[:-1]}: an empty value"
+    return None
 
 
 class Parser(argparse.ArgumentParser):
@@ -601,11 +656,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--phase", default="eval", help="train or eval (eval)")
     p.add_argument("--agent", help="only this agent")
     p.add_argument("--setting", help="only this setting (or training mode)")
-    p.add_argument("--episode", type=int, action="append", help="episode number (repeatable)")
+    p.add_argument(
+        "--episode", type=count_value, action="append", help="episode number (repeatable)"
+    )
     p.add_argument("--where", help="extra SQL condition on episodes, e.g. \"outcome = 'crash'\"")
     p.add_argument(
         "--limit",
-        type=int,
+        type=positive_value,
         help="at most this many episodes (10; the command says how many it left out)",
     )
     p.add_argument(
@@ -633,7 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", help="run id (see 'racelog runs')")
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--connect", metavar="URL", help="a running viewer (default: spawn one)")
-    p.add_argument("--poll", type=float, default=1.0, help="seconds between looks (1.0)")
+    p.add_argument("--poll", type=seconds_value, default=1.0, help="seconds between looks (1.0)")
     p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser(
@@ -724,8 +781,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("runs", help="list recorded runs", description=cmd_runs.__doc__)
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
-    p.add_argument("--kind", help="only runs of this kind (dqn, mlp, dagger, lr, lda, eval)")
-    p.add_argument("--status", help="only runs with this status (finished, interrupted, ...)")
+    p.add_argument("--kind", choices=RUN_KINDS, help="only runs of this kind")
+    p.add_argument("--status", choices=RUN_STATUSES, help="only runs with this status")
     p.add_argument("--tag", action="append", metavar="KEY=VALUE", help="only runs tagged so")
     p.add_argument("--study", help="only the runs of this study")
     p.add_argument("--sweep", help="only the trials of this sweep")
@@ -733,7 +790,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--sort", default="started", help="started, run_id, kind, status, episodes or goal"
     )
-    p.add_argument("--limit", type=int, help="at most this many runs")
+    p.add_argument("--limit", type=positive_value, help="at most this many runs")
     p.set_defaults(func=cmd_runs)
 
     p = sub.add_parser("show", help="one run in full", description=cmd_show.__doc__)
@@ -791,8 +848,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    given = list(sys.argv[1:] if argv is None else argv)
+    empty = empty_argument(given)
+    if empty:
+        parser.error(empty)
+    args = parser.parse_args(given)
+    args.argv = given
     terminate_like_interrupt()  # SIGTERM closes a run as Ctrl-C does
     try:
         return int(args.func(args) or 0)

@@ -236,19 +236,32 @@ def check_seed(value: int) -> int:
     return value
 
 
+MAX_SEEDS = 100  # runs one command starts, one per seed
+
+
 def parse_seeds(text: str | int | list[int]) -> list[int]:
-    """Seeds from ``0-4``, ``0,2,5`` or a list."""
+    """Seeds from ``0-4``, ``0,2,5`` or a list: distinct, each a valid seed, at most
+    MAX_SEEDS of them."""
     if isinstance(text, int):
-        return [text]
+        return [check_seed(text)]
     if not isinstance(text, str):
-        return [int(s) for s in text]
-    seeds: list[int] = []
-    try:
-        for part in text.split(","):
-            lo, dash, hi = part.strip().partition("-")
-            seeds += list(range(int(lo), int(hi) + 1)) if dash else [int(lo)]
-    except ValueError:
-        raise RacelogError(f"seeds are like 0-4 or 0,2,5, got {text!r}") from None
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise RacelogError(f"seeds are distinct and >= 0, got {text!r}")
+        seeds = [int(s) for s in text]
+    else:
+        seeds = []
+        try:
+            for part in text.split(","):
+                lo, dash, hi = part.strip().partition("-")
+                if dash and int(hi) < int(lo):
+                    raise ValueError
+                if dash and int(hi) - int(lo) >= MAX_SEEDS:
+                    raise RacelogError(f"at most {MAX_SEEDS} seeds in one command, got {text!r}")
+                seeds += list(range(int(lo), int(hi) + 1)) if dash else [int(lo)]
+        except ValueError:
+            raise RacelogError(f"seeds are like 0-4 or 0,2,5, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise RacelogError(f"seeds are distinct, like 0-4 or 0,2,5, got {text!r}")
+    if len(seeds) > MAX_SEEDS:
+        raise RacelogError(f"at most {MAX_SEEDS} seeds in one command, got {len(seeds)}")
+    for seed in seeds:
+        check_seed(seed)
     return seeds

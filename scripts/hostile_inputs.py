@@ -3,10 +3,13 @@
 Every trial runs one racelog command in a fresh process (60 s limit) against a scratch
 root and classifies how it ended: `ok` (exit 0 where success is right), `error` (exit 2,
 one line on stderr, no traceback), or a failure (traceback, hang, other exit, several
-lines). Some trials prepare hostile files first (a garbled run.json, a truncated Parquet
-part, a huge map, tampered agent files). Prints one line per trial and a summary.
+lines; a warning line before the error is allowed). Some trials prepare hostile files
+first (a garbled run.json, a truncated Parquet part, a huge map, tampered agent files).
+The named cases come first, then a matrix: every command that takes a value, given each
+kind of bad value (negative, not a number, NaN, empty, out of range, malformed maps,
+configs and SQL). Prints one line per trial and a summary.
 
-    .venv/bin/python scripts/hostile_inputs.py
+    .venv/bin/python scripts/hostile_inputs.py [SUBSTRING]   # only trials whose name has it
 """
 
 from __future__ import annotations
@@ -34,7 +37,8 @@ def run(args: list[str], expect: str, timeout: float = 60.0) -> tuple[str, str]:
     except subprocess.TimeoutExpired:
         return "HANG", f"no end within {timeout:.0f} s"
     secs = time.monotonic() - t0
-    err = p.stderr.strip().splitlines()
+    # a warning line (an unreadable part left out) may come before the error
+    err = [ln for ln in p.stderr.strip().splitlines() if not ln.startswith("racelog: warning:")]
     last = err[-1] if err else ""
     if "Traceback" in p.stderr:
         return "TRACEBACK", last
@@ -48,7 +52,12 @@ def run(args: list[str], expect: str, timeout: float = 60.0) -> tuple[str, str]:
 
 
 def trials(root: Path) -> list[tuple[str, list[str], str]]:
-    """(name, arguments, expected end)."""
+    """(name, arguments, expected end): the named cases, then the matrix."""
+    return [*named(root), *matrix(root)]
+
+
+def named(root: Path) -> list[tuple[str, list[str], str]]:
+    """The cases the first audit found, one by one."""
     ev = ["eval", "--agent", "expert", "--episodes", "5", "--map", "barto-small", "--root", root]
     dqn = ["record", "dqn", "--map", "barto-small", "--episodes", "20", "--root", root]
     big = root.parent / "big.track"
@@ -216,6 +225,175 @@ def trials(root: Path) -> list[tuple[str, list[str], str]]:
     ]
 
 
+NOT_INTEGERS = ("-1", "abc", "1.5", "nan", "inf", "1e20", "")
+NOT_PROBABILITIES = ("-0.1", "1", "1.5", "nan", "inf", "abc", "")
+BAD_MAPS = {
+    "empty": "",
+    "no dim line": "s..g\n....\n",
+    "dim of letters": "dim: a b\ns..g\n",
+    "negative dim": "dim: -3 4\ns..g\n",
+    "fewer rows than dim": "dim: 3 4\ns..g\n....\n",
+    "more rows than dim": "dim: 1 4\ns..g\n....\n",
+    "a short row": "dim: 2 4\ns..g\n..\n",
+    "an unknown character": "dim: 2 4\ns..g\n.?..\n",
+    "no start": "dim: 2 4\n...g\n....\n",
+    "no goal": "dim: 2 4\ns...\n....\n",
+    "a start walled in": "dim: 3 4\nxxxg\nxsx.\nxxx.\n",
+    "binary bytes": "dim: 2 4\n\x00\xff\x00\xff\n",
+}
+
+
+def matrix(root: Path) -> list[tuple[str, list[str], str]]:
+    """Every command that takes a value, given each kind of bad value."""
+    small = ["--map", "barto-small", "--root", root]
+    ev = ["eval", "--agent", "expert", "--episodes", "5", *small]
+    dqn = ["record", "dqn", "--episodes", "20", "--eval-episodes", "5", *small]
+    lr = ["record", "lr", "--dataset", "RS-RV", "--size", "500", "--eval-episodes", "5", *small]
+    mlp = ["record", "mlp", "--dataset", "RS-RV", "--size", "500", "--eval-episodes", "5", *small]
+    dagger = ["record", "dagger", "--eval-episodes", "5", *small]
+    study = ["study", "--scale", "smoke", *small]
+    sweep = ["sweep", "dqn", "--grid", "batch_size=32", "--episodes", "20", *small]
+    data = ["dataset", "RS-RV", "--size", "100", *small]
+    out: list[tuple[str, list[str], str]] = []
+
+    def bad(what: str, base: list[str], option: str, values: tuple[str, ...]) -> None:
+        out.extend((f"{what} {option} {v!r}", [*base, option, v], "error") for v in values)
+
+    for what, base in (("eval", ev), ("record dqn", dqn), ("record lr", lr), ("dataset", data)):
+        bad(what, base, "--seed", ("-1", "abc", "1.5", str(2**64), ""))
+    for what, base, option in (
+        ("eval", ev, "--episodes"),
+        ("eval", ev, "--replays"),
+        ("record dqn", dqn, "--episodes"),
+        ("record dqn", dqn, "--num-envs"),
+        ("record dqn", dqn, "--eval-episodes"),
+        ("record dqn", dqn, "--replays"),
+        ("record lr", lr, "--size"),
+        ("record mlp", mlp, "--eval-episodes"),
+        ("dataset", data, "--size"),
+        ("sweep", sweep, "--episodes"),
+        ("sweep", sweep, "--eval-episodes"),
+        ("study", study, "--jobs"),
+        ("sweep", sweep, "--jobs"),
+        ("replay", ["replay", "base", "--root", root, "--out", root / "r"], "--limit"),
+        ("replay", ["replay", "base", "--root", root, "--out", root / "r"], "--episode"),
+        ("runs", ["runs", "--root", root], "--limit"),
+    ):
+        bad(what, base, option, NOT_INTEGERS)
+    for what, base in (("eval", ev), ("record dqn", dqn), ("record dagger", dagger)):
+        bad(what, base, "--noise", NOT_PROBABILITIES)
+    for what, base in (("eval", ev), ("record dqn", dqn), ("dataset", data)):
+        bad(what, base, "--speed-bound", ("0", "-2", "abc", "1000", "2.5"))
+    for what, base in (("record dqn", dqn), ("study", study), ("sweep", sweep)):
+        bad(what, base, "--seeds", ("", "a-b", "3-1", "0-99999", "1,,2", "-1"))
+    for what, base in (("record dqn", dqn), ("eval", ev)):
+        bad(what, base, "--settings", (",", "RS", "RS-ZV-X", "NS-ZV-D,NS-ZV-D,ZZ"))
+    bad("record dqn", dqn, "--mode", ("", "XX-N", "NS", "ns-n x"))
+    bad("sweep", sweep, "--mode", ("XX-N",))
+    bad("study", study, "--scale", ("huge", ""))
+    bad("record lr", lr[:2] + lr[4:], "--dataset", ("XX", "RS-RV-Q", ""))
+    out.append(("dataset of an unknown recipe", ["dataset", "RS-RV-Q", *small], "error"))
+    bad("sweep", sweep, "--metric", ("XX", "NS-ZV"))
+    grids = ("batch_size", "=3", "nosuch=1", "batch_size=abc", "batch_size=", "gamma=2")
+    bad("sweep", sweep[:2] + sweep[4:], "--grid", (*grids, "batch_size=0"))
+    for what, base in (("record dqn", dqn), ("record mlp", mlp), ("eval", ev)):
+        bad(what, base, "--set", ("nosuch=1", "novalue", "=1", "batch_size=abc"))
+    bad("study", study, "--set", ("dqn.nosuch=1", "nosuch.lr=1", "dqn.batch_size=abc", "x"))
+    for what, base in (("record dqn", dqn), ("eval", ev), ("study", study)):
+        bad(what, base, "--config", (root / "missing.toml", root / "garbled.toml",
+                                     root / "unknown.toml", root / "mistyped.toml"))  # fmt: skip
+    for what, base in (("eval", ev), ("record dqn", dqn)):
+        bad(what, base, "--tag", ("novalue", "=x", "a=b\nc"))
+        bad(what, base, "--name", (".", "..", "-x", "a b", "x" * 300, "trash"))
+    for what, base in (("record dqn", dqn), ("study", study)):
+        bad(what, base, "--resume", ("nope", "", "../x"))
+    for name, text in BAD_MAPS.items():
+        path = root.parent / "maps" / (name.replace(" ", "-") + ".track")
+        path.parent.mkdir(exist_ok=True)
+        path.write_bytes(text.encode("latin-1"))
+        out.append((f"eval: a map with {name}", [*ev[:5], "--root", root, "--map", path], "error"))
+        out.append((f"map: a map with {name}", ["map", path], "error"))
+    out.append(("map of an unknown name", ["map", "nosuch"], "error"))
+    for args in (
+        ["runs", "--root", root, "--sort", "nosuch"],
+        ["runs", "--root", root, "--since", "yesterday"],
+        ["runs", "--root", root, "--since", "2026-13-45"],
+        ["runs", "--root", root, "--tag", "novalue"],
+        ["runs", "--root", root, "--kind", "nosuch"],
+        ["runs", "--root", root, "--status", "nosuch"],
+        ["runs", "--root", root, "--study", "nope"],
+        ["runs", "--root", root / "missing"],
+        ["show", "", "--root", root],
+        ["show", "../base", "--root", root],
+        ["diff", "base", "nope", "--root", root],
+        ["tag", "nope", "a=b", "--root", root],
+        ["tag", "base", "novalue", "--root", root],
+        ["rm", "nope", "--root", root],
+        ["repair", "", "--root", root],
+        ["report", "nope", "--root", root, "--out", root / "rep"],
+        ["report", "base", "--root", root, "--out", root / "rep"],
+        ["watch", "nope", "--root", root],
+        ["watch", "base", "--root", root, "--poll", "-1"],
+        ["watch", "base", "--root", root, "--poll", "abc"],
+        ["config", "nosuch"],
+        ["config"],
+        ["record", "nosuch"],
+        ["nosuch"],
+        ["replay", "nope", "--root", root],
+        ["replay", "base", "--root", root, "--phase", "nosuch"],
+        ["replay", "base", "--root", root, "--setting", "XX", "--out", root / "r"],
+        ["replay", "base", "--root", root, "--agent", "nobody", "--out", root / "r"],
+        ["replay", "base", "--root", root, "--where", "nosuch_column = 1", "--out", root / "r"],
+        ["replay", "base", "--root", root, "--where", "", "--out", root / "r"],
+        ["replay", "base", "--root", root, "--where", "1=1 --", "--out", root / "r"],
+        ["replay", "base", "--root", root, "--where", "1=1) OR (1=1", "--out", root / "r"],
+        [
+            "replay",
+            "base",
+            "--root",
+            root,
+            "--episode",
+            "0",
+            "--episode",
+            "1",
+            "--out",
+            root / "one.rrd",
+        ],
+        ["replay", "--training", "nope", "--root", root, "--out", root / "t.rrd"],
+        ["replay", "--compare", "nope:best", "--root", root, "--out", root / "c.rrd"],
+        ["replay", "--compare", "base:nobody", "--root", root, "--out", root / "c.rrd"],
+        ["replay", "--compare", "=expert", "--root", root, "--out", root / "c.rrd"],
+        ["query", "nosuch_query", "--root", root],
+        ["query", "SELECT * FROM nosuch_table", "--root", root],
+        ["query", "success_rate", "--root", root, "--run", "nope"],
+        ["query", "success_rate", "--root", root, "--sweep", "nope"],
+        ["query", "SELECT * FROM read_parquet('/etc/*')", "--root", root],
+        ["query", "SELECT * FROM read_csv('/etc/passwd')", "--root", root],
+        ["query", "SET enable_external_access = true", "--root", root],
+        ["query", "LOAD httpfs", "--root", root],
+        ["query", "PRAGMA disable_checkpoint_on_shutdown; SELECT 1", "--root", root],
+        ["query", "SELECT * FROM glob('/etc/*')", "--root", root],
+        ["dataset", "RS-RV", "--size", "100", *small, "--out", root / "missing" / "d.txt"],
+        ["dataset", "RS-RV", "--size", "100", *small, "--out", root],
+        ["eval", "--agent", root / "missing.pt", *ev[3:]],
+        ["eval", "--agent", root / "bad1.json", *ev[3:]],
+        ["eval", "--agent", "expert", "--agent", "expert", *ev[3:]],
+        ["eval", "--agent", "base:best", *ev[3:]],
+        ["eval", "--agent", "agentsrc:nobody", *ev[3:]],
+        ["eval", "--agent", "", *ev[3:]],
+        ["record", "dqn", "--resume", "base", "--root", root],
+        ["record", "dagger", "--dataset", "RS-RV", "--set", "rounds=0", *small],
+        ["record", "lda", "--dataset", "RS-RV", "--size", "1", *small],
+        ["study", "--resume", "base", "--root", root],
+        ["sweep", "dqn", "--resume", "nope", "--root", root],
+        ["sweep", "nosuch", "--grid", "batch_size=32", *small],
+    ):
+        out.append((" ".join(map(str, args))[:60].replace(str(root), "ROOT"), args, "error"))
+    out.append(("query: two SELECT statements (the last one's rows)",
+                ["query", "SELECT 1; SELECT 2", "--root", root], "ok"))  # fmt: skip
+    return out
+
+
 RAN_CODE = "/tmp/racelog-hostile-ran-code"
 
 
@@ -280,15 +458,21 @@ def prepare(root: Path) -> None:
     arrays["classes"] = np.full_like(arrays["classes"], -3)
     np.savez(root / "bad3.npz", **arrays)
     (root / "bad3.json").write_text(lin.with_suffix(".json").read_text())
+    (root / "garbled.toml").write_text("[dqn\nbatch_size = ")
+    (root / "unknown.toml").write_text("nosuch = 1\n")
+    (root / "mistyped.toml").write_text('batch_size = "many"\n')
 
 
 def main() -> int:
     Path(RAN_CODE).unlink(missing_ok=True)
+    only = sys.argv[1] if len(sys.argv) > 1 else ""  # a substring of the trials to run
     with tempfile.TemporaryDirectory(prefix="racelog-hostile-") as tmp:
         root = Path(tmp) / "root"
         prepare(root)
         counts: dict[str, int] = {}
         for name, args, expect in trials(root):
+            if only not in name:
+                continue
             verdict, detail = run(args, expect)
             counts[verdict] = counts.get(verdict, 0) + 1
             print(f"{verdict:<9} {name:<48} {detail}"[:220], flush=True)

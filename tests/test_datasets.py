@@ -83,6 +83,9 @@ def test_dataset_files_and_bad_input(tmp_path, cli):
             "made on map 'barto-small', not 'barto-big'",
         ),
         (["record", "mlp", "--dataset", "nothing"], "unknown data set 'nothing'"),
+        (["record", "mlp", "--dataset", str(tmp_path)], "unknown data set"),
+        (["dataset", "RS-RV", "--out", str(tmp_path)], "is not a .parquet file name"),
+        (["dataset", "RS-RV", "--out", str(tmp_path / "d.csv")], "is not a .parquet file name"),
     ):
         p = cli(*args, "--root", tmp_path / "root")
         assert p.returncode == 2 and msg in p.stderr, p.stderr

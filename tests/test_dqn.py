@@ -226,6 +226,15 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path, cli):
         (["record", "dqn", "--map", "BIG"], "is too large: its move table would take 6.5 GiB"),
         (["eval", "--agent", "random", "--map", "BIG"], "is too large"),
         (["study", "--jobs", "1000"], "jobs must be in [1, "),
+        (["record", "dqn", "--seeds", ""], "argument --seeds: an empty value"),
+        (["record", "dqn", "--seeds=", "0"], "argument --seeds: an empty value"),
+        (["record", "dqn", "--seeds", "0-99999"], "at most 100 seeds in one command"),
+        (["record", "dqn", "--seeds", "0,3-1"], "seeds are like 0-4 or 0,2,5, got '0,3-1'"),
+        (["record", "dqn", "--seeds", "2147483647-2147483648"], "a seed is in [0, 2147483647]"),
+        (["record", "dqn", "--resume", ""], "argument --resume: an empty value"),
+        (["eval", "--agent", "expert", "--agent", "expert"], "agent 'expert' is given twice"),
+        (["eval", "--agent", " "], "an empty agent"),
+        (["eval", "--agent", "expert", "--tag", "a=b\nc"], "1-80 printable characters"),
     ],
 )
 def test_bad_input_is_one_line_and_leaves_no_run(tmp_path, args, message, cli):

@@ -66,3 +66,19 @@ def test_non_positive_counts_fail_before_any_work(tmp_path, flag, key, cli):
     p = cli("record", "dagger", "--dataset", "RS-RV", flag, "0", "--root", str(tmp_path))
     assert p.returncode == 2 and f"{key} must be positive, got 0" in p.stderr
     assert not any(tmp_path.iterdir())  # no data set generated, no run folder
+
+
+@pytest.mark.parametrize("kind", ["lr", "lda"])
+@pytest.mark.parametrize(
+    "actions", [np.array([4]), np.array([4, 4, 4]), np.array([1, 4])], ids=["one", "same", "two"]
+)
+def test_a_linear_learner_needs_two_actions_and_more_rows_than_actions(kind, actions):
+    from racelog.errors import RacelogError
+    from racelog.learners.imitation import train_linear
+
+    features = np.arange(len(actions) * 15, dtype=np.float64).reshape(len(actions), 15)
+    with pytest.raises(RacelogError, match=f"{kind} needs rows of at least two actions"):
+        train_linear(kind, features, actions, seed=0)
+    more = np.array([1, 4, 1, 4, 7])
+    policy = train_linear(kind, np.random.default_rng(0).normal(size=(5, 15)), more, seed=0)
+    assert list(policy.classes) == [1, 4, 7]

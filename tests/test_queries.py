@@ -85,7 +85,7 @@ def test_a_truncated_part_is_left_out_with_a_warning_unless_its_run_is_named(
         ("INSTALL httpfs", "SELECT statements only"),
         ("SELECT 1; DROP VIEW episodes", "SELECT statements only (got DROP)"),
         (";", "no SQL statement"),
-        ("", "no SQL statement"),
+        ("", "an empty argument"),
     ],
 )
 def test_query_reaches_nothing_outside_the_root(recorded, tmp_path, cli, sql, message):
@@ -136,6 +136,17 @@ def test_bad_queries_fail_in_one_line(recorded, query, message, cli):
     assert proc.returncode == 2
     assert proc.stderr.startswith(f"racelog: error: {message}")
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_sweep_option_names_an_existing_sweep_of_the_sweep_query(recorded, cli):
+    root, _, _ = recorded
+    for name, message in (
+        ("success_rate", "--sweep goes with the query 'sweep'"),
+        ("sweep", "no sweep 'nope' under"),
+    ):
+        proc = cli("query", name, "--root", root, "--sweep", "nope")
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_run_filter_and_unknown_run(recorded):

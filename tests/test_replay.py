@@ -288,6 +288,10 @@ def test_training_view_of_two_runs(tmp_path, cli):
     (["replay", "r", "--episode", "999"], "no episode 999 of run r matches the filters "
      "(episodes there: 0..39)"),
     (["replay", "r", "--where", "no_such_column = 1"], "cannot select episodes"),
+    (["replay", "r", "--where", "1=1) OR (1=1"], "its parentheses do not pair up"),
+    (["replay", "r", "--where", "  "], "an empty condition"),
+    (["replay", "r", "--limit", "0"], "argument --limit: a positive integer, got 0"),
+    (["replay", "r", "--episode", "-3"], "argument --episode: a count is at least 0"),
 ])  # fmt: skip
 def test_bad_replay_requests(run, tmp_path, args, message, cli):
     root, _ = run

@@ -36,8 +36,19 @@ def test_runs_filter_sort_and_show_tags_and_headline(root, cli):
     assert "try=1" in p.stdout and "goal" in p.stdout.splitlines()[0]
     assert _ids(cli("runs", "--root", root, "--tag", "try=2").stdout) == ["e2"]
     assert _ids(cli("runs", "--root", root, "--kind", "dqn").stdout) == []
-    assert _ids(cli("runs", "--root", root, "--sweep", "nope").stdout) == []
-    assert _ids(cli("runs", "--root", root, "--study", "nope").stdout) == []
+    for args, message in (
+        (["--sweep", "nope"], "no sweep 'nope' under"),
+        (["--study", "nope"], "no study 'nope' under"),
+        (["--kind", "dqm"], "argument --kind: invalid choice: 'dqm'"),
+        (["--status", "done"], "argument --status: invalid choice: 'done'"),
+        (["--limit", "-1"], "argument --limit: a positive integer, got -1"),
+        (["--tag", ""], "argument --tag: an empty value"),
+    ):
+        bad = cli("runs", "--root", root, *args)
+        assert bad.returncode == 2 and message in bad.stderr, bad.stderr
+        assert len(bad.stderr.strip().splitlines()) == 1
+    missing = cli("runs", "--root", root / "missing")
+    assert missing.returncode == 2 and "no recordings root" in missing.stderr
     assert _ids(cli("runs", "--root", root, "--sort", "run_id", "--limit", "1").stdout) == ["e1"]
     assert _ids(cli("runs", "--root", root, "--since", "2999-01-01").stdout) == []
     by_goal = [m["run_id"] for m in racelog.runs(root, sort="goal")]

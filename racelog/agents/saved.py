@@ -220,6 +220,8 @@ def resolve_agent(
 
     ``LABEL=SPEC`` gives the agent the name LABEL in the recordings.
     """
+    if not spec.strip():
+        raise RacelogError(f"an empty agent: use {', '.join(BUILTIN)}, RUN_ID:NAME or a path")
     label, eq, rest = spec.partition("=")
     if eq and label and not Path(spec).exists():
         validate_label(label)

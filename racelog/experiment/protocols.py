@@ -246,6 +246,12 @@ def evaluate(
     cfg = _eval_config(opts, seed, speed_bound, noise, zero=False)
     _positive("replays", replays, allow_zero=True)
     resolved = [resolve_agent(a, track, Path(root), speed_bound, noise, seed) for a in agents]
+    labels = [a.name for a in resolved]
+    twice = sorted({n for n in labels if labels.count(n) > 1})
+    if twice:
+        raise RacelogError(
+            f"agent {twice[0]!r} is given twice; label each one (e.g. A={twice[0]} B={twice[0]})"
+        )
     run_config = {
         "map": track.name,
         "agents": list(agents),
@@ -521,6 +527,10 @@ def make_dataset(
     track = load_map(map)
     _check_model(track, speed_bound, noise)
     path = Path(out) if out else datasets.default_path(Path(root), track, parsed.name, size, seed)
+    if path.suffix != ".parquet" or path.is_dir():
+        raise RacelogError(
+            f"--out {path} is not a .parquet file name (a .json sidecar goes beside it)"
+        )
     t0 = time.perf_counter()
     counts = datasets.make(track, parsed, size, seed, path, speed_bound, noise)
     return DatasetResult(path, parsed.name, track.name, counts, time.perf_counter() - t0)
@@ -529,6 +539,10 @@ def make_dataset(
 def _dataset(spec: str, track: Track, size: int, seed: int, speed_bound, noise, root, notes):
     """A data set file, or a recipe name generated on the fly (once) under ROOT/datasets."""
     path = Path(spec)
+    if not spec.strip() or path.is_dir():
+        raise RacelogError(
+            f"unknown data set {spec!r}: give a file or a recipe ({', '.join(datasets.RECIPES)})"
+        )
     if not path.exists() and spec.upper() in datasets.RECIPES:
         path = datasets.default_path(Path(root), track, spec.upper(), size, seed)
         if not path.is_file():

@@ -27,6 +27,7 @@ from racelog.agents.greedy import LinearPolicy
 from racelog.agents.networks import QNetwork, input_scale, net_policy
 from racelog.agents.rollout import rollout
 from racelog.configs import in_range, setting
+from racelog.errors import RacelogError
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import ACTIONS, MAX_STEPS
@@ -47,6 +48,12 @@ def train_linear(
     from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
     from sklearn.linear_model import LogisticRegression
 
+    labels = len(np.unique(actions))
+    if labels < 2 or len(actions) <= labels:
+        raise RacelogError(
+            f"{kind} needs rows of at least two actions, more rows than actions: the data "
+            f"set has {len(actions)} rows of {labels} actions"
+        )
     mean = features.mean(axis=0)
     scale = features.std(axis=0)
     scale[scale == 0] = 1.0

@@ -148,13 +148,33 @@ def _unreadable_part(exc: duckdb.Error, base: Path) -> str | None:
 def check_condition(where: str) -> str:
     """A user's SQL condition (``replay --where``) that stays one expression: no second
     statement, no comment that swallows the rest of the query."""
+    if not where.strip():
+        raise RacelogError("an empty condition: give an SQL expression, e.g. \"outcome = 'crash'\"")
     try:
         statements = duckdb.connect().extract_statements(f"SELECT 1 WHERE ({where})")
     except duckdb.Error as exc:
         raise RacelogError(f"invalid condition {where!r}: {first_line(exc)}") from None
     if len(statements) != 1 or "--" in where or "/*" in where:
         raise RacelogError(f"invalid condition {where!r}: one SQL expression, no statements")
+    if not _parentheses_nest(where):
+        raise RacelogError(f"invalid condition {where!r}: its parentheses do not pair up")
     return where
+
+
+def _parentheses_nest(sql: str) -> bool:
+    """Whether the parentheses of an expression pair up within it (outside strings and
+    quoted names), so that pasted between parentheses it cannot close them early."""
+    tokens = duckdb.tokenize(sql)
+    ends = [pos for pos, _ in tokens[1:]] + [len(sql)]
+    depth = 0
+    for (pos, kind), end in zip(tokens, ends, strict=True):
+        if kind != duckdb.token_type.operator:
+            continue
+        for ch in sql[pos:end]:
+            depth += (ch == "(") - (ch == ")")
+            if depth < 0:
+                return False
+    return depth == 0
 
 
 READ_ONLY = {"SELECT", "EXPLAIN"}

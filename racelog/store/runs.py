@@ -255,10 +255,11 @@ SORT_KEYS = ("started", "run_id", "kind", "status", "episodes", "goal")
 def check_tags(tags: dict[str, str]) -> dict[str, str]:
     """Tags are short names and values: what filters and tables show."""
     for key, value in tags.items():
-        if not TAG_RE.match(str(key)) or not 0 < len(str(value)) <= 80:
+        text = str(value)
+        if not TAG_RE.match(str(key)) or not 0 < len(text) <= 80 or not text.isprintable():
             raise RacelogError(
-                f"invalid tag {key}={value}: a key of letters, digits, '.', '_' or '-' "
-                "and a value of 1-80 characters"
+                f"invalid tag {f'{key}={value}'!r}: a key of letters, digits, '.', '_' or '-' "
+                "and a value of 1-80 printable characters"
             )
     return {str(k): str(v) for k, v in tags.items()}
 
