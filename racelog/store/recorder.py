@@ -394,14 +394,16 @@ class Recorder:
             self._acked.notify_all()
 
     # -- manifest --------------------------------------------------------------------------
-    def _write_manifest(self) -> None:
+    def _write_manifest(self, durable: bool = True) -> None:
         with self._manifest_lock:
             data = json.dumps(self.manifest, indent=2, default=json_default).encode()
-            write_atomic(self.path / "run.json", data)
+            write_atomic(self.path / "run.json", data, durable)
 
     def _heartbeat(self) -> None:
+        """The manifest with fresh counts and time; not synced to disk (the next one comes
+        within seconds, and a dead run's counts are taken from its parts)."""
         self.manifest["heartbeat_at"] = now_iso()
-        self._write_manifest()
+        self._write_manifest(durable=False)
 
     def note(self, **entries: Any) -> None:
         """Add top-level facts to the manifest (e.g. chosen agents)."""

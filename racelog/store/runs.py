@@ -115,13 +115,16 @@ def folder_lock(folder: Path):
         os.close(fd)
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write a file whole or not at all (a temporary name of this process, then a rename)."""
+def write_atomic(path: Path, data: bytes, durable: bool = True) -> None:
+    """Write a file whole or not at all (a temporary name of this process, then a rename).
+    ``durable`` also syncs it to disk first (a kill never needs that: a power cut does);
+    a heartbeat, rewritten every few seconds, skips the sync (3 ms each here)."""
     tmp = temp_twin(path)
     with open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()
-        os.fsync(fh.fileno())
+        if durable:
+            os.fsync(fh.fileno())
     os.replace(tmp, path)
 
 

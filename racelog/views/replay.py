@@ -518,38 +518,66 @@ def expert_episode(
     return Episode("-", "eval", "expert", setting, episode, outcome, len(tr.t), total, 0.0, cols)
 
 
+MANY = 64  # files from which writing is shared with worker processes
+
+
+def default_workers() -> int:
+    """Replay worker processes: one less than the CPUs, as the calling process writes too."""
+    return max(1, (os.cpu_count() or 2) - 1)
+
+
+def replay_pool(workers: int | None = None):
+    """Worker processes for write_episodes, started now: a caller that will write many
+    files starts them before it selects the episodes, so the workers' start (a fresh
+    interpreter importing rerun, about 0.6 s) overlaps the selection."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(
+        max_workers=workers or default_workers(),
+        mp_context=mp.get_context("spawn"),  # rerun's threads run from its import: no fork
+        initializer=_hide_pandas,
+    )
+    for _ in range(workers or default_workers()):
+        pool.submit(_ready)
+    return pool
+
+
+def _ready() -> None:
+    """A first task: starts a worker (and imports this module there)."""
+
+
 def write_episodes(
     track: Track,
     jobs: list[tuple[Path, Episode]],
     workers: int | None = None,
     progress: bool = False,
+    pool=None,
 ) -> None:
     """Many episode files, split between this process and worker processes (rerun's
     per-file cost is Python-bound; by default one worker less than the CPUs, as this
-    process writes too), with a progress bar from 64 files on if ``progress``."""
+    process writes too; ``pool`` from replay_pool if started earlier), with a progress
+    bar from MANY files on if ``progress``."""
     from tqdm import tqdm
 
     if workers is None:
-        workers = max(1, (os.cpu_count() or 2) - 1)
+        workers = default_workers()
     with (
         tqdm(
-            total=len(jobs), desc="replay", unit="file", disable=not progress or len(jobs) < 64
+            total=len(jobs), desc="replay", unit="file", disable=not progress or len(jobs) < MANY
         ) as bar,
         _pandas_hidden(),
     ):
-        if len(jobs) < 64 or workers < 1:
+        if len(jobs) < MANY or workers < 1:
             for path, ep in jobs:
                 write_episode(path, track, ep)
                 bar.update()
             return
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import as_completed
 
         size = max(1, min(32, len(jobs) // (4 * (workers + 1))))
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
-        with ProcessPoolExecutor(
-            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_hide_pandas
-        ) as pool:
+        with pool or replay_pool(workers) as pool:
             futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
             # this process writes chunks from the end while the workers start and work,
             # until it reaches one a worker has taken
@@ -805,6 +833,19 @@ def replay(
     run, path = runs[0], paths[0]
     track = run_track(read_manifest(path / "run.json"))
     limit = limit or max(DEFAULT_LIMIT, len(episodes))
+    one_file = out is not None and str(out).endswith(".rrd")
+    with contextlib.ExitStack() as stack:
+        pool = None
+        if limit >= MANY and not one_file:  # workers start while the episodes are selected
+            pool = stack.enter_context(replay_pool())
+        return _replay_episodes(track, run, path, root, phase, agent, setting, episodes,
+                                where, limit, out, one_file, progress, pool)  # fmt: skip
+
+
+def _replay_episodes(
+    track, run, path, root, phase, agent, setting, episodes, where, limit, out, one_file,
+    progress, pool,
+) -> ReplayResult:  # fmt: skip
     chosen, matching = _select(root, run, phase, agent, setting, episodes, where, limit)
     if not chosen:
         if episodes:
@@ -814,7 +855,6 @@ def replay(
                 f"filters (episodes there: {have})"
             )
         raise RacelogError(f"no episode of run {run} matches the filters")
-    one_file = out is not None and str(out).endswith(".rrd")
     if one_file and len(chosen) > 1:
         raise RacelogError(
             f"--out {out} names one file, but {matching:,} episodes match; give a folder, "
@@ -827,7 +867,7 @@ def replay(
         paths = [folder / f"{ep.label}.rrd" for ep in chosen]
     for folder in {p.parent for p in paths}:
         folder.mkdir(parents=True, exist_ok=True)
-    write_episodes(track, list(zip(paths, chosen, strict=True)), progress=progress)
+    write_episodes(track, list(zip(paths, chosen, strict=True)), progress=progress, pool=pool)
     return ReplayResult(paths, "episodes", matching - len(chosen), limit)
 
 
