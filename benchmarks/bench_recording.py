@@ -2,9 +2,12 @@
 
 Evaluates the built-in expert on the six settings (shared starts and noise) and
 reports median wall times of `--repeats` interleaved runs, the number of step
-rows recorded, step rows per second with recording on, and the on/off ratio.
+rows recorded, step rows per second with recording on, and the on/off ratio. With
+`--stages`, also where recording's time goes: each stage of the recording path timed
+alone (median of `--repeats`) on the rows of one recorded evaluation, beside the
+evaluation itself.
 
-    taskset -c 0 .venv/bin/python benchmarks/bench_recording.py
+    .venv/bin/python benchmarks/bench_recording.py [--stages]
 """
 
 from __future__ import annotations
@@ -16,11 +19,15 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.model.oracles import oracle_for
 from racelog.model.track import load_map
 from racelog.store.recorder import Recorder
+from racelog.store.schema import BUFFERED, TABLES, stored_dtype
+from racelog.store.writer import Arena, RunLog, discard, mcap_messages, stage_tables, unpack
 
 
 def main() -> None:
@@ -29,6 +36,7 @@ def main() -> None:
     p.add_argument("--agent", default="expert")
     p.add_argument("--episodes", type=int, default=10_000)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--stages", action="store_true", help="time each stage of recording alone")
     args = p.parse_args()
     track = load_map(args.map)
     cfg = EvalConfig(episodes=args.episodes)
@@ -52,6 +60,115 @@ def main() -> None:
     print(f"  recording on   {t_on:.2f} s  ({rows / t_on:,.0f} recorded steps/s end to end)")
     print(f"  recording only {t_on - t_off:.2f} s  ({rows / max(t_on - t_off, 1e-9):,.0f} steps/s)")
     print(f"  on / off       {t_on / t_off:.2f}x")
+    if args.stages:
+        stages(track, agent, cfg, args.repeats, t_off)
+
+
+def _median(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _recorded_runs(run: Path) -> dict[str, list[tuple[dict, dict]]]:
+    """A recorded run's steps and episodes as the recorder receives them: runs of rows
+    sharing (phase, agent, setting), numpy columns as buffered (action indices, not
+    accelerations)."""
+    import pyarrow.parquet as pq
+
+    from racelog.model.physics import ACTIONS
+
+    index = {(int(ax), int(ay)): i for i, (ax, ay) in enumerate(ACTIONS)}
+    lookup = np.full((3, 3), -1, dtype=np.int8)
+    for (ax, ay), i in index.items():
+        lookup[ax + 1, ay + 1] = i
+    out = {}
+    for table in ("steps", "episodes"):
+        data = pq.read_table(run / table).to_pydict()
+        keys = list(zip(data["phase"], data["agent"], data["setting"], strict=True))
+        runs = []
+        for key in dict.fromkeys(keys):
+            rows = np.array([k == key for k in keys])
+            cols = {}
+            for name in BUFFERED[table]:
+                if name in data:
+                    values = np.asarray(data[name])[rows]
+                    if name in ("outcome", "action_class"):
+                        codes = {
+                            "steps": ("running", "goal", "crash"),
+                            "episodes": ("timeout", "goal", "crash"),
+                        }[table]
+                        codes = codes if name == "outcome" else ("optimal", "secure", "fatal")
+                        values = np.array([codes.index(v) if v in codes else -1 for v in values])
+                    cols[name] = values.astype(stored_dtype(TABLES[table], name))
+            if table == "steps":
+                ax, ay = (np.asarray(data[c])[rows] for c in ("applied_ax", "applied_ay"))
+                cols["applied_action"] = lookup[ax + 1, ay + 1]
+                for c in ("ax", "ay", "applied_ax", "applied_ay"):
+                    cols.pop(c, None)
+            constants = dict(zip(("phase", "agent", "setting"), key, strict=True))
+            runs.append((constants, cols))
+        out[table] = runs
+    return out
+
+
+def stages(track, agent, cfg, repeats: int, t_off: float) -> None:
+    """Each stage of the recording path alone, on one evaluation's rows."""
+    root = Path(tempfile.mkdtemp(prefix="racelog-bench-"))
+    try:
+        with Recorder(root, "bench", {}, 0, track, max_rows=1 << 24) as rec:
+            evaluate(track, [agent], cfg, rec)
+        tables = _recorded_runs(rec.path)
+        rows = sum(len(next(iter(c.values()))) for _, c in tables["steps"])
+        scratch = root / "scratch"
+        (scratch / "steps").mkdir(parents=True)
+        (scratch / "episodes").mkdir()
+        arenas = {t: Arena(t, 1 << 24) for t in tables}
+
+        def copy():
+            for t, runs in tables.items():
+                arenas[t].clear()
+                for constants, cols in runs:
+                    arenas[t].append({"run_id": "bench", **constants}, cols, len(cols["episode"]))
+
+        def hand_over():
+            for t, arena in arenas.items():
+                (scratch / f".columns-{t}").unlink(missing_ok=True)
+                layouts[t] = arena.write_to(scratch / f".columns-{t}")
+
+        layouts: dict = {}
+        copy()
+        hand_over()
+        merged = unpack(scratch, layouts)
+        messages = mcap_messages(merged)
+
+        def mcap_write():
+            log = RunLog(scratch)
+            log.append(messages, 0)
+            log.close()
+            log.path.unlink()
+
+        timed = [
+            ("copy into the part's columns (recording process)", copy),
+            ("hand-over files (recording process)", hand_over),
+            ("map the hand-over (writer)", lambda: unpack(scratch, layouts)),
+            ("Parquet: Arrow tables and files (writer)",
+             lambda: discard(stage_tables(scratch, 1, merged))),
+            ("MCAP: protobuf encoding (writer)", lambda: mcap_messages(merged)),
+            ("MCAP: chunks, LZ4 and CRC (writer)", mcap_write),
+        ]  # fmt: skip
+        print(f"stages, {rows:,} step rows, median of {repeats} (the evaluation: {t_off:.3f} s)")
+        total = 0.0
+        for name, fn in timed:
+            t = _median(fn, repeats)
+            total += t
+            print(f"  {name:<52} {t:.3f} s  {1e9 * t / rows:5.0f} ns a step row")
+        print(f"  {'all stages':<52} {total:.3f} s  {total / t_off:.2f}x the evaluation")
+    finally:
+        shutil.rmtree(root)
 
 
 if __name__ == "__main__":

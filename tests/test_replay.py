@@ -228,11 +228,18 @@ def test_per_step_panels_have_their_own_series(run, tmp_path, cli, setting):
     n = int(results["random", setting]["steps"][4])
     assert len(_series(chunks, "/plots/reward")) == n
     assert _style(chunks, "/plots/reward") == ["reward"]
-    for name in ("speed", "vx", "vy"):
-        assert len(_series(chunks, f"/plots/motion/{name}")) == n
-    speed = np.array(_series(chunks, "/plots/motion/speed"))
-    vx, vy = (np.array(_series(chunks, f"/plots/motion/{v}")) for v in ("vx", "vy"))
+    # speed, vx and vy: three lines of one entity, a row of three per step
+    assert _style(chunks, "/plots/motion") == ["speed max(|vx|, |vy|)", "vx", "vy"]
+    speed, vx, vy = np.array(_series(chunks, "/plots/motion")).reshape(n, 3).T
     np.testing.assert_array_equal(speed, np.maximum(np.abs(vx), np.abs(vy)))
+    from racelog.store.queries import run_query
+
+    recorded = run_query(
+        "SELECT next_vx, next_vy FROM steps WHERE phase = 'eval' AND agent = 'random' "
+        f"AND setting = '{setting}' AND episode = 4 ORDER BY step",
+        root,
+    )[1]
+    np.testing.assert_array_equal(np.stack([vx, vy], axis=1), np.array(recorded))
     text = chunks["/facts/episode"][0]["TextDocument:text"][0][0]
     classes = [p for p in chunks if p.startswith("/plots/action_class/")]
     if setting.endswith("-D"):

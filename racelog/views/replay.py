@@ -201,7 +201,7 @@ TRAIL = 100  # moves in a car's trail (the whole route is drawn faint beside it)
 EPISODE_BASE = "episodes/episode"  # one entity path in every episode file: one cached blueprint
 EXPERT_BASE = "episodes/expert-optimal-path"
 
-# Per-step panels of an episode file: panel -> its series (entity under plots/, colour).
+# The motion panel's three lines (instances of plots/motion, in this order) and colours.
 MOTION = [
     ("speed", (31, 119, 180)),  # max(|vx'|, |vy'|)
     ("vx", (44, 160, 44)),
@@ -322,21 +322,27 @@ def _log_episode(
     if path:
         faint = color + (90,)
         rec.log(f"{base}/path", rr.LineStrips2D([pos], colors=[faint], radii=[0.04]), static=True)
-    # the car and its trail so far; colours and sizes once, static (converted once per style)
-    cols.log_static(rec, f"{base}/car", _style("points", color, 0.35))
-    car = {cols.descriptor(P, "positions"): cols.vec2(pos)}
+    # the car and its trail so far, each row with its colour and size (one chunk an entity)
+    car = {
+        cols.descriptor(P, "positions"): cols.vec2(pos),
+        **_styled(P, color, 0.35, n + 1),
+    }
     cols.send(rec, f"{base}/car", np.arange(n + 1), car)
     # the trail: move k's segment at step k; the blueprint shows the last TRAIL of them
     # (a visible time range on `trail`, see _trail_ranges), so the data grows with n only
-    cols.log_static(rec, f"{base}/trail", _style("strips", color, width))
     segments = np.stack([pos[:-1], pos[1:]], axis=1).reshape(-1, 2)
-    strips = {cols.descriptor(rr.LineStrips2D, "strips"): cols.strips2(segments, np.full(n, 2))}
+    strips = {
+        cols.descriptor(rr.LineStrips2D, "strips"): cols.strips2(segments, np.full(n, 2)),
+        **_styled(rr.LineStrips2D, color, width, n),
+    }
     cols.send(rec, f"{base}/trail", moves, strips)
     if trail_only:
         return
     cells, counts = ep.move_cells(track)
-    cols.log_static(rec, f"{base}/visited", _style("points", (250, 200, 0), 0.2))
-    visited = {cols.descriptor(P, "positions"): cols.vec2(cells, counts)}
+    visited = {
+        cols.descriptor(P, "positions"): cols.vec2(cells, counts),
+        **_styled(P, (250, 200, 0), 0.2, n),
+    }
     cols.send(rec, f"{base}/visited", moves, visited)
     _log_arrows(rec, ep, f"{base}/arrows", pos)
     if ep.outcome in ("goal", "crash"):
@@ -380,13 +386,14 @@ def _log_arrows(rec: rr.RecordingStream, ep: Episode, path: str, pos: np.ndarray
     cols.send(rec, path, np.arange(n + 1), arrays)
 
 
-@lru_cache(maxsize=256)
-def _style(kind: str, color: tuple[int, ...], size: float | None = None):
-    """The static colour and radius of an entity's points or strips: built once, logged in
-    every file (building an archetype costs more than logging it)."""
-    if kind == "points":
-        return cols.converted(rr.Points2D.from_fields(colors=[color], radii=[size]))
-    return cols.converted(rr.LineStrips2D.from_fields(colors=[color], radii=[size]))
+def _styled(archetype: type, color: tuple[int, ...], size: float, rows: int) -> dict:
+    """A colour and a radius in each of ``rows`` rows of points or strips: sent in their
+    data's chunk rather than as a static chunk of their own (each chunk costs a file
+    about 0.13 ms)."""
+    return {
+        cols.descriptor(archetype, "colors"): cols.colors([color], np.full(rows, 1), repeat=True),
+        cols.descriptor(archetype, "radii"): cols.floats(np.full(rows, size), "float32"),
+    }
 
 
 @lru_cache(maxsize=64)
@@ -395,6 +402,13 @@ def _series(kind: str, color: tuple[int, ...], name: str):
     if kind == "points":
         return cols.converted(rr.SeriesPoints(colors=[color], names=[name], marker_sizes=[4.0]))
     return cols.converted(rr.SeriesLines(colors=[color], names=[name]))
+
+
+@lru_cache(maxsize=1)
+def _motion_style():
+    """The three motion lines' colours and names (instance i is MOTION[i])."""
+    names = ["speed max(|vx|, |vy|)" if n == "speed" else n for n, _ in MOTION]
+    return cols.converted(rr.SeriesLines(colors=[c for _, c in MOTION], names=names))
 
 
 def has_classes(ep: Episode) -> bool:
@@ -408,13 +422,11 @@ def _log_step_plots(rec: rr.RecordingStream, ep: Episode, moves: np.ndarray) -> 
     scalars = cols.descriptor(rr.Scalars, "scalars")
     cols.log_static(rec, "plots/reward", _series("lines", REWARD_COLOR, "reward"))
     cols.send(rec, "plots/reward", moves, {scalars: cols.floats(c["reward"])})
+    # speed, vx and vy: one entity with three scalars a row (a line each), so one chunk
     speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"]))
-    values = {"speed": speed, "vx": c["next_vx"], "vy": c["next_vy"]}
-    for name, color in MOTION:
-        path = f"plots/motion/{name}"
-        label = "speed max(|vx|, |vy|)" if name == "speed" else name
-        cols.log_static(rec, path, _series("lines", color, label))
-        cols.send(rec, path, moves, {scalars: cols.floats(values[name].astype(np.float64))})
+    motion = np.stack([speed, c["next_vx"], c["next_vy"]], axis=1).astype(np.float64)
+    cols.log_static(rec, "plots/motion", _motion_style())
+    cols.send(rec, "plots/motion", moves, {scalars: cols.vectors(motion)})
     if not has_classes(ep):
         return
     for name, code in CLASS_CODES.items():
@@ -536,7 +548,7 @@ def replay_pool(workers: int | None = None):
     pool = ProcessPoolExecutor(
         max_workers=workers or default_workers(),
         mp_context=mp.get_context("spawn"),  # rerun's threads run from its import: no fork
-        initializer=_hide_pandas,
+        initializer=_start_worker,
     )
     for _ in range(workers or default_workers()):
         pool.submit(_ready)
@@ -575,7 +587,7 @@ def write_episodes(
             return
         from concurrent.futures import as_completed
 
-        size = max(1, min(32, len(jobs) // (4 * (workers + 1))))
+        size = max(1, min(8, len(jobs) // (4 * (workers + 1))))
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
         with pool or replay_pool(workers) as pool:
             futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
@@ -596,6 +608,23 @@ class _NoPandas(importlib.abc.MetaPathFinder):
         if name == "pandas" or name.startswith("pandas."):
             raise ImportError("pandas is hidden while replays are written")
         return None
+
+
+def _start_worker() -> None:
+    """A replay worker: pandas hidden (see _hide_pandas), and a quick exit once its work
+    is done: every file is complete when its task ends, and tearing down rerun's modules
+    at a normal interpreter exit costs about 0.1 s, which the pool's shutdown waits for."""
+    import atexit
+
+    _hide_pandas()
+    atexit.register(_exit_now)
+
+
+def _exit_now() -> None:
+    rr.rerun_shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _hide_pandas() -> _NoPandas | None:

@@ -46,14 +46,24 @@ def floats(values, dtype: str = "float64") -> pa.ListArray:
     return _rows(pa.array(np.asarray(values, dtype=dtype)), len(values))
 
 
+def vectors(values: np.ndarray) -> pa.ListArray:
+    """Rows of several numbers each (an (n, k) array: k scalars a row, float64)."""
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    return _rows(pa.array(values.reshape(-1)), np.full(len(values), values.shape[1]))
+
+
 def texts(values: list[str]) -> pa.ListArray:
     return _rows(pa.array(values, type=pa.utf8()), len(values))
 
 
-def colors(rgb: list[tuple[int, ...]], counts: np.ndarray | None = None) -> pa.ListArray:
+def colors(
+    rgb: list[tuple[int, ...]], counts: np.ndarray | None = None, repeat: bool = False
+) -> pa.ListArray:
     """RGB(A) colours packed as rerun packs them (0xRRGGBBAA): one per row, or
-    ``counts[i]`` in row i (back to back)."""
+    ``counts[i]`` in row i (back to back); ``repeat``: the one colour given, in every row."""
     packed = [(r << 24) | (g << 16) | (b << 8) | (a[0] if a else 255) for r, g, b, *a in rgb]
+    if repeat:
+        packed = np.full(int(np.sum(counts)), packed[0], dtype=np.uint32)
     return _rows(pa.array(packed, type=pa.uint32()), len(packed) if counts is None else counts)
 
 
