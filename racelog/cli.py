@@ -6,6 +6,7 @@ Every bad input ends as one line on stderr (``racelog: error: ...``) and exit co
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import os
@@ -187,10 +188,16 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Render recorded episodes of a run to rerun .rrd files (open them with `rerun FILE.rrd`)."""
-    from racelog.views.replay import replay  # not through racelog.api: no torch to load
+    from racelog.views.workers import replay_pool, wants_pool
 
     options = _pick(args, "root phase agent setting episode where limit out compare training")
-    print(replay(args.run, **options).text())
+    with contextlib.ExitStack() as stack:
+        if wants_pool(args.limit, args.out, args.compare, args.training):
+            # workers start before rerun is loaded here (about 0.4 s)
+            options["pool"] = stack.enter_context(replay_pool())
+        from racelog.views.replay import replay  # not through racelog.api: no torch
+
+        print(replay(args.run, **options).text())
     return 0
 
 
@@ -856,7 +863,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.argv = given
     terminate_like_interrupt()  # SIGTERM closes a run as Ctrl-C does
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        if argv is None and args.command == "replay":  # the command line's own process
+            _exit_now(code)
+        return code
     except RacelogError as exc:
         print(f"racelog: error: {exc}", file=sys.stderr)
         return 2
@@ -873,6 +883,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f": {exc.filename}" if exc.filename else ""
         print(f"racelog: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 1
+
+
+def _exit_now(code: int) -> None:
+    """End a replay's process once its files are written and closed: tearing down rerun's
+    modules at a normal interpreter exit costs about 0.1 s."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":

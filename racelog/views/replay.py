@@ -11,9 +11,7 @@ down, as in the map file), one cell = one unit.
 from __future__ import annotations
 
 import contextlib
-import importlib.abc
 import os
-import sys
 import tempfile
 import uuid
 from dataclasses import dataclass
@@ -34,6 +32,7 @@ from racelog.model.track import FREE, GOAL, START, WALL, Track
 from racelog.store.runs import find_run, read_manifest, run_track, temp_twin
 from racelog.store.schema import EPISODE_OUTCOMES
 from racelog.views import rerun_columns as cols
+from racelog.views.workers import MANY, default_workers, pandas_hidden, replay_pool, wants_pool
 
 CELL_COLORS = {
     WALL: (60, 60, 60),
@@ -530,35 +529,6 @@ def expert_episode(
     return Episode("-", "eval", "expert", setting, episode, outcome, len(tr.t), total, 0.0, cols)
 
 
-MANY = 64  # files from which writing is shared with worker processes
-
-
-def default_workers() -> int:
-    """Replay worker processes: one less than the CPUs, as the calling process writes too."""
-    return max(1, (os.cpu_count() or 2) - 1)
-
-
-def replay_pool(workers: int | None = None):
-    """Worker processes for write_episodes, started now: a caller that will write many
-    files starts them before it selects the episodes, so the workers' start (a fresh
-    interpreter importing rerun, about 0.6 s) overlaps the selection."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    pool = ProcessPoolExecutor(
-        max_workers=workers or default_workers(),
-        mp_context=mp.get_context("spawn"),  # rerun's threads run from its import: no fork
-        initializer=_start_worker,
-    )
-    for _ in range(workers or default_workers()):
-        pool.submit(_ready)
-    return pool
-
-
-def _ready() -> None:
-    """A first task: starts a worker (and imports this module there)."""
-
-
 def write_episodes(
     track: Track,
     jobs: list[tuple[Path, Episode]],
@@ -578,7 +548,7 @@ def write_episodes(
         tqdm(
             total=len(jobs), desc="replay", unit="file", disable=not progress or len(jobs) < MANY
         ) as bar,
-        _pandas_hidden(),
+        pandas_hidden(),
     ):
         if len(jobs) < MANY or workers < 1:
             for path, ep in jobs:
@@ -599,54 +569,6 @@ def write_episodes(
                 bar.update(_write_chunk(track, chunk))
             for fut in as_completed([f for f in futures if not f.cancelled()]):
                 bar.update(fut.result())
-
-
-class _NoPandas(importlib.abc.MetaPathFinder):
-    """An import finder for which pandas is not installed."""
-
-    def find_spec(self, name, path=None, target=None):
-        if name == "pandas" or name.startswith("pandas."):
-            raise ImportError("pandas is hidden while replays are written")
-        return None
-
-
-def _start_worker() -> None:
-    """A replay worker: pandas hidden (see _hide_pandas), and a quick exit once its work
-    is done: every file is complete when its task ends, and tearing down rerun's modules
-    at a normal interpreter exit costs about 0.1 s, which the pool's shutdown waits for."""
-    import atexit
-
-    _hide_pandas()
-    atexit.register(_exit_now)
-
-
-def _exit_now() -> None:
-    rr.rerun_shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(0)
-
-
-def _hide_pandas() -> _NoPandas | None:
-    """pyarrow imports pandas, where it is installed, at its first array conversion and
-    tries again on later ones while it is missing (0.2 s a process here, with the ray
-    extra); writing replays never converts to pandas. (Replay workers call this once.)"""
-    if "pandas" in sys.modules:  # imported already: nothing to save
-        return None
-    finder = _NoPandas()
-    sys.meta_path.insert(0, finder)
-    return finder
-
-
-@contextlib.contextmanager
-def _pandas_hidden():
-    """pandas hidden from this process while it writes replays (see _hide_pandas)."""
-    finder = _hide_pandas()
-    try:
-        yield
-    finally:
-        if finder is not None:
-            sys.meta_path.remove(finder)
 
 
 def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]]) -> int:
@@ -839,11 +761,14 @@ def replay(
     compare: list[str] | None = None,
     training: bool = False,
     progress: bool = True,
+    pool=None,
 ) -> ReplayResult:
     """Render recorded episodes of a run to .rrd files (default ``RUN/replays/``; at most
     ``limit`` of them, 10 unless given); with ``training`` the training curves of one or
     more runs in one file; with ``compare`` one episode of several runs or agents
-    (``[LABEL=]RUN[:AGENT]``) overlaid with the expert's optimal path."""
+    (``[LABEL=]RUN[:AGENT]``) overlaid with the expert's optimal path. ``pool``: replay
+    workers started earlier (``workers.replay_pool``), else started here if many files
+    may be written."""
     runs = [run] if isinstance(run, str) else list(run)
     if not runs:
         raise RacelogError("replay needs a run")
@@ -864,8 +789,7 @@ def replay(
     limit = limit or max(DEFAULT_LIMIT, len(episodes))
     one_file = out is not None and str(out).endswith(".rrd")
     with contextlib.ExitStack() as stack:
-        pool = None
-        if limit >= MANY and not one_file:  # workers start while the episodes are selected
+        if pool is None and wants_pool(limit, out):  # they start while episodes are selected
             pool = stack.enter_context(replay_pool())
         return _replay_episodes(track, run, path, root, phase, agent, setting, episodes,
                                 where, limit, out, one_file, progress, pool)  # fmt: skip

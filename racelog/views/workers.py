@@ -1,0 +1,98 @@
+"""Replay worker processes: rerun's cost per file is Python-bound, so many files are
+shared between the calling process and workers. This module imports neither rerun nor
+the replay code, so the command line can start the workers before it loads them."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.abc
+import os
+import sys
+
+MANY = 64  # files from which writing is shared with worker processes
+
+
+def default_workers() -> int:
+    """Replay worker processes: one less than the CPUs, as the calling process writes too."""
+    return max(1, (os.cpu_count() or 2) - 1)
+
+
+def wants_pool(limit: int | None, out=None, compare=None, training: bool = False) -> bool:
+    """Whether a replay request may write many files (so workers are worth starting)."""
+    one_file = out is not None and str(out).endswith(".rrd")
+    return (limit or 0) >= MANY and not one_file and not compare and not training
+
+
+def replay_pool(workers: int | None = None):
+    """Worker processes for ``write_episodes``, started now: a caller that will write many
+    files starts them before it loads rerun and selects the episodes, so the workers'
+    start (a fresh interpreter importing rerun, about 0.5 s) overlaps that work."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = workers or default_workers()
+    pool = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=mp.get_context("spawn"),  # rerun's threads run from its import: no fork
+        initializer=_start_worker,
+    )
+    for _ in range(workers):
+        pool.submit(_ready)
+    return pool
+
+
+def _ready() -> None:
+    """A first task: starts a worker."""
+
+
+def _start_worker() -> None:
+    """A replay worker: the replay code loaded, pandas hidden (see hide_pandas), and a
+    quick exit once its work is done: every file is complete when its task ends, and
+    tearing down rerun's modules at a normal interpreter exit costs about 0.1 s, which
+    the pool's shutdown waits for."""
+    import atexit
+
+    import racelog.views.replay  # noqa: F401 - what every task needs, loaded while idle
+
+    hide_pandas()
+    atexit.register(_exit_now)
+
+
+def _exit_now() -> None:
+    import rerun
+
+    rerun.rerun_shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+class _NoPandas(importlib.abc.MetaPathFinder):
+    """An import finder for which pandas is not installed."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("pandas is hidden while replays are written")
+        return None
+
+
+def hide_pandas() -> _NoPandas | None:
+    """pyarrow imports pandas, where it is installed, at its first array conversion and
+    tries again on later ones while it is missing (0.2 s a process here, with the ray
+    extra); writing replays never converts to pandas. (Replay workers call this once.)"""
+    if "pandas" in sys.modules:  # imported already: nothing to save
+        return None
+    finder = _NoPandas()
+    sys.meta_path.insert(0, finder)
+    return finder
+
+
+@contextlib.contextmanager
+def pandas_hidden():
+    """pandas hidden from this process while it writes replays (see hide_pandas)."""
+    finder = hide_pandas()
+    try:
+        yield
+    finally:
+        if finder is not None:
+            sys.meta_path.remove(finder)
