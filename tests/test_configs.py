@@ -133,7 +133,7 @@ def test_bad_keys_and_types_are_one_clear_error(settings, message):
         (["--seed", str(2**64)], "a seed is in [0, 2147483647]"),
         (["--episodes", "1e20"], "argument --episodes: invalid int value: '1e20'"),
         (["--replays", "-1"], "a count is at least 0, got -1"),
-        (["--name", ""], "invalid run name ''"),
+        (["--name", ""], "argument --name: an empty value"),
         (["--name", "datasets"], "datasets, studies, sweeps, trash are folders of a root"),
     ],
 )
