@@ -122,6 +122,9 @@ def trial(kind: str, root: Path, k: int, rng: random.Random, within: float = 12.
         status = f"resume failed: {resumed.stderr.strip()[-200:]}"
         problems.append(status)
     for run in runs:
+        if not (run / "run.json").is_file():  # a cut run the resume moved and did not redo
+            problems.append(f"{run.name} is gone after the resume")
+            continue
         manifest = json.loads((run / "run.json").read_text())
         if manifest.get("status") == "running":
             problems.append(f"{run.name} still marked running")

@@ -147,3 +147,41 @@ def test_a_run_or_study_cut_while_being_created_leaves_nothing_in_the_way(tmp_pa
     (tmp_path / "studies" / "old" / "logs").mkdir(parents=True)
     with pytest.raises(RacelogError, match="holds no study.json"):
         Study.create(tmp_path, {}, 1, [], name="old")
+
+
+def test_a_later_run_removes_what_a_kill_left_under_a_temporary_name(tmp_path):
+    """A hidden folder or file of temp_twin's whose process is gone and that is old
+    enough goes when the next run is created in its folder (studies and data sets do the
+    same in theirs); a young one, one of a live process and any other hidden file stay;
+    reading (`runs`) removes nothing."""
+    import subprocess
+    import sys
+
+    from racelog.model.track import load_map
+    from racelog.store.recorder import Recorder
+    from racelog.store.runs import LEFTOVER_AGE, list_runs
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    old = __import__("time").time() - LEFTOVER_AGE - 60
+    names = {
+        "dead-old": f".r1.{dead}-0a1b2c.tmp",
+        "dead-young": f".r2.{dead}-0a1b2d.tmp",
+        "live-old": f".r3.{__import__('os').getpid()}-0a1b2e.tmp",
+        "other": ".keep.me",
+        "dead-old-file": f".d.parquet.{dead}-0a1b2f.tmp",
+    }
+    for what, name in names.items():
+        path = tmp_path / name
+        if what.endswith("file") or what == "other":
+            path.write_text("x")
+        else:
+            (path / "steps").mkdir(parents=True)
+        if what != "dead-young":
+            __import__("os").utime(path, (old, old))
+    list_runs(tmp_path)
+    assert all((tmp_path / n).exists() for n in names.values())  # a read writes nothing
+    with Recorder(tmp_path, "eval", {}, 1, load_map("barto-small"), name="r"):
+        pass
+    left = {what for what, name in names.items() if (tmp_path / name).exists()}
+    assert left == {"dead-young", "live-old", "other"}

@@ -32,7 +32,7 @@ from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
 from racelog.model.planning import OPTIMAL, UNREACHABLE
 from racelog.model.settings import DEFAULT_SPEED_BOUND, parse_setting
 from racelog.model.track import Track
-from racelog.store.runs import folder_lock, temp_twin, write_atomic
+from racelog.store.runs import folder_lock, remove_leftovers, temp_twin, write_atomic
 
 RECIPES = ("RS-RV", "NS-ZV-T", "RS-ZV-T", "RS-RV-T", "RS-RV-E", "RS-RV-U")
 FORMAT = "racelog-dataset-1"
@@ -145,6 +145,7 @@ def write(path: Path, cols: dict[str, np.ndarray], meta: dict) -> Path:
     the two renames hold the folder's lock, so writers racing for one name leave one
     writer's pair, never one's table beside the other's sidecar."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_leftovers(path.parent)
     tmp = temp_twin(path)
     try:
         pq.write_table(pa.table(cols), tmp, compression="zstd")

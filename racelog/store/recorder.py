@@ -38,6 +38,7 @@ from racelog.store.runs import (
     new_run_id,
     now_iso,
     read_manifest,
+    remove_leftovers,
     rename_into_place,
     temp_twin,
     validate_name,
@@ -88,7 +89,9 @@ class Recorder:
         if final.exists():
             raise RacelogError(f"run {self.run_id!r} already exists in {self.root}")
         # built under a hidden name, then renamed into place whole (with its run.json):
-        # a kill at any moment leaves either no run or one that `racelog runs` lists
+        # a kill at any moment leaves either no run or one that `racelog runs` lists (and
+        # a hidden folder, removed by a later run: remove_leftovers)
+        remove_leftovers(self.root)
         self.path = temp_twin(final)
         try:
             for sub in (*TABLES, "agents", "replays"):

@@ -92,6 +92,38 @@ def temp_twin(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(3)}.tmp")
 
 
+_TEMP_TWIN = re.compile(r"^\..+\.(\d+)-[0-9a-f]{6}\.tmp$")
+LEFTOVER_AGE = 600.0  # seconds: no temporary name of racelog's lives this long
+
+
+def remove_leftovers(folder: Path) -> list[Path]:
+    """Remove what a kill left in ``folder`` between writing under a temporary name
+    (``temp_twin``'s) and the rename: those of a process gone from this host and older
+    than LEFTOVER_AGE (a root shared with other hosts keeps their young ones). Only
+    commands that write call this; the paths removed."""
+    removed = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    now = datetime.now(UTC).timestamp()
+    for entry in entries:
+        match = _TEMP_TWIN.match(entry.name)
+        try:
+            old = now - entry.stat(follow_symlinks=False).st_mtime > LEFTOVER_AGE
+        except OSError:
+            continue
+        if not match or not old or pid_alive(int(match.group(1))):
+            continue
+        path = Path(entry.path)
+        if entry.is_dir(follow_symlinks=False):
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+        removed.append(path)
+    return removed
+
+
 def rename_into_place(tmp: Path, final: Path) -> bool:
     """Rename a folder built under ``tmp`` to ``final`` (atomic); if a folder of that name
     is there, False and ``tmp`` removed."""

@@ -18,6 +18,7 @@ from racelog.store.runs import (
     now_iso,
     pid_alive,
     read_manifest,
+    remove_leftovers,
     rename_into_place,
     temp_twin,
     validate_name,
@@ -106,6 +107,7 @@ class Study:
         study = cls(root, study_id, manifest, folder)
         # the folder appears whole, with its manifest, or not at all: a kill at any moment
         # leaves no folder that blocks the name without saying what it is
+        remove_leftovers(path.parent)
         tmp = temp_twin(path)
         (tmp / "logs").mkdir(parents=True)
         write_atomic(tmp / MANIFESTS[folder], study.encoded())
