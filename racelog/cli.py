@@ -862,11 +862,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(given)
     args.argv = given
     terminate_like_interrupt()  # SIGTERM closes a run as Ctrl-C does
+    code = _run(args)
+    if argv is None and args.command == "replay":  # the command line's own process
+        _exit_now(code)
+    return code
+
+
+def _run(args: argparse.Namespace) -> int:
+    """A parsed command, its failures as one line and an exit code."""
     try:
-        code = int(args.func(args) or 0)
-        if argv is None and args.command == "replay":  # the command line's own process
-            _exit_now(code)
-        return code
+        return int(args.func(args) or 0)
     except RacelogError as exc:
         print(f"racelog: error: {exc}", file=sys.stderr)
         return 2
@@ -887,7 +892,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _exit_now(code: int) -> None:
     """End a replay's process once its files are written and closed: tearing down rerun's
-    modules at a normal interpreter exit costs about 0.1 s."""
+    modules at a normal interpreter exit costs about 0.1 s, and a recording whose file
+    failed on a full disk would wait for its dead sink without end."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

@@ -20,6 +20,7 @@ from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.errors import RacelogError
 from racelog.model.track import load_map
+from racelog.store import recorder
 from racelog.store.queries import run_query
 from racelog.store.recorder import Recorder
 from racelog.store.runs import list_runs
@@ -551,6 +552,82 @@ def test_parts_handed_over_before_a_kill_are_all_written_and_counted(tmp_path):
     assert rows == 40_000
     assert json.loads((run / "run.json").read_text())["counts"]["steps"] == 40_000
     assert "Traceback" not in proc.stderr
+
+
+def _rows_in_mcap(run: Path) -> int:
+    with open(run / "run.mcap", "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        return sum(len(m.episode) for _, _, _, m in reader.iter_decoded_messages())
+
+
+def _steps(rec, part: int, n: int = 20_000) -> None:
+    z = np.full(n, part, dtype=np.int64)
+    rec.steps("eval", "a", "NS-ZV-D", episode=z, step=z, x=z, y=z, vx=z, vy=z, action=z,
+              ax=z, ay=z, applied_ax=z, applied_ay=z, next_x=z, next_y=z, next_vx=z,
+              next_vy=z, reward=np.zeros(n), outcome=np.zeros(n, dtype=np.int64))  # fmt: skip
+
+
+@pytest.mark.parametrize("write_here_from", [0, 1])
+def test_parts_written_by_the_recording_thread_appear_in_order_and_in_the_mcap(
+    tmp_path, monkeypatch, write_here_from
+):
+    """When parts wait in the writer process, the recording thread writes the next one's
+    Parquet files itself: every part appears once, in order of parts, in run.mcap too."""
+    monkeypatch.setattr(Recorder, "write_here_from", write_here_from)
+    seen = []
+    original = recorder.commit
+
+    def commit(staged):
+        seen.extend(int(final.stem.split("-")[1]) for _, final in staged)
+        original(staged)
+
+    monkeypatch.setattr(recorder, "commit", commit)
+    with Recorder(tmp_path, "stress", {}, 0, name="here", flush_seconds=1e9) as rec:
+        for part in range(6):
+            _steps(rec, part)
+            rec._enqueue()
+    run = tmp_path / "here"
+    assert seen and seen == sorted(seen)  # the parts this thread renamed, in order
+    parts = sorted(p.name for p in (run / "steps").glob("part-*.parquet"))
+    assert parts == [f"part-{k:06d}.parquet" for k in range(7)]  # 0: the empty first part
+    episodes = run_query("SELECT episode, count(*) FROM steps GROUP BY 1 ORDER BY 1", tmp_path)
+    assert episodes[1] == [(k, 20_000) for k in range(6)]
+    assert _rows_in_mcap(run) == 120_000 and rec.counts["steps"] == 120_000
+    assert not list(run.glob(".columns-*")) and not list(run.glob("*/.*.tmp"))
+
+
+KILLED_BEFORE_ITS_OWN_PART_IS_IN_PLACE = textwrap.dedent("""
+    import os, signal, sys
+    import numpy as np
+    from racelog.store.recorder import Recorder
+    Recorder.write_here_from = 0  # every part: Parquet here, messages in the writer
+    rec = Recorder(sys.argv[1], "stress", {}, 0, name="staged", flush_seconds=1e9)
+    z = np.zeros(20000, dtype=np.int64)
+    rec.steps("eval", "a", "NS-ZV-D", episode=z, step=z, x=z, y=z, vx=z, vy=z,
+              action=z, ax=z, ay=z, applied_ax=z, applied_ay=z, next_x=z, next_y=z,
+              next_vx=z, next_vy=z, reward=np.zeros(len(z)), outcome=z)
+    rec._enqueue()  # staged under hidden names, its messages sent; not yet renamed
+    print(rec._process.pid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+""")
+
+
+def test_a_kill_before_the_recording_threads_part_is_in_place_loses_nothing(tmp_path):
+    """The part's hand-over files stay until its Parquet files are in place, so the
+    orphaned writer's repair writes them (its messages are in run.mcap once)."""
+    proc = subprocess.run(
+        [sys.executable, "-c", KILLED_BEFORE_ITS_OWN_PART_IS_IN_PLACE, str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == -signal.SIGKILL
+    _wait_gone(int(proc.stdout.split()[0]))
+    run = tmp_path / "staged"
+    assert not list(run.glob(".columns-*")) and not list(run.glob("*/.*.tmp"))
+    assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(20_000,)]
+    assert _rows_in_mcap(run) == 20_000
+    manifest = json.loads((run / "run.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["counts"]["steps"] == 20_000
 
 
 def test_a_full_disk_ends_the_run_within_seconds_with_one_line(tmp_path, cli):

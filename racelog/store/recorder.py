@@ -50,8 +50,8 @@ from racelog.store.writer import (
     Arena,
     RunLog,
     commit,
-    discard,
     handover_path,
+    release,
     release_writer,
     stage_tables,
     take_writer,
@@ -185,6 +185,8 @@ class Recorder:
         """Attach a writer process (its pid goes into the manifest) and its ack thread."""
         self._writer_error: str | None = None
         self._pending = 0  # frames sent to the writer process and not yet acknowledged
+        self._sent = self._acked_requests = 0  # requests sent, and acknowledged (in order)
+        self._here: list = []  # (request number, staged files, hand-over) of _write_here
         self._acked = threading.Condition()
         self._process = take_writer()
         self.manifest["writer_pid"] = self._process.pid
@@ -211,6 +213,8 @@ class Recorder:
             self._enqueue()
 
     observers: tuple = ()  # e.g. a live view: sees moves, episodes and metrics as recorded
+    write_here_from = 2  # parts waiting in the writer process from which this thread
+    # writes a part's Parquet files itself rather than wait (``_write_here``)
 
     def steps(self, phase: str, agent: str, setting: str, **columns: np.ndarray) -> None:
         self.add("steps", {"phase": phase, "agent": agent, "setting": setting}, columns)
@@ -279,19 +283,29 @@ class Recorder:
         self._raise_writer_error()
         handover = self._hand_over()
         if handover:
-            merged = unpack(self.path, handover["layout"])  # mapped before the writer releases it
-            self._send({"mcap": handover})
-            staged = []
-            try:
-                staged = stage_tables(self.path, handover["part"], merged)
-                self._sync()
-            except BaseException:
-                discard(staged)
-                raise
-            commit(staged)
-            self._count(handover["rows"])
+            self._write_here(handover)
         self._sync()
+        self._commit_here()
         self._heartbeat()
+
+    def _write_here(self, handover: dict) -> None:
+        """A part's Parquet files written by this thread (under hidden names) while the
+        writer process writes its MCAP messages; renamed into place by ``_commit_here``
+        once the writer has acknowledged everything sent before and the messages, so
+        parts appear in order and every row a query sees is in run.mcap too."""
+        merged = unpack(self.path, handover["layout"])
+        self._send({"mcap": handover}, room=1)  # never waits: this thread has work
+        staged = stage_tables(self.path, handover["part"], merged)  # a kill: repair's part
+        self._here.append((self._sent, staged, handover))
+
+    def _commit_here(self) -> None:
+        """Rename this thread's staged parts into place, in order, as far as the writer
+        process has acknowledged their messages; then their hand-over files go."""
+        while self._here and self._here[0][0] <= self._acked_requests:
+            _, staged, handover = self._here.pop(0)
+            commit(staged)
+            release(self.path, handover)
+            self._count(handover["rows"])
 
     def _count(self, rows: dict[str, int]) -> None:
         with self._acked:
@@ -322,18 +336,26 @@ class Recorder:
         return handover
 
     def _enqueue(self) -> None:
-        """Hand the current part to the writer process (a heartbeat if there is none).
+        """Hand the current part to the writer process (a heartbeat if there is none), or,
+        if two parts wait there already, write its Parquet files here rather than wait.
         If the writer is gone, the part's files stay for ``racelog repair``."""
         self._last_flush = time.monotonic()
         self._raise_writer_error()
+        self._commit_here()
         handover = self._hand_over()
-        self._send({"part": handover} if handover else {"beat": True})
+        if handover is None:
+            self._send({"beat": True})
+        elif self._pending >= self.write_here_from:
+            self._write_here(handover)
+        else:
+            self._send({"part": handover})
 
-    def _send(self, header: dict[str, Any]) -> None:
-        """One request to the writer process; at most two wait there (bounded memory)."""
+    def _send(self, header: dict[str, Any], room: int = 0) -> None:
+        """One request to the writer process; at most two (``room`` more) wait there
+        (bounded memory)."""
         line = json.dumps(header).encode() + b"\n"
         with self._acked:
-            while self._pending >= 2 and self._writer_error is None:
+            while self._pending >= 2 + room and self._writer_error is None:
                 self._acked.wait()
             self._raise_writer_error()
         try:
@@ -345,6 +367,7 @@ class Recorder:
             raise RacelogError(f"writing run {self.run_id} failed: {exc}") from None
         with self._acked:  # counted once sent: Ctrl-C before this never leaves a wait behind
             self._pending += 1
+            self._sent += 1
 
     def _sync(self) -> None:
         with self._acked:
@@ -389,6 +412,8 @@ class Recorder:
             with self._acked:
                 self._writer_error = self._writer_error or error
                 self._pending -= 1
+                if self._writer_error is None:  # in order: all before it are written
+                    self._acked_requests += 1
                 self._acked.notify_all()
         with self._acked:  # end of the process: nothing more will be acknowledged
             if self._writer_error is None:

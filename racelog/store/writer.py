@@ -295,7 +295,9 @@ class PartWriter:
 
     def write_part(self, handover: dict, tables: bool = True) -> None:
         """One handed-over part (see ``write_handover``), then its files released;
-        ``tables=False`` writes only its messages (the recording process writes the tables)."""
+        ``tables=False`` writes only its messages: the recording process writes the tables
+        and releases the files once they are in place (until then a kill leaves the part
+        to ``racelog repair``)."""
         merged = unpack(self.path, handover["layout"])
         staged = stage_tables(self.path, handover["part"], merged) if tables else []
         try:
@@ -303,8 +305,9 @@ class PartWriter:
         except BaseException:
             discard(staged)
             raise
-        commit(staged)
-        release(self.path, handover)
+        if tables:
+            commit(staged)
+            release(self.path, handover)
 
     def close(self) -> None:
         self.log.close()

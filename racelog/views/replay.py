@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 import uuid
 from dataclasses import dataclass
@@ -467,10 +468,16 @@ def _new_recording() -> rr.RecordingStream:
     return rr.RecordingStream(APPLICATION, recording_id=str(uuid.uuid4()), send_properties=False)
 
 
+RELEASE_EVERY = 16  # files between releases of closed recordings (see release_recordings)
+_written = [0]  # files this process has written
+
+
 def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
     _write_episode(path, track, ep)
-    release_recordings()
+    _written[0] += 1
+    if _written[0] % RELEASE_EVERY == 0:
+        release_recordings(path)
     return path
 
 
@@ -485,20 +492,57 @@ def _write_episode(path: Path, track: Track, ep: Episode) -> None:
             "facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True
         )
         _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
-        rec.disconnect()
+        _finish(rec)
         tmp.replace(path)
     except (OSError, RuntimeError) as exc:  # rerun's sink reports a full disk as RuntimeError
-        tmp.unlink(missing_ok=True)
-        raise RacelogError(f"cannot write the replay {path}: {str(exc).splitlines()[0]}") from None
+        raise _failed(rec, tmp, path, exc) from None
 
 
-def release_recordings() -> None:
+FINISH_SECONDS = 5.0  # at most this long to flush one replay file
+_FAILED: list[rr.RecordingStream] = []  # recordings whose file could not be written
+
+
+def _finish(rec: rr.RecordingStream) -> None:
+    """Flush a recording into its file within FINISH_SECONDS, then close it: on a full
+    disk rerun's file sink can stall, and a wait without end would hang the command."""
+    rec.flush(timeout_sec=FINISH_SECONDS)
+    rec.disconnect()
+
+
+def _failed(rec: rr.RecordingStream, tmp: Path, path: Path, exc: Exception) -> RacelogError:
+    """The error of a replay file that could not be written, its partial file removed.
+    The recording is kept, never closed: closing one whose file sink died on a full disk
+    waits for that sink without end (a replay command's processes end with os._exit)."""
+    _FAILED.append(rec)
+    tmp.unlink(missing_ok=True)
+    why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return RacelogError(f"cannot write the replay {path}: {_full(path.parent, why)}")
+
+
+def _full(folder: Path, why: str) -> str:
+    """rerun's reason, and whether the disk is full (rerun does not always say so)."""
+    with contextlib.suppress(OSError):
+        if shutil.disk_usage(folder).free < 1 << 20 and "No space" not in why:
+            return f"No space left on device ({why})"
+    return why
+
+
+def release_recordings(path: Path | None = None) -> None:
     """Free the recordings nothing refers to any more: rerun keeps each one's two threads
     and buffers until asked (rerun-io/rerun#2116), about 0.4 MB a file, so a process that
-    wrote 1,000 replays held 500 MB and 2,000 threads."""
+    wrote 1,000 replays held 500 MB and 2,000 threads. Within FINISH_SECONDS: on a full
+    disk a recording's dead file sink can stall it (``path``: the file just written)."""
+    import threading
+
     from rerun import bindings
 
-    bindings.flush_and_cleanup_orphaned_recordings()
+    done = threading.Thread(target=bindings.flush_and_cleanup_orphaned_recordings, daemon=True)
+    done.start()
+    done.join(FINISH_SECONDS)
+    if done.is_alive():
+        folder = path.parent if path is not None else Path(".")
+        why = _full(folder, "rerun's file sink stalled")
+        raise RacelogError(f"cannot write the replays in {folder}: {why}")
 
 
 def expert_episode(
@@ -559,7 +603,8 @@ def write_episodes(
 
         size = max(1, min(8, len(jobs) // (4 * (workers + 1))))
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
-        with pool or replay_pool(workers) as pool:
+        pool = pool or replay_pool(workers)
+        try:
             futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
             # this process writes chunks from the end while the workers start and work,
             # until it reaches one a worker has taken
@@ -569,6 +614,10 @@ def write_episodes(
                 bar.update(_write_chunk(track, chunk))
             for fut in as_completed([f for f in futures if not f.cancelled()]):
                 bar.update(fut.result())
+        except BaseException:  # a full disk, say: the files not begun are not tried
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
 
 
 def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]]) -> int:

@@ -59,9 +59,8 @@ def _start_worker() -> None:
 
 
 def _exit_now() -> None:
-    import rerun
-
-    rerun.rerun_shutdown()
+    """Every file a task wrote is closed; a recording whose file failed is never closed
+    (see replay._failed), so rerun's shutdown is not run either."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
