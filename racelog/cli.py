@@ -268,15 +268,10 @@ def cmd_runs(args: argparse.Namespace) -> int:
     """List the runs under a recordings root: filter, sort, and the headline goal rate (the
     run's own agent, mean over the evaluated settings)."""
     from racelog.store.runs import find_runs, parse_tags
-    from racelog.store.studies import Study
 
     # racelog.api.runs without loading the learners (a quick answer over many runs)
-    tags = parse_tags(args.tag) | ({"sweep": args.sweep} if args.sweep else {})
-    _check_root(args.root)
-    for folder, name in (("studies", args.study), ("sweeps", args.sweep)):
-        if name is not None:
-            Study.load(args.root, name, folder)  # one line if there is no such study or sweep
-    runs = find_runs(args.root, tags=tags, **_pick(args, "kind status study since sort limit"))
+    options = _pick(args, "kind status study sweep since sort limit")
+    runs = find_runs(args.root, tags=parse_tags(args.tag), **options)
     if not runs:
         print(f"no runs under {args.root}" + (" match" if args.kind or args.tag else ""))
         return 0
@@ -382,19 +377,9 @@ def cmd_query(args: argparse.Namespace) -> int:
     """Run a query from queries/ (or SELECT statements) over a recordings root. DuckDB
     reaches only the files under the root; an unreadable Parquet part is left out with a
     warning (or, with --run, named in the error)."""
-    from racelog.store.queries import format_table, run_query
+    from racelog.store.queries import format_table, run_query, sweep_variables
 
-    _check_root(args.root)
-    variables = None
-    if args.sweep is not None:
-        if args.name != "sweep":
-            raise RacelogError(
-                "--sweep goes with the query 'sweep' (racelog query sweep --sweep ID)"
-            )
-        from racelog.store.studies import Study
-
-        Study.load(args.root, args.sweep, "sweeps")
-        variables = {"sweep": args.sweep}
+    variables = sweep_variables(args.root, args.name, args.sweep)
     columns, rows = run_query(
         args.name, args.root, args.run, variables=variables, unsafe=args.unsafe
     )
@@ -407,12 +392,6 @@ def cmd_query(args: argparse.Namespace) -> int:
     else:
         print(format_table(columns, rows))
     return 0
-
-
-def _check_root(root: str) -> None:
-    """A root to read from exists (a mistyped --root is not an empty one)."""
-    if not os.path.isdir(root):
-        raise RacelogError(f"no recordings root {root!r} here (record a run first, or give --root)")
 
 
 def _run_args(p: argparse.ArgumentParser) -> None:
@@ -485,26 +464,25 @@ def seed_value(text: str) -> int:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def count_value(text: str) -> int:
-    """A count from the command line: an integer >= 0."""
+def _integer(text: str, lowest: int, too_small: str) -> int:
+    """An integer from the command line, at least ``lowest`` (``too_small`` says so)."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"a count is an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"a count is at least 0, got {value}")
+    if value < lowest:
+        raise argparse.ArgumentTypeError(f"{too_small}, got {value}")
     return value
+
+
+def count_value(text: str) -> int:
+    """A count from the command line: an integer >= 0."""
+    return _integer(text, 0, "a count is at least 0")
 
 
 def positive_value(text: str) -> int:
     """A count from the command line that must be at least 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a count is an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"a positive integer, got {value}")
-    return value
+    return _integer(text, 1, "a positive integer")
 
 
 def seconds_value(text: str) -> float:

@@ -18,7 +18,7 @@ import duckdb
 
 from racelog.errors import RacelogError
 from racelog.resources import QUERIES_DIR
-from racelog.store.runs import readable_runs
+from racelog.store.runs import check_root, readable_runs
 
 _NAME = re.compile(r"[A-Za-z0-9_]+")
 
@@ -206,6 +206,7 @@ def _checked(name: str) -> str:
 def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe=False):
     """Run a named query or SQL text over the runs and ``fetch`` from its result. A part
     that cannot be read is left out with one warning line, unless the runs were named."""
+    check_root(root)
     named = _NAME.fullmatch(name_or_sql)
     if where is not None:
         check_condition(where)
@@ -244,6 +245,18 @@ def run_query(
         return ([] if rel is None else rel.columns), ([] if rel is None else rel.fetchall())
 
     return _fetch(name_or_sql, root, runs, params, where, rows, variables, unsafe)
+
+
+def sweep_variables(root, name: str, sweep: str | None) -> dict[str, Any] | None:
+    """The variables of the query ``sweep`` for one existing sweep (None: every sweep)."""
+    if sweep is None:
+        return None
+    if name != "sweep":
+        raise RacelogError("--sweep goes with the query 'sweep' (racelog query sweep --sweep ID)")
+    from racelog.store.studies import Study
+
+    Study.load(root, sweep, "sweeps")  # one line if there is no such sweep
+    return {"sweep": sweep}
 
 
 def query_rows(

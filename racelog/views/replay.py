@@ -11,6 +11,7 @@ down, as in the map file), one cell = one unit.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import shutil
 import tempfile
@@ -469,14 +470,13 @@ def _new_recording() -> rr.RecordingStream:
 
 
 RELEASE_EVERY = 16  # files between releases of closed recordings (see release_recordings)
-_written = [0]  # files this process has written
+_WRITTEN = itertools.count(1)  # numbers the files this process writes
 
 
 def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
     _write_episode(path, track, ep)
-    _written[0] += 1
-    if _written[0] % RELEASE_EVERY == 0:
+    if next(_WRITTEN) % RELEASE_EVERY == 0:
         release_recordings(path)
     return path
 
