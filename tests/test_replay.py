@@ -219,7 +219,7 @@ def _style(chunks, path, kind="SeriesLines"):
 @pytest.mark.parametrize("setting", ["RS-ZV-D", "NS-ZV-N"])
 def test_per_step_panels_have_their_own_series(run, tmp_path, cli, setting):
     """Reward, speed and velocity as named series; action classes (deterministic settings
-    only) as one point series per class; the episode text says which."""
+    only) as a point series per class; the episode text says which."""
     root, results = run
     out = tmp_path / "ep.rrd"
     args = ["replay", "r", "--root", root, "--agent", "random", "--setting", setting]
@@ -241,13 +241,25 @@ def test_per_step_panels_have_their_own_series(run, tmp_path, cli, setting):
     )[1]
     np.testing.assert_array_equal(np.stack([vx, vy], axis=1), np.array(recorded))
     text = chunks["/facts/episode"][0]["TextDocument:text"][0][0]
-    classes = [p for p in chunks if p.startswith("/plots/action_class/")]
     if setting.endswith("-D"):
-        points = sum(len(_series(chunks, p)) for p in classes)
-        assert points == n and "0 optimal, 1 secure" in text
-        assert _style(chunks, "/plots/action_class/fatal", "SeriesPoints") == ["fatal"]
+        # three point series of one entity: row t holds the code of step t's class at
+        # that class's instance, NaN (drawn as nothing) at the other two
+        names = _style(chunks, "/plots/action_class", "SeriesPoints")
+        assert names == ["optimal", "secure", "fatal"]
+        rows = np.array(_series(chunks, "/plots/action_class")).reshape(n, 3)
+        codes = np.nanmax(rows, axis=1)
+        np.testing.assert_array_equal(np.isnan(rows), np.arange(3) != codes[:, None])
+        labelled = run_query(
+            "SELECT action_class FROM steps WHERE phase = 'eval' AND agent = 'random' "
+            f"AND setting = '{setting}' AND episode = 4 ORDER BY step",
+            root,
+        )[1]
+        codes_of = {"optimal": 0, "secure": 1, "fatal": 2}  # the panel's title says so
+        assert [codes_of[c] for (c,) in labelled] == codes.tolist()
+        assert "0 optimal, 1 secure" in text
     else:
-        assert not classes and "no action classes" in text
+        assert not any(p.startswith("/plots/action_class") for p in chunks)
+        assert "no action classes" in text
 
 
 def test_replay_without_filters_writes_ten_and_says_what_it_left_out(run, tmp_path, cli):

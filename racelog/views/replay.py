@@ -208,9 +208,11 @@ MOTION = [
     ("vx", (44, 160, 44)),
     ("vy", (255, 127, 14)),
 ]
+MOTION_SERIES = [("speed max(|vx|, |vy|)" if n == "speed" else n, c) for n, c in MOTION]
 CLASS_CODES = {"optimal": 0, "secure": 1, "fatal": 2}
 CLASS_COLORS = {"optimal": (44, 160, 44), "secure": (240, 170, 0), "fatal": (214, 39, 40)}
-REWARD_COLOR = (120, 60, 160)
+CLASS_SERIES = list(CLASS_COLORS.items())  # instance i is the class of code i
+REWARD = [("reward", (120, 60, 160))]
 
 
 def _steps_axis(n: int) -> rrb.TimeAxis:
@@ -397,19 +399,19 @@ def _styled(archetype: type, color: tuple[int, ...], size: float, rows: int) -> 
     }
 
 
-@lru_cache(maxsize=64)
-def _series(kind: str, color: tuple[int, ...], name: str):
-    """The static style of a per-step series (a line, or points for action classes)."""
-    if kind == "points":
-        return cols.converted(rr.SeriesPoints(colors=[color], names=[name], marker_sizes=[4.0]))
-    return cols.converted(rr.SeriesLines(colors=[color], names=[name]))
-
-
-@lru_cache(maxsize=1)
-def _motion_style():
-    """The three motion lines' colours and names (instance i is MOTION[i])."""
-    names = ["speed max(|vx|, |vy|)" if n == "speed" else n for n, _ in MOTION]
-    return cols.converted(rr.SeriesLines(colors=[c for _, c in MOTION], names=names))
+def _named(kind: type, series: list[tuple[str, tuple[int, ...]]], rows: int) -> dict:
+    """The names and colours of a panel's series (instance i of each row is series i) in
+    every one of ``rows`` rows: in the data's chunk rather than a static chunk of its own;
+    points get a marker size."""
+    counts = np.full(rows, len(series))
+    style = {
+        cols.descriptor(kind, "names"): cols.texts([n for n, _ in series] * rows, counts),
+        cols.descriptor(kind, "colors"): cols.colors([c for _, c in series], counts, repeat=True),
+    }
+    if kind is rr.SeriesPoints:
+        sizes = np.full(rows * len(series), 4.0)
+        style[cols.descriptor(kind, "marker_sizes")] = cols.floats(sizes, "float32", counts)
+    return style
 
 
 def has_classes(ep: Episode) -> bool:
@@ -418,24 +420,25 @@ def has_classes(ep: Episode) -> bool:
 
 
 def _log_step_plots(rec: rr.RecordingStream, ep: Episode, moves: np.ndarray) -> None:
-    """The per-step series: reward, speed and velocity, and the action classes if any."""
+    """The per-step series, one chunk a panel: reward; speed, vx and vy (three scalars a
+    row, a line each); the action classes if any (three a row, a point series each, the
+    value at the step's class and NaN, drawn as nothing, at the others)."""
     c = ep.cols
+    n = len(moves)
     scalars = cols.descriptor(rr.Scalars, "scalars")
-    cols.log_static(rec, "plots/reward", _series("lines", REWARD_COLOR, "reward"))
-    cols.send(rec, "plots/reward", moves, {scalars: cols.floats(c["reward"])})
-    # speed, vx and vy: one entity with three scalars a row (a line each), so one chunk
+    reward = {scalars: cols.floats(c["reward"]), **_named(rr.SeriesLines, REWARD, n)}
+    cols.send(rec, "plots/reward", moves, reward)
     speed = np.maximum(np.abs(c["next_vx"]), np.abs(c["next_vy"]))
     motion = np.stack([speed, c["next_vx"], c["next_vy"]], axis=1).astype(np.float64)
-    cols.log_static(rec, "plots/motion", _motion_style())
-    cols.send(rec, "plots/motion", moves, {scalars: cols.vectors(motion)})
+    lines = {scalars: cols.vectors(motion), **_named(rr.SeriesLines, MOTION_SERIES, n)}
+    cols.send(rec, "plots/motion", moves, lines)
     if not has_classes(ep):
         return
+    values = np.full((n, len(CLASS_CODES)), np.nan)
     for name, code in CLASS_CODES.items():
-        at = np.flatnonzero(c["action_class"] == name)
-        path = f"plots/action_class/{name}"
-        cols.log_static(rec, path, _series("points", CLASS_COLORS[name], name))
-        if len(at):
-            cols.send(rec, path, at, {scalars: cols.floats(np.full(len(at), float(code)))})
+        values[c["action_class"] == name, code] = code
+    points = {scalars: cols.vectors(values), **_named(rr.SeriesPoints, CLASS_SERIES, n)}
+    cols.send(rec, "plots/action_class", np.arange(n), points)
 
 
 def _facts(ep: Episode) -> str:

@@ -41,9 +41,10 @@ def _points(points: np.ndarray) -> pa.FixedSizeListArray:
     return pa.FixedSizeListArray.from_arrays(flat, type=VEC2)
 
 
-def floats(values, dtype: str = "float64") -> pa.ListArray:
-    """One number per row (scalars as float64, radii as float32)."""
-    return _rows(pa.array(np.asarray(values, dtype=dtype)), len(values))
+def floats(values, dtype: str = "float64", counts: np.ndarray | None = None) -> pa.ListArray:
+    """One number per row, or ``counts[i]`` in row i (scalars as float64, radii float32)."""
+    rows = len(values) if counts is None else counts
+    return _rows(pa.array(np.asarray(values, dtype=dtype)), rows)
 
 
 def vectors(values: np.ndarray) -> pa.ListArray:
@@ -52,18 +53,20 @@ def vectors(values: np.ndarray) -> pa.ListArray:
     return _rows(pa.array(values.reshape(-1)), np.full(len(values), values.shape[1]))
 
 
-def texts(values: list[str]) -> pa.ListArray:
-    return _rows(pa.array(values, type=pa.utf8()), len(values))
+def texts(values: list[str], counts: np.ndarray | None = None) -> pa.ListArray:
+    """One text per row, or ``counts[i]`` in row i (back to back)."""
+    return _rows(pa.array(values, type=pa.utf8()), len(values) if counts is None else counts)
 
 
 def colors(
     rgb: list[tuple[int, ...]], counts: np.ndarray | None = None, repeat: bool = False
 ) -> pa.ListArray:
     """RGB(A) colours packed as rerun packs them (0xRRGGBBAA): one per row, or
-    ``counts[i]`` in row i (back to back); ``repeat``: the one colour given, in every row."""
+    ``counts[i]`` in row i (back to back); ``repeat``: the colours given, repeated in
+    order to fill every row."""
     packed = [(r << 24) | (g << 16) | (b << 8) | (a[0] if a else 255) for r, g, b, *a in rgb]
     if repeat:
-        packed = np.full(int(np.sum(counts)), packed[0], dtype=np.uint32)
+        packed = np.resize(np.array(packed, dtype=np.uint32), int(np.sum(counts)))
     return _rows(pa.array(packed, type=pa.uint32()), len(packed) if counts is None else counts)
 
 
