@@ -148,16 +148,21 @@ def folder_lock(folder: Path):
 
 
 def write_atomic(path: Path, data: bytes, durable: bool = True) -> None:
-    """Write a file whole or not at all (a temporary name of this process, then a rename).
+    """Write a file whole or not at all (a temporary name of this process, then a rename;
+    on failure the temporary is removed).
     ``durable`` also syncs it to disk first (a kill never needs that: a power cut does);
     a heartbeat, rewritten every few seconds, skips the sync (3 ms each here)."""
     tmp = temp_twin(path)
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        if durable:
-            os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            if durable:
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, say: no half-written temporary left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def json_default(obj):

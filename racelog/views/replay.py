@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
-import shutil
 import tempfile
 import uuid
 from dataclasses import dataclass
@@ -31,7 +30,7 @@ from racelog.errors import RacelogError
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import ACTIONS, OUTCOMES, REWARDS, visited_cells
 from racelog.model.track import FREE, GOAL, START, WALL, Track
-from racelog.store.runs import find_run, read_manifest, run_track, temp_twin
+from racelog.store.runs import find_run, read_manifest, run_track, write_atomic
 from racelog.store.schema import EPISODE_OUTCOMES
 from racelog.views import rerun_columns as cols
 from racelog.views.workers import MANY, default_workers, pandas_hidden, replay_pool, wants_pool
@@ -468,8 +467,26 @@ def _log_speed(rec: rr.RecordingStream, ep: Episode, path: str) -> None:
     cols.send(rec, path, np.arange(1, len(speed) + 1), scalars)
 
 
-def _new_recording() -> rr.RecordingStream:
-    return rr.RecordingStream(APPLICATION, recording_id=str(uuid.uuid4()), send_properties=False)
+def _new_recording(layout: rrb.Blueprint | None = None):
+    """A recording held in memory until _write_file (with ``layout`` as the default
+    blueprint): rerun's file sink costs about 2 ms more a small file, and on a full disk
+    it can stall, where a write of the finished bytes fails with a plain OSError."""
+    rec = rr.RecordingStream(APPLICATION, recording_id=str(uuid.uuid4()), send_properties=False)
+    memory = rec.memory_recording()
+    if layout is not None:
+        rr.send_blueprint(layout, make_active=False, make_default=True, recording=rec)
+    return rec, memory
+
+
+def _write_file(path: Path, rec: rr.RecordingStream, memory) -> Path:
+    """A recording's bytes (with rerun's footer) into ``path``, whole or not at all."""
+    data = memory.drain_as_bytes()
+    rec.disconnect()
+    try:
+        write_atomic(path, data, durable=False)
+    except OSError as exc:
+        raise RacelogError(f"cannot write the replay {path}: {exc.strerror or exc}") from None
+    return path
 
 
 RELEASE_EVERY = 16  # files between releases of closed recordings (see release_recordings)
@@ -478,74 +495,24 @@ _WRITTEN = itertools.count(1)  # numbers the files this process writes
 
 def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
-    _write_episode(path, track, ep)
+    rec, memory = _new_recording()
+    rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
+    _log_map(rec, track)
+    rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
+    _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
+    _write_file(path, rec, memory)
     if next(_WRITTEN) % RELEASE_EVERY == 0:
-        release_recordings(path)
+        release_recordings()
     return path
 
 
-def _write_episode(path: Path, track: Track, ep: Episode) -> None:
-    rec = _new_recording()
-    tmp = temp_twin(path)
-    try:
-        rec.save(tmp)
-        rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
-        _log_map(rec, track)
-        rec.log(
-            "facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True
-        )
-        _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
-        _finish(rec)
-        tmp.replace(path)
-    except (OSError, RuntimeError) as exc:  # rerun's sink reports a full disk as RuntimeError
-        raise _failed(rec, tmp, path, exc) from None
-
-
-FINISH_SECONDS = 5.0  # at most this long to flush one replay file
-_FAILED: list[rr.RecordingStream] = []  # recordings whose file could not be written
-
-
-def _finish(rec: rr.RecordingStream) -> None:
-    """Flush a recording into its file within FINISH_SECONDS, then close it: on a full
-    disk rerun's file sink can stall, and a wait without end would hang the command."""
-    rec.flush(timeout_sec=FINISH_SECONDS)
-    rec.disconnect()
-
-
-def _failed(rec: rr.RecordingStream, tmp: Path, path: Path, exc: Exception) -> RacelogError:
-    """The error of a replay file that could not be written, its partial file removed.
-    The recording is kept, never closed: closing one whose file sink died on a full disk
-    waits for that sink without end (a replay command's processes end with os._exit)."""
-    _FAILED.append(rec)
-    tmp.unlink(missing_ok=True)
-    why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    return RacelogError(f"cannot write the replay {path}: {_full(path.parent, why)}")
-
-
-def _full(folder: Path, why: str) -> str:
-    """rerun's reason, and whether the disk is full (rerun does not always say so)."""
-    with contextlib.suppress(OSError):
-        if shutil.disk_usage(folder).free < 1 << 20 and "No space" not in why:
-            return f"No space left on device ({why})"
-    return why
-
-
-def release_recordings(path: Path | None = None) -> None:
+def release_recordings() -> None:
     """Free the recordings nothing refers to any more: rerun keeps each one's two threads
     and buffers until asked (rerun-io/rerun#2116), about 0.4 MB a file, so a process that
-    wrote 1,000 replays held 500 MB and 2,000 threads. Within FINISH_SECONDS: on a full
-    disk a recording's dead file sink can stall it (``path``: the file just written)."""
-    import threading
-
+    wrote 1,000 replays held 500 MB and 2,000 threads."""
     from rerun import bindings
 
-    done = threading.Thread(target=bindings.flush_and_cleanup_orphaned_recordings, daemon=True)
-    done.start()
-    done.join(FINISH_SECONDS)
-    if done.is_alive():
-        folder = path.parent if path is not None else Path(".")
-        why = _full(folder, "rerun's file sink stalled")
-        raise RacelogError(f"cannot write the replays in {folder}: {why}")
+    bindings.flush_and_cleanup_orphaned_recordings()
 
 
 def expert_episode(
@@ -640,15 +607,13 @@ def write_compare(
     earlier traces are drawn wider, so a trace that coincides with a later one still shows
     around it. The expert's optimal path is the thin black line."""
     labels = labels or [ep.agent for ep in episodes]
-    rec = _new_recording()
-    tmp = temp_twin(path)
     right = rrb.Vertical(
         rrb.TimeSeriesView(name="speed after each move", origin="/plots/speed"),
         rrb.TextDocumentView(name="traces", origin="/facts"),
         row_shares=[1, 1],
     )
     bases = [f"episodes/{label}" for label in labels] + [EXPERT_BASE] * (expert is not None)
-    rec.save(tmp, default_blueprint=_track_beside(right, bases))
+    rec, memory = _new_recording(_track_beside(right, bases))
     _log_map(rec, track)
     lines = ["### traces from one initial state\n"]
     n = len(episodes)
@@ -672,10 +637,7 @@ def write_compare(
     rec.log(
         "facts/compare", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True
     )
-    rec.flush()
-    rec.disconnect()
-    tmp.replace(path)
-    return path
+    return _write_file(path, rec, memory)
 
 
 # Training-view panels: title -> the metrics drawn in it (each run its own colour).
@@ -700,8 +662,6 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
     rows = queries.query_numpy("_training_metrics", root, run_ids)
     if len(rows["index"]) == 0:
         raise RacelogError(f"run {', '.join(run_ids)} has no training metrics")
-    rec = _new_recording()
-    tmp = temp_twin(path)
     metrics = set(rows["metric"].tolist())
     top = max(int(rows["index"].max()), 1)
     shown = {m for ms in TRAINING_PANELS.values() for m in ms} | {"learning_step"}
@@ -725,13 +685,12 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
                 axis_x=_steps_axis(top),
             )
         )
-    rec.save(
-        tmp,
-        default_blueprint=rrb.Blueprint(
+    rec, memory = _new_recording(
+        rrb.Blueprint(
             rrb.Grid(*panels),
             rrb.TimePanel(timeline="episode", state="collapsed"),
             collapse_panels=True,
-        ),
+        )
     )
     colors = {}
     keys = list(zip(rows["run_id"], rows["agent"], rows["metric"], strict=True))
@@ -751,10 +710,7 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
                 rr.Scalars.columns(scalars=value),
             )
             lo = i
-    rec.flush()
-    rec.disconnect()
-    tmp.replace(path)
-    return path
+    return _write_file(path, rec, memory)
 
 
 MAX_POINTS = 5_000  # per training series: a curve of 100,000 episodes loads in a blink

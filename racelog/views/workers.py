@@ -59,8 +59,8 @@ def _start_worker() -> None:
 
 
 def _exit_now() -> None:
-    """Every file a task wrote is closed; a recording whose file failed is never closed
-    (see replay._failed), so rerun's shutdown is not run either."""
+    """Every file a task wrote is complete (written whole from memory, see
+    replay._write_file), so rerun's shutdown has nothing left to do."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
