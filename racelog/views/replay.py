@@ -576,6 +576,8 @@ def write_episodes(
         pool = pool or replay_pool(workers)
         try:
             futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
+            for fut in futures:
+                fut.add_done_callback(_counted(bar))
             # this process writes chunks from the end while the workers start and work,
             # until it reaches one a worker has taken
             for chunk, fut in zip(reversed(chunks), reversed(futures), strict=True):
@@ -583,11 +585,22 @@ def write_episodes(
                     break
                 bar.update(_write_chunk(track, chunk))
             for fut in as_completed([f for f in futures if not f.cancelled()]):
-                bar.update(fut.result())
+                fut.result()  # a worker's error, raised here
         except BaseException:  # a full disk, say: the files not begun are not tried
             pool.shutdown(wait=True, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
+
+
+def _counted(bar):
+    """A done-callback adding a worker's files to the progress bar as they finish (a
+    chunk this process took back, cancelled, it counts itself)."""
+
+    def count(fut) -> None:
+        if not fut.cancelled() and fut.exception() is None:
+            bar.update(fut.result())
+
+    return count
 
 
 def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]]) -> int:
