@@ -63,6 +63,9 @@ def test_episode_replay_matches_recorded_episode(run, tmp_path, cli):
         env={**os.environ, "HOME": str(tmp_path)},
     )
     assert verify.returncode == 0, verify.stderr
+    from rerun import bindings
+
+    assert bindings.check_for_rrd_footer(str(out))  # written whole, with rerun's index
     chunks = _chunks(out)
     base = "/episodes/episode"
     car = chunks[f"{base}/car"][0]
