@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from timing import median_seconds
 
 from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
@@ -62,15 +63,6 @@ def main() -> None:
     print(f"  on / off       {t_on / t_off:.2f}x")
     if args.stages:
         stages(track, agent, cfg, args.repeats, t_off)
-
-
-def _median(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def _recorded_runs(run: Path) -> dict[str, list[tuple[dict, dict]]]:
@@ -163,7 +155,7 @@ def stages(track, agent, cfg, repeats: int, t_off: float) -> None:
         print(f"stages, {rows:,} step rows, median of {repeats} (the evaluation: {t_off:.3f} s)")
         total = 0.0
         for name, fn in timed:
-            t = _median(fn, repeats)
+            t = median_seconds(fn, repeats)
             total += t
             print(f"  {name:<52} {t:.3f} s  {1e9 * t / rows:5.0f} ns a step row")
         print(f"  {'all stages':<52} {total:.3f} s  {total / t_off:.2f}x the evaluation")

@@ -22,6 +22,7 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from timing import median_seconds  # noqa: E402
 
 from racelog.model.oracles import simulator_for  # noqa: E402
 from racelog.model.physics import ACTIONS, NOISE_PROB, RUNNING, Simulator, apply_noise, step_single  # noqa: E402
@@ -48,12 +49,7 @@ def batched(track, n_cars: int, steps: int, seed: int, sim: Simulator | None = N
 
 def step_alone(fn, repeats: int = 50) -> float:
     """Median seconds of one call."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return median_seconds(fn, repeats)
 
 
 def step_contenders(track, n_cars: int, seed: int) -> dict[str, float]:
