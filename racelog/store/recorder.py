@@ -187,6 +187,7 @@ class Recorder:
         self._pending = 0  # frames sent to the writer process and not yet acknowledged
         self._sent = self._acked_requests = 0  # requests sent, and acknowledged (in order)
         self._here: list = []  # (request number, staged files, hand-over) of _write_here
+        self._last_beat = 0.0  # monotonic time of the last heartbeat
         self._acked = threading.Condition()
         self._process = take_writer()
         self.manifest["writer_pid"] = self._process.pid
@@ -406,7 +407,8 @@ class Recorder:
                 self._count(ack.get("rows", {}))
                 self.messages = ack.get("messages", self.messages)
                 try:
-                    self._heartbeat()
+                    if self._beat_due():
+                        self._heartbeat()
                 except OSError as exc:  # a full or read-only disk: the run cannot go on
                     error = _os_error(exc)
             with self._acked:
@@ -427,11 +429,19 @@ class Recorder:
             data = json.dumps(self.manifest, indent=2, default=json_default).encode()
             write_atomic(self.path / "run.json", data, durable)
 
+    heartbeat_seconds = 1.0  # at least this long between heartbeats from acknowledgements
+
     def _heartbeat(self) -> None:
         """The manifest with fresh counts and time; not synced to disk (the next one comes
         within seconds, and a dead run's counts are taken from its parts)."""
+        self._last_beat = time.monotonic()
         self.manifest["heartbeat_at"] = now_iso()
         self._write_manifest(durable=False)
+
+    def _beat_due(self) -> bool:
+        """Whether an acknowledgement should write a heartbeat: each costs about 2 ms of
+        the recording process (with the GIL), and parts can come many a second."""
+        return time.monotonic() - self._last_beat >= self.heartbeat_seconds
 
     def note(self, **entries: Any) -> None:
         """Add top-level facts to the manifest (e.g. chosen agents)."""
