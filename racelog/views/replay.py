@@ -33,7 +33,14 @@ from racelog.model.track import FREE, GOAL, START, WALL, Track
 from racelog.store.runs import find_run, read_manifest, run_track, write_atomic
 from racelog.store.schema import EPISODE_OUTCOMES
 from racelog.views import rerun_columns as cols
-from racelog.views.workers import MANY, default_workers, pandas_hidden, replay_pool, wants_pool
+from racelog.views.workers import (
+    MANY,
+    default_workers,
+    names_one_file,
+    pandas_hidden,
+    replay_pool,
+    wants_pool,
+)
 
 CELL_COLORS = {
     WALL: (60, 60, 60),
@@ -808,7 +815,7 @@ def replay(
     run, path = runs[0], paths[0]
     track = run_track(read_manifest(path / "run.json"))
     limit = limit or max(DEFAULT_LIMIT, len(episodes))
-    one_file = out is not None and str(out).endswith(".rrd")
+    one_file = names_one_file(out)
     with contextlib.ExitStack() as stack:
         if pool is None and wants_pool(limit, out):  # they start while episodes are selected
             pool = stack.enter_context(replay_pool())

@@ -17,10 +17,14 @@ def default_workers() -> int:
     return max(1, (os.cpu_count() or 2) - 1)
 
 
+def names_one_file(out) -> bool:
+    """Whether a replay's ``--out`` names one .rrd file rather than a folder."""
+    return out is not None and str(out).endswith(".rrd")
+
+
 def wants_pool(limit: int | None, out=None, compare=None, training: bool = False) -> bool:
     """Whether a replay request may write many files (so workers are worth starting)."""
-    one_file = out is not None and str(out).endswith(".rrd")
-    return (limit or 0) >= MANY and not one_file and not compare and not training
+    return (limit or 0) >= MANY and not names_one_file(out) and not compare and not training
 
 
 def replay_pool(workers: int | None = None):
