@@ -503,14 +503,20 @@ _WRITTEN = itertools.count(1)  # numbers the files this process writes
 def write_episode(path: Path, track: Track, ep: Episode) -> Path:
     """One episode to one .rrd file."""
     rec, memory = _new_recording()
-    rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
-    _log_map(rec, track)
-    rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
-    _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
+    log_episode_file(rec, track, ep)
     _write_file(path, rec, memory)
     if next(_WRITTEN) % RELEASE_EVERY == 0:
         release_recordings()
     return path
+
+
+def log_episode_file(rec: rr.RecordingStream, track: Track, ep: Episode) -> None:
+    """What an episode file holds, logged to ``rec``: its layout, the map, the episode's
+    facts, the car's path and the per-step panels."""
+    rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
+    _log_map(rec, track)
+    rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
+    _log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
 
 
 def release_recordings() -> None:
