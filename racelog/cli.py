@@ -212,7 +212,8 @@ def cmd_watch(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     """Run the paper's whole study on a map as parallel jobs: train every method, pick one
     agent per method on a validation seed, evaluate the picks beside expert and optimal."""
-    options = _pick(args, "map scale seed seeds root name jobs backend ray_address resume argv")
+    names = "map scale seed seeds root name jobs backend ray_address resume skip argv"
+    options = _pick(args, names)
     result = _api().study(**options, config=args.settings_, config_file=args.config)
     print(result.text())
     return 0
@@ -716,6 +717,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="local or ray")
     p.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--resume", metavar="STUDY_ID", help="run the jobs a stopped study is missing")
+    p.add_argument(
+        "--skip",
+        metavar="JOB[,JOB]",
+        help="training jobs not to run, e.g. dqn-NS-D,dqn-NS-N (the paper's DQN from the start "
+        "line: on barto-big its agents stand still, and they take half of a paper-scale study)",
+    )
     _config_args(p)
     p.set_defaults(func=cmd_study)
 

@@ -254,6 +254,10 @@ def test_resume_after_sigkill_reruns_only_what_is_missing(tmp_path):
         (["study", "--map", "nowhere"], "nowhere"),
         (["study", "--resume", "nope"], "no study 'nope'"),
         (["report", "nope", "--out", "x"], "no study 'nope'"),
+        (["study", "--skip", "dqn-XX"], "no training job 'dqn-XX' in this study"),
+        (["study", "--skip", "dataset-RS-RV"], "needs dataset-RS-RV; skip both or neither"),
+        (["study", "--skip", "dqn-NS-D,"], "an empty job name"),
+        (["study", "--resume", "x", "--skip", "dqn-NS-D"], "a resumed one keeps its jobs"),
     ],
 )
 def test_bad_study_input_is_one_line(tmp_path, capsys, argv, words):
@@ -551,3 +555,23 @@ def test_a_multi_seed_report_needs_one_design(seeds, tmp_path):
     root, _ = seeds
     with pytest.raises(racelog.errors.RacelogError, match="share a seed"):
         racelog.report(["g-s0", "g-s0"], root=root, out=tmp_path / "r")
+
+
+def test_a_study_without_skipped_jobs_runs_picks_and_reports_the_rest(tmp_path):
+    """--skip leaves the named training jobs out of the study, its validation and its
+    resume; the methods keep their picks from the other jobs, and the report is written."""
+    skip = ["dqn-NS-D", "dqn-NS-N"]
+    args = ["study", "--scale", "smoke", "--map", "barto-small", "--root", str(tmp_path)]
+    assert main([*args, "--name", "k", "--jobs", "2", "--skip", ",".join(skip)]) == 0
+    study = Study.load(tmp_path, "k")
+    assert study.manifest["config"]["skip"] == skip
+    assert not set(skip) & set(study.manifest["jobs"])
+    assert not (tmp_path / "k-dqn-NS-D").exists() and (tmp_path / "k-dqn-RS-D").is_dir()
+    picks = study.manifest["picks"]
+    assert set(picks) == set(METHODS) and picks["dqn"]["candidate"].startswith("dqn.RS-")
+    assert not [c for c in picks["dqn"]["candidates"] if c.startswith("dqn.NS-")]
+    assert main(["study", "--resume", "k", "--root", str(tmp_path), "--jobs", "2"]) == 0
+    assert not (tmp_path / "k-dqn-NS-D").exists()
+    out = tmp_path / "report"
+    assert main(["report", "k", "--root", str(tmp_path), "--out", str(out)]) == 0
+    assert (out / "report.md").is_file()

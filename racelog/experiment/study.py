@@ -73,6 +73,7 @@ class StudyConfig:
     seed: int = 0
     root: str = "recordings"
     settings: dict[str, Any] = field(default_factory=dict)  # config keys for every job
+    skip: list[str] = field(default_factory=list)  # training jobs not run (see select_jobs)
 
     def budgets(self) -> Scale:
         if self.scale not in SCALES:
@@ -82,7 +83,8 @@ class StudyConfig:
     @classmethod
     def of(cls, study: Study) -> StudyConfig:
         c = study.manifest["config"]
-        return cls(c["map"], c["scale"], c["seed"], str(study.root), c.get("settings", {}))
+        settings, skip = c.get("settings", {}), c.get("skip", [])
+        return cls(c["map"], c["scale"], c["seed"], str(study.root), settings, skip)
 
     def settings_for(self, sections: tuple[str, ...]) -> dict[str, Any] | None:
         """The study's config keys a job of these sections takes (None: none)."""
@@ -218,7 +220,36 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
             job = Job(f"{learner}-{recipe}", "record_imitation", kwargs, run_id)
             job.needs, job.cost = [f"dataset-{recipe}"], cost
             jobs.append(job)
-    return jobs
+    return select_jobs(jobs, cfg.skip)
+
+
+def select_jobs(jobs: list[Job], skip: list[str]) -> list[Job]:
+    """The jobs not named in ``skip``; a name that is no job, or a job another kept one
+    needs, is one clear error."""
+    names = [j.name for j in jobs]
+    unknown = [n for n in skip if n not in names]
+    if unknown:
+        raise RacelogError(
+            f"--skip: no training job {', '.join(map(repr, unknown))} in this study "
+            f"(its jobs: {', '.join(names)})"
+        )
+    kept = [j for j in jobs if j.name not in skip]
+    for job in kept:
+        needed = [n for n in job.needs if n in skip]
+        if needed:
+            raise RacelogError(f"--skip: job {job.name} needs {needed[0]}; skip both or neither")
+    return kept
+
+
+def parse_skip(skip: str | list[str] | None) -> list[str]:
+    """``dqn-NS-D,dqn-NS-N`` (or a list) as distinct job names, in order."""
+    if skip is None:
+        return []
+    names = skip.split(",") if isinstance(skip, str) else list(skip)
+    names = [n.strip() for n in names]
+    if not all(names):
+        raise RacelogError(f"--skip: an empty job name in {skip!r}")
+    return list(dict.fromkeys(names))
 
 
 def candidates(jobs: list[Job]) -> dict[str, str]:
@@ -586,12 +617,14 @@ def study(
     argv: list[str] | None = None,
     progress: bool = True,
     seeds: str | list[int] | None = None,
+    skip: str | list[str] | None = None,
 ) -> StudyResult | SeedsStudyResult:
     """Run the paper's whole study on a map as parallel jobs (or ``resume`` a stopped one):
     train every method, pick one agent per method on a validation seed, evaluate the picks
     beside expert and optimal. ``config`` / ``config_file`` set config keys of every job
     (``dqn.tau``, ``bc.batch_size``, ``eval.max_steps``, ...); the scale's budgets win.
-    ``seeds`` ("0-4"): one study per seed, NAME-s0, NAME-s1, ... (see ``study_seeds``)."""
+    ``seeds`` ("0-4"): one study per seed, NAME-s0, NAME-s1, ... (see ``study_seeds``).
+    ``skip`` ("dqn-NS-D,dqn-NS-N"): training jobs not to run, kept by ``resume``."""
     from tqdm import tqdm
 
     check_backend(backend, jobs)
@@ -599,16 +632,21 @@ def study(
         return study_seeds(
             seeds, name=name, resume=resume, map=map, scale=scale, root=root, jobs=jobs,
             backend=backend, ray_address=ray_address, config=config, config_file=config_file,
-            argv=argv, progress=progress,
+            argv=argv, progress=progress, skip=skip,
         )  # fmt: skip
     if resume:
+        if skip:
+            raise RacelogError("--skip goes with a new study: a resumed one keeps its jobs")
         st = Study.reopen(root, resume)
     else:
-        cfg = StudyConfig(map, scale, seed, str(root), study_settings(config, config_file))
+        settings = study_settings(config, config_file)
+        cfg = StudyConfig(map, scale, seed, str(root), settings, parse_skip(skip))
         budgets = cfg.budgets()
-        load_map(cfg.map)  # a bad map fails here, before any job starts
+        track = load_map(cfg.map)  # a bad map fails here, before any job starts
+        training_jobs(cfg, "check", track)  # and so does a bad --skip
         manifest_config = asdict(cfg) | {"budgets": asdict(budgets)}
         call = {"map": map, "scale": scale, "seed": seed, "root": str(root), "name": name}
+        call["skip"] = ",".join(cfg.skip) or None
         argv = argv or command_line_of_study(call, cfg.settings)
         st = Study.create(root, manifest_config, seed, argv, name)
     cfg = StudyConfig.of(st)
@@ -666,7 +704,12 @@ class SeedsStudyResult:
 
 
 def study_seeds(
-    seeds: str | list[int], *, name: str | None = None, resume: str | None = None, **kwargs
+    seeds: str | list[int],
+    *,
+    name: str | None = None,
+    resume: str | None = None,
+    skip: str | list[str] | None = None,
+    **kwargs,
 ) -> SeedsStudyResult:
     """The study at each seed, one after another, as studies NAME-s0, NAME-s1, ...;
     ``resume`` names such a group: finished studies are kept, the others run or resume."""
@@ -690,7 +733,7 @@ def study_seeds(
             if study_dir(root, sid).is_dir():
                 results.append(study(resume=sid, **kwargs))
             else:
-                results.append(study(seed=seed, name=sid, **kwargs))
+                results.append(study(seed=seed, name=sid, skip=skip, **kwargs))
     finally:
         if owned_ray is not None:
             owned_ray.shutdown()

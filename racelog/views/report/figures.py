@@ -187,7 +187,11 @@ def fig_traces(d: ReportData, track: Track, path: Path) -> None:
 
 def fig_training(d: ReportData, path: Path) -> None:
     plt = _plt()
-    modes = [m for m in ("RS-N", "NS-D", "RS-D", "NS-N") if f"dqn-{m}" in d.training_curve]
+    modes = [
+        m
+        for m in ("RS-N", "NS-D", "RS-D", "NS-N")
+        if f"dqn-{m}" in d.training_curve or f"dqnx-{m}" in d.training_curve
+    ]
     fig, axes = plt.subplots(2, 2, figsize=(13, 8), squeeze=False)
     for ax, mode in zip(axes.flat, modes, strict=False):
         ax2 = ax.twinx()
