@@ -291,6 +291,7 @@ def matrix(root: Path) -> list[tuple[str, list[str], str]]:
     bad("record dqn", dqn, "--mode", ("", "XX-N", "NS", "ns-n x"))
     bad("sweep", sweep, "--mode", ("XX-N",))
     bad("study", study, "--scale", ("huge", ""))
+    bad("study", study, "--skip", ("", "nope", ",", "dqn-NS-D,", "dataset-RS-RV", "dqn-NS-D " * 3))
     bad("record lr", lr[:2] + lr[4:], "--dataset", ("XX", "RS-RV-Q", ""))
     out.append(("dataset of an unknown recipe", ["dataset", "RS-RV-Q", *small], "error"))
     bad("sweep", sweep, "--metric", ("XX", "NS-ZV"))
