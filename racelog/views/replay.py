@@ -476,8 +476,9 @@ def _log_speed(rec: rr.RecordingStream, ep: Episode, path: str) -> None:
 
 def _new_recording(layout: rrb.Blueprint | None = None):
     """A recording held in memory until _write_file (with ``layout`` as the default
-    blueprint): rerun's file sink costs about 2 ms more a small file, and on a full disk
-    it can stall, where a write of the finished bytes fails with a plain OSError."""
+    blueprint): through rerun's file sink a small file costs 1.1-1.2x the CPU
+    (benchmarks/bench_replay.py), and on a full disk the sink can stall, where a write
+    of the finished bytes fails with a plain OSError."""
     rec = rr.RecordingStream(APPLICATION, recording_id=str(uuid.uuid4()), send_properties=False)
     memory = rec.memory_recording()
     if layout is not None:
