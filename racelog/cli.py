@@ -877,8 +877,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _exit_now(code: int) -> None:
     """End a replay's process once its files are written and closed: tearing down rerun's
-    modules at a normal interpreter exit costs about 0.1 s, and a recording whose file
-    failed on a full disk would wait for its dead sink without end."""
+    modules at a normal interpreter exit costs about 0.1 s."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

@@ -477,6 +477,16 @@ KILLED_BETWEEN_HANDOVER_AND_SEND = textwrap.dedent("""
 """)
 
 
+def _killed_and_its_writer_gone(script: str, tmp_path: Path) -> None:
+    """Run a script that prints its writer's pid and SIGKILLs itself; wait for that writer
+    process, left alone, to finish."""
+    proc = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True
+    )
+    assert proc.returncode == -signal.SIGKILL
+    _wait_gone(int(proc.stdout.split()[0]))
+
+
 def _wait_gone(pid: int, limit: float = 30.0) -> None:
     deadline = time.time() + limit
     while time.time() < deadline:
@@ -491,13 +501,7 @@ def _wait_gone(pid: int, limit: float = 30.0) -> None:
 def test_a_part_not_yet_handed_over_at_a_kill_is_written_by_the_orphaned_writer(tmp_path):
     """A kill between writing a part's hand-over files and telling the writer: the writer
     process, left alone, repairs the run (the fault-injection script found such a part)."""
-    proc = subprocess.run(
-        [sys.executable, "-c", KILLED_BETWEEN_HANDOVER_AND_SEND, str(tmp_path)],
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == -signal.SIGKILL
-    _wait_gone(int(proc.stdout.split()[0]))
+    _killed_and_its_writer_gone(KILLED_BETWEEN_HANDOVER_AND_SEND, tmp_path)
     run = tmp_path / "cut"
     assert not list(run.glob(".columns-*")), "a hand-over was left behind"
     assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(20_000,)]
@@ -615,13 +619,7 @@ KILLED_BEFORE_ITS_OWN_PART_IS_IN_PLACE = textwrap.dedent("""
 def test_a_kill_before_the_recording_threads_part_is_in_place_loses_nothing(tmp_path):
     """The part's hand-over files stay until its Parquet files are in place, so the
     orphaned writer's repair writes them (its messages are in run.mcap once)."""
-    proc = subprocess.run(
-        [sys.executable, "-c", KILLED_BEFORE_ITS_OWN_PART_IS_IN_PLACE, str(tmp_path)],
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == -signal.SIGKILL
-    _wait_gone(int(proc.stdout.split()[0]))
+    _killed_and_its_writer_gone(KILLED_BEFORE_ITS_OWN_PART_IS_IN_PLACE, tmp_path)
     run = tmp_path / "staged"
     assert not list(run.glob(".columns-*")) and not list(run.glob("*/.*.tmp"))
     assert run_query("SELECT count(*) FROM steps", tmp_path)[1] == [(20_000,)]

@@ -215,9 +215,9 @@ MOTION = [
     ("vy", (255, 127, 14)),
 ]
 MOTION_SERIES = [("speed max(|vx|, |vy|)" if n == "speed" else n, c) for n, c in MOTION]
-CLASS_CODES = {"optimal": 0, "secure": 1, "fatal": 2}
-CLASS_COLORS = {"optimal": (44, 160, 44), "secure": (240, 170, 0), "fatal": (214, 39, 40)}
-CLASS_SERIES = list(CLASS_COLORS.items())  # instance i is the class of code i
+# The action classes' point series: instance i of plots/action_class is the class of code i.
+CLASS_SERIES = [("optimal", (44, 160, 44)), ("secure", (240, 170, 0)), ("fatal", (214, 39, 40))]
+CLASS_CODES = {name: code for code, (name, _) in enumerate(CLASS_SERIES)}
 REWARD = [("reward", (120, 60, 160))]
 
 
