@@ -164,6 +164,8 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
         val_episodes=args.val_episodes,
         eval_episodes=args.eval_episodes,
     )
+    if args.velocities != "reachable":
+        given["velocities"] = args.velocities
     if args.live:
         given["live"] = args.live
     if args.seeds is not None:
@@ -178,9 +180,20 @@ def cmd_record_imitation(args: argparse.Namespace) -> int:
     return 0
 
 
+def _velocities_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--velocities",
+        choices=("reachable", "start"),
+        default="reachable",
+        help="how the RV recipes sample states: reachable = uniform over every state the car "
+        "can reach from any start, negative velocities included (the paper's 'all possible "
+        "velocities'; default); start = the RS-RV start law, velocities in {0..B-1}",
+    )
+
+
 def cmd_dataset(args: argparse.Namespace) -> int:
     """Generate one of the paper's expert data sets (Table 2) as Parquet plus a JSON sidecar."""
-    options = _pick(args, "map size seed speed_bound noise root out")
+    options = _pick(args, "map size seed speed_bound noise root out velocities")
     result = _api().make_dataset(args.recipe, **options)
     print(result.text())
     return 0
@@ -617,6 +630,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--size", type=int, default=100_000, help="rows when generating a recipe (100000)"
         )
+        _velocities_arg(p)
         p.add_argument("--epochs", type=int, help="MLP epochs / DAgger pre-training (20)")
         p.add_argument("--iterations", type=int, help="DAgger iterations (20)")
         p.add_argument(
@@ -692,6 +706,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output .parquet file (a .json sidecar goes beside it)")
     p.add_argument("--speed-bound", type=int, default=DEFAULT_SPEED_BOUND, help="B of RV (5)")
     p.add_argument("--noise", type=float, default=NOISE_PROB, help=argparse.SUPPRESS)
+    _velocities_arg(p)
     p.set_defaults(func=cmd_dataset)
 
     p = sub.add_parser(

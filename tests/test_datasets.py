@@ -1,6 +1,7 @@
 """The expert data sets of Table 2: labels, trajectories, files."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from racelog.learners import datasets
 from racelog.model.features import FEATURE_NAMES
 from racelog.model.oracles import oracle_for
 from racelog.model.physics import GOAL_REACHED, RUNNING, Simulator
-from racelog.model.planning import OPTIMAL
+from racelog.model.planning import OPTIMAL, UNREACHABLE
 from racelog.model.track import load_map
 
 TRACK = load_map("barto-big")
@@ -90,3 +91,51 @@ def test_dataset_files_and_bad_input(tmp_path, cli):
         p = cli(*args, "--root", tmp_path / "root")
         assert p.returncode == 2 and msg in p.stderr, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_rv_recipes_sample_every_reachable_state_by_default(tmp_path, cli):
+    """The paper's RS-RV: all positions and all possible velocities (negative ones too);
+    the evaluation start law (velocities in {0..B-1}) is one option away."""
+    oracle = oracle_for(TRACK, 5, 0.1)
+    closure = {tuple(s) for s in oracle.states}
+    for recipe in ("RS-RV", "RS-RV-E", "RS-RV-U"):
+        cols, _ = datasets.generate(TRACK, datasets.parse_recipe(recipe), 20_000, seed=3)
+        st = _states(cols)
+        assert (st[:, 2] < 0).mean() > 0.2 and (st[:, 3] < 0).mean() > 0.2, recipe
+        assert ((st[:, 2] < 0) & (st[:, 3] < 0)).any()
+        assert {tuple(s) for s in st} <= closure
+        old, _ = datasets.generate(TRACK, datasets.parse_recipe(recipe, "start"), 5000, seed=3)
+        v = _states(old)[:, 2:]
+        assert (v >= 0).all() and (v <= 4).all(), recipe
+    # uniform over the solvable reachable states: every such state about equally often
+    cols, counts = datasets.generate(TRACK, datasets.parse_recipe("RS-RV"), 200_000, seed=0)
+    solvable = oracle.steps < UNREACHABLE
+    idx, hits = np.unique(oracle.lookup(_states(cols)), return_counts=True)
+    # 200,000 draws over ~21,600 states: each is missed with probability e^-9.3 (about 2)
+    assert solvable[idx].all() and len(idx) > solvable.sum() - 20
+    assert hits.std() / hits.mean() < 0.4  # Poisson spread about a mean of ~9
+    share = counts["unsolvable_skipped"] / counts["sampled"]
+    assert abs(share - (~solvable).mean()) < 0.01
+    out = tmp_path / "a.parquet"
+    for velocities, flag in (("reachable", []), ("start", ["--velocities", "start"])):
+        path = tmp_path / f"{velocities}.parquet"
+        p = cli("dataset", "RS-RV-T", "--size", "800", "--out", path, *flag)
+        assert p.returncode == 0, p.stderr
+        meta = json.loads(datasets.sidecar(path).read_text())
+        assert meta["velocities"] == velocities
+        assert ("start law" if velocities == "start" else "reachable") in meta["sampling"]
+        assert datasets.recipe_of(meta).velocities == velocities
+    assert not out.exists()
+    p = cli("dataset", "RS-RV", "--velocities", "fast", "--out", out)
+    assert p.returncode == 2 and "invalid choice" in p.stderr
+    zv = datasets.parse_recipe("RS-ZV-T", "reachable")
+    assert zv.velocities == "start" and "zero velocity" in zv.sampling
+    # a sidecar from before the option was sampled with the start law
+    assert datasets.recipe_of({"recipe": "RS-RV-E"}).velocities == "start"
+    root = Path(tmp_path)
+    assert datasets.default_path(root, TRACK, "RS-RV", 10, 0, "start").name == (
+        "barto-big-RS-RV-vstart-10-s0.parquet"
+    )
+    assert (
+        datasets.default_path(root, TRACK, "RS-RV", 10, 0).name == "barto-big-RS-RV-10-s0.parquet"
+    )

@@ -80,11 +80,13 @@ def test_the_expert_is_picked_over_a_car_that_never_moves():
     cfg = EvalConfig(settings=("NS-ZV-D", "RS-ZV-D"), episodes=50, seed=0)
     noop = Agent("noop", lambda f, s, t: np.full(len(s), NOOP))
     expert = builtin_agent("expert", SMALL, 5, 0.1, 0)
-    best, scores = pick_best(SMALL, [noop, expert], cfg)
-    assert best == "expert" and scores["noop"] == 0.0 and scores["expert"] == 1.0
+    sel = pick_best(SMALL, [noop, expert], cfg)
+    assert sel.best == "expert" and sel.scores["noop"] == 0.0 and sel.scores["expert"] == 1.0
+    assert sel.per_setting["expert"] == {"NS-ZV-D": 1.0, "RS-ZV-D": 1.0}
+    assert sel.per_setting["noop"] == {"NS-ZV-D": 0.0, "RS-ZV-D": 0.0}
     assert mean_goal_rate(evaluate(SMALL, [noop], cfg)) == 0.0
-    lone, score = pick_best(SMALL, [noop], cfg)
-    assert lone == "noop" and np.isnan(score["noop"])
+    lone = pick_best(SMALL, [noop], cfg)
+    assert lone.best == "noop" and np.isnan(lone.scores["noop"]) and lone.per_setting == {}
 
 
 def test_the_replays_expert_episode_is_an_optimal_race():

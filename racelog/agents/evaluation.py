@@ -127,12 +127,26 @@ def mean_goal_rate(results: dict[tuple[str, str], dict[str, np.ndarray]]) -> flo
     return float(np.mean([np.mean(r["outcome"] == GOAL) for r in results.values()]))
 
 
-def pick_best(
-    track: Track, agents: Sequence[Agent], cfg: EvalConfig
-) -> tuple[str, dict[str, float]]:
-    """The agent with the highest mean goal rate under ``cfg`` (ties: the later name), and
-    every agent's score; a lone agent is picked unevaluated (score NaN)."""
+def goal_rates(results: dict[tuple[str, str], dict[str, np.ndarray]]) -> dict[str, float]:
+    """Setting -> goal rate of one agent's results."""
+    return {s: float(np.mean(r["outcome"] == GOAL)) for (_, s), r in results.items()}
+
+
+@dataclass
+class Selection:
+    """Snapshots scored on the validation seed: the pick and every score."""
+
+    best: str
+    scores: dict[str, float]  # snapshot -> mean goal rate over the settings
+    per_setting: dict[str, dict[str, float]]  # snapshot -> setting -> goal rate
+
+
+def pick_best(track: Track, agents: Sequence[Agent], cfg: EvalConfig) -> Selection:
+    """The agent with the highest mean goal rate under ``cfg`` (ties: the later name), with
+    every agent's mean and per-setting goal rates; a lone agent is picked unevaluated
+    (score NaN, no per-setting rates)."""
     if len(agents) == 1:
-        return agents[0].name, {agents[0].name: float("nan")}
-    scores = {a.name: mean_goal_rate(evaluate(track, [a], cfg)) for a in agents}
-    return max(scores, key=lambda k: (scores[k], k)), scores
+        return Selection(agents[0].name, {agents[0].name: float("nan")}, {})
+    per_setting = {a.name: goal_rates(evaluate(track, [a], cfg)) for a in agents}
+    scores = {a: float(np.mean(list(r.values()))) for a, r in per_setting.items()}
+    return Selection(max(scores, key=lambda k: (scores[k], k)), scores, per_setting)

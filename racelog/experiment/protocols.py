@@ -519,14 +519,20 @@ def make_dataset(
     noise: float = NOISE_PROB,
     root: str | Path = "recordings",
     out: str | Path | None = None,
+    velocities: str = "reachable",
 ) -> DatasetResult:
     """One of the paper's expert data sets (Table 2) as Parquet plus a JSON sidecar, by
-    default under ``root/datasets/``."""
-    parsed = datasets.parse_recipe(recipe)
+    default under ``root/datasets/``. ``velocities`` ("reachable" or "start"): how the RV
+    recipes sample states (see ``racelog.learners.datasets``)."""
+    parsed = datasets.parse_recipe(recipe, velocities)
     _positive("size", size)
     track = load_map(map)
     _check_model(track, speed_bound, noise)
-    path = Path(out) if out else datasets.default_path(Path(root), track, parsed.name, size, seed)
+    path = (
+        Path(out)
+        if out
+        else datasets.default_path(Path(root), track, parsed.name, size, seed, parsed.velocities)
+    )
     if path.suffix != ".parquet" or path.is_dir():
         raise RacelogError(
             f"--out {path} is not a .parquet file name (a .json sidecar goes beside it)"
@@ -536,7 +542,9 @@ def make_dataset(
     return DatasetResult(path, parsed.name, track.name, counts, time.perf_counter() - t0)
 
 
-def _dataset(spec: str, track: Track, size: int, seed: int, speed_bound, noise, root, notes):
+def _dataset(
+    spec: str, track: Track, size: int, seed: int, speed_bound, noise, root, notes, velocities
+):
     """A data set file, or a recipe name generated on the fly (once) under ROOT/datasets."""
     path = Path(spec)
     if not spec.strip() or path.is_dir():
@@ -544,9 +552,9 @@ def _dataset(spec: str, track: Track, size: int, seed: int, speed_bound, noise, 
             f"unknown data set {spec!r}: give a file or a recipe ({', '.join(datasets.RECIPES)})"
         )
     if not path.exists() and spec.upper() in datasets.RECIPES:
-        path = datasets.default_path(Path(root), track, spec.upper(), size, seed)
+        recipe = datasets.parse_recipe(spec, velocities)
+        path = datasets.default_path(Path(root), track, recipe.name, size, seed, recipe.velocities)
         if not path.is_file():
-            recipe = datasets.parse_recipe(spec)
             datasets.make(track, recipe, size, seed, path, speed_bound, noise)
             notes.append(f"generated data set {path}")
     elif not path.exists():
@@ -562,6 +570,7 @@ def record_imitation(
     *,
     map: str = "barto-big",
     size: int = 100_000,
+    velocities: str = "reachable",
     epochs: int | None = None,
     iterations: int | None = None,
     dagger_states: int | None = None,
@@ -581,7 +590,8 @@ def record_imitation(
     progress: bool = True,
 ) -> RunResult:
     """Train an imitation learner (lr, lda, mlp, dagger) on an expert data set (a file or a
-    recipe), record it, pick its best snapshot on the validation seed, evaluate it.
+    recipe, generated with ``velocities`` sampling), record it, pick its best snapshot on
+    the validation seed, evaluate it.
 
     Every ``BCConfig``, ``DAggerConfig``, ``LinearConfig`` and ``EvalOptions`` field is
     settable as in ``record_dqn`` (keys ``bc.*``, ``dagger.*``, ``linear.*``, ``eval.*``;
@@ -630,7 +640,7 @@ def record_imitation(
     _positive("replays", replays, allow_zero=True)
     eval_episodes = opts.episodes
     notes: list[str] = []
-    data = _dataset(str(dataset), track, size, seed, speed_bound, noise, root, notes)
+    data = _dataset(str(dataset), track, size, seed, speed_bound, noise, root, notes, velocities)
     val_cfg = eval_cfg.validation(opts.validation_episodes)
     run_config = {
         "map": track.name,
@@ -669,10 +679,11 @@ def record_imitation(
                 if learner == "mlp":
                     bc.train(data.features, data.actions, rec, learner, snapshot, bars.update)
                 else:
-                    start = data.meta.get("recipe", "RS-RV")[:5]
-                    dagger = DAggerTrainer(track, bc, dagger_cfg, start, speed_bound, noise, seed)
+                    recipe = datasets.recipe_of(data.meta)
+                    dagger = DAggerTrainer(track, bc, dagger_cfg, recipe, speed_bound, noise, seed)
                     dagger.train(data.features, data.actions, rec, learner, snapshot, bars.update)
-        best, scores = pick_best(track, snapshots, val_cfg)
+        chosen = pick_best(track, snapshots, val_cfg)
+        best, scores = chosen.best, chosen.scores
         for suffix in (".pt", ".npz", ".json"):
             src = agents_dir / f"{best}{suffix}"
             if src.is_file():
@@ -681,6 +692,7 @@ def record_imitation(
             "chosen": best,
             "by": "mean goal rate over the settings on the validation seed",
             "validation_goal_rate": scores,
+            "validation_goal_rates": chosen.per_setting,
         }
         rec.note(selection=result.selection)
         _record_scores(rec, learner, scores)

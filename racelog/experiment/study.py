@@ -3,9 +3,11 @@
 A study is a set of protocol calls (data sets, DQN in four modes, lr / lda / mlp
 / DAgger on six data sets), each a function name of ``racelog.experiment.protocols``
 with keyword arguments, run in parallel worker processes or as Ray tasks; then a
-validation evaluation of every candidate agent (its own seed) that picks one agent
-per method, and one shared evaluation of the picked agents beside ``expert`` and
-``optimal``. Every job records a normal run under the root;
+validation evaluation of every candidate agent (its own seed) that picks agents both
+ways (``selection``: one per method over all settings, and the best candidate per
+method and setting, as the paper presents them), and two shared evaluations on the
+study's seed: the overall picks beside ``expert`` and ``optimal`` (``eval``) and the
+per-setting picks (``eval-paper``). Every job records a normal run under the root;
 ``<root>/studies/<study_id>/study.json`` lists them (with the equivalent command
 line of each) and their status, so a study that stops part-way resumes with the
 jobs that are missing.
@@ -27,9 +29,10 @@ from typing import Any
 from racelog import configs
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.errors import RacelogError
+from racelog.experiment import selection
 from racelog.learners.datasets import RECIPES, default_path
 from racelog.model.track import Track, load_map
-from racelog.store.queries import format_table, query_rows, run_query
+from racelog.store.queries import format_table, run_query
 from racelog.store.runs import now_iso
 from racelog.store.studies import Study
 
@@ -95,10 +98,12 @@ class StudyConfig:
 def study_sections() -> dict[str, type]:
     """Every config section a study's jobs take; keys name their section (dqn.tau)."""
     from racelog.agents.evaluation import EvalOptions
+    from racelog.learners.datasets import DatasetConfig
     from racelog.learners.dqn import DQNConfig
     from racelog.learners.imitation import BCConfig, DAggerConfig, LinearConfig
 
     return {
+        "dataset": DatasetConfig,
         "dqn": DQNConfig,
         "bc": BCConfig,
         "dagger": DAggerConfig,
@@ -115,7 +120,8 @@ def study_settings(config, config_file) -> dict[str, Any]:
     bare = [k for k in merged if "." not in k]
     if bare:
         raise RacelogError(
-            f"a study's config keys name their section (dqn., bc., dagger., linear., eval.): "
+            "a study's config keys name their section (dataset., dqn., bc., dagger., linear., "
+            f"eval.): "
             f"got {', '.join(bare)}"
         )
     configs.resolve({"_": _Nothing, **study_sections()}, settings=merged)
@@ -185,10 +191,12 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
     common = {"map": cfg.map, "seed": cfg.seed, "root": root}
     tagged = {"tags": {"study": study_id}}
     quiet = {"progress": False}
+    velocities = cfg.settings.get("dataset.velocities", "reachable")
     jobs = []
     for recipe in RECIPES:
-        out = str(default_path(Path(root), track, recipe, b.dataset_size, cfg.seed))
+        out = str(default_path(Path(root), track, recipe, b.dataset_size, cfg.seed, velocities))
         kwargs = {"recipe": recipe, "size": b.dataset_size, "out": out, **common}
+        kwargs["velocities"] = velocities
         jobs.append(Job(f"dataset-{recipe}", "make_dataset", kwargs, output=out, cost=0.5))
     dqn_runs = [("dqn", mode, None) for mode in DQN_MODES]
     dqn_runs += [("dqnx", mode, {"dqn.explore_starts": EXPLORE_STARTS}) for mode in EXPLORE_MODES]
@@ -203,7 +211,9 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
     for learner in IMITATION:
         for recipe in RECIPES:
             run_id = f"{study_id}-{learner}-{recipe}"
-            data = str(default_path(Path(root), track, recipe, b.dataset_size, cfg.seed))
+            data = str(
+                default_path(Path(root), track, recipe, b.dataset_size, cfg.seed, velocities)
+            )
             kwargs = {
                 "learner": learner,
                 "dataset": data,
@@ -288,25 +298,14 @@ def eval_job(
     return Job(name, "evaluate", kwargs, run_id, cost=2.0)
 
 
-def method_of(label: str) -> str:
-    return label.split(".", 1)[0]
-
-
-def pick_agents(root: str | os.PathLike, validation_run: str) -> dict[str, dict[str, Any]]:
-    """Per method, the candidate with the highest mean goal rate over the validation settings."""
-    rows = query_rows("_candidate_scores", root, [validation_run])
-    scores = {r["agent"]: float(r["mean_goal_rate"]) for r in rows}
-    picks = {}
-    for method in METHODS:
-        mine = {a: r for a, r in scores.items() if method_of(a) == method}
-        if mine:
-            best = max(mine, key=lambda a: (mine[a], a))
-            picks[method] = {
-                "candidate": best,
-                "validation_goal_rate": mine[best],
-                "candidates": dict(sorted(mine.items())),
-            }
-    return picks
+def snapshot_runs(jobs: list[Job]) -> dict[str, str]:
+    """Candidate label prefix -> run id of the runs whose every snapshot is a candidate of
+    the per-setting pick (the MLP's epochs, DAgger's iterations)."""
+    return {
+        job.name.replace("-", ".", 1): job.run_id
+        for job in jobs
+        if job.function == "record_imitation" and job.kwargs["learner"] in ("mlp", "dagger")
+    }
 
 
 # --- running jobs ---------------------------------------------------------------------
@@ -559,20 +558,36 @@ def run_study(study: Study, backend, progress=None) -> None:
             f"study {study.study_id}: the validation evaluation failed; "
             f"see {study.log_path('validation')}"
         )
-    picks = pick_agents(study.root, val_run)
+    picks = selection.overall_picks(study.root, val_run, METHODS)
     for pick in picks.values():
         pick["agent"] = cands[pick["candidate"]]
-    study.manifest.update(validation_run=val_run, picks=picks)
+    scores = selection.candidate_scores(study.root, val_run, cands, snapshot_runs(jobs))
+    per_setting = selection.per_setting_picks(scores)
+    study.manifest.update(
+        validation_run=val_run,
+        picks=picks,
+        picks_per_setting=per_setting,
+        candidate_scores=scores,
+    )
     study.save()
     agents = {m: p["agent"] for m, p in picks.items()} | {"expert": "expert", "optimal": "optimal"}
-    eval_run = f"{study.study_id}-eval"
-    final = eval_job(cfg, study.study_id, "eval", agents, cfg.seed, b.eval_episodes)
-    if run_jobs(study, [final], backend, progress):
+    paper_agents = {
+        selection.per_setting_label(m, s): pick["agent"]
+        for m, by_setting in per_setting.items()
+        for s, pick in by_setting.items()
+    }
+    final = [
+        eval_job(cfg, study.study_id, "eval", agents, cfg.seed, b.eval_episodes),
+        eval_job(cfg, study.study_id, "eval-paper", paper_agents, cfg.seed, b.eval_episodes),
+    ]
+    if run_jobs(study, final, backend, progress):
         study.finish("failed")
         raise RacelogError(
-            f"study {study.study_id}: the final evaluation failed; see {study.log_path('eval')}"
+            f"study {study.study_id}: a final evaluation failed; see "
+            f"{study.log_path('eval')} and {study.log_path('eval-paper')}"
         )
-    study.manifest["eval_run"] = eval_run
+    study.manifest["eval_run"] = f"{study.study_id}-eval"
+    study.manifest["eval_paper_run"] = f"{study.study_id}-eval-paper"
     study.finish("finished")
 
 
@@ -659,7 +674,7 @@ def study(
             f"manifest {st.file}"
         )
     runner = make_backend(backend, jobs, ray_address)
-    n_jobs = len(training_jobs(cfg, st.study_id, load_map(cfg.map))) + 2
+    n_jobs = len(training_jobs(cfg, st.study_id, load_map(cfg.map))) + 3
     bar = tqdm(total=n_jobs, desc=f"study {cfg.scale}", unit="job", disable=not progress)
 
     def report(job: str, entry: dict) -> None:

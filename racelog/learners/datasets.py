@@ -8,6 +8,14 @@ unique. Labels are the expert's (lowest-index optimal action, computed
 through the exact oracle, which the tests cross-check against A*); states
 with no path to the goal are left out and counted.
 
+Sampling of the RV recipes (``velocities``): the paper samples "all positions on
+the map and all possible velocities" ("this explores the whole state space
+equally"). ``reachable`` (the default) samples uniformly over the map's state
+space, defined as every state reachable from any start of any evaluation setting
+(the exact oracle's closure: negative velocities included); ``start`` samples
+with the RS-RV evaluation setting's start law (each velocity component in
+{0..B-1}), as racelog did before. ZV recipes start at zero velocity either way.
+
 A data set is a Parquet file (15 feature columns, ``action``, provenance
 columns ``sample`` and ``t``) with a JSON sidecar ``FILE.json``.
 """
@@ -25,6 +33,7 @@ import pyarrow.parquet as pq
 from racelog import __version__
 from racelog.agents.policy import expert_policy
 from racelog.agents.rollout import rollout
+from racelog.configs import setting
 from racelog.errors import RacelogError
 from racelog.model.features import FEATURE_NAMES, FeatureTable
 from racelog.model.oracles import oracle_for, simulator_for
@@ -35,7 +44,24 @@ from racelog.model.track import Track
 from racelog.store.runs import folder_lock, remove_leftovers, temp_twin, write_atomic
 
 RECIPES = ("RS-RV", "NS-ZV-T", "RS-ZV-T", "RS-RV-T", "RS-RV-E", "RS-RV-U")
+VELOCITIES = ("reachable", "start")  # how the RV recipes sample velocities (module docstring)
 FORMAT = "racelog-dataset-1"
+
+
+@dataclass
+class DatasetConfig:
+    """How a study's data sets are sampled (key ``dataset.velocities``)."""
+
+    velocities: str = setting(
+        "reachable", "RV recipes: reachable (every reachable state, the paper) or start"
+    )
+
+    def check(self) -> None:
+        if self.velocities not in VELOCITIES:
+            raise RacelogError(
+                f"dataset.velocities must be one of {', '.join(VELOCITIES)}, "
+                f"got {self.velocities!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -45,15 +71,47 @@ class Recipe:
     trajectory: bool  # T
     exhaustive: bool  # E
     unique: bool  # U
+    velocities: str = "reachable"  # RV recipes: "reachable" (the paper) or "start"
+
+    @property
+    def sampling(self) -> str:
+        """What the sampled states are, in words (the sidecar says it)."""
+        if self.start == "NS-ZV":
+            return "uniform over the start cells, zero velocity"
+        if self.start == "RS-ZV":
+            return "uniform over the non-wall, non-goal cells, zero velocity"
+        if self.velocities == "start":
+            return "the RS-RV start law: non-wall, non-goal cells, velocities in {0..B-1}^2"
+        return "uniform over every state reachable from any start (the oracle's closure)"
 
 
-def parse_recipe(name: str) -> Recipe:
+def parse_recipe(name: str, velocities: str = "reachable") -> Recipe:
     key = name.upper()
     if key not in RECIPES:
         raise RacelogError(f"unknown data set recipe {name!r}: use one of {', '.join(RECIPES)}")
+    if velocities not in VELOCITIES:
+        raise RacelogError(
+            f"unknown velocity sampling {velocities!r}: use one of {', '.join(VELOCITIES)}"
+        )
     parts = key.split("-")
     opts = parts[2] if len(parts) == 3 else ""
-    return Recipe(key, "-".join(parts[:2]), "T" in opts, "E" in opts, "U" in opts)
+    start = "-".join(parts[:2])
+    velocities = velocities if start == "RS-RV" else "start"
+    return Recipe(key, start, "T" in opts, "E" in opts, "U" in opts, velocities)
+
+
+def sampler(track: Track, recipe: Recipe, speed_bound: int, noise_prob: float):
+    """``sample(n, rng) -> (n, 4) states``: where the recipe's rows (and DAgger's
+    rollouts on its data) start."""
+    if recipe.velocities == "reachable":
+        states = oracle_for(track, speed_bound, noise_prob).states
+
+        def sample(n: int, rng: np.random.Generator) -> np.ndarray:
+            return states[rng.integers(0, len(states), size=n)]
+
+        return sample
+    setting = parse_setting(f"{recipe.start}-D", speed_bound, noise_prob)
+    return lambda n, rng: setting.sample(track, n, rng)
 
 
 def generate(
@@ -68,13 +126,13 @@ def generate(
     if size < 1:
         raise RacelogError(f"--size must be positive, got {size}")
     oracle = oracle_for(track, speed_bound, noise_prob)
-    setting = parse_setting(f"{recipe.start}-D", speed_bound, noise_prob)
+    sample = sampler(track, recipe, speed_bound, noise_prob)
     sim, rng = simulator_for(track, speed_bound, noise_prob), np.random.default_rng(seed)
     counts = {"sampled": 0, "unsolvable_skipped": 0, "not_unique_skipped": 0}
     chunks, rows, sample_id = [], 0, 0
     while rows < size:
         batch = max(256, min(8192, 2 * (size - rows)))
-        states = setting.sample(track, batch, rng)
+        states = sample(batch, rng)
         idx = oracle.lookup(states)
         counts["sampled"] += batch
         solvable = oracle.steps[idx] < UNREACHABLE
@@ -130,6 +188,8 @@ def make(
     cols, counts = generate(track, recipe, size, seed, speed_bound, noise_prob)
     meta = {
         "recipe": recipe.name,
+        "velocities": recipe.velocities,
+        "sampling": recipe.sampling,
         "map": {"name": track.name, "sha256": track.sha256},
         "seed": seed,
         "size": size,
@@ -165,8 +225,19 @@ def sidecar(path: Path) -> Path:
     return path.with_name(path.name + ".json")
 
 
-def default_path(root: Path, track: Track, recipe: str, size: int, seed: int) -> Path:
-    return Path(root) / "datasets" / f"{track.name}-{recipe}-{size}-s{seed}.parquet"
+def default_path(
+    root: Path, track: Track, recipe: str, size: int, seed: int, velocities: str = "reachable"
+) -> Path:
+    """ROOT/datasets/MAP-RECIPE-SIZE-sSEED.parquet; ``-vstart`` marks the start-law
+    sampling of an RV recipe."""
+    tail = "-vstart" if velocities == "start" and "-RV" in recipe.upper() else ""
+    return Path(root) / "datasets" / f"{track.name}-{recipe}{tail}-{size}-s{seed}.parquet"
+
+
+def recipe_of(meta: dict) -> Recipe:
+    """A data set's recipe from its sidecar (sidecars without ``velocities`` predate the
+    reachable sampling: they were sampled with the start law)."""
+    return parse_recipe(meta.get("recipe", "RS-RV"), meta.get("velocities", "start"))
 
 
 @dataclass

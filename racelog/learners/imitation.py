@@ -4,14 +4,19 @@ Small trainer API in the spirit of the `imitation` library: ``train_linear``
 fits LR or LDA on a data set; ``BCTrainer`` trains the paper's MLP with MSE
 against one-hot expert labels; ``DAggerTrainer`` pre-trains on the data set,
 then each iteration follows the current policy (beta = 0) to collect new
-states, labels them with the expert and retrains on the aggregate.
+states, labels them with the expert and trains a new policy on the aggregate
+(the paper: "trains a new policy on the enlarged data set").
 
 Choices the paper leaves open (documented in the README): features are
 standardised inside the linear models; the MLP uses Adam (lr 1e-3), batch
 256, the data set's feature scale like DQN's network; DAgger pre-trains for
-the MLP's epochs and rolls out from the data set's start distribution in the
-deterministic model, episodes capped at 1000 steps. Expert labels come from
-the exact oracle's table, so a state is never planned twice.
+the MLP's epochs, then each round fits a freshly initialised network for
+``epochs_per_iteration`` epochs (``warm_start`` keeps training one network and
+its optimiser instead); it rolls out from the data set's own start law (for the
+RV recipes every reachable state) in the noisy model (``rollouts``), whose
+states include the deterministic model's and which half of the evaluation
+settings use; episodes capped at 1000 steps. Expert labels come from the exact
+oracle's table, so a state is never planned twice.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from racelog.agents.networks import QNetwork, input_scale, net_policy
 from racelog.agents.rollout import rollout
 from racelog.configs import in_range, setting
 from racelog.errors import RacelogError
+from racelog.learners.datasets import Recipe, sampler
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import ACTIONS, MAX_STEPS
@@ -95,13 +101,20 @@ class BCConfig:
         in_range(self, "learning_rate", 0, lo_open=True)
 
 
+def _torch_seed(entropy: list[int]) -> int:
+    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
 class BCTrainer:
     """The paper's 15x64x64x9 MLP fitted by MSE to one-hot expert actions."""
 
-    def __init__(self, track: Track, cfg: BCConfig):
+    def __init__(self, track: Track, cfg: BCConfig, stream: int = 0):
+        """``stream`` > 0: an independent initialisation and example order under the same
+        seed (DAgger's new network of round ``stream``)."""
         self.cfg = cfg
-        torch.manual_seed(cfg.seed)
-        self.rng = np.random.default_rng(cfg.seed)
+        entropy = cfg.seed if stream == 0 else [cfg.seed, stream]
+        torch.manual_seed(cfg.seed if stream == 0 else _torch_seed(entropy))
+        self.rng = np.random.default_rng(entropy)
         self.net = QNetwork(input_scale(track))
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, fused=True)
 
@@ -156,12 +169,22 @@ class DAggerConfig:
     states_per_iteration: int = setting(5_000, "states the current policy visits per round")
     epochs_per_iteration: int = setting(8, "epochs on the aggregate data after each round")
     max_steps: int = setting(MAX_STEPS, "step cap of a collection episode")
+    warm_start: bool = setting(
+        False,
+        "keep training the pre-trained network and its optimiser each round (false: a new "
+        "network from scratch each round, as the paper)",
+    )
+    rollouts: str = setting("noisy", "model of the collection episodes: noisy or deterministic")
 
     def check(self) -> None:
         """One clear error for a value outside its range."""
         in_range(self, "iterations", 0)
         for field in ("states_per_iteration", "epochs_per_iteration", "max_steps"):
             in_range(self, field, 1)
+        if self.rollouts not in ROLLOUT_MODELS:
+            raise RacelogError(
+                f"dagger.rollouts must be one of {', '.join(ROLLOUT_MODELS)}, got {self.rollouts!r}"
+            )
 
 
 @dataclass
@@ -174,6 +197,9 @@ class LinearConfig:
         in_range(self, "max_iter", 1)
 
 
+ROLLOUT_MODELS = ("noisy", "deterministic")
+
+
 class DAggerTrainer:
     """DAgger with beta = 0 around a BCTrainer; rollouts recorded as training episodes."""
 
@@ -182,13 +208,15 @@ class DAggerTrainer:
         track: Track,
         bc: BCTrainer,
         cfg: DAggerConfig,
-        start: str,
+        recipe: Recipe,
         speed_bound: int,
         noise_prob: float,
         seed: int,
     ):
         self.track, self.bc, self.cfg = track, bc, cfg
-        self.setting = parse_setting(f"{start}-D", speed_bound, noise_prob)
+        noisy = "N" if cfg.rollouts == "noisy" else "D"
+        self.setting = parse_setting(f"{recipe.start}-{noisy}", speed_bound, noise_prob)
+        self.sample = sampler(track, recipe, speed_bound, noise_prob)
         self.oracle = oracle_for(track, speed_bound, noise_prob)
         self.sim = simulator_for(track, speed_bound, noise_prob)
         self.features = FeatureTable(track)
@@ -213,13 +241,16 @@ class DAggerTrainer:
 
     def _rollouts(self, n: int, policy: Callable, recorder, agent: str) -> np.ndarray:
         """n episodes of the current policy from the data set's starts; all visited states."""
-        start = self.setting.sample(self.track, n, self.rng)
+        start = self.sample(n, self.rng)
+        draws = self.rng.random((self.cfg.max_steps, n)) if self.setting.noisy else None
         run = rollout(
             self.sim,
             self.features,
             policy,
             start,
             self.cfg.max_steps,
+            noise=None if draws is None else draws.__getitem__,
+            noise_prob=self.setting.noise,
             oracle=self.oracle,
             recorder=recorder,
             tag=("train", agent, self.setting.name),
@@ -250,6 +281,8 @@ class DAggerTrainer:
             states, agree, skipped = self.collect(recorder, agent)
             features = np.concatenate([features, self.features.of_states(states)])
             actions = np.concatenate([actions, self.label(states)])
+            if not cfg.warm_start:
+                self.bc = BCTrainer(self.track, self.bc.cfg, stream=it)
             for _ in range(cfg.epochs_per_iteration):
                 loss = self.bc.epoch(features, actions)
             if recorder is not None:

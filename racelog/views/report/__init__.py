@@ -29,7 +29,9 @@ def build(root: str | os.PathLike, study_id: str) -> ReportData:
     """The numbers and findings of a finished study."""
     root = Path(root)
     data = collect(root, Study.load(root, study_id))
-    data.findings = findings(data)
+    data.findings = [f | {"selection": "overall"} for f in findings(data)]
+    if data.per_setting is not None:
+        data.findings += [f | {"selection": "per setting"} for f in findings(data.per_setting)]
     return data
 
 
@@ -66,9 +68,12 @@ def write_report(
     figures.fig_traces(data, track, out / "fig4_traces.png")
     figures.fig_training(data, out / "fig5_training.png")
     figures.fig_start_cells(data, track, out / "fig6_start_cells.png")
-    numbers = {
-        k: v for k, v in vars(data).items() if k not in ("start_cells", "traces", "training_curve")
-    }
+    if data.candidates:
+        figures.fig_candidates(data, out / "fig7_candidates.png")
+    skip = ("start_cells", "traces", "training_curve", "per_setting")
+    numbers = {k: v for k, v in vars(data).items() if k not in skip}
+    if data.per_setting is not None:
+        numbers["per_setting_success"] = data.per_setting.success
     (out / "report.json").write_text(json.dumps(numbers, indent=1, default=str))
     (out / "report.md").write_text(markdown(data, root))
     return out / "report.md", data

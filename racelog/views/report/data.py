@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from racelog.errors import RacelogError
+from racelog.experiment.selection import per_setting_label
 from racelog.model.oracles import oracle_for
 from racelog.model.physics import NOISE_PROB
 from racelog.model.planning import UNREACHABLE
@@ -68,6 +69,10 @@ class ReportData:
     ceiling: list[dict] = field(default_factory=list)
     paired: list[dict] = field(default_factory=list)  # McNemar on paired episodes
     findings: list[dict] = field(default_factory=list)
+    # the paper's selection: each method's best candidate per setting, its rows renamed to
+    # the method (None: a study from before racelog picked both ways)
+    per_setting: ReportData | None = None
+    candidates: list[dict] = field(default_factory=list)  # every candidate's validation rates
 
     @property
     def smoke(self) -> bool:
@@ -111,7 +116,38 @@ def collect(root: Path, study: Study) -> ReportData:
             data.training_curve[name] = query("training_curve", root, [job["run_id"]])
     data.ceiling = ceiling(root, study, data)
     data.paired = paired(root, m["eval_run"], data.agents())
+    data.candidates = m.get("candidate_scores", [])
+    if m.get("eval_paper_run"):
+        data.per_setting = per_setting_view(root, m, data)
     return data
+
+
+def per_setting_view(root: Path, m: dict, data: ReportData) -> ReportData:
+    """The numbers under the paper's selection: in each setting, each method's row is
+    that of its best candidate for the setting (run ``eval_paper_run``, the same seed,
+    starts and noise as ``eval_run``); expert and optimal as in the main evaluation."""
+    run = [m["eval_paper_run"]]
+    label = {
+        per_setting_label(method, s): (method, s)
+        for method, by_setting in m["picks_per_setting"].items()
+        for s in by_setting
+    }
+
+    def keep(rows: list[dict], base: list[dict]) -> list[dict]:
+        mine = [
+            r | {"agent": label[r["agent"]][0]}
+            for r in rows
+            if label.get(r["agent"], (None, None))[1] == r["setting"]
+        ]
+        return mine + [r for r in base if r["agent"] in ("expert", "optimal")]
+
+    view = ReportData(study=m)
+    success = [r for r in query("success_rate", root, run) if r["phase"] == "eval"]
+    view.success = keep(success, data.success)
+    view.returns = keep(query("returns", root, run), data.returns)
+    view.steps_to_goal = keep(query("steps_to_goal", root, run), data.steps_to_goal)
+    view.action_quality = keep(query("action_quality", root, run), data.action_quality)
+    return view
 
 
 def paired(root: Path, eval_run: str, agents: list[str]) -> list[dict]:

@@ -9,12 +9,13 @@ import numpy as np
 
 from racelog.model.oracles import oracle_for
 from racelog.model.physics import NOISE_PROB
-from racelog.model.settings import DEFAULT_SPEED_BOUND
+from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS
 from racelog.model.track import GOAL, START, WALL, Track
 from racelog.views.report.data import (
     COLORS,
     HEATMAP_SETTING,
     LABELS,
+    ORDER,
     QUALITY_SETTINGS,
     TRACE_SETTINGS,
     ReportData,
@@ -279,6 +280,43 @@ def fig_start_cells(d: ReportData, track: Track, path: Path) -> None:
     plt.close(fig)
 
 
+def fig_candidates(d: ReportData, path: Path) -> None:
+    """Every candidate's validation goal rate, a strip per method and setting; the overall
+    pick (ring) and the per-setting pick (star) marked: how much the choice matters."""
+    plt = _plt()
+    settings = [s for s in EVAL_SETTINGS if any(r["setting"] == s for r in d.candidates)]
+    methods = [m for m in ORDER if any(r["method"] == m for r in d.candidates)]
+    overall = {m: p["agent"] for m, p in d.study.get("picks", {}).items()}
+    best = d.study.get("picks_per_setting", {})
+    rng = np.random.default_rng(0)  # jitter only
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5), sharey=True)
+    for ax, s in zip(axes.flat, settings, strict=False):
+        for i, m in enumerate(methods):
+            rows = [r for r in d.candidates if r["method"] == m and r["setting"] == s]
+            y = np.array([r["goal_rate"] for r in rows])
+            x = i + rng.uniform(-0.25, 0.25, len(y))
+            ax.scatter(x, y, s=8, alpha=0.5, color=COLORS.get(m, "#888"))
+            for r, xi in zip(rows, x, strict=True):
+                if r["agent"] == overall.get(m):
+                    ax.scatter(xi, r["goal_rate"], s=70, facecolors="none", edgecolors="black")
+            pick = best.get(m, {}).get(s)
+            if pick is not None:
+                ax.scatter(i, pick["validation_goal_rate"], s=90, marker="*", color="black")
+        ax.set_xticks(range(len(methods)), methods, fontsize=8)
+        ax.set_title(f"{s} ({sum(r['setting'] == s for r in d.candidates)} candidates)")
+        ax.set_ylim(-0.03, 1.03)
+    for ax in axes.flat[len(settings) :]:
+        ax.axis("off")
+    fig.suptitle(
+        "Validation goal rate of every candidate (ring: the overall pick, star: the best "
+        "candidate of the setting)"
+    )
+    fig.supylabel("goal rate on the validation seed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 FIGURES = {
     "fig1_success.png": "Success rate per setting and agent class (the paper's Figure 3)",
     "fig2_return_steps.png": "Mean discounted return and mean steps to goal (Figure 4)",
@@ -286,4 +324,5 @@ FIGURES = {
     "fig4_traces.png": "Traces from one initial state in NS-ZV-D and RS-ZV-D (Figure 6)",
     "fig5_training.png": "DQN training progress (Figure 2)",
     "fig6_start_cells.png": "Goal rate by start cell beside the exact ceiling",
+    "fig7_candidates.png": "Validation goal rate of every candidate per method and setting",
 }

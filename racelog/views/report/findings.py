@@ -40,19 +40,21 @@ def _leads(
     claim: str,
     higher: bool = True,
     strict: bool = False,
+    table: str = "success",
 ) -> dict:
-    """A claim that `agent` has the highest (or lowest) rate of `rivals` in every setting."""
+    """A claim that `agent` has the highest (or lowest) value of `rivals` in every setting
+    (a rate of the success table, with its intervals, or a column of another table)."""
     settings = d.settings()
     ok, close, evidence = 0, 0, []
     for s in settings:
-        mine = d.value("success", agent, s, rate)
-        vals = {a: d.value("success", a, s, rate) for a in rivals}
+        mine = d.value(table, agent, s, rate)
+        vals = {a: d.value(table, a, s, rate) for a in rivals}
         best = (max if higher else min)(vals, key=vals.get)
         if higher:
             wins = mine > vals[best] if strict else mine >= vals[best]
         else:
             wins = mine < vals[best] if strict else mine <= vals[best]
-        near = not wins and _overlap(d, agent, best, s, rate)
+        near = table == "success" and not wins and _overlap(d, agent, best, s, rate)
         ok, close = ok + wins, close + near
         evidence.append(
             f"{s}: {agent} {mine:.4f} vs {best} {vals[best]:.4f}"
@@ -155,5 +157,108 @@ def findings(d: ReportData) -> list[dict]:
                 "DQN crashes least often of the learned agents (RL drives more safely)",
                 higher=False,
             )
+        )
+    out += _more_findings(d, agents, settings, others)
+    return out
+
+
+def _more_findings(d: ReportData, agents: set, settings: list[str], others: list[str]) -> list:
+    """The rest of the paper's Results and Discussion."""
+    out = []
+    learned = [a for a in LEARNERS if a in agents]
+    if learned and "NS-ZV-D" in settings:
+        rates = {a: d.value("success", a, "NS-ZV-D", "goal_rate") for a in learned}
+        out.append(
+            {
+                "claim": "every learned agent reaches the goal in 100% of NS-ZV-D episodes",
+                "evidence": ", ".join(f"{a} {r:.4f}" for a, r in rates.items()),
+                "verdict": _verdict(sum(r == 1.0 for r in rates.values()), len(rates)),
+            }
+        )
+    linear = [a for a in ("lr", "lda") if a in agents]
+    nonlinear = [a for a in ("dqn", "dagger", "mlp") if a in agents]
+    shown = [s for s in settings if s != "NS-ZV-D"]  # the paper plots these
+    if linear and nonlinear and shown:
+        ok, evidence = 0, []
+        for s in shown:
+            top = max(d.value("success", a, s, "goal_rate") for a in linear)
+            low = min(nonlinear, key=lambda a, s=s: d.value("success", a, s, "goal_rate"))
+            low_rate = d.value("success", low, s, "goal_rate")
+            ok += top < low_rate
+            evidence.append(f"{s}: best linear {top:.4f} vs {low} {low_rate:.4f}")
+        out.append(
+            {
+                "claim": "the linear agents (LR, LDA) reach the goal least often (settings "
+                "but NS-ZV-D)",
+                "evidence": "; ".join(evidence),
+                "verdict": _verdict(ok, len(shown)),
+            }
+        )
+    if "dqn" in agents and others:
+        out.append(
+            _leads(
+                d,
+                "dqn",
+                others,
+                "mean_total_reward",
+                "DQN has the highest cumulative reward of the learned agents",
+                table="returns",
+            )
+        )
+    if {"dqn", "expert"} <= agents:
+        rows = [
+            (
+                s,
+                d.value("returns", "expert", s, "mean_total_reward"),
+                d.value("returns", "dqn", s, "mean_total_reward"),
+            )
+            for s in settings
+        ]
+        out.append(
+            {
+                "claim": "the A* expert's cumulative reward is above DQN's",
+                "evidence": "; ".join(f"{s}: expert {e:.2f} vs DQN {q:.2f}" for s, e, q in rows),
+                "verdict": _verdict(sum(e > q for _, e, q in rows), len(rows)),
+            }
+        )
+    if "dqn" in agents and linear:
+        ok, total, evidence = 0, 0, []
+        for s in settings:
+            mine = d.value("steps_to_goal", "dqn", s, "mean_steps")
+            theirs = {a: d.value("steps_to_goal", a, s, "mean_steps") for a in linear}
+            theirs = {a: v for a, v in theirs.items() if not math.isnan(v)}
+            if math.isnan(mine) or not theirs:
+                continue
+            total += 1
+            ok += all(mine > v for v in theirs.values())
+            evidence.append(
+                f"{s}: DQN {mine:.2f} vs " + ", ".join(f"{a} {v:.2f}" for a, v in theirs.items())
+            )
+        out.append(
+            {
+                "claim": "DQN takes more steps to the goal than even the linear classifiers",
+                "evidence": "; ".join(evidence) or "no setting where both reach the goal",
+                "verdict": _verdict(ok, total),
+            }
+        )
+    q_settings = [s for s in QUALITY_SETTINGS if s in settings]
+    active = [a for a in ("dagger", "dqn") if a in agents]
+    if "mlp" in agents and active and q_settings:
+        ok, evidence = 0, []
+        for s in q_settings:
+            ref = {k: d.value("action_quality", "mlp", s, k) for k in ("secure", "fatal")}
+            parts = [f"MLP secure {ref['secure']:.4f} fatal {ref['fatal']:.4f}"]
+            for a in active:
+                v = {k: d.value("action_quality", a, s, k) for k in ("secure", "fatal")}
+                ok += v["secure"] > ref["secure"] and v["fatal"] > ref["fatal"]
+                parts.append(f"{a} secure {v['secure']:.4f} fatal {v['fatal']:.4f}")
+            evidence.append(f"{s}: " + ", ".join(parts))
+        out.append(
+            {
+                "claim": "DAgger and DQN choose both secure and fatal actions more often than "
+                "passive MLP imitation",
+                "evidence": "; ".join(evidence),
+                "verdict": _verdict(ok, len(q_settings) * len(active)),
+            }
         )
     return out

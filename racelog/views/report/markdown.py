@@ -29,6 +29,54 @@ def _sorted(d: ReportData, rows: list[dict]) -> list[dict]:
     return sorted(rows, key=lambda r: (sorder.get(r["setting"], 99), order.get(r["agent"], 99)))
 
 
+def per_setting_section(d: ReportData) -> list[str]:
+    """The paper's selection: each method's best candidate per setting, its validation and
+    test goal rates beside the overall pick's, and the spread of the candidates."""
+    picks = d.study.get("picks_per_setting")
+    if not picks or d.per_setting is None:
+        return []
+    rows = []
+    for method, by_setting in picks.items():
+        for s in EVAL_SETTINGS:
+            p = by_setting.get(s)
+            if p is None:
+                continue
+            rows.append(
+                {
+                    "method": method,
+                    "setting": s,
+                    "best candidate": p["candidate"],
+                    "of": p["candidates"],
+                    "validation": p["validation_goal_rate"],
+                    "goal rate": d.per_setting.value("success", method, s, "goal_rate"),
+                    "overall pick's goal rate": d.value("success", method, s, "goal_rate"),
+                }
+            )
+    return [
+        "## The paper's selection: the best candidate per method and setting",
+        "",
+        "Candidates: every MLP epoch and DAgger iteration of each data set, each linear "
+        "agent, DQN's best and final of each mode, scored on the validation seed; each "
+        f"pick evaluated on the study's seed (run `{d.study.get('eval_paper_run')}`).",
+        "",
+        _table(
+            rows,
+            [
+                "method",
+                "setting",
+                "best candidate",
+                "of",
+                "validation",
+                "goal rate",
+                "overall pick's goal rate",
+            ],
+        ),
+        "",
+        f"![{FIGURES['fig7_candidates.png']}](fig7_candidates.png)",
+        "",
+    ]
+
+
 def markdown(d: ReportData, root: Path) -> str:
     m = d.study
     b = m["config"]["budgets"]
@@ -67,11 +115,17 @@ def markdown(d: ReportData, root: Path) -> str:
             ["method", "picked", "agent", "validation mean goal rate", "candidates"],
         ),
         "",
+        *per_setting_section(d),
         "## Findings of the paper, tested",
+        "",
+        "Each claim under both selections: *overall* (one agent per method) and *per "
+        "setting* (each method's best candidate in each setting, as the paper presents "
+        "its agents).",
         "",
     ]
     for f in d.findings:
-        lines.append(f"- **{f['claim']}**: {f['verdict']}. {f['evidence']}.")
+        sel = f" ({f['selection']} pick)" if f.get("selection") else ""
+        lines.append(f"- **{f['claim']}**{sel}: {f['verdict']}. {f['evidence']}.")
     if d.paired:
         lines += ["", *paired_section(d.paired)]
     cols = [

@@ -25,6 +25,7 @@ class SeedsData:
     seeds: list[int]
     per_seed: list[ReportData]
     summary: list[dict] = field(default_factory=list)
+    summary_per_setting: list[dict] = field(default_factory=list)  # the paper's selection
     findings: list[dict] = field(default_factory=list)
     paired: list[dict] = field(default_factory=list)
 
@@ -49,6 +50,9 @@ def collect_seeds(root: Path, per_seed: list[ReportData]) -> SeedsData:
         raise RacelogError(f"two of the studies share a seed ({seeds})")
     data = SeedsData([d.study["study_id"] for d in per_seed], seeds, per_seed)
     data.summary = query("_seeds_success", root, [d.study["eval_run"] for d in per_seed])
+    paper_runs = [d.study["eval_paper_run"] for d in per_seed if d.study.get("eval_paper_run")]
+    if len(paper_runs) == len(per_seed):
+        data.summary_per_setting = query("_seeds_success", root, paper_runs)
     data.findings = _findings(per_seed)
     data.paired = _pooled(per_seed)
     return data
@@ -56,17 +60,18 @@ def collect_seeds(root: Path, per_seed: list[ReportData]) -> SeedsData:
 
 def _findings(per_seed: list[ReportData]) -> list[dict]:
     """Each claim's verdict in every seed, and in how many it is confirmed."""
-    claims: dict[str, list[str]] = {}
+    claims: dict[tuple[str, str], list[str]] = {}
     for d in per_seed:
         for f in d.findings:
-            claims.setdefault(f["claim"], []).append(f["verdict"])
+            claims.setdefault((f["claim"], f.get("selection", "")), []).append(f["verdict"])
     n = len(per_seed)
     out = []
-    for claim, verdicts in claims.items():
+    for (claim, sel), verdicts in claims.items():
         confirmed = sum(v == "confirmed" for v in verdicts)
         out.append(
             {
                 "claim": claim,
+                "selection": sel,
                 "verdicts": verdicts,
                 "overall": f"confirmed in {confirmed} of {n} seeds"
                 + ("" if len(verdicts) == n else f" (testable in {len(verdicts)})"),
@@ -133,12 +138,13 @@ def markdown_seeds(d: SeedsData, root: Path) -> str:
             [
                 {
                     "finding": f["claim"],
+                    "pick": f["selection"],
                     **{f"seed {s}": v for s, v in zip(d.seeds, f["verdicts"], strict=False)},
                     "overall": f["overall"],
                 }
                 for f in d.findings
             ],
-            ["finding", *[f"seed {s}" for s in d.seeds], "overall"],
+            ["finding", "pick", *[f"seed {s}" for s in d.seeds], "overall"],
         ),
         "",
         "## Goal rate across seeds",
@@ -161,6 +167,7 @@ def markdown_seeds(d: SeedsData, root: Path) -> str:
             ],
         ),
         "",
+        *_per_setting_summary(d),
         "## Paired comparisons, pooled over the seeds",
         "",
         "In each seed both agents of a row meet the same initial states and noise; the "
@@ -194,6 +201,25 @@ def markdown_seeds(d: SeedsData, root: Path) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _per_setting_summary(d: SeedsData) -> list[str]:
+    if not d.summary_per_setting:
+        return []
+    rows = [r | {"goal_seeds": ", ".join(map(str, r["goal_seeds"]))} for r in d.summary_per_setting]
+    return [
+        "## Goal rate across seeds under the paper's selection",
+        "",
+        "Query `_seeds_success` over the studies' `eval-paper` runs: in each "
+        "setting each method's best candidate for that setting (picked on the validation "
+        "seed), its goal rate on the study's seed; goal_seeds lists the seeds in order.",
+        "",
+        _table(
+            _order(rows),
+            ["setting", "agent", "seeds", "goal_mean", "goal_lo", "goal_hi", "goal_seeds"],
+        ),
+        "",
+    ]
 
 
 def figure_seeds(d: SeedsData, path: Path) -> None:
