@@ -1,6 +1,7 @@
 import contextlib
 import os
 import signal
+import socket
 import subprocess
 import sys
 
@@ -72,3 +73,10 @@ def tmpfs(folder, size: str):
         yield folder
     finally:
         subprocess.run(["umount", "-l", str(folder)])
+
+
+def free_port() -> int:
+    """A loopback port no one listens on now (for a viewer of the test's own)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -34,6 +34,15 @@ def test_same_seed_same_run_and_different_seed_differs():
     assert any(not torch.equal(x, y) for x, y in pairs)
 
 
+def test_subnormals_are_flushed_only_while_training():
+    """The flush-to-zero flag is the thread's: set for the loop, cleared after it, so a
+    study's next job in the same worker process computes as in a process of its own."""
+    tiny = np.array([1e-40], dtype=np.float32)
+    assert (tiny * np.float32(1.0))[0] != 0  # subnormals kept before
+    _train(3)
+    assert (tiny * np.float32(1.0))[0] != 0 and float(torch.tensor([1e-40]) * 1.0) != 0
+
+
 @pytest.mark.parametrize("mode", ["NS-N", "RS-D"])
 def test_training_is_recorded(tmp_path, mode):
     track = load_map("barto-small")

@@ -1,14 +1,13 @@
 """The live view in rerun's own (headless) viewer: curves while a run records, and `watch`."""
 
 import os
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
-from conftest import RACELOG
+from conftest import RACELOG, free_port
 
 RERUN = Path(sys.executable).with_name("rerun")
 pytestmark = pytest.mark.skipif(
@@ -22,12 +21,9 @@ def viewer(tmp_path, monkeypatch):
     from rerun.experimental import ViewerClient
 
     monkeypatch.setenv("HOME", str(tmp_path))
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     client = ViewerClient.spawn(
         headless=True,
-        port=port,
+        port=free_port(),
         hide_welcome_screen=True,
         detach_process=False,
         executable_path=str(RERUN),

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun.chunk as rrc
+from conftest import free_port
 
 from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
@@ -354,6 +355,8 @@ def test_real_viewer_screenshot_is_not_blank(run, tmp_path, cli):
         [
             str(RERUN),
             "--headless",
+            "--port",  # a viewer of its own: never one the user has open on 9876
+            str(free_port()),
             "--screenshot-to",
             str(png),
             "--window-size",

@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -357,6 +358,13 @@ def test_ray_backend_runs_the_same_jobs_as_local(tmp_path, monkeypatch):
     from racelog.experiment.study import LocalBackend, RayBackend
 
     monkeypatch.setenv("HOME", str(tmp_path))  # ray writes its temporary files there
+    # a stale record of a cluster that is gone: without --ray-address racelog starts its
+    # own Ray instead of joining it (a short folder: Ray's sockets live there)
+    ray_tmp = Path(tempfile.mkdtemp(prefix="rt", dir="/tmp"))
+    monkeypatch.setenv("RAY_TMPDIR", str(ray_tmp))
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    (ray_tmp / "ray").mkdir()
+    (ray_tmp / "ray" / "ray_current_cluster").write_text("127.0.0.1:1")
     results = {}
     for name in ("local", "ray"):
         root = tmp_path / name

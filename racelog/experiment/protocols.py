@@ -349,10 +349,19 @@ def record_dqn(
         },
         "replays": replays,
     }
+    _check_live(live)
     with Recorder(root, "dqn", run_config, cfg.seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
         with _live(rec, track, live):
             return _train_dqn(rec, track, cfg, eval_cfg, opts.episodes, replays, progress)
+
+
+def _check_live(live: bool | str) -> None:
+    """A viewer to spawn needs a display: refused before the run exists."""
+    if live is True:
+        from racelog.views.live import need_display
+
+        need_display()
 
 
 @contextlib.contextmanager
@@ -653,6 +662,7 @@ def record_imitation(
         "validation": {"episodes": opts.validation_episodes, "seed": val_cfg.seed},
         "eval": {"settings": list(eval_cfg.settings), "episodes": eval_episodes},
     }
+    _check_live(live)
     recorder = Recorder(root, learner, run_config, seed, track, name=name, tags=tags)
     with recorder as rec, _live(rec, track, live):
         rec.note(config_sources=sources)

@@ -391,6 +391,13 @@ class LocalBackend:
                 proc.join()
 
 
+def ray_address(address: str | None) -> str:
+    """The address for ``ray.init``: the one given, else "local", a new Ray of this
+    process's own (never the cluster Ray last recorded in its temporary folder, nor
+    RAY_ADDRESS)."""
+    return address or "local"
+
+
 class RayBackend:
     """The same jobs as Ray tasks, one CPU each; all workers must see the same root."""
 
@@ -404,7 +411,7 @@ class RayBackend:
             not ray.is_initialized()
         )  # a Ray instance the caller started is left running
         if self.owns_ray:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            ray.init(address=ray_address(address), include_dashboard=False, log_to_driver=False)
         self.slots = jobs or max(1, int(ray.cluster_resources().get("CPU", 1)))
         self.task = ray.remote(num_cpus=1, max_retries=0)(run_job)
 
@@ -739,7 +746,7 @@ def study_seeds(
         import ray
 
         if not ray.is_initialized():
-            ray.init(address=kwargs.get("ray_address"), include_dashboard=False)
+            ray.init(address=ray_address(kwargs.get("ray_address")), include_dashboard=False)
             owned_ray = ray
     results = []
     try:

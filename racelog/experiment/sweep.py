@@ -28,6 +28,7 @@ from racelog.experiment.study import (
     job_ended,
     make_backend,
     pending_jobs,
+    ray_address,
     run_job,
     run_jobs,
     study_sections,
@@ -224,7 +225,7 @@ def run_on_tune(
     owns_ray = not ray.is_initialized()  # a Ray instance the caller started is left running
     if owns_ray:
         ray.init(
-            address=address, include_dashboard=False, log_to_driver=False,
+            address=ray_address(address), include_dashboard=False, log_to_driver=False,
             logging_level=logging.WARNING,
         )  # fmt: skip
     try:

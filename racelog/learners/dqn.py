@@ -430,7 +430,9 @@ class DQNTrainer:
         and goal rate of the last ``best_window`` episodes."""
         # Adam's moments of parameters whose gradient has stopped (dead units) decay
         # geometrically into subnormal floats; an Adam step on subnormals measured 8x slower
-        # here (282 vs 33 us), so this thread flushes them to zero (torch's CPU flag).
+        # here (282 vs 33 us), so this thread flushes them to zero (torch's CPU flag) while
+        # the loop runs; the flag is the thread's, so it is cleared after, and a study's
+        # next job in this worker process computes as it would in a process of its own.
         torch.set_flush_denormal(True)
         loop = self.start() if loop is None else loop
         cfg, track, rng = self.cfg, self.track, self.rng
@@ -506,6 +508,8 @@ class DQNTrainer:
                     callback(self, loop)
         except KeyboardInterrupt as exc:
             interrupted = exc
+        finally:
+            torch.set_flush_denormal(False)
         best = QNetwork(input_scale(track))
         best.load_state_dict(loop.best_state)
         return DQNResult(

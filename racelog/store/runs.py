@@ -68,6 +68,30 @@ def versions() -> dict[str, str | None]:
         "duckdb": version("duckdb"),
         "mcap": version("mcap"),
         "git_commit": git_commit(),
+        **cpu_facts(),
+    }
+
+
+def cpu_facts() -> dict[str, str | None]:
+    """What picks the numeric kernels (docs/repeatability.md): the processor, its widest
+    vector instructions, and the environment variables that cap them."""
+    model, flags = None, set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and model is None:
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    isa = next((i for i in ("avx512f", "avx2", "sse4_2") if i in flags), None)
+    caps = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "OPENBLAS_CORETYPE")
+    return {
+        "machine": platform.machine(),
+        "cpu": model,
+        "cpu_isa": isa,
+        **{k.lower(): os.environ.get(k) for k in caps},
     }
 
 

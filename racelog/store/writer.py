@@ -219,14 +219,18 @@ def arrow_table(table: str, constants: dict[str, str], cols: dict[str, np.ndarra
 
 
 def write_parquet(run_path: Path, table: str, arrow: pa.Table, part: int, commit: bool = True):
-    """A table's part file, under a hidden name of this process until ``commit``; returns
-    (temporary, final) paths."""
+    """A table's part file, under a hidden name of this process until ``commit`` (removed
+    if the write fails); returns (temporary, final) paths."""
     path = run_path / table / f"part-{part:06d}.parquet"
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     strings = [f.name for f in arrow.schema if pa.types.is_dictionary(f.type)]
-    pq.write_table(
-        arrow, tmp, compression="lz4", use_dictionary=strings, write_statistics=STATISTICS
-    )
+    try:
+        pq.write_table(
+            arrow, tmp, compression="lz4", use_dictionary=strings, write_statistics=STATISTICS
+        )
+    except BaseException:  # a full disk mid-file: no partial file left behind
+        tmp.unlink(missing_ok=True)
+        raise
     if commit:
         os.replace(tmp, path)
     return tmp, path
@@ -235,9 +239,13 @@ def write_parquet(run_path: Path, table: str, arrow: pa.Table, part: int, commit
 def stage_tables(run_path: Path, part: int, merged: dict) -> list[tuple[Path, Path]]:
     """Each table of a part written under its hidden name, steps first (see ``commit``)."""
     staged = []
-    for table, chunks in merged.items():
-        arrow = pa.concat_tables([arrow_table(table, c, cols) for c, cols in chunks])
-        staged.append(write_parquet(run_path, table, arrow, part, commit=False))
+    try:
+        for table, chunks in merged.items():
+            arrow = pa.concat_tables([arrow_table(table, c, cols) for c, cols in chunks])
+            staged.append(write_parquet(run_path, table, arrow, part, commit=False))
+    except BaseException:
+        discard(staged)
+        raise
     return staged
 
 

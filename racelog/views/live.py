@@ -59,6 +59,24 @@ def _viewer_on_path() -> None:
         os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
 
 
+NO_DISPLAY = (
+    "no display for a rerun viewer (neither DISPLAY nor WAYLAND_DISPLAY is set): start a "
+    "viewer where there is a screen, or a headless one here (`rerun --serve-web`), and "
+    "give its URL with --connect (rerun+http://HOST:9876/proxy)"
+)
+
+
+def need_display() -> None:
+    """A spawned viewer needs a screen; without one it dies and the stream would wait for
+    it for good, so the command ends in one line instead."""
+    import sys
+
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
+        raise RacelogError(NO_DISPLAY)
+
+
 class LiveView:
     """Streams a run's metrics (and every ``every``-th training episode's path) to a viewer,
     at most once per ``period`` seconds."""
@@ -77,8 +95,11 @@ class LiveView:
             if connect:
                 self.rec.connect_grpc(connect, default_blueprint=blueprint)
             else:
+                need_display()
                 _viewer_on_path()
                 self.rec.spawn(default_blueprint=blueprint)
+        except RacelogError:
+            raise
         except Exception as exc:  # noqa: BLE001 - no viewer to show: say so in one line
             raise RacelogError(f"cannot reach a rerun viewer ({exc})") from None
         self.every, self.period = every, period
