@@ -36,20 +36,22 @@ def main() -> None:
     p.add_argument("--map", default="barto-big")
     p.add_argument("--recipes", default="RS-RV,NS-ZV-T,RS-RV-E")
     p.add_argument("--seeds", default="0")
+    p.add_argument("--variants", default=",".join(VARIANTS))
     args = p.parse_args()
     root = Path(args.root)
     jobs = [
         (recipe, int(seed), variant)
         for recipe in args.recipes.split(",")
         for seed in args.seeds.split(",")
-        for variant in VARIANTS
+        for variant in args.variants.split(",")
     ]
 
     def run(job):
         recipe, seed, variant = job
         name = f"dagger-{recipe}-s{seed}-{variant}"
         t0 = time.perf_counter()
-        if not (root / name / "run.json").is_file():
+        done = root / name / "run.json"
+        if not done.is_file() or json.loads(done.read_text())["status"] != "finished":
             cmd = [sys.executable, "-m", "racelog.cli", "record", "dagger", "--dataset", recipe]
             cmd += ["--map", args.map, "--seed", str(seed), "--eval-episodes", "0"]
             cmd += ["--root", str(root), "--name", name, *VARIANTS[variant]]

@@ -17,7 +17,7 @@ cd "$work"
 rl="$work/venv/bin/racelog"
 "$rl" record dqn --map barto-small --mode RS-N --episodes 300 --eval-episodes 20 \
   --replays 1 --name fresh --root rec
-"$rl" replay fresh --agent fresh:best --root rec --setting NS-ZV-D --episode 0 --out ep.rrd
+"$rl" replay fresh --agent best --root rec --setting NS-ZV-D --episode 0 --out ep.rrd
 "$rl" replay fresh:best --compare fresh:final --root rec --setting RS-ZV-D --episode 1 \
   --out compare.rrd
 "$rl" replay fresh --training --root rec --out training.rrd

@@ -2,7 +2,11 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
+from racelog.learners import datasets
+from racelog.learners.imitation import BCConfig, BCTrainer, DAggerConfig, DAggerTrainer
+from racelog.model.features import FEATURE_NAMES
 from racelog.model.track import load_map
 
 TRACK = load_map("barto-big")
@@ -50,6 +54,36 @@ def test_record_imitation_end_to_end(tmp_path, learner, cli):
     assert expected | {"best"} == names
     assert m["selection"]["chosen"] in expected
     assert "goal_rate" in p.stdout
+    assert m["config"]["dataset_meta"]["velocities"] == "reachable"
+    if learner != "lda":  # every snapshot's goal rate in each validation setting
+        rates = m["selection"]["validation_goal_rates"]
+        assert set(rates) == expected and all(len(r) == 6 for r in rates.values())
+    out = tmp_path / "best.rrd"  # --agent best: the run's own RUN_ID:best
+    r = cli("replay", "im", "--root", tmp_path, "--agent", "best", "--episode", "0",
+            "--setting", "NS-ZV-D", "--out", out)  # fmt: skip
+    assert r.returncode == 0 and out.is_file(), r.stderr
+
+
+def test_dagger_trains_a_new_network_each_round_unless_warm_started():
+    track = load_map("barto-small")
+    recipe = datasets.parse_recipe("RS-RV")
+    cols, _ = datasets.generate(track, recipe, 2000, seed=1)
+    data = (np.stack([cols[c] for c in FEATURE_NAMES], 1).astype(np.float32), cols["action"])
+    data = (data[0], data[1].astype(np.int64))
+    nets = {}
+    for warm in (False, True):
+        bc = BCTrainer(track, BCConfig(epochs=1))
+        cfg = DAggerConfig(iterations=2, states_per_iteration=300, epochs_per_iteration=1,
+                           warm_start=warm)  # fmt: skip
+        dagger = DAggerTrainer(track, bc, cfg, recipe, 5, 0.1, seed=0)
+        seen = []
+        dagger.train(*data, snapshot=lambda name, net, seen=seen: seen.append(net))
+        assert (dagger.bc is bc) == warm and not dagger.setting.noisy
+        assert (seen[0] is seen[1]) == warm  # round 2's network is round 1's when warm
+        nets[warm] = [p.detach().clone() for p in dagger.bc.net.parameters()]
+    assert any(not torch.equal(a, b) for a, b in zip(nets[False], nets[True], strict=True))
+    noisy = DAggerConfig(rollouts="noisy")
+    assert DAggerTrainer(track, bc, noisy, recipe, 5, 0.1, seed=0).setting.noisy
 
 
 @pytest.mark.parametrize(

@@ -196,8 +196,35 @@ def test_findings_follow_from_the_numbers(smoke):
     root, study, out = smoke
     report = json.loads((out / "report.json").read_text())
     rates = _goal_rates(root, study.manifest["eval_run"])
-    by_claim = {f["claim"]: f["verdict"] for f in report["findings"]}
-    assert len(by_claim) == 7
+    by_claim = {f["claim"]: f["verdict"] for f in report["findings"] if f["selection"] == "overall"}
+    assert len(by_claim) == 13
+    per_setting = [f for f in report["findings"] if f["selection"] == "per setting"]
+    assert {f["claim"] for f in per_setting} == set(by_claim)
+    # the paper's further claims, judged here from the episodes themselves
+    learned = [a for a in LEARNERS]
+    perfect = sum(rates[a, "NS-ZV-D"] == 1.0 for a in learned)
+    verdict = by_claim["every learned agent reaches the goal in 100% of NS-ZV-D episodes"]
+    want = {len(learned): "confirmed", 0: "not confirmed"}.get(perfect, "partly confirmed")
+    assert verdict.startswith(want)
+    shown = [s for s in EVAL_SETTINGS if s != "NS-ZV-D"]
+    worst = sum(
+        max(rates["lr", s], rates["lda", s]) < min(rates[a, s] for a in ("dqn", "dagger", "mlp"))
+        for s in shown
+    )
+    verdict = by_claim[
+        "the linear agents (LR, LDA) reach the goal least often (settings but NS-ZV-D)"
+    ]
+    want = {len(shown): "confirmed", 0: "not confirmed"}.get(worst, "partly confirmed")
+    assert verdict.startswith(want)
+    ep = _episodes(root, study.manifest["eval_run"])
+
+    def reward(a, s):
+        return float(ep["total_reward"][(ep["agent"] == a) & (ep["setting"] == s)].mean())
+
+    above = sum(reward("expert", s) > reward("dqn", s) for s in EVAL_SETTINGS)
+    verdict = by_claim["the A* expert's cumulative reward is above DQN's"]
+    want = {6: "confirmed", 0: "not confirmed"}.get(above, "partly confirmed")
+    assert verdict.startswith(want)
     others = [a for a in LEARNERS if a != "dqn"]
     wins = sum(all(rates["dqn", s] >= rates[a, s] for a in others) for s in EVAL_SETTINGS)
     verdict = by_claim["DQN reaches the goal most often of the learned agents in every setting"]
@@ -564,10 +591,22 @@ def test_multi_seed_report_numbers_come_from_each_seed(seeds):
         assert 0.0 <= row["goal_lo"] <= row["goal_mean"] <= row["goal_hi"] <= 1.0
     for f in numbers["findings"]:  # each seed's verdict is that study's own report's
         mine = [
-            next(x["verdict"] for x in d.findings if x["claim"] == f["claim"]) for d in per_seed
+            next(
+                x["verdict"]
+                for x in d.findings
+                if (x["claim"], x["selection"]) == (f["claim"], f["selection"])
+            )
+            for d in per_seed
         ]
         assert f["verdicts"] == mine
         assert f["overall"].startswith(f"confirmed in {mine.count('confirmed')} of 2 seeds")
+    per_setting = {(r["agent"], r["setting"]): r for r in numbers["summary_per_setting"]}
+    paper = [_goal_rates(root, d.study["eval_paper_run"]) for d in per_seed]
+    for (agent, setting), row in per_setting.items():  # each method's pick for the setting
+        values = [r[f"{agent}.{setting}", setting] for r in paper]
+        assert row["goal_mean"] == pytest.approx(np.mean(values))
+        assert row["goal_seeds"] == [round(v, 4) for v in values]
+    assert len(per_setting) == len(METHODS) * len(EVAL_SETTINGS)
     assert (
         report.smoke
         and "say nothing about the methods" in (root / "report" / "report.md").read_text()

@@ -13,9 +13,10 @@ standardised inside the linear models; the MLP uses Adam (lr 1e-3), batch
 the MLP's epochs, then each round fits a freshly initialised network for
 ``epochs_per_iteration`` epochs (``warm_start`` keeps training one network and
 its optimiser instead); it rolls out from the data set's own start law (for the
-RV recipes every reachable state) in the noisy model (``rollouts``), whose
-states include the deterministic model's and which half of the evaluation
-settings use; episodes capped at 1000 steps. Expert labels come from the exact
+RV recipes every reachable state) in the deterministic model (``rollouts``: the
+states the current policy itself drives into, labelled with the deterministic
+expert's actions; the noisy model picked snapshots as good or worse on three data
+sets, docs/benchmarks.md); episodes capped at 1000 steps. Expert labels come from the exact
 oracle's table, so a state is never planned twice.
 """
 
@@ -174,7 +175,9 @@ class DAggerConfig:
         "keep training the pre-trained network and its optimiser each round (false: a new "
         "network from scratch each round, as the paper)",
     )
-    rollouts: str = setting("noisy", "model of the collection episodes: noisy or deterministic")
+    rollouts: str = setting(
+        "deterministic", "model of the collection episodes: deterministic or noisy"
+    )
 
     def check(self) -> None:
         """One clear error for a value outside its range."""

@@ -176,6 +176,24 @@ def _select(root, run_id, phase, agent, setting, episodes, where, limit):
     return out, int(rows[0][9])
 
 
+def resolve_agent_name(root, run_id: str, phase: str | None, agent: str | None) -> str | None:
+    """``--agent best`` of a run whose agents are saved in it means ``RUN_ID:best``; an
+    agent the run does not have is one line listing those it has."""
+    if agent is None:
+        return None
+    from racelog.store import queries
+
+    have = [r["agent"] for r in queries.query_rows("_run_agents", root, [run_id], {"phase": phase})]
+    if agent in have or not have:
+        return agent
+    if f"{run_id}:{agent}" in have:
+        return f"{run_id}:{agent}"
+    raise RacelogError(
+        f"run {run_id} has no agent {agent!r}{f' in phase {phase}' if phase else ''}: "
+        f"its agents are {', '.join(have)}"
+    )
+
+
 def episode_range(root, run_id: str, phase=None, agent=None, setting=None) -> str:
     """'lo..hi' of the episode numbers matching the filters, or 'none'."""
     params = {"phase": phase, "agent": agent, "setting": setting}
@@ -834,6 +852,7 @@ def _replay_episodes(
     track, run, path, root, phase, agent, setting, episodes, where, limit, out, one_file,
     progress, pool,
 ) -> ReplayResult:  # fmt: skip
+    agent = resolve_agent_name(root, run, phase, agent)
     chosen, matching = _select(root, run, phase, agent, setting, episodes, where, limit)
     if not chosen:
         if episodes:
