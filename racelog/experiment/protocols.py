@@ -16,6 +16,7 @@ result is what the command line prints. Defaults are the paper's budgets.
 from __future__ import annotations
 
 import contextlib
+import json
 import shutil
 import time
 from collections.abc import Sequence
@@ -563,7 +564,7 @@ def _dataset(
     if not path.exists() and spec.upper() in datasets.RECIPES:
         recipe = datasets.parse_recipe(spec, velocities)
         path = datasets.default_path(Path(root), track, recipe.name, size, seed, recipe.velocities)
-        if not path.is_file():
+        if not path.is_file() or _sampled_otherwise(path, recipe):
             datasets.make(track, recipe, size, seed, path, speed_bound, noise)
             notes.append(f"generated data set {path}")
     elif not path.exists():
@@ -571,6 +572,16 @@ def _dataset(
             f"unknown data set {spec!r}: give a file or a recipe ({', '.join(datasets.RECIPES)})"
         )
     return datasets.load(path, track)
+
+
+def _sampled_otherwise(path: Path, recipe: datasets.Recipe) -> bool:
+    """A data set file under the recipe's default name that was sampled another way (one
+    written before the reachable sampling existed): made anew rather than reused."""
+    try:
+        meta = json.loads(datasets.sidecar(path).read_text())
+    except (OSError, ValueError):
+        return False  # datasets.load says what is wrong with it
+    return isinstance(meta, dict) and datasets.recipe_of(meta).velocities != recipe.velocities
 
 
 def record_imitation(
