@@ -25,6 +25,7 @@ from racelog.errors import RacelogError
 from racelog.model.features import FEATURE_NAMES, N_FEATURES
 from racelog.model.physics import ACTIONS
 from racelog.model.track import Track
+from racelog.store.runs import NAME_RE, run_folder
 
 
 @dataclass
@@ -231,9 +232,11 @@ def resolve_agent(
         return builtin_agent(spec, track, speed_bound, noise_prob, seed)
     if ":" in spec and not Path(spec).exists():
         run_id, name = spec.split(":", 1)
-        run = Path(root) / run_id
+        run = run_folder(root, run_id)
         if not (run / "run.json").is_file():
             raise RacelogError(f"unknown agent {spec!r}: no run {run_id!r} under {root}")
+        if not NAME_RE.match(name):
+            raise RacelogError(f"unknown agent {spec!r}: {name!r} is no agent name of a run")
         path = run / "agents" / name
         if _agent_files(path) is None:
             have = sorted(p.stem for p in (run / "agents").glob("*.json"))

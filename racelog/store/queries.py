@@ -18,7 +18,7 @@ import duckdb
 
 from racelog.errors import RacelogError
 from racelog.resources import QUERIES_DIR
-from racelog.store.runs import check_root, readable_runs
+from racelog.store.runs import check_root, readable_runs, run_folder
 
 _NAME = re.compile(r"[A-Za-z0-9_]+")
 
@@ -56,7 +56,7 @@ def connect(
     locked (``unsafe`` leaves DuckDB as it is). ``skip``: Parquet parts left out."""
     root = Path(root)
     for run in runs or []:
-        if not (root / run / "run.json").is_file():
+        if not (run_folder(root, run) / "run.json").is_file():
             raise RacelogError(f"no run {run!r} under {root} (see 'racelog runs --root {root}')")
     runs = list(runs) if runs else readable_runs(root)  # a folder without run.json: no run
     if not runs:

@@ -292,8 +292,23 @@ def readable_runs(root: str | os.PathLike) -> list[str]:
     return out
 
 
-def find_run(root: str | os.PathLike, run_id: str) -> Path:
+def run_folder(root: str | os.PathLike, run_id: str) -> Path:
+    """The one door from a run id to its folder: a folder directly under the root, after
+    links are resolved. '..', '.', absolute paths, separators and the root's own folders
+    are refused in one line, before anything is read."""
+    if not isinstance(run_id, str) or not NAME_RE.match(run_id) or run_id in RESERVED:
+        raise RacelogError(
+            f"invalid run id {run_id!r}: a run is a folder directly under the root, named "
+            "with letters, digits, '.', '_' or '-' (no '/', no '..')"
+        )
     path = Path(root) / run_id
+    if path.exists() and path.resolve().parent != Path(root).resolve():
+        raise RacelogError(f"run {run_id!r} links outside the recordings root {root}")
+    return path
+
+
+def find_run(root: str | os.PathLike, run_id: str) -> Path:
+    path = run_folder(root, run_id)
     if not (path / "run.json").is_file():
         raise RacelogError(f"no run {run_id!r} under {root} (see 'racelog runs --root {root}')")
     return path
