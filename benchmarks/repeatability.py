@@ -4,10 +4,12 @@ choice of kernels, compared bit for bit.
 Each variant runs in a fresh process with its environment: ATen's CPU capability
 (``ATEN_CPU_CAPABILITY``: avx512, avx2, default), MKL's instruction set and its
 conditional numerical reproducibility (``MKL_ENABLE_INSTRUCTIONS``, ``MKL_CBWR``),
-oneDNN's ISA cap (``ONEDNN_MAX_CPU_ISA``). In each: the imitation MLP, 3 epochs on
-20,000 rows of RS-RV-E (barto-big, seed 0), and DQN, 300 episodes on barto-small;
-prints a digest of the trained weights and the seconds each took. Equal digests:
-the variant's kernels give the same numbers.
+oneDNN's ISA cap (``ONEDNN_MAX_CPU_ISA``), OpenBLAS's kernel (``OPENBLAS_CORETYPE``,
+numpy's matrix products), and ``PORTABLE``: kernels every x86-64 CPU has. In each: the
+imitation MLP, 3 epochs on 20,000 rows of RS-RV-E (barto-big, seed 0), and DQN, 300
+episodes on barto-small; prints a digest of the trained weights and the seconds each
+took, and a digest of the MLP's evaluation (6 settings x 500 episodes, numpy
+inference). Equal digests: the variant's kernels give the same numbers.
 
     .venv/bin/python benchmarks/repeatability.py
 """
@@ -21,6 +23,8 @@ import subprocess
 import sys
 import time
 
+# kernels that exist on every x86-64 CPU: ATen without vector code, MKL's compatible path
+PORTABLE = {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE"}
 VARIANTS = {
     "as found": {},
     "aten avx2": {"ATEN_CPU_CAPABILITY": "avx2"},
@@ -33,6 +37,12 @@ VARIANTS = {
     "mkl cbwr sse4_2": {"MKL_CBWR": "SSE4_2"},
     "onednn avx2": {"ONEDNN_MAX_CPU_ISA": "AVX2"},
     "aten avx2 + mkl cbwr avx2": {"ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "AVX2"},
+    "openblas prescott": {"OPENBLAS_CORETYPE": "Prescott"},
+    "openblas haswell": {"OPENBLAS_CORETYPE": "Haswell"},
+    "portable": PORTABLE,
+    "portable + aten avx2 cap": PORTABLE | {"ONEDNN_MAX_CPU_ISA": "AVX2"},
+    "portable + openblas prescott": PORTABLE | {"OPENBLAS_CORETYPE": "Prescott"},
+    "portable + openblas haswell": PORTABLE | {"OPENBLAS_CORETYPE": "Haswell"},
 }
 
 
@@ -64,12 +74,19 @@ def child() -> None:
     trainer = DQNTrainer(load_map("barto-small"), DQNConfig(episodes=300, mode="RS-N", seed=0))
     trainer.train()
     dqn_secs = time.perf_counter() - t0
+    from racelog.agents.evaluation import EvalConfig, evaluate
+    from racelog.agents.networks import net_policy
+    from racelog.agents.policy import Agent
+
+    runs = evaluate(big, [Agent("mlp", net_policy(bc.net, big))], EvalConfig(episodes=500))
+    outcomes = b"".join(r["outcome"].tobytes() + r["steps"].tobytes() for r in runs.values())
     out = {
         "cpu": torch.backends.cpu.get_cpu_capability(),
         "mlp": digest(bc.net.state_dict()),
         "mlp_s": bc_secs,
         "dqn": digest(trainer.q.state_dict()),
         "dqn_s": dqn_secs,
+        "eval": hashlib.sha256(outcomes).hexdigest()[:12],
     }
     print(json.dumps(out))
 
@@ -78,8 +95,10 @@ def main() -> None:
     if sys.argv[1:] == ["--child"]:
         child()
         return
-    base = {k: v for k, v in os.environ.items() if not k.startswith(("MKL_", "ATEN_", "ONEDNN"))}
-    print(f"{'variant':<28} {'ATen':<8} {'MLP digest':<17} {'s':>5}  {'DQN digest':<17} {'s':>5}")
+    caps = ("MKL_", "ATEN_", "ONEDNN", "OPENBLAS_")
+    base = {k: v for k, v in os.environ.items() if not k.startswith(caps)}
+    head = f"{'variant':<30} {'ATen':<8} {'MLP digest':<17} {'s':>5}  {'DQN digest':<17} {'s':>5}"
+    print(head + "  evaluation")
     for name, extra in VARIANTS.items():
         p = subprocess.run(
             [sys.executable, __file__, "--child"],
@@ -90,8 +109,8 @@ def main() -> None:
         )
         r = json.loads(p.stdout.strip().splitlines()[-1])
         print(
-            f"{name:<28} {r['cpu']:<8} {r['mlp']:<17} {r['mlp_s']:5.1f}  "
-            f"{r['dqn']:<17} {r['dqn_s']:5.1f}"
+            f"{name:<30} {r['cpu']:<8} {r['mlp']:<17} {r['mlp_s']:5.1f}  "
+            f"{r['dqn']:<17} {r['dqn_s']:5.1f}  {r['eval']}"
         )
 
 

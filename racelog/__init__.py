@@ -7,8 +7,17 @@ so importing a part of racelog (``racelog.model.track``) stays light.
 
 import importlib
 import importlib.util
+import os
 
 __version__ = "0.1.0"
+
+# RACELOG_PORTABLE=1: numeric kernels that every x86-64 CPU has (ATen without vector code,
+# MKL's compatible path), for numbers that do not depend on the CPU's vector instructions
+# (docs/repeatability.md). Set before torch computes anything: here, as racelog loads.
+PORTABLE_KERNELS = {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE"}
+if os.environ.get("RACELOG_PORTABLE") == "1":
+    for _key, _value in PORTABLE_KERNELS.items():
+        os.environ.setdefault(_key, _value)
 
 
 def __getattr__(name: str):

@@ -86,7 +86,13 @@ def cpu_facts() -> dict[str, str | None]:
     except OSError:
         pass
     isa = next((i for i in ("avx512f", "avx2", "sse4_2") if i in flags), None)
-    caps = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "OPENBLAS_CORETYPE")
+    caps = (
+        "RACELOG_PORTABLE",
+        "ATEN_CPU_CAPABILITY",
+        "MKL_CBWR",
+        "MKL_ENABLE_INSTRUCTIONS",
+        "OPENBLAS_CORETYPE",
+    )
     return {
         "machine": platform.machine(),
         "cpu": model,
