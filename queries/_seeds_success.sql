@@ -35,4 +35,4 @@ SELECT g.agent, g.setting, g.seeds, g.goal_mean,
             / sqrt(g.seeds)) END AS goal_hi,
        g.goal_worst, g.goal_best, g.crash_mean, g.goal_seeds
 FROM grouped g LEFT JOIN t975 t ON t.df = g.seeds - 1
-ORDER BY g.setting, g.agent;
+ORDER BY list_position(['NS-ZV-D', 'NS-ZV-N', 'RS-ZV-D', 'RS-ZV-N', 'RS-RV-D', 'RS-RV-N'], g.setting), g.setting, g.agent;

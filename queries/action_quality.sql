@@ -5,5 +5,5 @@ SELECT run_id, phase, agent, setting, count(*) AS n,
        count(*) FILTER (action_class = 'fatal') / count(*) AS fatal
 FROM steps
 WHERE action_class IS NOT NULL
-GROUP BY ALL
-ORDER BY run_id, phase, agent, setting;
+GROUP BY run_id, phase, agent, setting
+ORDER BY run_id, phase, agent, list_position(['NS-ZV-D', 'NS-ZV-N', 'RS-ZV-D', 'RS-ZV-N', 'RS-RV-D', 'RS-RV-N'], setting), setting;  -- the paper's order

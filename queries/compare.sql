@@ -8,5 +8,5 @@ SELECT run_id, setting, agent, count(*) AS n,
        avg(steps) FILTER (outcome = 'goal') AS mean_steps_to_goal
 FROM episodes
 WHERE phase = 'eval'
-GROUP BY ALL
-ORDER BY run_id, setting, goal_rate DESC, agent;
+GROUP BY run_id, setting, agent
+ORDER BY run_id, list_position(['NS-ZV-D', 'NS-ZV-N', 'RS-ZV-D', 'RS-ZV-N', 'RS-RV-D', 'RS-RV-N'], setting), setting, goal_rate DESC, agent;

@@ -4,5 +4,5 @@ SELECT run_id, agent, setting, start_x, start_y, count(*) AS n,
        avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) AS goal_rate
 FROM episodes
 WHERE phase = 'eval' AND start_vx = 0 AND start_vy = 0
-GROUP BY ALL
-ORDER BY run_id, agent, setting, start_y, start_x;
+GROUP BY run_id, agent, setting, start_x, start_y
+ORDER BY run_id, agent, list_position(['NS-ZV-D', 'NS-ZV-N', 'RS-ZV-D', 'RS-ZV-N', 'RS-RV-D', 'RS-RV-N'], setting), setting, start_y, start_x;

@@ -29,4 +29,4 @@ SELECT run_id, phase, agent, setting, n,
        greatest(0.0, least(1.0, (timeout_rate + 1.96^2 / (2 * n) + 1.96 * sqrt(timeout_rate * (1 - timeout_rate) / n + 1.96^2 / (4 * n^2)))
              / (1 + 1.96^2 / n))) AS timeout_hi
 FROM rates
-ORDER BY run_id, phase, agent, setting;
+ORDER BY run_id, phase, agent, list_position(['NS-ZV-D', 'NS-ZV-N', 'RS-ZV-D', 'RS-ZV-N', 'RS-RV-D', 'RS-RV-N'], setting), setting;  -- the paper's order
