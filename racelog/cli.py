@@ -729,7 +729,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--name", help="study id to use instead of a generated one")
     p.add_argument("--jobs", type=int, help="jobs in parallel (local: CPU count; ray: its CPUs)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local or ray")
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local worker processes (default) or Ray tasks",
+    )
     p.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--resume", metavar="STUDY_ID", help="run the jobs a stopped study is missing")
     p.add_argument(
@@ -762,7 +767,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--name", help="sweep id to use instead of a generated one")
     p.add_argument("--jobs", type=int, help="trials in parallel (local: CPU count; ray: its CPUs)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local or ray")
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local worker processes (default) or Ray tasks",
+    )
     p.add_argument("--ray-address", help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--resume", metavar="SWEEP_ID", help="run the trials a stopped sweep misses")
     p.set_defaults(func=cmd_sweep)
@@ -793,7 +803,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tag", action="append", metavar="KEY=VALUE", help="only runs tagged so")
     p.add_argument("--study", help="only the runs of this study")
     p.add_argument("--sweep", help="only the trials of this sweep")
-    p.add_argument("--since", metavar="DATE", help="only runs started since (2026-12-16)")
+    p.add_argument(
+        "--since", metavar="DATE", help="only runs started since DATE (for example 2026-12-16)"
+    )
     p.add_argument(
         "--sort", default="started", help="started, run_id, kind, status, episodes or goal"
     )
@@ -836,13 +848,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "name",
-        help="query name in queries/ (success_rate, returns, steps_to_goal, "
-        "action_quality, training_curve, compare) or SQL text",
+        help="a query of queries/ (" + ", ".join(_public_queries()) + ") or SQL text",
     )
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--run", action="append", help="restrict to this run id (repeatable)")
     p.add_argument("--sweep", help="the sweep the query 'sweep' tabulates (default: all)")
-    p.add_argument("--format", choices=("table", "csv", "json"), default="table")
+    p.add_argument(
+        "--format",
+        choices=("table", "csv", "json"),
+        default="table",
+        help="table: aligned columns, numbers rounded for reading (default); csv and json: "
+        "every value exact, json as a list of row objects",
+    )
     p.add_argument(
         "--unsafe",
         action="store_true",
@@ -851,6 +868,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_query)
     return parser
+
+
+def _public_queries() -> list[str]:
+    """The named queries a user runs (racelog's own start with '_')."""
+    from racelog.resources import QUERIES_DIR
+
+    names = (p.stem for p in QUERIES_DIR.glob("*.sql") if not p.stem.startswith("_"))
+    return sorted(n for n in names if n != "views")  # views.sql defines the views
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -91,7 +91,8 @@ def findings(d: ReportData) -> list[dict]:
                 {
                     "claim": f"{who} reaches the goal more than 1.5 times as often as DAgger "
                     "in NS-ZV-N",
-                    "evidence": f"{who} {g:.4f}, DAgger {h:.4f}: ratio {ratio:.2f}",
+                    "evidence": f"{who} {g:.4f}, DAgger {h:.4f}: "
+                    + (f"ratio {ratio:.2f}" if h > 0 else "no ratio (DAgger never reached it)"),
                     "verdict": _verdict(int(g > 0 and ratio > 1.5), 1),
                 }
             )
