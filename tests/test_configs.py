@@ -9,6 +9,7 @@ import pytest
 from racelog import configs
 from racelog.agents.evaluation import EvalOptions
 from racelog.errors import RacelogError
+from racelog.learners.datasets import DatasetConfig
 from racelog.learners.dqn import DQNConfig
 from racelog.learners.imitation import BCConfig, DAggerConfig, LinearConfig
 
@@ -27,7 +28,7 @@ def test_config_command_prints_the_defaults_as_toml(learner, cli):
     assert p.returncode == 0, p.stderr
     printed = tomllib.loads(p.stdout)
     classes = {"dqn": DQNConfig, "bc": BCConfig, "dagger": DAggerConfig}
-    classes |= {"linear": LinearConfig, "eval": EvalOptions}
+    classes |= {"linear": LinearConfig, "eval": EvalOptions, "dataset": DatasetConfig}
     for section, values in printed.items():
         defaults = dataclasses.asdict(classes[section]())
         for key, value in values.items():

@@ -307,7 +307,8 @@ def test_training_view_of_two_runs(tmp_path, cli):
 
 @pytest.mark.parametrize("args, message", [
     (["replay", "nope"], "no run 'nope'"),
-    (["replay", "r", "--agent", "nobody"], "no episode of run r matches"),
+    (["replay", "r", "--agent", "nobody"], "no agent 'nobody' in phase eval: its agents are "
+     "expert, optimal, random"),
     (["replay", "r", "--episode", "999"], "no episode 999 of run r matches the filters "
      "(episodes there: 0..39)"),
     (["replay", "r", "--where", "no_such_column = 1"], "cannot select episodes"),
@@ -412,10 +413,3 @@ print("ok", len(list(Path({str(tmp_path)!r}).glob("*.rrd"))))
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split() == ["ok", "70"]
-
-
-def test_an_agent_the_run_does_not_have_is_one_line_listing_its_agents(run, cli, tmp_path):
-    root, _ = run
-    p = cli("replay", "r", "--root", root, "--agent", "best", "--out", tmp_path / "x.rrd")
-    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
-    assert "no agent 'best'" in p.stderr and "expert, optimal, random" in p.stderr

@@ -19,6 +19,15 @@ from typing import Any
 
 from racelog.store.queries import query_rows
 from racelog.store.runs import read_manifest
+from racelog.store.studies import per_setting_label
+
+__all__ = [
+    "candidate_scores",
+    "method_of",
+    "overall_picks",
+    "per_setting_label",
+    "per_setting_picks",
+]
 
 
 def method_of(label: str) -> str:
@@ -96,8 +105,3 @@ def per_setting_picks(scores: list[dict[str, Any]]) -> dict[str, dict[str, dict[
             "candidates": len(rows),
         }
     return picks
-
-
-def per_setting_label(method: str, setting: str) -> str:
-    """The label of a method's per-setting pick in the study's eval-paper run."""
-    return f"{method}.{setting}"

@@ -190,3 +190,9 @@ class Study:
     def finish(self, status: str) -> None:
         self.manifest.update(status=status, finished_at=now_iso())
         self.save()
+
+
+def per_setting_label(method: str, setting: str) -> str:
+    """The label of a method's best candidate for a setting in a study's per-setting
+    evaluation (run STUDY-eval-paper): METHOD.SETTING."""
+    return f"{method}.{setting}"

@@ -10,14 +10,13 @@ from typing import Any
 import numpy as np
 
 from racelog.errors import RacelogError
-from racelog.experiment.selection import per_setting_label
 from racelog.model.oracles import oracle_for
 from racelog.model.physics import NOISE_PROB
 from racelog.model.planning import UNREACHABLE
 from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
 from racelog.model.track import load_map
 from racelog.store.queries import run_query
-from racelog.store.studies import Study
+from racelog.store.studies import Study, per_setting_label
 from racelog.views.report.paired import paired_goals
 
 ORDER = ("dqn", "dqnx", "dagger", "mlp", "lr", "lda", "expert", "optimal")
