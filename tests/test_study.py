@@ -612,6 +612,8 @@ def test_multi_seed_report_numbers_come_from_each_seed(seeds):
         and "say nothing about the methods" in (root / "report" / "report.md").read_text()
     )
     assert (root / "report" / "fig_seeds_goal_rate.png").stat().st_size > 10_000
+    for seed in (0, 1):  # the spread of each seed's candidates
+        assert (root / "report" / f"fig_candidates_s{seed}.png").stat().st_size > 10_000
 
 
 def test_paired_comparisons_count_the_episodes_only_one_agent_finished(seeds):

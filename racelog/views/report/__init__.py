@@ -87,5 +87,15 @@ def _write_seeds(root: Path, ids: list[str], out: Path) -> tuple[Path, SeedsData
     (out / "report.json").write_text(json.dumps(numbers, indent=1, default=str))
     text = markdown_seeds(data, root)
     text += "\n![Goal rate over the seeds](fig_seeds_goal_rate.png)\n"
+    spreads = [(s, d) for s, d in zip(data.seeds, data.per_seed, strict=True) if d.candidates]
+    if spreads:
+        text += (
+            "\n## The spread of the candidates, per seed\n\nEvery candidate's validation "
+            "goal rate per method and setting (ring: the overall pick, star: the best "
+            "candidate of the setting).\n"
+        )
+    for seed, d in spreads:
+        figures.fig_candidates(d, out / f"fig_candidates_s{seed}.png")
+        text += f"\n![Candidates of seed {seed}](fig_candidates_s{seed}.png)\n"
     (out / "report.md").write_text(text)
     return out / "report.md", data
