@@ -70,7 +70,7 @@ def candidate_scores(
             "goal_rate": float(r["goal_rate"]),
         }
         for r in query_rows("_candidate_setting_scores", root, [validation_run])
-        if r["agent"] in cands
+        if r["agent"] in cands and r["agent"] not in snapshot_runs  # a run's best: a snapshot
     ]
     for prefix, run_id in snapshot_runs.items():
         manifest = read_manifest(Path(root) / run_id / "run.json")

@@ -16,7 +16,7 @@ from racelog.model.planning import UNREACHABLE
 from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
 from racelog.model.track import load_map
 from racelog.store.queries import run_query
-from racelog.store.studies import Study, per_setting_label
+from racelog.store.studies import Study, distinct_candidates, per_setting_label
 from racelog.views.report.paired import paired_goals
 
 ORDER = ("dqn", "dqnx", "dagger", "mlp", "lr", "lda", "expert", "optimal")
@@ -115,7 +115,7 @@ def collect(root: Path, study: Study) -> ReportData:
             data.training_curve[name] = query("training_curve", root, [job["run_id"]])
     data.ceiling = ceiling(root, study, data)
     data.paired = paired(root, m["eval_run"], data.agents())
-    data.candidates = m.get("candidate_scores", [])
+    data.candidates = distinct_candidates(m.get("candidate_scores", []))
     if m.get("eval_paper_run"):
         data.per_setting = per_setting_view(root, m, data)
     return data

@@ -46,7 +46,9 @@ def per_setting_section(d: ReportData) -> list[str]:
                     "method": method,
                     "setting": s,
                     "best candidate": p["candidate"],
-                    "of": p["candidates"],
+                    "of": sum(
+                        r["method"] == method and r["setting"] == s for r in d.candidates
+                    ),
                     "validation": p["validation_goal_rate"],
                     "goal rate": d.per_setting.value("success", method, s, "goal_rate"),
                     "overall pick's goal rate": d.value("success", method, s, "goal_rate"),
