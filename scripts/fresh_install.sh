@@ -14,6 +14,7 @@ pip="$work/venv/bin/pip"
 "$pip" install -q "$work"/wheels/racelog-*.whl
 "$pip" list 2>/dev/null | grep -i -E '^(numpy|torch|pyarrow|duckdb|mcap|rerun-sdk) '
 cd "$work"
+export HOME="$work"  # rerun keeps its settings there, not in the user's home
 rl="$work/venv/bin/racelog"
 "$rl" record dqn --map barto-small --mode RS-N --episodes 300 --eval-episodes 20 \
   --replays 1 --name fresh --root rec
