@@ -274,7 +274,8 @@ def _key_config(m: dict) -> str:
     if "learner" in c:
         return f"{(c.get('dataset_meta') or {}).get('recipe', '?')}"
     if "agents" in c:
-        return f"{len(c['agents'])} agents"
+        n = len(c["agents"])
+        return f"{n} agent{'s' if n != 1 else ''}"
     return ""
 
 
