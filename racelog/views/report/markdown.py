@@ -46,9 +46,7 @@ def per_setting_section(d: ReportData) -> list[str]:
                     "method": method,
                     "setting": s,
                     "best candidate": p["candidate"],
-                    "of": sum(
-                        r["method"] == method and r["setting"] == s for r in d.candidates
-                    ),
+                    "of": sum(r["method"] == method and r["setting"] == s for r in d.candidates),
                     "validation": p["validation_goal_rate"],
                     "goal rate": d.per_setting.value("success", method, s, "goal_rate"),
                     "overall pick's goal rate": d.value("success", method, s, "goal_rate"),
