@@ -530,6 +530,8 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from racelog.store.queries import available as available_queries
+
     parser = Parser(
         prog="racelog",
         description="Run, record, query and replay learning experiments on the Racetrack "
@@ -849,7 +851,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "name",
-        help="a query of queries/ (" + ", ".join(_public_queries()) + ") or SQL text",
+        help="a query of queries/ (" + ", ".join(available_queries()) + ") or SQL text",
     )
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--run", action="append", help="restrict to this run id (repeatable)")
@@ -869,14 +871,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_query)
     return parser
-
-
-def _public_queries() -> list[str]:
-    """The named queries a user runs (racelog's own start with '_')."""
-    from racelog.resources import QUERIES_DIR
-
-    names = (p.stem for p in QUERIES_DIR.glob("*.sql") if not p.stem.startswith("_"))
-    return sorted(n for n in names if n != "views")  # views.sql defines the views
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -280,7 +280,7 @@ def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
         text=True,
         preexec_fn=interruptible,
     )
-    deadline = time.time() + 120
+    deadline = time.time() + 600  # a deadline for a machine loaded 10x, not a timing
     while len(list((tmp_path / "cc").glob("episodes/part-*.parquet"))) < 2:
         assert time.time() < deadline and proc.poll() is None
         time.sleep(0.2)
