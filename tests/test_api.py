@@ -73,16 +73,17 @@ def test_imports_only_point_down_and_nothing_imports_the_cli():
     assert not wrong, "\n".join(wrong)
 
 
-def _readme_example() -> str:
-    text = (REPO / "README.md").read_text()
+def _guide_example() -> str:
+    """The Python API example the README links to (docs/guide.md#python-api)."""
+    text = (REPO / "docs" / "guide.md").read_text()
     section = text[text.index("## Python API") :]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
 @pytest.mark.slow
-def test_the_readme_example_runs_as_written(tmp_path, cli):
+def test_the_guide_python_example_runs_as_written(tmp_path, cli):
     p = subprocess.run(
-        [sys.executable, "-c", _readme_example()],
+        [sys.executable, "-c", _guide_example()],
         cwd=tmp_path,
         capture_output=True,
         text=True,
