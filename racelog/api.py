@@ -41,12 +41,12 @@ from racelog.store.queries import query_arrow
 from racelog.store.repair import Repair, repair_run
 from racelog.store.runs import (
     find_run,
-    find_runs,
     read_manifest,
     remove_run,
     run_track,
     tag_run,
 )
+from racelog.store.studies import find_runs
 
 __all__ = [
     "DatasetResult",

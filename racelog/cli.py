@@ -282,7 +282,8 @@ def _key_config(m: dict) -> str:
 def cmd_runs(args: argparse.Namespace) -> int:
     """List the runs under a recordings root: filter, sort, and the headline goal rate (the
     run's own agent, mean over the evaluated settings)."""
-    from racelog.store.runs import find_runs, parse_tags
+    from racelog.store.runs import parse_tags
+    from racelog.store.studies import find_runs
 
     # racelog.api.runs without loading the learners (a quick answer over many runs)
     options = _pick(args, "kind status study sweep since sort limit")

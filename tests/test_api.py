@@ -73,6 +73,56 @@ def test_imports_only_point_down_and_nothing_imports_the_cli():
     assert not wrong, "\n".join(wrong)
 
 
+def _import_graph() -> dict[str, set[str]]:
+    """Module -> the racelog modules it imports (a name imported from a module counts as
+    that module; the package's lazy ``racelog/__init__`` is left out)."""
+    paths = dict(_modules())
+
+    def module_of(name: str) -> str:
+        while name not in paths and "." in name:
+            name = name.rsplit(".", 1)[0]
+        return name
+
+    return {
+        name: {module_of(m) for m in _imports(path)} - {name, "racelog"}
+        for name, path in paths.items()
+        if name != "racelog"
+    }
+
+
+def _circle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import circle of ``graph`` (its modules in order), or None."""
+    state: dict[str, int] = {}  # 1 on the current path, 2 done
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return path[path.index(nxt) :] + [nxt]
+            if nxt not in state and (found := visit(nxt)):
+                return found
+        path.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (found := visit(node)):
+            return found
+    return None
+
+
+def test_the_circle_finder_finds_a_two_module_circle():
+    assert _circle({"a": {"b"}, "b": {"c"}, "c": {"b"}}) == ["b", "c", "b"]
+    assert _circle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
+
+
+def test_no_import_circle_at_module_or_function_level():
+    circle = _circle(_import_graph())
+    assert circle is None, " -> ".join(circle)
+
+
 def _guide_example() -> str:
     """The Python API example the README links to (docs/guide.md#python-api)."""
     text = (REPO / "docs" / "guide.md").read_text()

@@ -426,7 +426,7 @@ def test_writer_process_death_is_a_clear_error_and_a_failed_run(tmp_path):
 
 
 def test_runs_share_idle_writer_processes_and_leave_no_hidden_files(tmp_path):
-    from racelog.store import writer as recording
+    from racelog.store import writer_process as recording
 
     with Recorder(tmp_path, "eval", {}, 0, name="first", max_rows=500) as first:
         with Recorder(tmp_path, "eval", {}, 0, name="second", max_rows=500) as second:
@@ -446,7 +446,7 @@ def test_runs_share_idle_writer_processes_and_leave_no_hidden_files(tmp_path):
 
 
 def test_a_forked_process_never_uses_its_parents_writers(tmp_path):
-    from racelog.store import writer as recording
+    from racelog.store import writer_process as recording
 
     Recorder(tmp_path, "eval", {}, 0).close()
     assert recording._IDLE_WRITERS

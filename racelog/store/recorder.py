@@ -13,7 +13,7 @@ Every Parquet file is written under a hidden temporary name and renamed into pla
 and run.mcap is appended a whole chunk per part (its summary written at the end), so
 a run killed at any moment leaves only readable files: it loses at most what was
 buffered since the last flush (``flush_seconds``). Parts are encoded by a writer
-process beside the recording one (racelog.store.writer).
+process beside the recording one (racelog.store.writer_process).
 """
 
 from __future__ import annotations
@@ -52,13 +52,12 @@ from racelog.store.writer import (
     commit,
     handover_path,
     release,
-    release_writer,
     stage_tables,
-    take_writer,
     unpack,
     write_handover,
     write_parquet,
 )
+from racelog.store.writer_process import release_writer, take_writer
 
 
 class Recorder:

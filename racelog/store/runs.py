@@ -397,32 +397,6 @@ def select_runs(
     return out if limit is None else out[: max(limit, 0)]
 
 
-def find_runs(
-    root: str | os.PathLike = "recordings",
-    *,
-    kind: str | None = None,
-    status: str | None = None,
-    tags: dict[str, str] | None = None,
-    study: str | None = None,
-    sweep: str | None = None,
-    since: str | None = None,
-    sort: str = "started",
-    limit: int | None = None,
-) -> list[dict[str, Any]]:
-    """The manifests of the runs under ``root`` that match every filter (``tags`` all of
-    them; ``study`` or ``sweep`` its runs; ``since`` an ISO date or time), sorted by
-    ``sort``. A root, study or sweep that does not exist is an error, not an empty list."""
-    from racelog.store.studies import Study
-
-    check_root(root)
-    for folder, name in (("studies", study), ("sweeps", sweep)):
-        if name is not None:
-            Study.load(root, name, folder)  # one line if there is no such study or sweep
-    chosen = {"study": study, "sweep": sweep}
-    tags = dict(tags or {}) | {k: v for k, v in chosen.items() if v}
-    return select_runs(list_runs(root), kind, status, tags, since, sort, limit)
-
-
 def check_root(root: str | os.PathLike) -> None:
     """A root to read from exists (a mistyped --root is not an empty one)."""
     if not os.path.isdir(root):

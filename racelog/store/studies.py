@@ -14,12 +14,15 @@ from typing import Any
 
 from racelog.errors import RacelogError
 from racelog.store.runs import (
+    check_root,
     effective_status,
+    list_runs,
     now_iso,
     pid_alive,
     read_manifest,
     remove_leftovers,
     rename_into_place,
+    select_runs,
     temp_twin,
     validate_name,
     versions,
@@ -204,3 +207,27 @@ def distinct_candidates(rows: list[dict]) -> list[dict]:
     labels = {r["candidate"] for r in rows}
     prefixes = {label.rsplit(".", 1)[0] for label in labels if label.count(".") >= 2}
     return [r for r in rows if r["candidate"] not in prefixes]
+
+
+def find_runs(
+    root: str | os.PathLike = "recordings",
+    *,
+    kind: str | None = None,
+    status: str | None = None,
+    tags: dict[str, str] | None = None,
+    study: str | None = None,
+    sweep: str | None = None,
+    since: str | None = None,
+    sort: str = "started",
+    limit: int | None = None,
+) -> list[dict[str, Any]]:
+    """The manifests of the runs under ``root`` that match every filter (``tags`` all of
+    them; ``study`` or ``sweep`` its runs; ``since`` an ISO date or time), sorted by
+    ``sort``. A root, study or sweep that does not exist is an error, not an empty list."""
+    check_root(root)
+    for folder, name in (("studies", study), ("sweeps", sweep)):
+        if name is not None:
+            Study.load(root, name, folder)  # one line if there is no such study or sweep
+    chosen = {"study": study, "sweep": sweep}
+    tags = dict(tags or {}) | {k: v for k, v in chosen.items() if v}
+    return select_runs(list_runs(root), kind, status, tags, since, sort, limit)

@@ -27,10 +27,14 @@ def wants_pool(limit: int | None, out=None, compare=None, training: bool = False
     return (limit or 0) >= MANY and not names_one_file(out) and not compare and not training
 
 
-def replay_pool(workers: int | None = None):
+REPLAY_CODE = "racelog.views.replay"  # what every worker task runs, loaded by name
+
+
+def replay_pool(workers: int | None = None, preload: str = REPLAY_CODE):
     """Worker processes for ``write_episodes``, started now: a caller that will write many
     files starts them before it loads rerun and selects the episodes, so the workers'
-    start (a fresh interpreter importing rerun, about 0.5 s) overlaps that work."""
+    start (a fresh interpreter importing rerun and ``preload``, the module whose tasks
+    they run, about 0.5 s) overlaps that work."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -39,6 +43,7 @@ def replay_pool(workers: int | None = None):
         max_workers=workers,
         mp_context=mp.get_context("spawn"),  # rerun's threads run from its import: no fork
         initializer=_start_worker,
+        initargs=(preload,),
     )
     for _ in range(workers):
         pool.submit(_ready)
@@ -49,14 +54,15 @@ def _ready() -> None:
     """A first task: starts a worker."""
 
 
-def _start_worker() -> None:
+def _start_worker(preload: str) -> None:
     """A replay worker: the replay code loaded, pandas hidden (see hide_pandas), and a
     quick exit once its work is done: every file is complete when its task ends, and
     tearing down rerun's modules at a normal interpreter exit costs about 0.1 s, which
     the pool's shutdown waits for."""
     import atexit
+    import importlib
 
-    import racelog.views.replay  # noqa: F401 - what every task needs, loaded while idle
+    importlib.import_module(preload)  # what every task needs, loaded while idle
 
     hide_pandas()
     atexit.register(_exit_now)
