@@ -23,3 +23,10 @@ CREATE OR REPLACE VIEW metrics AS
 SELECT * FROM read_parquet(
     list_transform(getvariable('racelog_runs'), lambda r: r || '/metrics/*.parquet'),
     union_by_name = true);
+
+-- Exact figures (racelog eval --exact; runs recorded before the table existed have none:
+-- a root holding only such runs has no files here, and this view fails to bind).
+CREATE OR REPLACE VIEW exact AS
+SELECT * FROM read_parquet(
+    list_transform(getvariable('racelog_runs'), lambda r: r || '/exact/*.parquet'),
+    union_by_name = true);

@@ -98,7 +98,7 @@ def _run_kwargs(args: argparse.Namespace) -> dict:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate agents on the paper's settings with shared initial states and noise, recorded."""
-    kwargs = _run_kwargs(args) | _given(episodes=args.episodes)
+    kwargs = _run_kwargs(args) | _given(episodes=args.episodes, exact=args.exact)
     print(_api().evaluate(args.agent, **kwargs).text())
     return 0
 
@@ -586,7 +586,16 @@ def build_parser() -> argparse.ArgumentParser:
         "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt; "
         "LABEL=AGENT records it under the name LABEL (e.g. dqn=RUN_ID:best)",
     )
-    p.add_argument("--episodes", type=int, help="episodes per setting (10000)")
+    p.add_argument(
+        "--episodes", type=int, help="sampled episodes per setting (10000; 0 with --exact: none)"
+    )
+    p.add_argument(
+        "--exact",
+        action=argparse.BooleanOptionalAction,
+        help="also evaluate every deterministic agent exactly on the map's Markov chain: "
+        "goal, crash and timeout probabilities, expected steps and return from every "
+        "initial state (table exact, query exact_success; default: on, eval.exact)",
+    )
     _run_args(p)
     p.set_defaults(func=cmd_eval)
 

@@ -108,12 +108,12 @@ def test_timeout_episode_ends_with_a_running_step(tmp_path):
 
 def test_mcap_matches_parquet_message_for_message(recorded):
     root, rec, _ = recorded
-    decoded = {"/steps": [], "/episodes": [], "/metrics": []}
+    decoded = {"/steps": [], "/episodes": [], "/metrics": [], "/exact": []}
     assert [p.name for p in rec.path.glob("*.mcap")] == ["run.mcap"]
     with open(rec.path / "run.mcap", "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()  # written when the run closed
-        assert {c.topic for c in summary.channels.values()} == {"/steps", "/episodes", "/metrics"}
+        assert {c.topic for c in summary.channels.values()} == set(decoded)
         assert summary.statistics.message_count == rec.messages > 0
         for _, channel, _, msg in reader.iter_decoded_messages():
             decoded[channel.topic].append(msg)

@@ -35,10 +35,13 @@ class EvalConfig:
     max_steps: int = MAX_STEPS
     speed_bound: int = DEFAULT_SPEED_BOUND
     noise_prob: float = NOISE_PROB
+    exact: bool = False  # also evaluate each deterministic agent exactly (agents.exact)
 
     def validation(self, episodes: int) -> EvalConfig:
         """The same protocol on the validation seed, with ``episodes`` per setting."""
-        return replace(self, episodes=episodes, seed=self.seed + VALIDATION_SEED_OFFSET)
+        return replace(
+            self, episodes=episodes, seed=self.seed + VALIDATION_SEED_OFFSET, exact=False
+        )
 
 
 @dataclass
@@ -50,6 +53,11 @@ class EvalOptions:
     max_steps: int = setting(MAX_STEPS, "step limit of an evaluation episode")
     validation_episodes: int = setting(
         1000, "episodes per setting that score each snapshot on the validation seed"
+    )
+    exact: bool = setting(
+        True,
+        "also evaluate every deterministic agent exactly on the map's Markov chain "
+        "(table exact, query exact_success)",
     )
 
     def check(self) -> None:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from racelog import configs
+from racelog.agents import exact as exact_eval
 from racelog.agents.evaluation import EvalConfig, EvalOptions, pick_best
 from racelog.agents.evaluation import evaluate as run_evaluation
 from racelog.agents.policy import Agent
@@ -47,6 +48,7 @@ from racelog.store.recorder import Recorder
 # settings of a run's config: {"learning_rate": 1e-3, "eval.episodes": 500} or ["key=value"]
 Config = dict[str, Any] | list[str] | None
 SUCCESS_COLUMNS = ["agent", "setting", "n", "goal_rate", "crash_rate", "timeout_rate"]
+EXACT_COLUMNS = ["agent", "setting", "p_goal", "p_crash", "p_timeout", "expected_steps"]
 IMITATION_LEARNERS = ("lr", "lda", "mlp", "dagger")
 
 
@@ -58,6 +60,7 @@ class RunResult:
     path: Path
     kind: str
     success: list[dict[str, Any]] = field(default_factory=list)  # eval rows of success_rate
+    exact: list[dict[str, Any]] = field(default_factory=list)  # rows of exact_success
     training: dict[str, Any] | None = None
     selection: dict[str, Any] | None = None
     replays: list[Path] = field(default_factory=list)
@@ -76,8 +79,12 @@ class RunResult:
         if self.success:
             rows = [tuple(r[c] for c in SUCCESS_COLUMNS) for r in self.success]
             lines.append(format_table(SUCCESS_COLUMNS, rows))
-        elif self.kind != "eval":
+        elif self.kind != "eval" and not self.exact:
             lines.append("no evaluation (eval_episodes 0)")
+        if self.exact:
+            rows = [tuple(r[c] for c in EXACT_COLUMNS) for r in self.exact]
+            lines.append("exact (the map's Markov chain, mean over each setting's starts):")
+            lines.append(format_table(EXACT_COLUMNS, rows))
         if self.replays:
             folder = self.replays[0].parent
             lines.append(
@@ -127,7 +134,8 @@ def eval_settings(settings: str | Sequence[str]) -> list[str]:
 
 
 def _eval_config(opts: EvalOptions, seed: int, speed_bound: int, noise: float, zero: bool):
-    """The evaluation protocol's config from a run's options (0 episodes: no evaluation)."""
+    """The evaluation protocol's config from a run's options (0 episodes: no sampled
+    evaluation; the exact one as ``eval.exact`` says)."""
     configs.check_seed(seed)
     _positive("eval.episodes", opts.episodes, allow_zero=zero)
     _positive("eval.max_steps", opts.max_steps)
@@ -138,6 +146,7 @@ def _eval_config(opts: EvalOptions, seed: int, speed_bound: int, noise: float, z
         max_steps=opts.max_steps,
         speed_bound=speed_bound,
         noise_prob=noise,
+        exact=opts.exact,
     )
 
 
@@ -165,18 +174,46 @@ def _bar(total: int, desc: str, unit: str, enabled: bool):
 
 
 def _evaluate_into(
-    rec: Recorder, track: Track, agents: list[Agent], cfg: EvalConfig, progress: bool
-) -> list[dict[str, Any]]:
-    """The evaluation protocol on ``agents`` into ``rec``; the success rows of the run."""
-    with _bar(len(cfg.settings) * len(agents), "eval", "agent-setting", progress) as bar:
-        run_evaluation(track, agents, cfg, rec, progress=bar.update)
-    rec.flush()
-    rows = query_rows("success_rate", rec.root, [rec.run_id])
-    success = [{c: r[c] for c in SUCCESS_COLUMNS} for r in rows if r["phase"] == "eval"]
+    rec: Recorder,
+    track: Track,
+    agents: list[Agent],
+    cfg: EvalConfig,
+    progress: bool,
+    sampled: bool = True,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The evaluation protocol on ``agents`` into ``rec`` (``sampled``: its episodes;
+    ``cfg.exact``: the exact figures); the run's rows of success_rate and exact_success."""
+    success, exact = [], []
+    if sampled:
+        with _bar(len(cfg.settings) * len(agents), "eval", "agent-setting", progress) as bar:
+            run_evaluation(track, agents, cfg, rec, progress=bar.update)
+        rec.flush()
+        rows = query_rows("success_rate", rec.root, [rec.run_id])
+        success = [{c: r[c] for c in SUCCESS_COLUMNS} for r in rows if r["phase"] == "eval"]
+    if cfg.exact:
+        exact = _exact_into(rec, track, agents, cfg)
     first = agents[0].name  # the run's own agent (best) or the first one evaluated
-    mine = [r["goal_rate"] for r in success if r["agent"] == first]
-    rec.note(headline={"agent": first, "goal_rate": sum(mine) / len(mine)})
-    return success
+    mine = [r["goal_rate"] for r in success if r["agent"] == first] or [
+        r["p_goal"] for r in exact if r["agent"] == first
+    ]
+    if mine:
+        rec.note(headline={"agent": first, "goal_rate": sum(mine) / len(mine)})
+    return success, exact
+
+
+def _exact_into(
+    rec: Recorder, track: Track, agents: list[Agent], cfg: EvalConfig
+) -> list[dict[str, Any]]:
+    """Every deterministic agent evaluated exactly into the table ``exact``; the rows of
+    exact_success (``random`` is left out: it has no single action per state)."""
+    chosen = [a for a in agents if a.name not in exact_eval.STOCHASTIC]
+    if not chosen:
+        return []
+    ecfg = exact_eval.ExactConfig(cfg.settings, cfg.max_steps, cfg.speed_bound, cfg.noise_prob)
+    for (agent, setting), cols in exact_eval.evaluate_exact(track, chosen, ecfg).items():
+        rec.exact(agent, setting, **cols)
+    rec.flush()
+    return query_rows("exact_success", rec.root, [rec.run_id])
 
 
 def _write_replays(rec: Recorder, track: Track, k: int) -> list[Path]:
@@ -210,7 +247,7 @@ def _finish_run(
     agents = [
         resolve_agent(a, track, rec.root, cfg.speed_bound, cfg.noise_prob, cfg.seed) for a in specs
     ]
-    result.success = _evaluate_into(rec, track, agents, cfg, progress)
+    result.success, result.exact = _evaluate_into(rec, track, agents, cfg, progress)
     result.replays = _write_replays(rec, track, replays)
 
 
@@ -230,21 +267,24 @@ def evaluate(
     config: Config = None,
     config_file: str | Path | None = None,
     progress: bool = True,
+    exact: bool | None = None,
 ) -> RunResult:
     """Evaluate agents (``random``, ``expert``, ``optimal``, ``RUN_ID:NAME``, a path, or
     ``LABEL=AGENT``) on the settings with shared initial states and noise, recorded.
-    ``episodes`` and ``settings`` default to EvalOptions' (10,000, all six); ``config``
-    sets ``eval.*`` keys (a dict, or ``["key=value", ...]``)."""
+    ``episodes`` and ``settings`` default to EvalOptions' (10,000, all six); ``exact``
+    (default on) adds every deterministic agent's exact figures (table ``exact``), and
+    with it ``episodes`` may be 0; ``config`` sets ``eval.*`` keys (a dict, or
+    ``["key=value", ...]``)."""
     if isinstance(agents, str):
         agents = [agents]
     if not agents:
         raise RacelogError("evaluate needs at least one agent")
-    given = {"eval.episodes": episodes, "eval.settings": settings}
+    given = {"eval.episodes": episodes, "eval.settings": settings, "eval.exact": exact}
     sections, sources = _configs({"eval": EvalOptions}, given, config, config_file)
     opts = sections["eval"]
     track = load_map(map)
     _check_model(track, speed_bound, noise)
-    cfg = _eval_config(opts, seed, speed_bound, noise, zero=False)
+    cfg = _eval_config(opts, seed, speed_bound, noise, zero=opts.exact)
     _positive("replays", replays, allow_zero=True)
     resolved = [resolve_agent(a, track, Path(root), speed_bound, noise, seed) for a in agents]
     labels = [a.name for a in resolved]
@@ -265,7 +305,9 @@ def evaluate(
     with Recorder(root, "eval", run_config, seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
         result = RunResult(rec.run_id, rec.path, "eval")
-        result.success = _evaluate_into(rec, track, resolved, cfg, progress)
+        result.success, result.exact = _evaluate_into(
+            rec, track, resolved, cfg, progress, sampled=opts.episodes > 0
+        )
         result.replays = _write_replays(rec, track, replays)
     return result
 

@@ -32,13 +32,30 @@ EPISODE_FIELDS = [
 METRIC_FIELDS = [
     ("run_id", "str"), ("agent", "str"), ("metric", "str"), ("index", "s32"), ("value", "f64"),
 ]  # fmt: skip
+EXACT_FIELDS = [
+    ("run_id", "str"), ("agent", "str"), ("setting", "str"), ("start_x", "s32"),
+    ("start_y", "s32"), ("start_vx", "s32"), ("start_vy", "s32"), ("weight", "f64"),
+    ("p_goal", "f64"), ("p_crash", "f64"), ("p_timeout", "f64"), ("expected_steps", "f64"),
+    ("expected_return", "f64"), ("expected_optimal", "f64"), ("expected_secure", "f64"),
+    ("expected_fatal", "f64"),
+]  # fmt: skip
 ENUMS = {
     "MoveOutcome": ["MOVE_RUNNING", "MOVE_GOAL", "MOVE_CRASH"],
     "EpisodeOutcome": ["EPISODE_TIMEOUT", "EPISODE_GOAL", "EPISODE_CRASH"],
     "ActionClass": ["CLASS_OPTIMAL", "CLASS_SECURE", "CLASS_FATAL", "CLASS_NOT_COMPUTED"],
 }
-MESSAGES = {"StepBatch": STEP_FIELDS, "EpisodeBatch": EPISODE_FIELDS, "MetricBatch": METRIC_FIELDS}
-TOPICS = {"StepBatch": "/steps", "EpisodeBatch": "/episodes", "MetricBatch": "/metrics"}
+MESSAGES = {
+    "StepBatch": STEP_FIELDS,
+    "EpisodeBatch": EPISODE_FIELDS,
+    "MetricBatch": METRIC_FIELDS,
+    "ExactBatch": EXACT_FIELDS,
+}
+TOPICS = {
+    "StepBatch": "/steps",
+    "EpisodeBatch": "/episodes",
+    "MetricBatch": "/metrics",
+    "ExactBatch": "/exact",
+}
 
 
 def file_descriptor_set() -> bytes:

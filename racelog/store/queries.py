@@ -19,6 +19,10 @@ import duckdb
 from racelog.errors import RacelogError
 from racelog.resources import QUERIES_DIR
 from racelog.store.runs import check_root, readable_runs, run_folder
+from racelog.store.schema import TABLES
+
+# The views over a run's tables; episodes listed before steps (see ``_views_without``).
+VIEW_TABLES = ("episodes", "steps", "metrics", "exact")
 
 _NAME = re.compile(r"[A-Za-z0-9_]+")
 
@@ -92,7 +96,7 @@ def _views(con, base: Path, runs: list[str], skip: list[str] | None) -> None:
         try:
             _views_without(con, base, runs, set(skip or ()))
             if skip is not None:  # bind every view now: an unreadable footer shows here
-                for table in ("episodes", "steps", "metrics"):
+                for table in VIEW_TABLES:
                     con.execute(f"SELECT * FROM {table} LIMIT 0")
             return
         except duckdb.Error as exc:
@@ -123,9 +127,13 @@ def _views_without(con, base: Path, runs: list[str], skip: set[str]) -> None:
         f"CREATE OR REPLACE VIEW runs AS SELECT * FROM read_json({_listed(manifests)}, "
         "union_by_name = true, format = 'auto')"
     )
-    for table in ("episodes", "steps", "metrics"):
+    for table in VIEW_TABLES:
         files = [str(p) for r in runs for p in sorted((base / r / table).glob("part-*.parquet"))]
         files = [f for f in files if f not in skip]
+        if not files:  # runs recorded before the table existed: an empty view of its columns
+            con.register(f"_empty_{table}", TABLES[table].empty_table())
+            con.execute(f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM _empty_{table}")
+            continue
         con.execute(
             f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM read_parquet({_listed(files)}, "
             "union_by_name = true)"

@@ -273,6 +273,10 @@ class Recorder:
             vals = np.broadcast_to(np.asarray(value, dtype=np.float64), idx.shape)
             self.add("metrics", {"agent": agent, "metric": metric}, {"index": idx, "value": vals})
 
+    def exact(self, agent: str, setting: str, **columns: np.ndarray) -> None:
+        """Exact figures of one agent in one setting, a row per initial state."""
+        self.add("exact", {"agent": agent, "setting": setting}, columns)
+
     def flush(self) -> None:
         """Write everything recorded and wait until it is on disk.
 

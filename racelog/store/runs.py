@@ -24,6 +24,7 @@ import pyarrow as pa
 from racelog import __version__
 from racelog.errors import RacelogError
 from racelog.model.track import load_map
+from racelog.store.schema import TABLES
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
 
@@ -277,7 +278,7 @@ def counts_on_disk(run: Path) -> dict[str, int] | None:
 
     counts = {}
     try:
-        for table in ("steps", "episodes", "metrics"):
+        for table in TABLES:
             counts[table] = sum(
                 pq.ParquetFile(p).metadata.num_rows for p in (run / table).glob("part-*.parquet")
             )

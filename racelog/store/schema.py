@@ -1,4 +1,4 @@
-"""The data contract's tables: Arrow schemas of steps, episodes and metrics, and how they are
+"""The data contract's tables: Arrow schemas of steps, episodes, metrics and exact, and how they are
 buffered, coded and sent as MCAP messages (README, "Data contract")."""
 
 from __future__ import annotations
@@ -36,6 +36,18 @@ METRIC_SCHEMA = pa.schema(
     ]
 )
 
+# One row per agent, setting and initial state: the exact figures of racelog.agents.exact.
+EXACT_VALUES = (
+    "p_goal", "p_crash", "p_timeout", "expected_steps", "expected_return",
+    "expected_optimal", "expected_secure", "expected_fatal",
+)  # fmt: skip
+EXACT_SCHEMA = pa.schema(
+    [("run_id", _STR), ("agent", _STR), ("setting", _STR)]
+    + [(c, pa.int32()) for c in ("start_x", "start_y", "start_vx", "start_vy")]
+    + [("weight", pa.float64())]
+    + [(c, pa.float64()) for c in EXACT_VALUES]
+)
+
 
 def _required(schema: pa.Schema, nullable: tuple[str, ...] = ()) -> pa.Schema:
     """Columns never null are declared so: Parquet then skips their definition levels
@@ -45,11 +57,18 @@ def _required(schema: pa.Schema, nullable: tuple[str, ...] = ()) -> pa.Schema:
 
 STEP_SCHEMA = _required(STEP_SCHEMA, nullable=("action_class",))
 EPISODE_SCHEMA, METRIC_SCHEMA = _required(EPISODE_SCHEMA), _required(METRIC_SCHEMA)
-TABLES = {"steps": STEP_SCHEMA, "metrics": METRIC_SCHEMA, "episodes": EPISODE_SCHEMA}
+EXACT_SCHEMA = _required(EXACT_SCHEMA)
+TABLES = {
+    "steps": STEP_SCHEMA,
+    "metrics": METRIC_SCHEMA,
+    "episodes": EPISODE_SCHEMA,
+    "exact": EXACT_SCHEMA,
+}
 CONSTANTS = {  # string columns given once per batch of rows
     "steps": ("run_id", "phase", "agent", "setting"),
     "episodes": ("run_id", "phase", "agent", "setting"),
     "metrics": ("run_id", "agent", "metric"),
+    "exact": ("run_id", "agent", "setting"),
 }
 # Columns buffered per row; steps also take the applied action index (see Recorder.moves).
 BUFFERED = {
@@ -57,7 +76,12 @@ BUFFERED = {
     + (["applied_action"] if t == "steps" else [])
     for t, schema in TABLES.items()
 }
-MCAP_MESSAGE = {"steps": "StepBatch", "episodes": "EpisodeBatch", "metrics": "MetricBatch"}
+MCAP_MESSAGE = {
+    "steps": "StepBatch",
+    "episodes": "EpisodeBatch",
+    "metrics": "MetricBatch",
+    "exact": "ExactBatch",
+}
 CODED = {"outcome", "action_class"}  # int code columns stored as strings in Parquet
 MAX_MESSAGE_ROWS = 65_536
 # Row-group min/max only where queries filter (DuckDB skips parts by them); the rest cost

@@ -1,0 +1,36 @@
+-- Exact figures per run, agent and setting (the mean over the setting's start law of the
+-- per-start rows of `exact`), beside the sampled goal rate of the run's evaluation
+-- episodes and its 99% Wilson interval where it has them (NULL otherwise).
+-- optimal/secure/fatal_share: expected decisions of each class over expected decisions.
+WITH exact_means AS (
+    SELECT run_id, agent, setting,
+           count(*) AS initial_states,
+           sum(weight * p_goal) AS p_goal,
+           sum(weight * p_crash) AS p_crash,
+           sum(weight * p_timeout) AS p_timeout,
+           sum(weight * expected_steps) AS expected_steps,
+           sum(weight * expected_return) AS expected_return,
+           sum(weight * expected_optimal) / nullif(sum(weight * expected_steps), 0) AS optimal_share,
+           sum(weight * expected_secure) / nullif(sum(weight * expected_steps), 0) AS secure_share,
+           sum(weight * expected_fatal) / nullif(sum(weight * expected_steps), 0) AS fatal_share
+    FROM exact
+    GROUP BY ALL
+), sampled AS (
+    SELECT run_id, agent, setting, count(*) AS n,
+           count(*) FILTER (outcome = 'goal') / count(*) AS goal_rate
+    FROM episodes
+    WHERE phase = 'eval'
+    GROUP BY ALL
+)
+SELECT e.run_id, e.agent, e.setting, e.initial_states,
+       e.p_goal, e.p_crash, e.p_timeout, e.expected_steps, e.expected_return,
+       e.optimal_share, e.secure_share, e.fatal_share,
+       s.n AS episodes,
+       s.goal_rate AS sampled_goal_rate,
+       greatest(0.0, least(1.0, (s.goal_rate + 2.576^2 / (2 * s.n) - 2.576 * sqrt(s.goal_rate * (1 - s.goal_rate) / s.n + 2.576^2 / (4 * s.n^2)))
+             / (1 + 2.576^2 / s.n))) AS sampled_lo99,
+       greatest(0.0, least(1.0, (s.goal_rate + 2.576^2 / (2 * s.n) + 2.576 * sqrt(s.goal_rate * (1 - s.goal_rate) / s.n + 2.576^2 / (4 * s.n^2)))
+             / (1 + 2.576^2 / s.n))) AS sampled_hi99
+FROM exact_means e
+LEFT JOIN sampled s USING (run_id, agent, setting)
+ORDER BY e.run_id, e.agent, list_position(['NS-ZV-D', 'NS-ZV-N', 'RS-ZV-D', 'RS-ZV-N', 'RS-RV-D', 'RS-RV-N'], e.setting), e.setting;  -- the paper's order
