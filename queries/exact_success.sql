@@ -5,11 +5,11 @@
 WITH exact_means AS (
     SELECT run_id, agent, setting,
            count(*) AS initial_states,
-           sum(weight * p_goal) AS p_goal,
-           sum(weight * p_crash) AS p_crash,
-           sum(weight * p_timeout) AS p_timeout,
-           sum(weight * expected_steps) AS expected_steps,
-           sum(weight * expected_return) AS expected_return,
+           sum(weight * p_goal) / sum(weight) AS p_goal,
+           sum(weight * p_crash) / sum(weight) AS p_crash,
+           sum(weight * p_timeout) / sum(weight) AS p_timeout,
+           sum(weight * expected_steps) / sum(weight) AS expected_steps,
+           sum(weight * expected_return) / sum(weight) AS expected_return,
            sum(weight * expected_optimal) / nullif(sum(weight * expected_steps), 0) AS optimal_share,
            sum(weight * expected_secure) / nullif(sum(weight * expected_steps), 0) AS secure_share,
            sum(weight * expected_fatal) / nullif(sum(weight * expected_steps), 0) AS fatal_share

@@ -164,4 +164,4 @@ def evaluate_exact(
 def setting_means(rows: dict[str, np.ndarray]) -> dict[str, float]:
     """A setting's exact figures: the start law's mean of each value."""
     w = rows["weight"]
-    return {name: float(w @ rows[name]) for name in ROWS}
+    return {name: float(w @ rows[name] / w.sum()) for name in ROWS}
