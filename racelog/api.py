@@ -49,6 +49,7 @@ from racelog.store.runs import (
 from racelog.store.studies import find_runs
 
 __all__ = [
+    "Agent",
     "DatasetResult",
     "ReportResult",
     "Run",

@@ -99,6 +99,7 @@ def _run_kwargs(args: argparse.Namespace) -> dict:
 def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate agents on the paper's settings with shared initial states and noise, recorded."""
     kwargs = _run_kwargs(args) | _given(episodes=args.episodes, exact=args.exact)
+    kwargs["trust"] = args.trust
     print(_api().evaluate(args.agent, **kwargs).text())
     return 0
 
@@ -583,8 +584,16 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         required=True,
         help="agent to evaluate, repeatable: random, expert, optimal, "
-        "RUN_ID:NAME (e.g. RUN_ID:best) or a path to a saved NAME.pt; "
-        "LABEL=AGENT records it under the name LABEL (e.g. dqn=RUN_ID:best)",
+        "RUN_ID:NAME (e.g. RUN_ID:best), a path to a saved NAME.pt, onnx:PATH (an ONNX "
+        "model from the 15 features to 9 action values; racelog[onnx]) or sb3:PATH.zip "
+        "(a Stable-Baselines3 model; racelog[sb3], with --trust); LABEL=AGENT records it "
+        "under the name LABEL (e.g. dqn=RUN_ID:best)",
+    )
+    p.add_argument(
+        "--trust",
+        action="store_true",
+        help="load sb3: models, whose files SB3 unpickles (this can run code they hold); "
+        "the run records it",
     )
     p.add_argument(
         "--episodes", type=int, help="sampled episodes per setting (10000; 0 with --exact: none)"

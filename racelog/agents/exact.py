@@ -31,7 +31,6 @@ from racelog.store.schema import EXACT_VALUES
 # Rows of the chain's value array, in this order: the value columns of the table ``exact``.
 ROWS = EXACT_VALUES
 CLASS_COUNTS = ("expected_optimal", "expected_secure", "expected_fatal")  # decisions
-STOCHASTIC = ("random",)  # built-in agents with no single action per state
 
 
 @dataclass(frozen=True)
@@ -47,7 +46,7 @@ class ExactConfig:
 def agent_actions(oracle: Oracle, agent: Agent, features: FeatureTable) -> np.ndarray:
     """The agent's action in every state of the oracle, one batched call of its policy
     (policies are stationary: the step argument is 0)."""
-    if agent.name in STOCHASTIC:
+    if not agent.deterministic:
         raise RacelogError(
             f"agent {agent.name!r} chooses at random: exact evaluation needs one action per state"
         )

@@ -20,8 +20,12 @@ BUILTIN = ("random", "expert", "optimal")
 
 @dataclass
 class Agent:
+    """A named policy; ``deterministic``: one action per state whatever the step (then
+    its exact figures exist, racelog.agents.exact)."""
+
     name: str
     policy: Policy
+    deterministic: bool = True
 
 
 def expert_policy(oracle: Oracle) -> Policy:
@@ -33,7 +37,7 @@ def builtin_agent(name: str, track: Track, speed_bound: int, noise_prob: float, 
     """`random`, `expert` (the A* expert's choice, via the exact oracle) or `optimal`."""
     if name == "random":
         rng = np.random.default_rng([seed, 7919])
-        return Agent("random", lambda f, s, t: rng.integers(0, 9, len(s)))
+        return Agent("random", lambda f, s, t: rng.integers(0, 9, len(s)), deterministic=False)
     if name == "expert":
         return Agent("expert", expert_policy(oracle_for(track, speed_bound, noise_prob)))
     if name == "optimal":

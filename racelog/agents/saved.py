@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from racelog.agents import external
 from racelog.agents.greedy import MLP, LinearPolicy, greedy_policy, remembered
 from racelog.agents.policy import BUILTIN, Agent, builtin_agent
 from racelog.agents.torchfile import NotATensorFile, read_tensors
@@ -215,21 +216,34 @@ def validate_label(label: str) -> str:
 
 
 def resolve_agent(
-    spec: str, track: Track, root: Path, speed_bound: int, noise_prob: float, seed: int
+    spec: str,
+    track: Track,
+    root: Path,
+    speed_bound: int,
+    noise_prob: float,
+    seed: int,
+    trust: bool = False,
 ) -> Agent:
     """An evaluable Agent from a user's spec; checks a saved agent's map.
 
-    ``LABEL=SPEC`` gives the agent the name LABEL in the recordings.
+    ``LABEL=SPEC`` gives the agent the name LABEL in the recordings; ``onnx:PATH`` and
+    ``sb3:PATH`` (only with ``trust``: SB3 unpickles) are files of other formats.
     """
     if not spec.strip():
         raise RacelogError(f"an empty agent: use {', '.join(BUILTIN)}, RUN_ID:NAME or a path")
     label, eq, rest = spec.partition("=")
     if eq and label and not Path(spec).exists():
         validate_label(label)
-        agent = resolve_agent(rest, track, root, speed_bound, noise_prob, seed)
-        return Agent(label, agent.policy)
+        agent = resolve_agent(rest, track, root, speed_bound, noise_prob, seed, trust)
+        return Agent(label, agent.policy, agent.deterministic)
     if spec in BUILTIN:
         return builtin_agent(spec, track, speed_bound, noise_prob, seed)
+    if spec.startswith("onnx:"):
+        path = Path(spec[len("onnx:") :])
+        return external.onnx_agent(path, validate_label(path.stem))
+    if spec.startswith("sb3:"):
+        path = Path(spec[len("sb3:") :])
+        return external.sb3_agent(path, validate_label(path.stem), trust)
     if ":" in spec and not Path(spec).exists():
         run_id, name = spec.split(":", 1)
         run = run_folder(root, run_id)
@@ -247,8 +261,8 @@ def resolve_agent(
         path = Path(spec)
         if _agent_files(path) is None:
             raise RacelogError(
-                f"unknown agent {spec!r}: use {', '.join(BUILTIN)}, RUN_ID:NAME or a path "
-                "to a saved agent (NAME.pt or NAME.npz)"
+                f"unknown agent {spec!r}: use {', '.join(BUILTIN)}, RUN_ID:NAME, a path "
+                "to a saved agent (NAME.pt or NAME.npz), onnx:PATH or sb3:PATH"
             )
         label = path.stem
     saved = load_agent(path)

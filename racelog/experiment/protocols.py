@@ -28,6 +28,7 @@ import numpy as np
 
 from racelog import configs
 from racelog.agents import exact as exact_eval
+from racelog.agents import external
 from racelog.agents.evaluation import EvalConfig, EvalOptions, pick_best
 from racelog.agents.evaluation import evaluate as run_evaluation
 from racelog.agents.policy import Agent
@@ -205,8 +206,8 @@ def _exact_into(
     rec: Recorder, track: Track, agents: list[Agent], cfg: EvalConfig
 ) -> list[dict[str, Any]]:
     """Every deterministic agent evaluated exactly into the table ``exact``; the rows of
-    exact_success (``random`` is left out: it has no single action per state)."""
-    chosen = [a for a in agents if a.name not in exact_eval.STOCHASTIC]
+    exact_success (agents that are not deterministic, such as ``random``, are left out)."""
+    chosen = [a for a in agents if a.deterministic]
     if not chosen:
         return []
     ecfg = exact_eval.ExactConfig(cfg.settings, cfg.max_steps, cfg.speed_bound, cfg.noise_prob)
@@ -252,7 +253,7 @@ def _finish_run(
 
 
 def evaluate(
-    agents: Sequence[str],
+    agents: Sequence[Any] | str,
     *,
     map: str = "barto-big",
     episodes: int | None = None,
@@ -268,15 +269,22 @@ def evaluate(
     config_file: str | Path | None = None,
     progress: bool = True,
     exact: bool | None = None,
+    trust: bool = False,
 ) -> RunResult:
-    """Evaluate agents (``random``, ``expert``, ``optimal``, ``RUN_ID:NAME``, a path, or
-    ``LABEL=AGENT``) on the settings with shared initial states and noise, recorded.
+    """Evaluate agents on the settings with shared initial states and noise, recorded.
+
+    An agent is a spec (``random``, ``expert``, ``optimal``, ``RUN_ID:NAME``, a path,
+    ``onnx:PATH``, ``sb3:PATH`` with ``trust``, or ``LABEL=AGENT``) or a Python object
+    (``racelog.Agent``, a callable ``policy(features, states, t)``, a torch module, an
+    SB3 model: ``racelog.agents.external``); outside agents are run on every state of
+    the map before anything is recorded, and the manifest's ``agent_sources`` traces
+    each agent to its kind, class and file.
     ``episodes`` and ``settings`` default to EvalOptions' (10,000, all six); ``exact``
     (default on) adds every deterministic agent's exact figures (table ``exact``), and
     with it ``episodes`` may be 0; ``config`` sets ``eval.*`` keys (a dict, or
     ``["key=value", ...]``)."""
-    if isinstance(agents, str):
-        agents = [agents]
+    one = isinstance(agents, str) or not isinstance(agents, Sequence)
+    agents = [agents] if one else list(agents)
     if not agents:
         raise RacelogError("evaluate needs at least one agent")
     given = {"eval.episodes": episodes, "eval.settings": settings, "eval.exact": exact}
@@ -286,16 +294,18 @@ def evaluate(
     _check_model(track, speed_bound, noise)
     cfg = _eval_config(opts, seed, speed_bound, noise, zero=opts.exact)
     _positive("replays", replays, allow_zero=True)
-    resolved = [resolve_agent(a, track, Path(root), speed_bound, noise, seed) for a in agents]
+    resolved = [_agent_of(a, track, Path(root), speed_bound, noise, seed, trust) for a in agents]
     labels = [a.name for a in resolved]
     twice = sorted({n for n in labels if labels.count(n) > 1})
     if twice:
         raise RacelogError(
             f"agent {twice[0]!r} is given twice; label each one (e.g. A={twice[0]} B={twice[0]})"
         )
+    pairs = list(zip(agents, resolved, strict=True))
+    resolved = [_probed(spec, a, track, speed_bound, noise) for spec, a in pairs]
     run_config = {
         "map": track.name,
-        "agents": list(agents),
+        "agents": [a if isinstance(a, str) else r.name for a, r in pairs],
         "settings": list(cfg.settings),
         "episodes": opts.episodes,
         "max_steps": cfg.max_steps,
@@ -303,13 +313,30 @@ def evaluate(
         "noise_prob": noise,
     }
     with Recorder(root, "eval", run_config, seed, track, name=name, tags=tags) as rec:
-        rec.note(config_sources=sources)
+        rec.note(config_sources=sources, trust=trust)
+        rec.note(agent_sources=[external.describe(a, r) for a, r in pairs])
         result = RunResult(rec.run_id, rec.path, "eval")
         result.success, result.exact = _evaluate_into(
             rec, track, resolved, cfg, progress, sampled=opts.episodes > 0
         )
         result.replays = _write_replays(rec, track, replays)
     return result
+
+
+def _agent_of(spec, track, root, speed_bound, noise, seed, trust) -> Agent:
+    """An Agent from a spec string or a Python object (``external.from_object``)."""
+    if isinstance(spec, str):
+        return resolve_agent(spec, track, root, speed_bound, noise, seed, trust)
+    return external.from_object(spec)
+
+
+def _probed(spec, agent: Agent, track: Track, speed_bound: int, noise: float) -> Agent:
+    """An outside agent run once on every state of the map (a broken one fails here, before
+    anything is recorded), marked deterministic or not."""
+    if not external.is_outside(spec):
+        return agent
+    deterministic = external.probe(agent, track, speed_bound, noise)
+    return Agent(agent.name, agent.policy, agent.deterministic and deterministic)
 
 
 # --- DQN ------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ from typing import Any
 
 import duckdb
 
-from racelog.errors import RacelogError
+from racelog.errors import RacelogError, first_line
 from racelog.resources import QUERIES_DIR
 from racelog.store.runs import check_root, readable_runs, run_folder
 from racelog.store.schema import TABLES
@@ -287,11 +287,6 @@ def query_numpy(name_or_sql: str, root, runs=None, params=None, where=None) -> d
 def query_arrow(name_or_sql: str, root, runs=None, params=None, where=None):
     """A query's result as a pyarrow Table."""
     return _fetch(name_or_sql, root, runs, params, where, lambda rel: rel.to_arrow_table())
-
-
-def first_line(exc: Exception) -> str:
-    lines = [ln for ln in str(exc).strip().splitlines() if ln.strip()]
-    return lines[0] if lines else type(exc).__name__
 
 
 def format_table(columns: list[str], rows: list[tuple]) -> str:

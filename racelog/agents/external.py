@@ -1,0 +1,276 @@
+"""Agents from outside racelog: a batched callable, an ``Agent``, a torch module, a
+Stable-Baselines3 model, an ONNX file.
+
+A policy is ``policy(features, states, t) -> actions``: features (N, 15) float32 in
+``FEATURE_NAMES`` order (the gymnasium environments' observations), states (N, 4)
+int64 (x, y, vx, vy), t the step, actions (N,) integers in 0..8 (``ACTIONS``). Every
+outside policy is wrapped by ``checked``, so a wrong shape, a NaN, an action outside
+0..8 or an exception ends in one line naming the agent; ``probe`` runs it on every
+state of the map before anything is recorded. ``describe`` gives what a run's manifest
+records of each agent (kind, source, class, sha256 of its file).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from racelog.agents.policy import Agent, Policy
+from racelog.errors import RacelogError, first_line
+from racelog.model.features import N_FEATURES, FeatureTable
+from racelog.model.oracles import oracle_for
+from racelog.model.track import Track
+
+PREFIXES = ("onnx:", "sb3:")  # agent specs of files in other formats
+
+
+def _body(spec: str) -> str:
+    """A spec without its ``LABEL=``."""
+    label, eq, rest = spec.partition("=")
+    return rest if eq and label and not Path(spec).exists() else spec
+
+
+def is_outside(spec: Any) -> bool:
+    """Whether an agent comes from outside racelog (a Python object or another format)."""
+    return not isinstance(spec, str) or _body(spec).startswith(PREFIXES)
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def checked(name: str, policy: Policy) -> Policy:
+    """``policy`` with its answers checked: one clear line for a broken agent."""
+
+    def act(features, states, t):
+        try:
+            out = policy(features, states, t)
+        except RacelogError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any failure of outside code is the agent's
+            raise RacelogError(f"agent {name!r} failed: {type(exc).__name__}: {exc}") from None
+        return check_actions(name, out, len(states))
+
+    for attr in ("lazily",):  # keep a memo's fast path (its policy is checked inside)
+        if hasattr(policy, attr):
+            act.lazily = getattr(policy, attr)  # type: ignore[attr-defined]
+    return act
+
+
+def check_actions(name: str, out: Any, n: int) -> np.ndarray:
+    """Actions (n,) int64 in 0..8 from what an agent returned, or one line saying why not."""
+    arr = np.asarray(out)
+    if arr.shape != (n,):
+        raise RacelogError(
+            f"agent {name!r} returned shape {arr.shape} for {n} states: expected ({n},), "
+            "one action index per state"
+        )
+    if arr.dtype.kind == "f":
+        if not np.isfinite(arr).all():
+            raise RacelogError(f"agent {name!r} returned a non-finite action (NaN or inf)")
+        if (arr != np.round(arr)).any():
+            raise RacelogError(f"agent {name!r} returned a fractional action, not an index 0..8")
+    elif arr.dtype.kind not in "iub":
+        raise RacelogError(f"agent {name!r} returned {arr.dtype} values, not action indices")
+    arr = arr.astype(np.int64)
+    if n and (arr.min() < 0 or arr.max() > 8):
+        bad = int(arr[(arr < 0) | (arr > 8)][0])
+        raise RacelogError(f"agent {name!r} returned action {bad}, outside 0..8")
+    return arr
+
+
+def probe(agent: Agent, track: Track, speed_bound: int, noise_prob: float) -> bool:
+    """Run the agent on every state of the map's oracle (the states any evaluation can
+    meet) before anything is recorded; whether it is deterministic there (the same
+    actions at step 0 and step 1: then its exact figures are computed)."""
+    oracle = oracle_for(track, speed_bound, noise_prob)
+    features = FeatureTable(track).of_states(oracle.states)
+    first = agent.policy(features, oracle.states, 0)
+    return bool(np.array_equal(first, agent.policy(features, oracle.states, 1)))
+
+
+def from_object(obj: Any, name: str | None = None, input_scale: float = 1.0) -> Agent:
+    """An Agent from a Python object: an ``Agent``, a torch module from the 15 features
+    (divided by ``input_scale``) to 9 action values, an SB3 model (``predict``), or a
+    callable policy. ``name`` labels it (default: the agent's or the object's name)."""
+    if isinstance(obj, Agent):
+        return Agent(name or obj.name, checked(name or obj.name, obj.policy))
+    label = name or _default_name(obj)
+    if _is_torch_module(obj):
+        return Agent(label, checked(label, _module_policy(obj, input_scale)))
+    if hasattr(obj, "predict") and hasattr(obj, "policy"):  # a Stable-Baselines3 model
+        return Agent(label, checked(label, _sb3_policy(obj)))
+    if callable(obj):
+        return Agent(label, checked(label, obj))
+    raise RacelogError(
+        f"agent {label!r} is a {type(obj).__name__}: give a spec string, an Agent, a callable "
+        "policy(features, states, t), a torch module or an SB3 model"
+    )
+
+
+def _default_name(obj: Any) -> str:
+    name = getattr(obj, "__name__", None) or type(obj).__name__.lower()
+    return "policy" if name == "<lambda>" else name
+
+
+def _is_torch_module(obj: Any) -> bool:
+    import sys
+
+    torch = sys.modules.get("torch")  # a module can only exist if torch is imported
+    return torch is not None and isinstance(obj, torch.nn.Module)
+
+
+def _module_policy(module, input_scale: float) -> Policy:
+    import torch
+
+    def act(features, states, t):
+        with torch.no_grad():
+            x = torch.as_tensor(np.asarray(features, dtype=np.float32) / np.float32(input_scale))
+            values = module(x)
+        if tuple(values.shape) != (len(states), 9):
+            raise RacelogError(
+                f"torch module returned shape {tuple(values.shape)}: expected (N, 9) action values"
+            )
+        return values.argmax(dim=1).numpy()
+
+    return act
+
+
+def _sb3_policy(model) -> Policy:
+    def act(features, states, t):
+        actions, _ = model.predict(np.asarray(features, dtype=np.float32), deterministic=True)
+        return np.asarray(actions).reshape(-1)
+
+    return act
+
+
+def describe(spec: Any, agent: Agent) -> dict[str, Any]:
+    """What a manifest records of one agent: kind, source, class and file sha256."""
+    if isinstance(spec, str):
+        body = _body(spec)
+        for prefix in PREFIXES:
+            if body.startswith(prefix):
+                path = Path(body[len(prefix) :])
+                return {"name": agent.name, "kind": prefix[:-1], "source": str(path),
+                        "class": None, "sha256": sha256_of(path)}  # fmt: skip
+        return {"name": agent.name, "kind": "spec", "source": body, "class": None, "sha256": None}
+    cls = type(spec)
+    kind = "sb3" if hasattr(spec, "predict") and hasattr(spec, "policy") else "python"
+    if _is_torch_module(spec):
+        kind = "torch"
+    elif isinstance(spec, Agent):
+        kind = "agent"
+    named = spec if hasattr(spec, "__qualname__") else cls  # a function names itself
+    source = f"{getattr(named, '__module__', '?')}.{named.__qualname__}"
+    return {"name": agent.name, "kind": kind, "source": source, "class": cls.__qualname__,
+            "sha256": None}  # fmt: skip
+
+
+# --- files --------------------------------------------------------------------------
+
+
+def onnx_agent(path: Path, name: str) -> Agent:
+    """An ONNX file (onnxruntime, CPU) from features (N, 15) float32 to action values
+    (N, 9), whose argmax is taken, or to action indices (N,)."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise RacelogError(
+            "onnx agents need onnxruntime: pip install 'racelog[onnx]'"
+        ) from None
+    if not path.is_file():
+        raise RacelogError(f"unknown agent 'onnx:{path}': no such file")
+    try:
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    except Exception as exc:  # noqa: BLE001 - onnxruntime's own errors
+        raise RacelogError(f"onnx:{path}: not a readable ONNX model ({first_line(exc)})") from None
+    inputs = session.get_inputs()
+    if len(inputs) != 1 or (inputs[0].shape and inputs[0].shape[-1] not in (N_FEATURES, None)):
+        shapes = [i.shape for i in inputs]
+        raise RacelogError(f"onnx:{path}: expects inputs {shapes}, not one (N, {N_FEATURES})")
+    feed = inputs[0].name
+
+    def act(features, states, t):
+        out = session.run(None, {feed: np.asarray(features, dtype=np.float32)})[0]
+        return out.argmax(axis=1) if out.ndim == 2 else out.reshape(-1)
+
+    return Agent(name, checked(name, act))
+
+
+def sb3_agent(path: Path, name: str, trust: bool) -> Agent:
+    """A Stable-Baselines3 model file (``.zip``): its policy, rebuilt from the file's
+    policy class and weights. SB3 unpickles parts of the file to read it, which can run
+    any code the file holds: only with ``trust``."""
+    if not path.is_file():
+        raise RacelogError(f"unknown agent 'sb3:{path}': no such file")
+    if not trust:
+        raise RacelogError(
+            f"sb3:{path}: loading an SB3 model unpickles it, which can run code it holds; "
+            "pass --trust (trust=True) if you trust the file (the run records it)"
+        )
+    try:
+        from stable_baselines3.common.save_util import load_from_zip_file
+    except ImportError:
+        raise RacelogError(
+            "sb3 agents need Stable-Baselines3: pip install 'racelog[sb3]'"
+        ) from None
+    try:
+        data, params, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
+        policy = data["policy_class"](
+            data["observation_space"],
+            data["action_space"],
+            lambda _: 0.0,  # the learning rate schedule: unused when acting
+            **(data.get("policy_kwargs") or {}),
+        )
+        policy.load_state_dict(params["policy"])
+    except Exception as exc:  # noqa: BLE001 - SB3's and zipfile's own errors
+        raise RacelogError(f"sb3:{path}: not a readable SB3 model ({first_line(exc)})") from None
+    policy.set_training_mode(False)
+    return Agent(name, checked(name, _sb3_policy(policy)))
+
+
+def export_onnx(agent_path: str | Path, out: str | Path) -> Path:
+    """Write a saved racelog network agent (``NAME.pt``) as an ONNX model from the raw
+    features (N, 15) float32 to its 9 action values, the input scale inside the graph
+    (needs the ``onnx`` package); ``onnx:OUT`` then evaluates it."""
+    try:
+        import onnx
+        from onnx import TensorProto, helper, numpy_helper
+    except ImportError:
+        raise RacelogError("exporting to ONNX needs onnx: pip install onnx") from None
+    from racelog.agents.saved import load_agent
+
+    saved = load_agent(Path(agent_path).with_suffix(""))
+    mlp = getattr(saved, "mlp", None)
+    if mlp is None:
+        raise RacelogError(f"{agent_path}: a linear agent; only network agents export to ONNX")
+    inits = [numpy_helper.from_array(np.array([mlp.input_scale], dtype=np.float32), "scale")]
+    nodes = [helper.make_node("Div", ["features", "scale"], ["h0"])]
+    last = len(mlp.weights) - 1
+    for i, (w, b) in enumerate(zip(mlp.weights, mlp.biases, strict=True)):
+        inits += [numpy_helper.from_array(w, f"w{i}"), numpy_helper.from_array(b, f"b{i}")]
+        out_name = "values" if i == last else f"z{i}"
+        nodes.append(helper.make_node("Gemm", [f"h{i}", f"w{i}", f"b{i}"], [out_name], transB=1))
+        if i < last:
+            nodes.append(helper.make_node("Relu", [out_name], [f"h{i + 1}"]))
+    graph = helper.make_graph(
+        nodes,
+        f"racelog-{saved.name}",
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", N_FEATURES])],
+        [helper.make_tensor_value_info("values", TensorProto.FLOAT, ["n", 9])],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(out))
+    return out
