@@ -75,16 +75,16 @@ def save_agent(path_stem: Path, network, track: Track, **meta: Any) -> Path:
     """Write NAME.pt and NAME.json of a ``QNetwork``; returns the .pt path."""
     import torch
 
-    from racelog.agents.networks import HIDDEN
-
     path_stem.parent.mkdir(parents=True, exist_ok=True)
     pt, js = path_stem.with_suffix(".pt"), path_stem.with_suffix(".json")
-    torch.save({k: v.detach().clone() for k, v in network.state_dict().items()}, pt)
+    state = {k: v.detach().clone() for k, v in network.state_dict().items()}
+    torch.save(state, pt)
+    hidden = [len(v) for k, v in state.items() if k.endswith(".bias")][:-1]  # the network's own
     info = {
         "format": "racelog-agent-1",
         "kind": "mlp",
         "features": list(FEATURE_NAMES),
-        "layers": [N_FEATURES, *HIDDEN, len(ACTIONS)],
+        "layers": [N_FEATURES, *hidden, len(ACTIONS)],
         "input_scale": float(network.input_scale),
         "map": {"name": track.name, "sha256": track.sha256},
         **meta,
