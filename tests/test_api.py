@@ -123,10 +123,10 @@ def test_no_import_circle_at_module_or_function_level():
     assert circle is None, " -> ".join(circle)
 
 
-def _guide_example() -> str:
-    """The Python API example the README links to (docs/guide.md#python-api)."""
+def _guide_example(section: str = "Python API") -> str:
+    """The first Python example of a section of docs/guide.md (the README links to it)."""
     text = (REPO / "docs" / "guide.md").read_text()
-    section = text[text.index("## Python API") :]
+    section = text[text.index(f"## {section}") :]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
@@ -189,3 +189,23 @@ def test_api_results_are_data(tmp_path):
     assert len(shown.paths) == 2 and all(p.suffix == ".rrd" for p in shown.paths)
     with pytest.raises(racelog.errors.RacelogError, match="no run 'nope'"):
         racelog.open_run("nope", root=tmp_path)
+
+
+@pytest.mark.slow
+def test_the_guide_own_agent_example_runs_as_written(tmp_path):
+    p = subprocess.run(
+        [sys.executable, "-c", _guide_example("Your own agent")],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stderr
+    rates = {}
+    for line in p.stdout.splitlines():
+        parts = line.split()
+        if len(parts) == 6 and parts[1] in ("NS-ZV-D", "RS-RV-N"):
+            rates[parts[0], parts[1]] = float(parts[3])
+    assert rates["idle", "NS-ZV-D"] == 0.0
+    assert rates["best", "RS-RV-N"] == rates["pt", "RS-RV-N"]
+    assert rates["best", "NS-ZV-D"] == rates["pt", "NS-ZV-D"]
