@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 
 import racelog
-from racelog.agents.external import export_onnx
 from racelog.agents.greedy import LinearPolicy
-from racelog.agents.saved import save_agent, save_linear
+from racelog.agents.saved import export_onnx, save_agent, save_linear
 from racelog.errors import RacelogError
 from racelog.model.features import N_FEATURES
 from racelog.model.track import load_map

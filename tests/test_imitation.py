@@ -116,3 +116,19 @@ def test_a_linear_learner_needs_two_actions_and_more_rows_than_actions(kind, act
     more = np.array([1, 4, 1, 4, 7])
     policy = train_linear(kind, np.random.default_rng(0).normal(size=(5, 15)), more, seed=0)
     assert list(policy.classes) == [1, 4, 7]
+
+
+@pytest.mark.parametrize(
+    ("learner", "flag"),
+    [("lr", "--epochs"), ("lda", "--iterations"), ("mlp", "--dagger-states")],
+)
+def test_a_flag_the_learner_has_no_use_for_is_refused_in_one_line(tmp_path, cli, learner, flag):
+    root = tmp_path / "R"
+    p = cli("record", learner, "--dataset", "RS-RV", flag, "3", "--map", "barto-small",
+            "--root", root)  # fmt: skip
+    assert p.returncode == 2
+    users = "mlp and dagger" if flag == "--epochs" else "dagger"
+    assert (
+        p.stderr.strip() == f"racelog: error: {learner} has no {flag} (it is an option of {users})"
+    )
+    assert not root.exists() or not any(root.iterdir())

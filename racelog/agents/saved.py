@@ -272,3 +272,41 @@ def resolve_agent(
             f"agent {spec!r} was trained on map {trained_on.get('name')!r}, not {track.name!r}"
         )
     return Agent(label, saved.policy(track))
+
+
+def export_onnx(agent_path: str | Path, out: str | Path) -> Path:
+    """Write a saved racelog network agent (``NAME.pt``) as an ONNX model from the raw
+    features (N, 15) float32 to its 9 action values, the input scale inside the graph
+    (needs the ``onnx`` package); ``onnx:OUT`` then evaluates it."""
+    try:
+        import onnx
+        from onnx import TensorProto, helper, numpy_helper
+    except ImportError:
+        raise RacelogError("exporting to ONNX needs onnx: pip install onnx") from None
+    saved = load_agent(Path(agent_path).with_suffix(""))
+    mlp = getattr(saved, "mlp", None)
+    if mlp is None:
+        raise RacelogError(f"{agent_path}: a linear agent; only network agents export to ONNX")
+    inits = [numpy_helper.from_array(np.array([mlp.input_scale], dtype=np.float32), "scale")]
+    nodes = [helper.make_node("Div", ["features", "scale"], ["h0"])]
+    last = len(mlp.weights) - 1
+    for i, (w, b) in enumerate(zip(mlp.weights, mlp.biases, strict=True)):
+        inits += [numpy_helper.from_array(w, f"w{i}"), numpy_helper.from_array(b, f"b{i}")]
+        out_name = "values" if i == last else f"z{i}"
+        nodes.append(helper.make_node("Gemm", [f"h{i}", f"w{i}", f"b{i}"], [out_name], transB=1))
+        if i < last:
+            nodes.append(helper.make_node("Relu", [out_name], [f"h{i + 1}"]))
+    graph = helper.make_graph(
+        nodes,
+        f"racelog-{saved.name}",
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", N_FEATURES])],
+        [helper.make_tensor_value_info("values", TensorProto.FLOAT, ["n", 9])],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(out))
+    return out

@@ -643,6 +643,27 @@ def _dataset(
     return datasets.load(path, track)
 
 
+# The options of record_imitation each learner uses; a value given to another is refused.
+LEARNER_OPTIONS = {
+    "lr": (),
+    "lda": (),
+    "mlp": ("epochs",),
+    "dagger": ("epochs", "iterations", "dagger_states"),
+}
+
+
+def _refuse_others(learner: str, **given: int | None) -> None:
+    """One line for an option the learner has no use for (it would be recorded, and do
+    nothing)."""
+    for option, value in given.items():
+        if value is not None and option not in LEARNER_OPTIONS[learner]:
+            users = [k for k, v in LEARNER_OPTIONS.items() if option in v]
+            flag = "--" + option.replace("_", "-")
+            raise RacelogError(
+                f"{learner} has no {flag} (it is an option of {' and '.join(users)})"
+            )
+
+
 def _sampled_otherwise(path: Path, recipe: datasets.Recipe) -> bool:
     """A data set file under the recipe's default name that was sampled another way (one
     written before the reachable sampling existed): made anew rather than reused."""
@@ -700,6 +721,7 @@ def record_imitation(
     torch.set_num_threads(1)
     if learner not in IMITATION_LEARNERS:
         raise RacelogError(f"unknown learner {learner!r}: use {', '.join(IMITATION_LEARNERS)}")
+    _refuse_others(learner, epochs=epochs, iterations=iterations, dagger_states=dagger_states)
     own = {"lr": "linear", "lda": "linear", "mlp": "bc", "dagger": "dagger"}[learner]
     kinds = {"bc": BCConfig, "dagger": DAggerConfig, "linear": LinearConfig, "eval": EvalOptions}
     sections_of = {own: kinds[own]} | {k: v for k, v in kinds.items() if k != own}

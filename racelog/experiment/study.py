@@ -30,6 +30,7 @@ from racelog import configs
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.errors import RacelogError
 from racelog.experiment import selection
+from racelog.experiment.protocols import LEARNER_OPTIONS
 from racelog.learners.datasets import RECIPES, default_path
 from racelog.model.track import Track, load_map
 from racelog.store.queries import format_table, run_query
@@ -214,12 +215,15 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
             data = str(
                 default_path(Path(root), track, recipe, b.dataset_size, cfg.seed, velocities)
             )
-            kwargs = {
-                "learner": learner,
-                "dataset": data,
+            budget = {
                 "epochs": b.epochs,
                 "iterations": b.dagger_iterations,
                 "dagger_states": b.dagger_states,
+            }
+            kwargs = {
+                "learner": learner,
+                "dataset": data,
+                **{k: v for k, v in budget.items() if k in LEARNER_OPTIONS[learner]},
                 "val_episodes": b.val_episodes,
                 "eval_episodes": 0,
                 "name": run_id,
