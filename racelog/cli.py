@@ -902,7 +902,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.argv = given
     terminate_like_interrupt()  # SIGTERM closes a run as Ctrl-C does
     code = _run(args)
-    if argv is None and args.command == "replay":  # the command line's own process
+    # The command line's own process: a replay's workers, or a query DuckDB is still
+    # winding down after Ctrl-C or SIGTERM, need no interpreter teardown.
+    if argv is None and (args.command == "replay" or code in (130, 143)):
         _exit_now(code)
     return code
 
@@ -930,8 +932,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _exit_now(code: int) -> None:
-    """End a replay's process once its files are written and closed: tearing down rerun's
-    modules at a normal interpreter exit costs about 0.1 s."""
+    """End the command line's process now that its files are written and closed: tearing
+    down rerun's modules at a normal interpreter exit costs about 0.1 s, and a DuckDB
+    query still winding down would abort it."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

@@ -15,13 +15,35 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised where Ctrl-C would be: the same clean-up, exit code 143."""
 
 
+# After the first SIGTERM a process has this long to close its run and exit; then (or at
+# a second SIGTERM) it exits at once, so a Terminated that some library code catches
+# and drops can never leave it running. A killed run's writer process completes it.
+GRACE_SECONDS = 10.0
+_terminating = threading.Event()
+
+
 def _raise_terminated(signum, frame) -> None:
+    if _terminating.is_set():
+        _exit_terminated()
+    _terminating.set()
+    timer = threading.Timer(GRACE_SECONDS, _exit_terminated)
+    timer.daemon = True
+    timer.start()
     raise Terminated
 
 
+def _exit_terminated() -> None:
+    try:
+        sys.stderr.write("racelog: terminated\n")
+        sys.stderr.flush()
+    finally:
+        os._exit(143)
+
+
 def terminate_like_interrupt() -> None:
-    """From now on SIGTERM raises Terminated in the main thread (SIGINT's path); a call
-    from another thread changes nothing (only the main thread handles signals)."""
+    """From now on SIGTERM raises Terminated in the main thread (SIGINT's path), and the
+    process exits GRACE_SECONDS later at the latest; a call from another thread changes
+    nothing (only the main thread handles signals)."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_terminated)
 

@@ -227,7 +227,10 @@ def test_record_dqn_end_to_end_then_eval_saved_agent(tmp_path, cli):
         (["record", "dqn", "--map", "nowhere"], "nowhere: no such map"),
         (["eval", "--agent", "nobody"], "unknown agent 'nobody'"),
         (["eval", "--agent", "expert", "--settings", "NS-ZV-Q"], "unknown setting 'NS-ZV-Q'"),
-        (["eval", "--agent", "expert", "--episodes", "0"], "episodes must be positive"),
+        (
+            ["eval", "--agent", "expert", "--episodes", "0", "--no-exact"],
+            "episodes must be positive",
+        ),
         (["eval", "--agent", "expert", "--noise", "2"], "noise must be in [0, 1), got 2.0"),
         (["record", "dqn", "--noise", "-0.1"], "noise must be in [0, 1), got -0.1"),
         (["eval", "--agent", "expert", "--speed-bound", "1000"], "speed bound must be in [1, 33]"),

@@ -4,7 +4,9 @@
 test_study, test_recording, test_runs, test_queries.)"""
 
 import json
+import signal
 import subprocess
+import sys
 import threading
 import time
 
@@ -141,3 +143,32 @@ def test_a_full_disk_under_a_data_set_or_replays_is_one_line_naming_the_file(
     p = cli("replay", "src", "--root", tmp_path, "--limit", "200", "--out", out)
     _one_line_error(p, "cannot write the replay", str(out), "No space left on device")
     assert not [f for f in out.iterdir() if f.name.startswith(".")]  # no temporary left
+
+
+def test_a_terminated_that_code_swallows_still_ends_the_process(tmp_path):
+    """SIGTERM raises Terminated; code that catches and drops it (a library's catch-all)
+    cannot keep the process running: it exits 143 once the grace period is over, and at
+    once on a second SIGTERM."""
+    program = (
+        "import sys, time, racelog.signals as s\n"
+        "s.GRACE_SECONDS = float(sys.argv[1])\n"
+        "s.terminate_like_interrupt()\n"
+        "print('ready', flush=True)\n"
+        "while True:\n"
+        "    try:\n"
+        "        time.sleep(0.01)\n"
+        "    except BaseException:\n"
+        "        pass\n"
+    )
+    for second, grace in ((False, "0.5"), (True, "3600")):  # a second signal: no waiting
+        proc = subprocess.Popen(
+            [sys.executable, "-c", program, grace], stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        if second:
+            time.sleep(0.05)
+            proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 143
+        assert proc.stderr.read().strip().splitlines()[-1] == "racelog: terminated"

@@ -8,9 +8,12 @@ racelog's own (replays, studies, reports) and may take ``$name`` parameters or a
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import sys
+import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -225,7 +228,9 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
     while True:
         con = connect(root, runs, variables, unsafe, skip)
         try:
-            return fetch(con.sql(sql, params=params) if params else con.sql(sql))
+            return interruptible(
+                con, lambda c: fetch(c.sql(sql, params=params) if params else c.sql(sql))
+            )
         except duckdb.Error as exc:
             try:
                 if skip is None:
@@ -234,7 +239,34 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
             except duckdb.Error:
                 raise RacelogError(f"query failed: {first_line(exc)}") from None
         finally:
-            con.close()
+            with contextlib.suppress(duckdb.Error):  # busy: an interrupted query winds down
+                con.close()
+
+
+def interruptible(con: duckdb.DuckDBPyConnection, work: Callable[[Any], Any]) -> Any:
+    """``work(con)`` in a thread while this one waits: Ctrl-C and SIGTERM (whose
+    Python handlers run only in the main thread, between bytecodes, never inside DuckDB's
+    C++) interrupt the query at once instead of after it."""
+    done: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            done["value"] = work(con)
+        except BaseException as exc:  # noqa: BLE001 - handed to the waiting thread
+            done["error"] = exc
+
+    thread = threading.Thread(target=run, name="racelog-query", daemon=True)
+    thread.start()
+    try:
+        while thread.is_alive():
+            thread.join(0.05)
+    except BaseException:
+        con.interrupt()
+        thread.join(1.0)  # DuckDB checks for the interrupt between chunks of work
+        raise
+    if "error" in done:
+        raise done["error"]
+    return done["value"]
 
 
 def run_query(
