@@ -916,11 +916,11 @@ def _run(args: argparse.Namespace) -> int:
     except RacelogError as exc:
         print(f"racelog: error: {exc}", file=sys.stderr)
         return 2
-    except Terminated:
-        print("racelog: terminated", file=sys.stderr)
+    except Terminated as exc:
+        print("racelog: terminated" + _next_step(exc), file=sys.stderr)
         return 143
-    except KeyboardInterrupt:
-        print("racelog: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print("racelog: interrupted" + _next_step(exc), file=sys.stderr)
         return 130
     except BrokenPipeError:  # the reader went away (racelog runs | head): not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -929,6 +929,12 @@ def _run(args: argparse.Namespace) -> int:
         where = f": {exc.filename}" if exc.filename else ""
         print(f"racelog: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 1
+
+
+def _next_step(exc: BaseException) -> str:
+    """'; continue with: ...' where the interrupted command left a note how to go on."""
+    notes = getattr(exc, "__notes__", None)
+    return f"; {notes[-1]}" if notes else ""
 
 
 def _exit_now(code: int) -> None:

@@ -545,22 +545,45 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path,
     assert missing.returncode == 2 and "no run 'nope'" in missing.stderr
 
 
-def test_a_run_cut_before_its_first_checkpoint_says_so(tmp_path, cli):
+def test_a_run_cut_before_its_first_checkpoint_resumes_from_the_start(tmp_path, cli):
+    """Ctrl-C before the first checkpoint: the message names the command that continues
+    it, and --resume records it again from the start under its name, to the rows and
+    agents of an uncut run."""
     root = tmp_path / "rec"
-    args = ["record", "dqn", "--map", "barto-small", "--episodes", "20000", "--root", root]
+    args = [
+        "record", "dqn", "--map", "barto-small", "--mode", "RS-N", "--episodes", "2000",
+        "--eval-episodes", "20", "--settings", "NS-ZV-N", "--root", root, "--seed", "3",
+    ]  # fmt: skip
+    assert cli(*args, "--name", "whole").returncode == 0
     proc = subprocess.Popen(
         [*RACELOG, *map(str, args), "--name", "early"],
-        stderr=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
         preexec_fn=interruptible,
     )
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120
     while not list((root / "early" / "steps").glob("part-000001.parquet")):
-        assert time.monotonic() < deadline
+        assert time.monotonic() < deadline and proc.poll() is None
         time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130
+    last = proc.stderr.read().strip().splitlines()[-1]
+    assert (
+        last
+        == f"racelog: interrupted; continue with: racelog record dqn --resume early --root {root}"
+    )
+    assert not (root / "early" / "checkpoints").exists() or not list(
+        (root / "early" / "checkpoints").glob("*.npz")
+    )
     res = cli("record", "dqn", "--resume", "early", "--root", root)
-    assert res.returncode == 2 and "has no checkpoint" in res.stderr
+    assert res.returncode == 0, res.stderr
+    assert "resumed run early from the start (no checkpoint)" in res.stdout
+    for agent in ("best.pt", "final.pt"):
+        whole = (root / "whole" / "agents" / agent).read_bytes()
+        assert whole == (root / "early" / "agents" / agent).read_bytes(), agent
+    for table in ("episodes", "steps"):
+        assert _rows(root, "early", table) == _rows(root, "whole", table), table
+    assert _mcap_episodes(root, "early") == _mcap_episodes(root, "whole")
 
 
 def test_sigterm_closes_the_run_like_ctrl_c(tmp_path):
@@ -577,7 +600,10 @@ def test_sigterm_closes_the_run_like_ctrl_c(tmp_path):
         time.sleep(0.02)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 143
-    assert proc.stderr.read().strip().splitlines()[-1] == "racelog: terminated"
+    last = proc.stderr.read().strip().splitlines()[-1]
+    assert (
+        last == f"racelog: terminated; continue with: racelog record dqn --resume t --root {root}"
+    )
     manifest = json.loads((root / "t" / "run.json").read_text())
     assert manifest["status"] == "interrupted" and manifest["finished_at"]
     counted = run_query("SELECT count(*) FROM steps", root)[1][0][0]

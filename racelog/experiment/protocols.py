@@ -422,8 +422,18 @@ def record_dqn(
     _check_live(live)
     with Recorder(root, "dqn", run_config, cfg.seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
-        with _live(rec, track, live):
+        with _live(rec, track, live), _resumable(rec):
             return _train_dqn(rec, track, cfg, eval_cfg, opts.episodes, replays, progress)
+
+
+@contextlib.contextmanager
+def _resumable(rec: Recorder):
+    """Ctrl-C or SIGTERM during a DQN run: the message says how to continue it."""
+    try:
+        yield
+    except KeyboardInterrupt as exc:
+        exc.add_note(f"continue with: racelog record dqn --resume {rec.run_id} --root {rec.root}")
+        raise
 
 
 def _check_live(live: bool | str) -> None:
@@ -474,13 +484,8 @@ def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
     else:
         raise RacelogError(f"run {run_id}: its writer process (pid {writer}) is still writing")
     found = checkpoints.latest(path / checkpoints.FOLDER)
-    if found is None:
-        every = manifest["config"]["dqn"].get("checkpoint_every")
-        raise RacelogError(
-            f"run {run_id} has no checkpoint (one is written every {every} episodes); "
-            "record it again"
-        )
-    meta, arrays = checkpoints.read(found)
+    # cut before its first checkpoint: recorded again from the start, under its name
+    meta, arrays = checkpoints.read(found) if found is not None else (None, None)
     config = manifest["config"]
     cfg = DQNConfig(**config["dqn"])
     track = run_track(manifest)
@@ -494,10 +499,13 @@ def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
         cfg.noise_prob,
         zero=True,
     )
-    recorded = meta["recorder"]
-    with Recorder.resume(
-        root, run_id, recorded["parts"], recorded["counts"], recorded.get("messages", 0)
-    ) as rec:
+    recorded = meta["recorder"] if meta else {"parts": 0, "counts": {}, "messages": 0}
+    with (
+        Recorder.resume(
+            root, run_id, recorded["parts"], recorded["counts"], recorded.get("messages", 0)
+        ) as rec,
+        _resumable(rec),
+    ):
         result = _train_dqn(
             rec,
             track,
@@ -506,9 +514,10 @@ def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
             opts["episodes"],
             int(config.get("replays", 0)),
             progress,
-            checkpoint=(meta, arrays),
+            checkpoint=(meta, arrays) if meta else None,
         )
-    result.notes.insert(0, f"resumed run {run_id} from its checkpoint at episode {meta['done']:,}")
+    where = f"its checkpoint at episode {meta['done']:,}" if meta else "the start (no checkpoint)"
+    result.notes.insert(0, f"resumed run {run_id} from {where}")
     return result
 
 

@@ -516,11 +516,14 @@ def run_jobs(
                 if progress:
                     progress(job.name, state[job.name])
             study.save()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         for job in running.values():
             state[job.name]["status"] = "interrupted"
         study.manifest["status"] = "interrupted"
         study.save()
+        folder = "" if study.folder == "studies" else " (a sweep: run it again)"
+        exc.add_note(f"continue with: racelog study --resume {study.study_id} --root {study.root}"
+                     if not folder else f"the sweep {study.study_id} stopped{folder}")  # fmt: skip
         raise
     return failed
 
