@@ -261,3 +261,50 @@ def test_eval_exact_without_episodes(tmp_path, cli):
     q = cli("eval", "--agent", "expert", "--map", "barto-small", "--episodes", "0", "--no-exact",
             "--root", root)  # fmt: skip
     assert q.returncode != 0 and "episodes" in q.stderr and "Traceback" not in q.stderr
+
+
+# --- training curves -------------------------------------------------------------------
+
+
+def test_the_exact_curve_records_the_networks_exact_goal_probability(tmp_path):
+    torch = pytest.importorskip("torch")
+    from racelog.agents.networks import QNetwork
+    from racelog.agents.saved import resolve_agent, save_agent
+    from racelog.learners.exact_curve import ExactCurve
+    from racelog.store.recorder import Recorder
+
+    track = load_map("barto-small")
+    torch.manual_seed(1)  # a random network that reaches the goal from a few starts
+    net = QNetwork(10.0)
+    cfg = _cfg(["RS-ZV-N", "RS-RV-D"], speed_bound=5)
+    with Recorder(tmp_path, "dqn", {}, 0, track, name="r") as rec:
+        values = ExactCurve(track, rec, 1000, cfg).record(net, 1000)
+    save_agent(tmp_path / "agents" / "net", net, track)
+    saved = resolve_agent(str(tmp_path / "agents" / "net.pt"), track, tmp_path, 5, 0.1, 0)
+    rows = exact.evaluate_exact(track, [saved], cfg)
+    for setting in ("RS-ZV-N", "RS-RV-D"):
+        assert values[f"exact_goal_{setting}"] == _mean(rows["net", setting])["p_goal"]
+    assert min(values.values()) > 0
+    from racelog.store.queries import run_query
+
+    _, got = run_query("SELECT metric, index, value FROM metrics ORDER BY metric", tmp_path)
+    assert got == [
+        (f"exact_goal_{s}", 1000, values[f"exact_goal_{s}"]) for s in ("RS-RV-D", "RS-ZV-N")
+    ]
+
+
+def test_a_dqn_run_records_its_exact_curve_at_every_checkpoint(tmp_path, cli):
+    root = tmp_path / "R"
+    p = cli("record", "dqn", "--map", "barto-small", "--episodes", "2000", "--eval-episodes",
+            "0", "--set", "checkpoint_every=500", "--root", root, "--name", "c")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    from racelog.store.queries import run_query
+
+    _, got = run_query(
+        "SELECT metric, list(index ORDER BY index) FROM metrics WHERE metric LIKE 'exact%' "
+        "GROUP BY metric ORDER BY metric",
+        root,
+    )
+    assert [m for m, _ in got] == ["exact_goal_NS-ZV-N", "exact_goal_RS-ZV-N"]
+    for _, episodes in got:  # at the first finished episode from each multiple of 500 on
+        assert [e // 500 for e in episodes] == [1, 2, 3, 4] and episodes[-1] == 2000

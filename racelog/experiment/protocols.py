@@ -534,10 +534,16 @@ def _train_dqn(
     """Train (or continue from ``checkpoint``) into ``rec``, save the agents, evaluate."""
     from racelog.learners.checkpoints import FOLDER, Checkpoints
     from racelog.learners.dqn import DQNTrainer
+    from racelog.learners.exact_curve import CURVE_SETTINGS, ExactCurve, curve_config
 
     trainer = DQNTrainer(track, cfg)
     loop = None if checkpoint is None else trainer.restore(*checkpoint)
-    saver = Checkpoints(rec.path / FOLDER, cfg.checkpoint_every, rec, loop.done if loop else 0)
+    done = loop.done if loop else 0
+    saver = Checkpoints(rec.path / FOLDER, cfg.checkpoint_every, rec, done)
+    exact = curve_config(CURVE_SETTINGS, eval_cfg.max_steps, cfg.speed_bound, cfg.noise_prob)
+    # recorded before the checkpoint of the same episode, so a resume keeps it
+    curve = ExactCurve(track, rec, cfg.checkpoint_every if eval_cfg.exact else 0, exact,
+                       first_after=done)  # fmt: skip
     with _bar(cfg.episodes, f"dqn {cfg.mode}", "ep", progress) as bar:
         bar.update(loop.done if loop else 0)
 
@@ -550,7 +556,7 @@ def _train_dqn(
                 refresh=False,
             )
 
-        trained = trainer.train(rec, report, callbacks=[saver], loop=loop)
+        trained = trainer.train(rec, report, callbacks=[curve, saver], loop=loop)
     for agent_name, net in (("best", trained.best), ("final", trained.final)):
         save_agent(
             rec.path / "agents" / agent_name,
