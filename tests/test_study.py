@@ -475,10 +475,11 @@ def _start_study(root: Path, name: str) -> tuple[subprocess.Popen, Path]:
     """A smoke study in the background, returned once a job is recording a run."""
     cmd = [sys.executable, "-m", "racelog", "study", "--scale", "smoke", "--map"]
     cmd += ["barto-small", "--root", str(root), "--name", name, "--jobs", "2"]
+    root.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen(
         cmd,
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stderr=open(root / f"{name}.stderr", "w"),  # noqa: SIM115 - the child holds it
         start_new_session=True,
         preexec_fn=interruptible,  # a shell that started the tests in the background ignores SIGINT
     )
@@ -540,6 +541,9 @@ def test_sigint_or_sigterm_to_the_study_stops_it_within_seconds(tmp_path, sig, c
     study = json.loads(manifest.read_text())
     assert study["status"] == "interrupted"
     assert _runs_still_running(tmp_path) == []
+    lines = (tmp_path / "s.stderr").read_text().splitlines()
+    word = "terminated" if code == 143 else "interrupted"
+    assert f"racelog: {word}; continue with: racelog study --resume s --root {tmp_path}" in lines
 
 
 # --- several seeds ------------------------------------------------------------------------

@@ -521,9 +521,10 @@ def run_jobs(
             state[job.name]["status"] = "interrupted"
         study.manifest["status"] = "interrupted"
         study.save()
-        folder = "" if study.folder == "studies" else " (a sweep: run it again)"
-        exc.add_note(f"continue with: racelog study --resume {study.study_id} --root {study.root}"
-                     if not folder else f"the sweep {study.study_id} stopped{folder}")  # fmt: skip
+        command = "sweep" if study.file.name == "sweep.json" else "study"
+        exc.add_note(
+            f"continue with: racelog {command} --resume {study.study_id} --root {study.root}"
+        )
         raise
     return failed
 
