@@ -26,6 +26,18 @@ from racelog.store.schema import TABLES
 
 # The views over a run's tables; episodes listed before steps (see ``_views_without``).
 VIEW_TABLES = ("episodes", "steps", "metrics", "exact")
+ALL_VIEWS = frozenset(("runs", *VIEW_TABLES))
+
+
+def views_of(sql: str) -> set[str] | None:
+    """The racelog views one SQL statement reads (DuckDB's own parser); None where it
+    cannot tell (several statements, say): then every view is built."""
+    try:
+        names = duckdb.connect().get_table_names(sql)
+    except duckdb.Error:
+        return None
+    return {n.rsplit(".", 1)[-1] for n in names} & ALL_VIEWS
+
 
 _NAME = re.compile(r"[A-Za-z0-9_]+")
 
@@ -54,9 +66,11 @@ def connect(
     variables: dict[str, Any] | None = None,
     unsafe: bool = False,
     skip: list[str] | None = None,
+    views: set[str] | None = None,
 ) -> duckdb.DuckDBPyConnection:
-    """A DuckDB connection with the views runs, episodes, steps, metrics over ``root``;
-    ``variables`` become DuckDB variables ``racelog_NAME`` (``getvariable`` in queries).
+    """A DuckDB connection with the views runs, episodes, steps, metrics, exact over
+    ``root`` (``views``: only those; a root of many runs lists only the files a query
+    reads); ``variables`` become DuckDB variables ``racelog_NAME`` (``getvariable``).
 
     The connection reaches no file outside the root: external access is off except for
     the root, extensions are neither installed nor loaded, and the configuration is
@@ -84,23 +98,20 @@ def connect(
         con.execute("SET VARIABLE racelog_runs = ?", [[str(base / r) for r in runs]])
         for name, value in (variables or {}).items():
             con.execute(f"SET VARIABLE racelog_{_checked(name)} = ?", [value])
-        _views(con, base, runs, skip)
+        _views(con, base, runs, skip, ALL_VIEWS if views is None else views)
     except duckdb.Error as exc:
         con.close()
         raise RacelogError(f"cannot read the runs under {root}: {first_line(exc)}") from None
     return con
 
 
-def _views(con, base: Path, runs: list[str], skip: list[str] | None) -> None:
-    """The views runs, episodes, steps, metrics over the files on disk now (a snapshot:
-    see ``_views_without``). With ``skip`` (a list) an unreadable Parquet part is added
-    to it with one warning line and left out, instead of failing."""
-    while True:
+def _views(con, base: Path, runs: list[str], skip: list[str] | None, views) -> None:
+    """The ``views`` (of runs, episodes, steps, metrics, exact) over the files on disk now
+    (a snapshot: see ``_views_without``). With ``skip`` (a list) an unreadable Parquet
+    part is added to it with one warning line and left out, instead of failing."""
+    while True:  # an unreadable part shows when a query reads it (``_fetch`` skips it)
         try:
-            _views_without(con, base, runs, set(skip or ()))
-            if skip is not None:  # bind every view now: an unreadable footer shows here
-                for table in VIEW_TABLES:
-                    con.execute(f"SELECT * FROM {table} LIMIT 0")
+            _views_without(con, base, runs, set(skip or ()), views)
             return
         except duckdb.Error as exc:
             if skip is None:
@@ -121,16 +132,19 @@ def _listed(paths: list[str]) -> str:
     return "[" + ", ".join("'" + p.replace("'", "''") + "'" for p in paths) + "]"
 
 
-def _views_without(con, base: Path, runs: list[str], skip: set[str]) -> None:
+def _views_without(con, base: Path, runs: list[str], skip: set[str], views) -> None:
     """The views over the files listed now, without the skipped parts. Episodes are
     listed before steps: a writer commits a part's steps before its episodes, so every
     episode row in view has its steps in view, however the queries run meanwhile."""
-    manifests = [str(base / r / "run.json") for r in runs]
-    con.execute(
-        f"CREATE OR REPLACE VIEW runs AS SELECT * FROM read_json({_listed(manifests)}, "
-        "union_by_name = true, format = 'auto')"
-    )
+    if "runs" in views:
+        manifests = [str(base / r / "run.json") for r in runs]
+        con.execute(
+            f"CREATE OR REPLACE VIEW runs AS SELECT * FROM read_json({_listed(manifests)}, "
+            "union_by_name = true, format = 'auto')"
+        )
     for table in VIEW_TABLES:
+        if table not in views:
+            continue
         files = [str(p) for r in runs for p in sorted((base / r / table).glob("part-*.parquet"))]
         files = [f for f in files if f not in skip]
         if not files:  # runs recorded before the table existed: an empty view of its columns
@@ -226,7 +240,7 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
         check_read_only(sql)
     skip: list[str] | None = None if runs else []  # named runs: an unreadable part fails
     while True:
-        con = connect(root, runs, variables, unsafe, skip)
+        con = connect(root, runs, variables, unsafe, skip, views_of(sql))
         try:
             return interruptible(
                 con, lambda c: fetch(c.sql(sql, params=params) if params else c.sql(sql))
