@@ -29,11 +29,11 @@ VIEW_TABLES = ("episodes", "steps", "metrics", "exact")
 ALL_VIEWS = frozenset(("runs", *VIEW_TABLES))
 
 
-def views_of(sql: str) -> set[str] | None:
-    """The racelog views one SQL statement reads (DuckDB's own parser); None where it
-    cannot tell (several statements, say): then every view is built."""
+def views_of(con: duckdb.DuckDBPyConnection, sql: str) -> set[str] | None:
+    """The racelog views one SQL statement reads (DuckDB's own parser, on ``con``); None
+    where it cannot tell (several statements, say): then every view is built."""
     try:
-        names = duckdb.connect().get_table_names(sql)
+        names = con.get_table_names(sql)
     except duckdb.Error:
         return None
     return {n.rsplit(".", 1)[-1] for n in names} & ALL_VIEWS
@@ -66,11 +66,11 @@ def connect(
     variables: dict[str, Any] | None = None,
     unsafe: bool = False,
     skip: list[str] | None = None,
-    views: set[str] | None = None,
+    sql: str | None = None,
 ) -> duckdb.DuckDBPyConnection:
     """A DuckDB connection with the views runs, episodes, steps, metrics, exact over
-    ``root`` (``views``: only those; a root of many runs lists only the files a query
-    reads); ``variables`` become DuckDB variables ``racelog_NAME`` (``getvariable``).
+    ``root`` (only those ``sql`` reads, if given: a root of many runs lists only the files
+    a query needs); ``variables`` become DuckDB variables ``racelog_NAME``.
 
     The connection reaches no file outside the root: external access is off except for
     the root, extensions are neither installed nor loaded, and the configuration is
@@ -98,6 +98,7 @@ def connect(
         con.execute("SET VARIABLE racelog_runs = ?", [[str(base / r) for r in runs]])
         for name, value in (variables or {}).items():
             con.execute(f"SET VARIABLE racelog_{_checked(name)} = ?", [value])
+        views = None if sql is None else views_of(con, sql)
         _views(con, base, runs, skip, ALL_VIEWS if views is None else views)
     except duckdb.Error as exc:
         con.close()
@@ -240,7 +241,7 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
         check_read_only(sql)
     skip: list[str] | None = None if runs else []  # named runs: an unreadable part fails
     while True:
-        con = connect(root, runs, variables, unsafe, skip, views_of(sql))
+        con = connect(root, runs, variables, unsafe, skip, sql)
         try:
             return interruptible(
                 con, lambda c: fetch(c.sql(sql, params=params) if params else c.sql(sql))
