@@ -50,6 +50,7 @@ from racelog.store.studies import find_runs
 
 __all__ = [
     "Agent",
+    "RacelogError",
     "DatasetResult",
     "ReportResult",
     "Run",

@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import json
 import os
 import sys
 from collections.abc import Sequence
@@ -394,7 +393,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     """Run a query from queries/ (or SELECT statements) over a recordings root. DuckDB
     reaches only the files under the root; an unreadable Parquet part is left out with a
     warning (or, with --run, named in the error)."""
-    from racelog.store.queries import format_table, run_query, sweep_variables
+    from racelog.store.queries import format_json, format_table, run_query, sweep_variables
 
     variables = sweep_variables(args.root, args.name, args.sweep)
     columns, rows = run_query(
@@ -405,7 +404,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         writer.writerow(columns)
         writer.writerows(rows)
     elif args.format == "json":
-        print(json.dumps([dict(zip(columns, r, strict=True)) for r in rows], default=str, indent=1))
+        print(format_json(columns, rows))
     else:
         print(format_table(columns, rows))
     return 0
@@ -880,7 +879,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("table", "csv", "json"),
         default="table",
         help="table: aligned columns, numbers rounded for reading (default); csv and json: "
-        "every value exact, json as a list of row objects",
+        "every value exact, json as a list of row objects in strict JSON (NaN and "
+        "infinities as null)",
     )
     p.add_argument(
         "--unsafe",

@@ -255,3 +255,23 @@ def test_a_connection_sees_the_files_of_its_moment(tmp_path, recorded):
     assert con.execute("SELECT count(*) FROM episodes").fetchall()[0][0] == before
     con.close()
     assert run_query("SELECT count(*) FROM episodes", tmp_path)[1][0][0] > before
+
+
+def test_json_output_is_strict_json(recorded, cli):
+    """NaN and infinities as null, decimals as numbers: a strict parser reads it."""
+    root, _, _ = recorded
+    sql = (
+        "SELECT agent, avg(steps) AS steps, 'nan'::DOUBLE AS nan, '-inf'::DOUBLE AS inf, "
+        "1.25::DECIMAL(5, 2) AS dec FROM episodes GROUP BY agent ORDER BY agent"
+    )
+    proc = cli("query", sql, "--root", root, "--format", "json")
+    assert proc.returncode == 0, proc.stderr
+
+    def refuse(name):
+        raise ValueError(f"not strict JSON: {name}")
+
+    rows = json.loads(proc.stdout, parse_constant=refuse)
+    assert [r["agent"] for r in rows] == ["expert", "optimal", "random"]
+    assert all(r["nan"] is None and r["inf"] is None and r["dec"] == 1.25 for r in rows)
+    _, expected = run_query("SELECT agent, avg(steps) FROM episodes GROUP BY 1 ORDER BY 1", root)
+    assert [r["steps"] for r in rows] == [s for _, s in expected]

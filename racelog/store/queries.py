@@ -9,6 +9,9 @@ racelog's own (replays, studies, reports) and may take ``$name`` parameters or a
 from __future__ import annotations
 
 import contextlib
+import decimal
+import json
+import math
 import os
 import re
 import sys
@@ -334,6 +337,27 @@ def query_numpy(name_or_sql: str, root, runs=None, params=None, where=None) -> d
 def query_arrow(name_or_sql: str, root, runs=None, params=None, where=None):
     """A query's result as a pyarrow Table."""
     return _fetch(name_or_sql, root, runs, params, where, lambda rel: rel.to_arrow_table())
+
+
+def format_json(columns: list[str], rows: list[tuple]) -> str:
+    """Rows as strict JSON, a list of objects: NaN and infinities become null, decimals
+    numbers, other values without a JSON type (dates, lists of them) their text."""
+
+    def value(v: Any) -> Any:
+        if isinstance(v, float):
+            return v if math.isfinite(v) else None
+        if isinstance(v, decimal.Decimal):
+            return float(v) if v.is_finite() else None
+        if isinstance(v, list | tuple):
+            return [value(x) for x in v]
+        if isinstance(v, dict):
+            return {str(k): value(x) for k, x in v.items()}
+        if v is None or isinstance(v, bool | int | str):
+            return v
+        return str(v)
+
+    objects = [{c: value(v) for c, v in zip(columns, r, strict=True)} for r in rows]
+    return json.dumps(objects, indent=1, allow_nan=False)
 
 
 def format_table(columns: list[str], rows: list[tuple]) -> str:
