@@ -275,3 +275,25 @@ def test_json_output_is_strict_json(recorded, cli):
     assert all(r["nan"] is None and r["inf"] is None and r["dec"] == 1.25 for r in rows)
     _, expected = run_query("SELECT agent, avg(steps) FROM episodes GROUP BY 1 ORDER BY 1", root)
     assert [r["steps"] for r in rows] == [s for _, s in expected]
+
+
+def test_sigterm_ends_a_long_query_at_once(recorded):
+    """DuckDB runs the query in a thread; SIGTERM interrupts it (exit 143, one line)."""
+    import signal
+    import time
+
+    from conftest import RACELOG
+
+    root, _, _ = recorded
+    sql = "SELECT count(*) FROM steps a, steps b, steps c WHERE a.x + b.x + c.x = 7"
+    proc = subprocess.Popen(
+        [*RACELOG, "query", sql, "--root", str(root)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(3.0)  # well into the query (it would run for hours)
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 143
+    assert proc.stderr.read().strip().splitlines() == ["racelog: terminated"]
