@@ -19,6 +19,7 @@ def _states(cols):
 @pytest.mark.slow
 @pytest.mark.parametrize("learner", ["mlp", "dagger", "lda"])
 def test_record_imitation_end_to_end(tmp_path, learner, cli):
+    budget = {"mlp": ["--epochs", "2"], "dagger": ["--epochs", "2", "--iterations", "2"]}
     p = cli(
         "record",
         learner,
@@ -28,10 +29,7 @@ def test_record_imitation_end_to_end(tmp_path, learner, cli):
         "3000",
         "--map",
         "barto-small",
-        "--epochs",
-        "2",
-        "--iterations",
-        "2",
+        *budget.get(learner, []),
         "--val-episodes",
         "20",
         "--eval-episodes",
