@@ -12,11 +12,10 @@ with the same SQL. Run it with each commit's interpreter side by side to compare
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from pathlib import Path
 
 import duckdb
+from timing import median_cpu_seconds
 
 from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
@@ -37,15 +36,6 @@ def build(root: Path, n: int, episodes: int) -> None:
             evaluate(track, [expert], cfg, rec)
 
 
-def cpu_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        fn()
-        times.append(time.process_time() - t0)
-    return statistics.median(times)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--sizes", default="1,100,1000")
@@ -58,13 +48,15 @@ def main() -> None:
     for n in (int(s) for s in args.sizes.split(",")):
         root = Path(args.dir) / f"root-{n}"
         build(root, n, args.episodes)
-        ours = cpu_seconds(lambda root=root: run_query("success_rate", root), args.repeats)
-        one = cpu_seconds(
+        ours = median_cpu_seconds(lambda root=root: run_query("success_rate", root), args.repeats)
+        one = median_cpu_seconds(
             lambda root=root: run_query("success_rate", root, ["run-00000"]), args.repeats
         )
         glob = str(root / "*" / "episodes" / "*.parquet")
         plain_sql = sql.replace("FROM episodes", f"FROM read_parquet('{glob}')")
-        plain = cpu_seconds(lambda q=plain_sql: duckdb.connect().sql(q).fetchall(), args.repeats)
+        plain = median_cpu_seconds(
+            lambda q=plain_sql: duckdb.connect().sql(q).fetchall(), args.repeats
+        )
         print(f"{n:5d}  {ours:13.3f}  {one:19.3f}  {plain:18.3f}  {ours / plain:5.2f}")
 
 
