@@ -153,12 +153,15 @@ def test_a_terminated_that_code_swallows_still_ends_the_process(tmp_path):
         "import sys, time, racelog.signals as s\n"
         "s.GRACE_SECONDS = float(sys.argv[1])\n"
         "s.terminate_like_interrupt()\n"
-        "print('ready', flush=True)\n"
+        "first = True\n"
         "while True:\n"
         "    try:\n"
+        "        if first:\n"
+        "            first = False\n"
+        "            print('ready', flush=True)  # inside the catch-all: no signal escapes it\n"
         "        time.sleep(0.01)\n"
-        "    except BaseException:\n"
-        "        pass\n"
+        "    except BaseException as exc:\n"
+        "        print('caught', type(exc).__name__, flush=True)\n"
     )
     for second, grace in ((False, "0.5"), (True, "3600")):  # a second signal: no waiting
         proc = subprocess.Popen(
@@ -167,8 +170,8 @@ def test_a_terminated_that_code_swallows_still_ends_the_process(tmp_path):
         )  # fmt: skip
         assert proc.stdout.readline().strip() == "ready"
         proc.send_signal(signal.SIGTERM)
-        if second:
-            time.sleep(0.05)
+        if second:  # once the first has been handled (two pending signals make one call)
+            assert proc.stdout.readline().strip() == "caught Terminated"
             proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=120) == 143
         assert proc.stderr.read().strip().splitlines()[-1] == "racelog: terminated"
