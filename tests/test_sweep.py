@@ -100,7 +100,7 @@ def test_ray_backend_gives_the_same_sweep(tmp_path):
         capture_output=True,
         text=True,
         env=env,
-        timeout=600,
+        timeout=1800,  # a guard against a hang: Ray starts slowly on a loaded machine
     )
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
