@@ -4,6 +4,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -44,6 +45,18 @@ def run_cli(*args, home=None, **kw) -> subprocess.CompletedProcess:
     return subprocess.run(
         [*RACELOG, *map(str, args)], capture_output=True, text=True, env=env, **kw
     )
+
+
+def wait_for(ready, proc=None, seconds: float = 600.0, every: float = 0.02) -> None:
+    """Poll ``ready()`` until it holds. A guard against a hang, not a timing: the deadline
+    suits a machine loaded 10x; ``proc`` ending first fails at once."""
+    deadline = time.monotonic() + seconds
+    while not ready():
+        if proc is not None and proc.poll() is not None:
+            pytest.fail(f"the process ended (exit {proc.returncode}) before it was ready")
+        if time.monotonic() > deadline:
+            pytest.fail(f"not ready after {seconds:.0f} s: a hang")
+        time.sleep(every)
 
 
 def interruptible() -> None:

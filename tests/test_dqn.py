@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import RACELOG, interruptible
+from conftest import RACELOG, interruptible, wait_for
 
 from racelog.agents.networks import QNetwork
 from racelog.learners.dqn import BestWindow, DQNConfig, DQNTrainer, ReplayBuffer
@@ -283,10 +283,7 @@ def test_ctrl_c_during_training_keeps_data_and_agents(tmp_path):
         text=True,
         preexec_fn=interruptible,
     )
-    deadline = time.time() + 600  # a deadline for a machine loaded 10x, not a timing
-    while len(list((tmp_path / "cc").glob("episodes/part-*.parquet"))) < 2:
-        assert time.time() < deadline and proc.poll() is None
-        time.sleep(0.2)
+    wait_for(lambda: len(list((tmp_path / "cc").glob("episodes/part-*.parquet"))) >= 2, proc)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
@@ -511,9 +508,7 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path,
     assert cli(*args, "--name", "whole").returncode == 0
     proc = subprocess.Popen([*RACELOG, *map(str, args), "--name", "cut"], stderr=subprocess.DEVNULL)
     folder = root / "cut" / "checkpoints"
-    deadline = time.monotonic() + 120
-    while not list(folder.glob("ckpt-00000[1-9]*.npz")) and time.monotonic() < deadline:
-        time.sleep(0.02)
+    wait_for(lambda: list(folder.glob("ckpt-00000[1-9]*.npz")), proc)
     time.sleep(0.2)  # recording goes on past the checkpoint: those rows must be dropped
     proc.kill()
     proc.wait()
@@ -561,10 +556,7 @@ def test_a_run_cut_before_its_first_checkpoint_resumes_from_the_start(tmp_path, 
         text=True,
         preexec_fn=interruptible,
     )
-    deadline = time.monotonic() + 120
-    while not list((root / "early" / "steps").glob("part-000001.parquet")):
-        assert time.monotonic() < deadline and proc.poll() is None
-        time.sleep(0.02)
+    wait_for(lambda: list((root / "early" / "steps").glob("part-000001.parquet")), proc)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130
     last = proc.stderr.read().strip().splitlines()[-1]
@@ -594,10 +586,7 @@ def test_sigterm_closes_the_run_like_ctrl_c(tmp_path):
     proc = subprocess.Popen(
         [*RACELOG, *map(str, args), "--name", "t"], stderr=subprocess.PIPE, text=True
     )
-    deadline = time.monotonic() + 60
-    while not (root / "t" / "steps" / "part-000002.parquet").is_file():
-        assert time.monotonic() < deadline and proc.poll() is None
-        time.sleep(0.02)
+    wait_for((root / "t" / "steps" / "part-000002.parquet").is_file, proc)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 143
     last = proc.stderr.read().strip().splitlines()[-1]

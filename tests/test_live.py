@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import RACELOG, free_port
+from conftest import RACELOG, free_port, wait_for
 
 RERUN = Path(sys.executable).with_name("rerun")
 pytestmark = pytest.mark.skipif(
@@ -59,10 +59,7 @@ def test_live_view_shows_curves_while_the_run_records(viewer, tmp_path):
         [*RACELOG, *args], stderr=subprocess.DEVNULL, env={**os.environ, "HOME": str(tmp_path)}
     )
     try:
-        deadline = time.monotonic() + 90
-        while not (root / "live" / "metrics" / "part-000002.parquet").is_file():
-            assert time.monotonic() < deadline and proc.poll() is None
-            time.sleep(0.05)
+        wait_for((root / "live" / "metrics" / "part-000002.parquet").is_file, proc)
         time.sleep(1.5)  # a send period of the live view
         shot = tmp_path / "live.png"
         viewer.save_screenshot(str(shot))

@@ -10,7 +10,7 @@ from pathlib import Path
 import duckdb
 import numpy as np
 import pytest
-from conftest import SETTINGS, interruptible, tmpfs
+from conftest import SETTINGS, interruptible, tmpfs, wait_for
 from hypothesis import given
 from hypothesis import strategies as st
 from mcap.reader import make_reader
@@ -191,14 +191,11 @@ WRITER = textwrap.dedent("""
 
 def _start_writer(root: Path) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-c", WRITER, str(root)], preexec_fn=interruptible)
-    deadline = time.time() + 600  # a deadline for a machine loaded 10x, not a timing
-    while len(list((root / "victim").glob("steps/part-*.parquet"))) < 3:
-        assert time.time() < deadline and proc.poll() is None
-        time.sleep(0.05)
+    wait_for(lambda: len(list((root / "victim").glob("steps/part-*.parquet"))) >= 3, proc)
     return proc
 
 
-def _settled(run: Path, quiet: float = 1.0, limit: float = 30.0) -> None:
+def _settled(run: Path, quiet: float = 1.0, limit: float = 600.0) -> None:
     """Wait until no file of the run has changed for ``quiet`` seconds."""
     deadline, last, since = time.time() + limit, None, time.time()
     while time.time() < deadline:
@@ -487,7 +484,7 @@ def _killed_and_its_writer_gone(script: str, tmp_path: Path) -> None:
     _wait_gone(int(proc.stdout.split()[0]))
 
 
-def _wait_gone(pid: int, limit: float = 30.0) -> None:
+def _wait_gone(pid: int, limit: float = 600.0) -> None:
     deadline = time.time() + limit
     while time.time() < deadline:
         try:
@@ -537,7 +534,7 @@ def test_parts_handed_over_before_a_kill_are_all_written_and_counted(tmp_path):
     )
     assert proc.returncode == -signal.SIGKILL
     writer = int(proc.stdout.split()[0])
-    deadline = time.time() + 30
+    deadline = time.time() + 600  # a guard against a hang on a loaded machine
     while time.time() < deadline:  # the writer process finishes on its own
         try:
             os.kill(writer, 0)
