@@ -12,10 +12,11 @@ with the same SQL. Run it with each commit's interpreter side by side to compare
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 import duckdb
-from timing import median_cpu_seconds
+from timing import median_seconds
 
 from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
@@ -36,6 +37,10 @@ def build(root: Path, n: int, episodes: int) -> None:
             evaluate(track, [expert], cfg, rec)
 
 
+def cpu_seconds(fn, repeats: int) -> float:
+    return median_seconds(fn, repeats, clock=time.process_time)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--sizes", default="1,100,1000")
@@ -48,15 +53,13 @@ def main() -> None:
     for n in (int(s) for s in args.sizes.split(",")):
         root = Path(args.dir) / f"root-{n}"
         build(root, n, args.episodes)
-        ours = median_cpu_seconds(lambda root=root: run_query("success_rate", root), args.repeats)
-        one = median_cpu_seconds(
+        ours = cpu_seconds(lambda root=root: run_query("success_rate", root), args.repeats)
+        one = cpu_seconds(
             lambda root=root: run_query("success_rate", root, ["run-00000"]), args.repeats
         )
         glob = str(root / "*" / "episodes" / "*.parquet")
         plain_sql = sql.replace("FROM episodes", f"FROM read_parquet('{glob}')")
-        plain = median_cpu_seconds(
-            lambda q=plain_sql: duckdb.connect().sql(q).fetchall(), args.repeats
-        )
+        plain = cpu_seconds(lambda q=plain_sql: duckdb.connect().sql(q).fetchall(), args.repeats)
         print(f"{n:5d}  {ours:13.3f}  {one:19.3f}  {plain:18.3f}  {ours / plain:5.2f}")
 
 

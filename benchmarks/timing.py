@@ -8,21 +8,14 @@ import time
 from collections.abc import Callable
 
 
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    """Median wall seconds of one call of ``fn`` over ``repeats`` calls."""
+def median_seconds(
+    fn: Callable[[], object], repeats: int, clock: Callable[[], float] = time.perf_counter
+) -> float:
+    """Median seconds of one call of ``fn`` over ``repeats`` calls: wall time, or with
+    ``clock=time.process_time`` the CPU of this process (all its threads)."""
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
-def median_cpu_seconds(fn: Callable[[], object], repeats: int) -> float:
-    """Median CPU seconds of this process (all its threads) for one call of ``fn``."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        fn()
-        times.append(time.process_time() - t0)
+        times.append(clock() - t0)
     return statistics.median(times)

@@ -495,6 +495,16 @@ def _mcap_episodes(root, run_id: str) -> list[tuple]:
     return sorted(rows)
 
 
+def _assert_same_run(root, run: str, other: str) -> None:
+    """The same agent files (bytes), episode and step rows and MCAP episodes."""
+    for agent in ("best.pt", "final.pt"):
+        theirs = (root / other / "agents" / agent).read_bytes()
+        assert theirs == (root / run / "agents" / agent).read_bytes(), agent
+    for table in ("episodes", "steps"):
+        assert _rows(root, run, table) == _rows(root, other, table), table
+    assert _mcap_episodes(root, run) == _mcap_episodes(root, other)
+
+
 def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path, cli):
     """`record dqn` killed with SIGKILL after its second checkpoint, then `--resume`: the
     same best.pt and final.pt bytes, the same episode and step rows, counts and status."""
@@ -516,12 +526,7 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path,
     res = cli("record", "dqn", "--resume", "cut", "--root", root)
     assert res.returncode == 0, res.stderr
     assert "resumed run cut from its checkpoint at episode" in res.stdout
-    for agent in ("best.pt", "final.pt"):
-        whole = (root / "whole" / "agents" / agent).read_bytes()
-        assert whole == (root / "cut" / "agents" / agent).read_bytes(), agent
-    for table in ("episodes", "steps"):
-        assert _rows(root, "cut", table) == _rows(root, "whole", table), table
-    assert _mcap_episodes(root, "cut") == _mcap_episodes(root, "whole")
+    _assert_same_run(root, "cut", "whole")
     assert len(_mcap_episodes(root, "whole")) == len(_rows(root, "whole", "episodes"))
     whole, cut = (json.loads((root / r / "run.json").read_text()) for r in ("whole", "cut"))
     assert cut["status"] == "finished" and len(cut["resumed"]) == 1
@@ -570,12 +575,7 @@ def test_a_run_cut_before_its_first_checkpoint_resumes_from_the_start(tmp_path, 
     res = cli("record", "dqn", "--resume", "early", "--root", root)
     assert res.returncode == 0, res.stderr
     assert "resumed run early from the start (no checkpoint)" in res.stdout
-    for agent in ("best.pt", "final.pt"):
-        whole = (root / "whole" / "agents" / agent).read_bytes()
-        assert whole == (root / "early" / "agents" / agent).read_bytes(), agent
-    for table in ("episodes", "steps"):
-        assert _rows(root, "early", table) == _rows(root, "whole", table), table
-    assert _mcap_episodes(root, "early") == _mcap_episodes(root, "whole")
+    _assert_same_run(root, "early", "whole")
 
 
 def test_sigterm_closes_the_run_like_ctrl_c(tmp_path):

@@ -18,13 +18,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from racelog.agents.external import check_actions
 from racelog.agents.policy import Agent
 from racelog.errors import RacelogError
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for
-from racelog.model.physics import GAMMA, MAX_STEPS, NOOP, REWARD_CRASH, REWARD_GOAL
+from racelog.model.physics import (
+    GAMMA,
+    MAX_STEPS,
+    NOISE_PROB,
+    NOOP,
+    REWARD_CRASH,
+    REWARD_GOAL,
+)
 from racelog.model.planning import FATAL, NEXT_GOAL, OPTIMAL, SECURE, Oracle
-from racelog.model.settings import EVAL_SETTINGS, parse_setting
+from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
 from racelog.model.track import Track
 from racelog.store.schema import EXACT_VALUES
 
@@ -39,8 +47,8 @@ class ExactConfig:
 
     settings: Sequence[str] = EVAL_SETTINGS
     max_steps: int = MAX_STEPS
-    speed_bound: int = 5
-    noise_prob: float = 0.1
+    speed_bound: int = DEFAULT_SPEED_BOUND
+    noise_prob: float = NOISE_PROB
 
 
 def agent_actions(oracle: Oracle, agent: Agent, features: FeatureTable) -> np.ndarray:
@@ -51,10 +59,8 @@ def agent_actions(oracle: Oracle, agent: Agent, features: FeatureTable) -> np.nd
             f"agent {agent.name!r} chooses at random: exact evaluation needs one action per state"
         )
     states = oracle.states
-    actions = np.asarray(agent.policy(features.of_states(states), states, 0), dtype=np.int64)
-    if actions.shape != (len(states),) or actions.min() < 0 or actions.max() > 8:
-        raise RacelogError(f"agent {agent.name!r} gave actions outside 0..8 for the map's states")
-    return actions
+    actions = agent.policy(features.of_states(states), states, 0)
+    return check_actions(agent.name, actions, len(states))
 
 
 def _extended(nxt: np.ndarray, index: np.ndarray) -> np.ndarray:

@@ -58,9 +58,6 @@ def checked(name: str, policy: Policy) -> Policy:
             raise RacelogError(f"agent {name!r} failed: {type(exc).__name__}: {exc}") from None
         return check_actions(name, out, len(states))
 
-    for attr in ("lazily",):  # keep a memo's fast path (its policy is checked inside)
-        if hasattr(policy, attr):
-            act.lazily = getattr(policy, attr)  # type: ignore[attr-defined]
     return act
 
 

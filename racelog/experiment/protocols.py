@@ -534,13 +534,15 @@ def _train_dqn(
     """Train (or continue from ``checkpoint``) into ``rec``, save the agents, evaluate."""
     from racelog.learners.checkpoints import FOLDER, Checkpoints
     from racelog.learners.dqn import DQNTrainer
-    from racelog.learners.exact_curve import CURVE_SETTINGS, ExactCurve, curve_config
+    from racelog.learners.exact_curve import CURVE_SETTINGS, ExactCurve
 
     trainer = DQNTrainer(track, cfg)
     loop = None if checkpoint is None else trainer.restore(*checkpoint)
     done = loop.done if loop else 0
     saver = Checkpoints(rec.path / FOLDER, cfg.checkpoint_every, rec, done)
-    exact = curve_config(CURVE_SETTINGS, eval_cfg.max_steps, cfg.speed_bound, cfg.noise_prob)
+    exact = exact_eval.ExactConfig(
+        CURVE_SETTINGS, eval_cfg.max_steps, cfg.speed_bound, cfg.noise_prob
+    )
     # recorded before the checkpoint of the same episode, so a resume keeps it
     curve = ExactCurve(track, rec, cfg.checkpoint_every if eval_cfg.exact else 0, exact,
                        first_after=done)  # fmt: skip

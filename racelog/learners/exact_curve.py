@@ -9,8 +9,6 @@ agent, free of the sampling noise of the training episodes.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 from racelog.agents.exact import ExactConfig, evaluate_exact, setting_means
 from racelog.agents.networks import net_policy
 from racelog.agents.policy import Agent
@@ -55,8 +53,3 @@ class ExactCurve:
         self.recorder.metrics(self.agent, episode, **values)
         self.written += 1
         return values
-
-
-def curve_config(settings: Sequence[str], max_steps: int, speed_bound: int, noise: float):
-    """The exact evaluation a training curve uses (the run's step limit and model)."""
-    return ExactConfig(tuple(settings), max_steps, speed_bound, noise)
