@@ -3,6 +3,7 @@ recorded is flushed and closed as interrupted; a study's workers die with their 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
@@ -46,6 +47,29 @@ def terminate_like_interrupt() -> None:
     nothing (only the main thread handles signals)."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+@contextlib.contextmanager
+def deferred(signums: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)):
+    """Ctrl-C and SIGTERM held until the block ends, then handled as usual: for the few
+    statements that must all happen or none (a part renamed into place and counted).
+    Outside the main thread nothing changes (only the main thread handles signals)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in signums}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if caught:
+            handler = previous[caught[0]]
+            if callable(handler):
+                handler(caught[0], None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(caught[0])
 
 
 def die_with_parent(parent_pid: int, grace: float = 10.0) -> None:

@@ -175,3 +175,26 @@ def test_a_terminated_that_code_swallows_still_ends_the_process(tmp_path):
             proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=120) == 143
         assert proc.stderr.read().strip().splitlines()[-1] == "racelog: terminated"
+
+
+@pytest.mark.parametrize(
+    "signum, raised", [("SIGINT", "KeyboardInterrupt"), ("SIGTERM", "Terminated")]
+)
+def test_a_signal_inside_a_deferred_block_is_handled_when_the_block_ends(signum, raised):
+    """What must all happen or none (a part renamed into place and counted) is not cut by
+    Ctrl-C or SIGTERM: the signal is handled once the block is done, and only then."""
+    program = (
+        "import signal, sys, racelog.signals as s\n"
+        "s.terminate_like_interrupt()\n"
+        "done = []\n"
+        "try:\n"
+        "    with s.deferred():\n"
+        "        signal.raise_signal(getattr(signal, sys.argv[1]))\n"
+        "        done.append('inside')\n"
+        "    done.append('after')\n"
+        "except KeyboardInterrupt as exc:\n"
+        "    done.append(type(exc).__name__)\n"
+        "print(*done, signal.getsignal(signal.SIGINT) is signal.default_int_handler)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", program, signum], capture_output=True, text=True)
+    assert p.stdout.split() == ["inside", raised, "True"], p.stderr

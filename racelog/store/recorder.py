@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from racelog.errors import RacelogError
+from racelog.signals import deferred
 from racelog.store.runs import (
     check_tags,
     json_default,
@@ -298,18 +299,20 @@ class Recorder:
         once the writer has acknowledged everything sent before and the messages, so
         parts appear in order and every row a query sees is in run.mcap too."""
         merged = unpack(self.path, handover["layout"])
-        self._send({"mcap": handover}, room=1)  # never waits: this thread has work
-        staged = stage_tables(self.path, handover["part"], merged)  # a kill: repair's part
-        self._here.append((self._sent, staged, handover))
+        with deferred():  # sent, staged and remembered, or not sent
+            self._send({"mcap": handover}, room=1)  # never waits: this thread has work
+            staged = stage_tables(self.path, handover["part"], merged)  # a kill: repair's
+            self._here.append((self._sent, staged, handover))
 
     def _commit_here(self) -> None:
         """Rename this thread's staged parts into place, in order, as far as the writer
         process has acknowledged their messages; then their hand-over files go."""
         while self._here and self._here[0][0] <= self._acked_requests:
-            _, staged, handover = self._here.pop(0)
-            commit(staged)
-            release(self.path, handover)
-            self._count(handover["rows"])
+            with deferred():  # renamed into place and counted, or neither
+                _, staged, handover = self._here.pop(0)
+                commit(staged)
+                release(self.path, handover)
+                self._count(handover["rows"])
 
     def _count(self, rows: dict[str, int]) -> None:
         with self._acked:
@@ -317,7 +320,12 @@ class Recorder:
                 self.counts[table] += n
 
     def _hand_over(self) -> dict | None:
-        """Close the current part: its hand-over (``write_handover``), None if it has no rows."""
+        """Close the current part: its hand-over (``write_handover``), None if it has no rows.
+        Ctrl-C waits until it is handed over (or left for the next try)."""
+        with deferred():
+            return self._hand_over_now()
+
+    def _hand_over_now(self) -> dict | None:
         tables = [t for t, arena in self._arenas.items() if arena.rows]
         if not tables:
             return None
@@ -327,7 +335,7 @@ class Recorder:
         try:
             layout = {t: self._arenas[t].write_to(paths[t]) for t in tables}
             handover = write_handover(self.path, part, layout, rows)
-        except BaseException as exc:  # Ctrl-C or a full disk: the rows stay for the next try
+        except BaseException as exc:  # a full disk: the rows stay for the next try
             for path in [*paths.values(), handover_path(self.path, part)]:
                 path.unlink(missing_ok=True)
             if isinstance(exc, OSError):
