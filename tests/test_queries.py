@@ -297,3 +297,29 @@ def test_sigterm_ends_a_long_query_at_once(recorded):
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) == 143
     assert proc.stderr.read().strip().splitlines() == ["racelog: terminated"]
+
+
+def test_compare_fits_100_columns_and_names_a_runs_own_agents_short(tmp_path):
+    """A record run's agents are RUN:best and RUN:final: the table names them best and
+    final, so a long run id is not printed twice a row."""
+    import dataclasses
+
+    from racelog.agents.evaluation import EvalConfig, evaluate
+    from racelog.agents.policy import builtin_agent
+    from racelog.model.track import load_map
+    from racelog.store.recorder import Recorder
+
+    run = "dagger-20261221-174235-1a2b3c"  # as long as the default run ids come
+    track = load_map("barto-small")
+    expert = builtin_agent("expert", track, 5, 0.1, 0)
+    agents = [dataclasses.replace(expert, name=f"{run}:best"), expert]
+    cfg = EvalConfig(settings=("NS-ZV-D", "RS-RV-N"), episodes=50, seed=0)
+    with Recorder(tmp_path, "eval", {}, 0, track, name=run) as rec:
+        evaluate(track, agents, cfg, rec)
+    out = subprocess.run(
+        [sys.executable, "-m", "racelog", "query", "compare", "--root", tmp_path],
+        capture_output=True, text=True, check=True,
+    ).stdout.splitlines()  # fmt: skip
+    assert max(len(line.rstrip()) for line in out) <= 100, out
+    agents_shown = {line.split()[2] for line in out[2:]}
+    assert agents_shown == {"best", "expert"}

@@ -42,6 +42,7 @@ def test_a_sweep_records_every_trial_and_tabulates_them(tmp_path, cli):
         cli("query", "sweep", "--sweep", "sw", "--root", tmp_path, "--format", "json").stdout
     )
     assert {r["params"] for r in out} == set(rates) and all(r["seeds"] == 2 for r in out)
+    assert {r["metric"] for r in out} == {"goal rate in RS-ZV-N"}  # the table names it
     for r in out:
         assert r["mean"] == pytest.approx(sum(rates[r["params"]]) / 2)
         assert r["lo"] <= r["mean"] <= r["hi"]
