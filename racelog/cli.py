@@ -282,7 +282,7 @@ def _key_config(m: dict) -> str:
 def cmd_runs(args: argparse.Namespace) -> int:
     """List the runs under a recordings root: filter, sort, and the headline goal rate (the
     run's own agent, mean over the evaluated settings)."""
-    from racelog.store.runs import parse_tags
+    from racelog.store.runs import parse_tags, recorded_phases
     from racelog.store.studies import find_runs
 
     # racelog.api.runs without loading the learners (a quick answer over many runs)
@@ -291,15 +291,17 @@ def cmd_runs(args: argparse.Namespace) -> int:
     if not runs:
         print(f"no runs under {args.root}" + (" match" if args.kind or args.tag else ""))
         return 0
-    head = f"{'run_id':<40} {'kind':<7} {'status':<11} {'episodes':>9} {'goal':>6}"
-    print(f"{head} {'config':<18} {'started':<19} duration  tags")
+    head = f"{'run_id':<40} {'kind':<7} {'status':<11} {'train_ep':>9} {'eval_ep':>9}"
+    print(f"{head} {'goal':>6} {'config':<18} {'started':<19} duration  tags")
     for m in runs:
-        episodes = (m.get("counts") or {}).get("episodes", 0)
+        phases = recorded_phases(args.root, m)
+        train, evaluated = phases.get("train", 0), phases.get("eval", 0)
         goal = (m.get("headline") or {}).get("goal_rate")
         tags = " ".join(f"{k}={v}" for k, v in (m.get("tags") or {}).items())
         print(
             f"{m['run_id']:<40} {m.get('kind', ''):<7} {m.get('status', ''):<11} "
-            f"{episodes:>9} {'' if goal is None else f'{goal:.4f}':>6} {_key_config(m):<18} "
+            f"{train:>9} {evaluated:>9} {'' if goal is None else f'{goal:.4f}':>6} "
+            f"{_key_config(m):<18} "
             f"{(m.get('started_at') or '')[:19]:<19} {_duration(m):>8}  {tags}".rstrip()
         )
     for m in runs:

@@ -528,6 +528,15 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path,
     assert "resumed run cut from its checkpoint at episode" in res.stdout
     _assert_same_run(root, "cut", "whole")
     assert len(_mcap_episodes(root, "whole")) == len(_rows(root, "whole", "episodes"))
+    listed = {
+        line.split()[0]: line.split() for line in cli("runs", "--root", root).stdout.splitlines()
+    }
+    for run in ("whole", "cut"):  # training and evaluation episodes apart, resumed or not
+        sql = "SELECT phase, count(*) FROM episodes GROUP BY phase"
+        phases = dict(run_query(sql, root, [run])[1])
+        assert phases["train"] == 3000 and phases["eval"] > 0
+        assert json.loads((root / run / "run.json").read_text())["episodes_by_phase"] == phases
+        assert listed[run][3:5] == [str(phases["train"]), str(phases["eval"])]
     whole, cut = (json.loads((root / r / "run.json").read_text()) for r in ("whole", "cut"))
     assert cut["status"] == "finished" and len(cut["resumed"]) == 1
     assert cut["counts"]["episodes"] == whole["counts"]["episodes"]

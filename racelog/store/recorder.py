@@ -35,6 +35,7 @@ from racelog.errors import RacelogError
 from racelog.signals import deferred
 from racelog.store.runs import (
     check_tags,
+    episodes_by_phase,
     json_default,
     new_run_id,
     now_iso,
@@ -105,6 +106,7 @@ class Recorder:
         self._arenas: dict[str, Arena] = {}
         self.parts = 0
         self.counts = {t: 0 for t in TABLES}
+        self.phases: dict[str, int] = {}  # episodes per phase (train, eval), as counted
         self.messages = 0  # MCAP messages the writer process has written
         self._last_flush = time.monotonic()
         self.manifest: dict[str, Any] = {
@@ -122,6 +124,7 @@ class Recorder:
             "finished_at": None,
             "heartbeat_at": now_iso(),
             "counts": self.counts,
+            "episodes_by_phase": self.phases,
             "flush_seconds": flush_seconds,
             "tags": tags,
         }
@@ -166,6 +169,7 @@ class Recorder:
             for part in (self.path / table).glob("part-*.parquet"):
                 if int(part.stem.split("-")[1]) > parts:
                     part.unlink()
+        self.phases = episodes_by_phase(self.path) or {}
         resumed = self.manifest.setdefault("resumed", [])
         resumed.append({"at": now_iso(), "from_part": parts, "pid": os.getpid()})
         for key in ("finished_at", "error"):
@@ -173,6 +177,7 @@ class Recorder:
         self.manifest.update(
             status="running",
             counts=self.counts,
+            episodes_by_phase=self.phases,
             host=socket.gethostname(),
             pid=os.getpid(),
             heartbeat_at=now_iso(),
@@ -312,12 +317,14 @@ class Recorder:
                 _, staged, handover = self._here.pop(0)
                 commit(staged)
                 release(self.path, handover)
-                self._count(handover["rows"])
+                self._count(handover["rows"], handover["phases"])
 
-    def _count(self, rows: dict[str, int]) -> None:
+    def _count(self, rows: dict[str, int], phases: dict[str, int]) -> None:
         with self._acked:
             for table, n in rows.items():
                 self.counts[table] += n
+            for phase, n in phases.items():
+                self.phases[phase] = self.phases.get(phase, 0) + n
 
     def _hand_over(self) -> dict | None:
         """Close the current part: its hand-over (``write_handover``), None if it has no rows.
@@ -334,7 +341,7 @@ class Recorder:
         rows = {t: self._arenas[t].rows for t in tables}
         try:
             layout = {t: self._arenas[t].write_to(paths[t]) for t in tables}
-            handover = write_handover(self.path, part, layout, rows)
+            handover = write_handover(self.path, part, layout, rows, self._phases_of_part())
         except BaseException as exc:  # a full disk: the rows stay for the next try
             for path in [*paths.values(), handover_path(self.path, part)]:
                 path.unlink(missing_ok=True)
@@ -346,6 +353,14 @@ class Recorder:
         for t in tables:
             self._arenas[t].clear()
         return handover
+
+    def _phases_of_part(self) -> dict[str, int]:
+        """The current part's episode rows per phase."""
+        phases: dict[str, int] = {}
+        arena = self._arenas.get("episodes")
+        for constants, lo, hi, _ in [] if arena is None else arena.runs:
+            phases[constants["phase"]] = phases.get(constants["phase"], 0) + hi - lo
+        return phases
 
     def _enqueue(self) -> None:
         """Hand the current part to the writer process (a heartbeat if there is none), or,
@@ -415,7 +430,7 @@ class Recorder:
                 error = ack["error"]
             else:
                 error = None
-                self._count(ack.get("rows", {}))
+                self._count(ack.get("rows", {}), ack.get("phases", {}))
                 self.messages = ack.get("messages", self.messages)
                 try:
                     if self._beat_due():

@@ -18,6 +18,7 @@ from racelog.errors import RacelogError
 from racelog.store.runs import (
     counts_on_disk,
     effective_status,
+    episodes_by_phase,
     json_default,
     now_iso,
     pid_alive,
@@ -89,9 +90,13 @@ def repair_run(path: Path, by_its_writer: bool = False) -> Repair:
         stray.unlink()
         done.dropped.append(stray.relative_to(path).as_posix())
     done.counts = counts_on_disk(path) or manifest.get("counts") or {}
+    phases = episodes_by_phase(path) or manifest.get("episodes_by_phase") or {}
     done.status = "interrupted" if manifest.get("status") == "running" else manifest["status"]
-    if done.changed or done.counts != manifest.get("counts") or done.status != manifest["status"]:
-        manifest.update(counts=done.counts, status=done.status)
+    stale = done.counts != manifest.get("counts") or phases != manifest.get(
+        "episodes_by_phase", phases
+    )
+    if done.changed or stale or done.status != manifest["status"]:
+        manifest.update(counts=done.counts, episodes_by_phase=phases, status=done.status)
         manifest.setdefault("repaired", []).append({"at": now_iso(), **_summary(done)})
         data = json.dumps(manifest, indent=2, default=json_default).encode()
         write_atomic(path / "run.json", data)

@@ -287,6 +287,30 @@ def counts_on_disk(run: Path) -> dict[str, int] | None:
     return counts
 
 
+def episodes_by_phase(run: Path) -> dict[str, int] | None:
+    """Episode rows per phase (train, eval) in a run's committed Parquet parts."""
+    import pyarrow.parquet as pq
+
+    out: dict[str, int] = {}
+    try:
+        for part in (run / "episodes").glob("part-*.parquet"):
+            phases = pq.read_table(part, columns=["phase"]).column("phase")
+            for entry in phases.value_counts().to_pylist():
+                out[entry["values"]] = out.get(entry["values"], 0) + entry["counts"]
+    except (OSError, pa.ArrowException):
+        return None
+    return out
+
+
+def recorded_phases(root: str | os.PathLike, manifest: dict) -> dict[str, int]:
+    """A run's episodes per phase: from its manifest, or from its Parquet parts for a run
+    recorded before manifests counted them apart."""
+    phases = manifest.get("episodes_by_phase")
+    if phases is None:
+        phases = episodes_by_phase(Path(root) / manifest["run_id"]) or {}
+    return phases
+
+
 def readable_runs(root: str | os.PathLike) -> list[str]:
     """Ids of the runs under root whose run.json can be read (what queries cover)."""
     out = []

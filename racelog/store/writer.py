@@ -101,11 +101,15 @@ class Arena:
         self.rows, self.runs = 0, []
 
 
-def write_handover(run_path: Path, part: int, layout: dict, rows: dict[str, int]) -> dict:
+def write_handover(
+    run_path: Path, part: int, layout: dict, rows: dict[str, int], phases: dict[str, int]
+) -> dict:
     """Record a part's hand-over in the run folder (``.columns-PART.json`` beside its
     columns files), so a part whose writer died can still be written (``racelog repair``).
-    ``stamp`` becomes the log time of its MCAP messages, which tells whether they are in."""
+    ``stamp`` becomes the log time of its MCAP messages, which tells whether they are in;
+    ``phases`` counts its episode rows per phase."""
     handover = {"part": part, "stamp": time.time_ns(), "rows": rows, "layout": layout}
+    handover["phases"] = phases
     with open(handover_path(run_path, part), "x") as fh:
         json.dump(handover, fh)
     return handover

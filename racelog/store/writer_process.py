@@ -96,7 +96,8 @@ def writer_main() -> None:
                     writer.write_part(header["part"])
                 elif "mcap" in header:
                     writer.write_part(header["mcap"], tables=False)
-                ack = {"rows": header["part"]["rows"] if "part" in header else {}}
+                part = header.get("part", {})
+                ack = {"rows": part.get("rows", {}), "phases": part.get("phases", {})}
                 if writer is not None:
                     ack["messages"] = writer.log.messages
             except Exception as exc:  # reported to the recording process, which raises it
