@@ -29,20 +29,22 @@ from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.model.track import load_map
 from racelog.store.recorder import Recorder
-from racelog.views import replay as rp
+from racelog.views import episode_file, layout
+from racelog.views.episodes import select_episodes
+from racelog.views.replay import replay
 
 
 def through_file_sink(path: Path, track, ep) -> None:
     """The same file through rerun's file sink (flushed, then closed)."""
-    rec = rr.RecordingStream(rp.APPLICATION, recording_id=str(path), send_properties=False)
+    rec = rr.RecordingStream(layout.APPLICATION, recording_id=str(path), send_properties=False)
     rec.save(path)
-    rp.log_episode_file(rec, track, ep)
+    episode_file.log_episode_file(rec, track, ep)
     rec.flush()
     rec.disconnect()
 
 
 def in_memory(path: Path, track, ep) -> None:
-    rp.write_episode(path, track, ep)
+    episode_file.write_episode(path, track, ep)
 
 
 def per_file(track, episodes, out: Path, block: int, blocks: int) -> dict[str, tuple]:
@@ -56,7 +58,7 @@ def per_file(track, episodes, out: Path, block: int, blocks: int) -> dict[str, t
             c, t = time.process_time(), time.perf_counter()
             for i, ep in enumerate(chunk):
                 write(out / f"{name[:3]}-{i}.rrd", track, ep)
-            rp.release_recordings()
+            episode_file.release_recordings()
             if b:
                 cpu[name].append((time.process_time() - c) / block * 1e3)
                 wall[name].append((time.perf_counter() - t) / block * 1e3)
@@ -78,7 +80,7 @@ def main() -> None:
         agent = builtin_agent("expert", track, cfg.speed_bound, cfg.noise_prob, 0)
         with Recorder(root, "eval", {}, 0, track, name="expert") as rec:
             evaluate(track, [agent], cfg, rec)
-        episodes = rp.select_episodes(root, "expert", limit=6 * args.episodes)
+        episodes = select_episodes(root, "expert", limit=6 * args.episodes)
         out = root / "files"
         out.mkdir()
         print(f"one episode file ({len(episodes)} expert episodes of barto-big, in turn):")
@@ -90,7 +92,7 @@ def main() -> None:
 
         def replay_all() -> None:
             shutil.rmtree(out, ignore_errors=True)
-            rp.replay("expert", root=root, limit=args.files, out=out, progress=False)
+            replay("expert", root=root, limit=args.files, out=out, progress=False)
 
         files = min(args.files, len(episodes))
         t = median_seconds(replay_all, args.repeats)

@@ -13,7 +13,7 @@ from racelog.model.oracles import oracle_for
 from racelog.model.physics import ACTIONS, NOOP, RUNNING, Simulator, step_single
 from racelog.model.settings import parse_setting
 from racelog.model.track import load_map
-from racelog.views.replay import expert_episode
+from racelog.views.episodes import expert_episode
 
 SMALL = load_map("barto-small")
 SIM, FEATURES = Simulator(SMALL), FeatureTable(SMALL)

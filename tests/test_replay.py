@@ -401,7 +401,8 @@ def test_writing_replays_leaves_pandas_unimported_and_importable(run, tmp_path):
     code = f"""
 import sys
 from racelog.model.track import load_map
-from racelog.views.replay import select_episodes, write_episodes
+from racelog.views.episode_file import write_episodes
+from racelog.views.episodes import select_episodes
 from pathlib import Path
 eps = select_episodes({str(root)!r}, "r", limit=70)
 write_episodes(load_map("barto-big"), [(Path({str(tmp_path)!r}) / f"{{i}}.rrd", e)

@@ -221,12 +221,13 @@ def _write_replays(rec: Recorder, track: Track, k: int) -> list[Path]:
     """Replays of the first k evaluation episodes per agent and setting into RUN/replays."""
     if k <= 0:
         return []
-    from racelog.views import replay  # rerun loads only when replays are written
+    from racelog.views.episode_file import write_episodes  # rerun loads only when needed
+    from racelog.views.episodes import select_episodes
 
     rec.flush()
-    episodes = replay.select_episodes(rec.root, rec.run_id, "eval", where=f"episode < {int(k)}")
+    episodes = select_episodes(rec.root, rec.run_id, "eval", where=f"episode < {int(k)}")
     jobs = [(rec.path / "replays" / f"{ep.label}.rrd", ep) for ep in episodes]
-    replay.write_episodes(track, jobs)
+    write_episodes(track, jobs)
     return [path for path, _ in jobs]
 
 

@@ -109,9 +109,9 @@ class LiveView:
         self._last = time.monotonic()
         self._count = 0
         if track is not None:
-            from racelog.views.replay import _log_map
+            from racelog.views.layout import log_map
 
-            _log_map(self.rec, track)
+            log_map(self.rec, track)
 
     # -- what a Recorder hands its observers --------------------------------------------------
     def metrics(self, agent: str, index: np.ndarray, values: dict[str, np.ndarray]) -> None:

@@ -27,7 +27,7 @@ def wants_pool(limit: int | None, out=None, compare=None, training: bool = False
     return (limit or 0) >= MANY and not names_one_file(out) and not compare and not training
 
 
-REPLAY_CODE = "racelog.views.replay"  # what every worker task runs, loaded by name
+REPLAY_CODE = "racelog.views.episode_file"  # what every worker task runs, loaded by name
 
 
 def replay_pool(workers: int | None = None, preload: str = REPLAY_CODE):
@@ -70,7 +70,7 @@ def _start_worker(preload: str) -> None:
 
 def _exit_now() -> None:
     """Every file a task wrote is complete (written whole from memory, see
-    replay._write_file), so rerun's shutdown has nothing left to do."""
+    layout.write_file), so rerun's shutdown has nothing left to do."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)

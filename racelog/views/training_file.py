@@ -1,0 +1,97 @@
+"""The training view: one .rrd file of one or more runs' training curves."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from racelog.errors import RacelogError
+from racelog.views.layout import AGENT_COLORS, new_recording, steps_axis, write_file
+
+# Training-view panels: title -> the metrics drawn in it (each run its own colour).
+TRAINING_PANELS = {
+    "mean discounted return of the last 100 episodes": ["mean_return_100"],
+    "goal rate of the last 100 episodes": ["goal_rate_100"],
+    "epsilon": ["epsilon"],
+    "loss (MSE of the learning step)": ["loss"],
+    "TD error (mean |Q - target| of the batch)": ["td_error"],
+    "Q of the replayed actions (mean, max)": ["q_mean", "q_max"],
+    "validation goal rate of each snapshot": ["val_goal_rate", "val_goal_rate_iteration"],
+}
+
+
+def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> Path:
+    """Runs' training curves on an `episode` timeline (an `index` one for imitation
+    metrics): a panel per quantity, a colour per run, the whole run in view."""
+    if isinstance(run_ids, str):
+        run_ids = [run_ids]
+    from racelog.store import queries
+
+    rows = queries.query_numpy("_training_metrics", root, run_ids)
+    if len(rows["index"]) == 0:
+        raise RacelogError(f"run {', '.join(run_ids)} has no training metrics")
+    metrics = set(rows["metric"].tolist())
+    top = max(int(rows["index"].max()), 1)
+    shown = {m for ms in TRAINING_PANELS.values() for m in ms} | {"learning_step"}
+    panels = [
+        rrb.TimeSeriesView(
+            name=title,
+            origin="/training",
+            contents=[f"/training/{m}/**" for m in ms],
+            axis_x=steps_axis(top),
+        )
+        for title, ms in TRAINING_PANELS.items()
+        if metrics & set(ms)
+    ]
+    others = sorted(metrics - shown)
+    if others:
+        panels.append(
+            rrb.TimeSeriesView(
+                name=f"other metrics ({', '.join(others)})",
+                origin="/training",
+                contents=[f"/training/{m}/**" for m in others],
+                axis_x=steps_axis(top),
+            )
+        )
+    rec, memory = new_recording(
+        rrb.Blueprint(
+            rrb.Grid(*panels),
+            rrb.TimePanel(timeline="episode", state="collapsed"),
+            collapse_panels=True,
+        )
+    )
+    colors = {}
+    keys = list(zip(rows["run_id"], rows["agent"], rows["metric"], strict=True))
+    lo = 0
+    for i in range(1, len(keys) + 1):
+        if i == len(keys) or keys[i] != keys[lo]:
+            run_id, agent, metric = keys[lo]
+            who = run_id if len(run_ids) > 1 else agent
+            color = colors.setdefault(who, AGENT_COLORS[len(colors) % len(AGENT_COLORS)])
+            entity = f"training/{metric}/{who}".replace(":", "_")
+            style = rr.SeriesLines(colors=[color], names=[f"{who} {metric}"])
+            rec.log(entity, style, static=True)
+            index, value = _thinned(rows["index"][lo:i], rows["value"][lo:i])
+            rec.send_columns(
+                entity,
+                [rr.TimeColumn("episode", sequence=index)],
+                rr.Scalars.columns(scalars=value),
+            )
+            lo = i
+    return write_file(path, rec, memory)
+
+
+MAX_POINTS = 5_000  # per training series: a curve of 100,000 episodes loads in a blink
+
+
+def _thinned(index: np.ndarray, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every k-th point of a long series (and its last), at most about MAX_POINTS."""
+    k = -(-len(index) // MAX_POINTS)
+    if k <= 1:
+        return index, value
+    keep = np.unique(np.append(np.arange(0, len(index), k), len(index) - 1))
+    return index[keep], value[keep]
