@@ -20,17 +20,10 @@ from typing import Any
 from racelog.agents.policy import Agent
 from racelog.agents.saved import resolve_agent
 from racelog.errors import RacelogError
-from racelog.experiment.protocols import (
-    SUCCESS_COLUMNS,
-    DatasetResult,
-    RunResult,
-    SeedsRunResult,
-    evaluate,
-    make_dataset,
-    record_dqn,
-    record_imitation,
-    record_seeds,
-)
+from racelog.experiment.dqn import record_dqn
+from racelog.experiment.imitation import DatasetResult, make_dataset, record_imitation
+from racelog.experiment.protocols import SeedsRunResult, evaluate, record_seeds
+from racelog.experiment.recording import SUCCESS_COLUMNS, RunResult
 from racelog.experiment.study import StudyResult, study
 from racelog.experiment.sweep import SweepResult, sweep
 from racelog.model.oracles import map_facts

@@ -30,7 +30,7 @@ from racelog import configs
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.errors import RacelogError
 from racelog.experiment import selection
-from racelog.experiment.protocols import LEARNER_OPTIONS
+from racelog.experiment.imitation import LEARNER_OPTIONS
 from racelog.learners.datasets import RECIPES, default_path
 from racelog.model.track import Track, load_map
 from racelog.store.queries import format_table, run_query
