@@ -26,6 +26,7 @@ from racelog.experiment.protocols import SeedsRunResult, evaluate, record_seeds
 from racelog.experiment.recording import SUCCESS_COLUMNS, RunResult
 from racelog.experiment.study import StudyResult, study
 from racelog.experiment.sweep import SweepResult, sweep
+from racelog.integrations.record import RecordEpisodes, RecordVectorEpisodes
 from racelog.model.oracles import map_facts
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND
@@ -43,6 +44,8 @@ from racelog.store.studies import find_runs
 
 __all__ = [
     "Agent",
+    "RecordEpisodes",
+    "RecordVectorEpisodes",
     "RacelogError",
     "DatasetResult",
     "ReportResult",

@@ -22,6 +22,7 @@ LAYERS = {
     "racelog.store": 2,
     "racelog.agents": 3,
     "racelog.learners": 4,
+    "racelog.integrations": 4,
     "racelog.views": 5,
     "racelog.experiment": 6,
     "racelog.api": 7,

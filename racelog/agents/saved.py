@@ -252,8 +252,13 @@ def resolve_agent(
         if not NAME_RE.match(name):
             raise RacelogError(f"unknown agent {spec!r}: {name!r} is no agent name of a run")
         path = run / "agents" / name
+        if _agent_files(path) is None and path.with_suffix(".zip").is_file():  # SB3's
+            return external.sb3_agent(path.with_suffix(".zip"), validate_label(spec), trust)
         if _agent_files(path) is None:
-            have = sorted(p.stem for p in (run / "agents").glob("*.json"))
+            have = sorted(
+                {p.stem for p in (run / "agents").glob("*.json")}
+                | {p.stem for p in (run / "agents").glob("*.zip")}
+            )
             listing = ", ".join(have) or "none"
             raise RacelogError(f"unknown agent {spec!r}: run {run_id} has agents {listing}")
         label = spec

@@ -113,7 +113,8 @@ class RacetrackVectorEnv(VectorEnv):
 
     Same-step autoreset: a car that finishes is reset at once; the returned
     observation is the new episode's first, ``infos["final_obs"]`` holds the
-    last observation of the finished one.
+    last observation of the finished one and ``infos["next_state"]`` every car's state
+    after its move (before the reset).
     """
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
@@ -158,7 +159,11 @@ class RacetrackVectorEnv(VectorEnv):
         terminated = res.outcome != RUNNING
         truncated = ~terminated & (self.steps >= self.max_steps)
         obs = self.features.of_states(self.states)
-        infos: dict[str, Any] = {"outcome": res.outcome, "applied_action": applied}
+        infos: dict[str, Any] = {
+            "outcome": res.outcome,
+            "applied_action": applied,
+            "next_state": res.states.copy(),  # before a finished car is reset
+        }
         done = terminated | truncated
         if done.any():
             infos["final_obs"] = obs.copy()
