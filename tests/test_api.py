@@ -1,6 +1,7 @@
 """The Python API as a user calls it, and the house's import rules."""
 
 import ast
+import json
 import re
 import subprocess
 import sys
@@ -210,3 +211,20 @@ def test_the_guide_own_agent_example_runs_as_written(tmp_path):
     assert rates["idle", "NS-ZV-D"] == 0.0
     assert rates["best", "RS-RV-N"] == rates["pt", "RS-RV-N"]
     assert rates["best", "NS-ZV-D"] == rates["pt", "NS-ZV-D"]
+
+
+@pytest.mark.slow
+def test_the_guide_training_loop_example_runs_as_written(tmp_path):
+    p = subprocess.run(
+        [sys.executable, "-c", _guide_example("Your own training loop")],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert p.returncode == 0, p.stderr
+    run = json.loads((tmp_path / "R" / "ppo" / "run.json").read_text())
+    assert run["status"] == "finished" and run["kind"] == "ppo"
+    assert run["episodes_by_phase"]["train"] > 0
+    evaluated = {tuple(line.split()[:2]) for line in p.stdout.splitlines() if line.strip()}
+    assert {("ppo:best", "NS-ZV-D"), ("ppo:final", "RS-RV-N"), ("expert", "NS-ZV-N")} <= evaluated
