@@ -24,6 +24,7 @@ from racelog.experiment.dqn import record_dqn
 from racelog.experiment.imitation import DatasetResult, make_dataset, record_imitation
 from racelog.experiment.protocols import SeedsRunResult, evaluate, record_seeds
 from racelog.experiment.recording import SUCCESS_COLUMNS, RunResult
+from racelog.experiment.sb3 import record_sb3
 from racelog.experiment.study import StudyResult, study
 from racelog.experiment.sweep import SweepResult, sweep
 from racelog.integrations.record import RecordEpisodes, RecordVectorEpisodes
@@ -63,6 +64,7 @@ __all__ = [
     "open_run",
     "record_dqn",
     "record_imitation",
+    "record_sb3",
     "record_seeds",
     "remove",
     "replay",

@@ -128,6 +128,23 @@ def cmd_record_dqn(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_record_sb3(args: argparse.Namespace) -> int:
+    """Train a Stable-Baselines3 algorithm on the map, record every episode through
+    racelog.RecordEpisodes, save `best` (the paper's rule) and `final` as SB3 files, and
+    evaluate them beside expert and optimal (then: --agent RUN:best --trust)."""
+    if args.live:
+        raise RacelogError(
+            "record sb3 has no --live view (its curves: racelog replay RUN --training)"
+        )
+    given = _given(algo=args.algo, mode=args.mode, timesteps=args.timesteps)
+    given |= _given(eval_episodes=args.eval_episodes)
+    if args.seeds is not None:
+        print(_api().record_seeds("record_sb3", args.seeds, **given, **_seeds_kwargs(args)).text())
+        return 0
+    print(_api().record_sb3(**given, **_run_kwargs(args)).text())
+    return 0
+
+
 def _seeds_kwargs(args: argparse.Namespace) -> dict:
     """A recording command's keyword arguments for ``record_seeds`` (which sets the seed)."""
     if args.seed is not None:
@@ -271,6 +288,9 @@ def _key_config(m: dict) -> str:
     if "dqn" in c:
         d = c["dqn"]
         return f"{d.get('mode')} {d.get('episodes'):,} ep"
+    if "sb3" in c:
+        d = c["sb3"]
+        return f"{d.get('algo')} {d.get('mode')} {d.get('timesteps'):,} mv"
     if "learner" in c:
         return f"{(c.get('dataset_meta') or {}).get('recipe', '?')}"
     if "agents" in c:
@@ -637,6 +657,17 @@ def build_parser() -> argparse.ArgumentParser:
         "that of an uninterrupted run",
     )
     p.set_defaults(func=cmd_record_dqn)
+
+    p = rsub.add_parser(
+        "sb3",
+        help="a Stable-Baselines3 algorithm (PPO, DQN, A2C; racelog[sb3])",
+        description=cmd_record_sb3.__doc__,
+    )
+    p.add_argument("--algo", help="PPO, DQN or A2C (PPO), with SB3's defaults and gamma 0.99")
+    p.add_argument("--mode", help="training mode RS-N, RS-D, NS-D, NS-N (RS-N)")
+    p.add_argument("--timesteps", type=int, help="training moves, SB3's total_timesteps (1000000)")
+    _record_args(p)
+    p.set_defaults(func=cmd_record_sb3)
 
     for learner, text in (
         ("lr", "logistic regression (passive imitation)"),

@@ -210,3 +210,31 @@ def test_an_sb3_ppo_training_is_recorded_with_metrics_best_final_and_replays(tmp
     )
     assert episodes.returncode == 0, episodes.stderr
     assert len(list((tmp_path / "eps").glob("*.rrd"))) == 2
+
+
+@pytest.mark.slow
+def test_record_sb3_trains_records_and_evaluates_like_racelogs_own_learners(tmp_path, cli):
+    args = ["record", "sb3", "--map", "barto-small", "--timesteps", "1200", "--root", tmp_path]
+    p = cli(*args, "--eval-episodes", "20", "--settings", "NS-ZV-D,RS-RV-N", "--name", "a")
+    assert p.returncode == 0, p.stderr
+    assert "agents saved in" in p.stdout and "recorded run a in" in p.stdout
+    m = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert m["kind"] == "sb3" and m["config"]["sb3"]["algo"] == "PPO" and m["status"] == "finished"
+    assert m["training"]["transitions"] >= 1200 and m["training"]["episodes"] > 100
+    evaluated = run_query(
+        "SELECT agent, count(*) FROM episodes WHERE phase = 'eval' GROUP BY 1 ORDER BY 1",
+        tmp_path,
+        ["a"],
+    )[1]
+    assert evaluated == [("a:best", 40), ("a:final", 40), ("expert", 40), ("optimal", 40)]
+    again = cli(*args, "--eval-episodes", "0", "--name", "b")  # the same seed: the same run
+    assert again.returncode == 0, again.stderr
+    sql = (
+        "SELECT episode, outcome, steps, start_x, start_y FROM episodes "
+        "WHERE phase = 'train' ORDER BY episode"
+    )
+    assert run_query(sql, tmp_path, ["a"])[1] == run_query(sql, tmp_path, ["b"])[1]
+    bad = cli(*args, "--algo", "SAC")
+    assert bad.returncode == 2 and bad.stderr.strip() == (
+        "racelog: error: sb3.algo must be one of PPO, DQN, A2C, got 'SAC'"
+    )

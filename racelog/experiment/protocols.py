@@ -38,6 +38,7 @@ from racelog.experiment.recording import (
     run_configs,
     write_replays,
 )
+from racelog.experiment.sb3 import record_sb3
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import (
     DEFAULT_SPEED_BOUND,
@@ -137,6 +138,7 @@ def _probed(spec, agent: Agent, track: Track, speed_bound: int, noise: float) ->
 PROTOCOLS = {
     "record_dqn": record_dqn,
     "record_imitation": record_imitation,
+    "record_sb3": record_sb3,
     "evaluate": evaluate,
     "make_dataset": make_dataset,
 }

@@ -197,14 +197,17 @@ def finish_run(
     eval_episodes: int,
     replays: int,
     progress: bool,
+    trust: bool = False,
 ) -> None:
     """How every training run ends: its agents beside expert and optimal, then replays.
-    With eval_episodes 0 the run ends untested (a study evaluates its agents together)."""
+    With eval_episodes 0 the run ends untested (a study evaluates its agents together).
+    ``trust``: the run's agents are files of its own that SB3 unpickles."""
     if eval_episodes == 0:
         return
     specs = [f"{rec.run_id}:{n}" for n in names] + ["expert", "optimal"]
     agents = [
-        resolve_agent(a, track, rec.root, cfg.speed_bound, cfg.noise_prob, cfg.seed) for a in specs
+        resolve_agent(a, track, rec.root, cfg.speed_bound, cfg.noise_prob, cfg.seed, trust)
+        for a in specs
     ]
     result.success, result.exact = evaluate_into(rec, track, agents, cfg, progress)
     result.replays = write_replays(rec, track, replays)

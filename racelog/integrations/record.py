@@ -7,7 +7,8 @@ whatever drives racelog's environments into a racelog run.
 same schema, Parquet parts and MCAP file as racelog's own learners; ``log_metric`` adds
 the learner's own curves to ``metrics``. The run ends like racelog's own: ``close()`` (or
 leaving ``with``) finishes it, Ctrl-C inside ``with`` interrupts it, an exception fails
-it; a killed process leaves the run as a SIGKILL leaves any racelog run.
+it; a killed process leaves the run as a SIGKILL leaves any racelog run. Given
+``recorder=``, the wrapper records into that run and leaves its ending to its owner.
 
 The paper's rule for `best` (the highest mean discounted return over the last 100
 training episodes) is kept over the recorded episodes: ``best_episode`` says when it
@@ -149,11 +150,15 @@ class _Recording:
     rec: Recorder
     book: EpisodeBook
 
-    def _start(self, env, root, name, kind, agent, tags, config, seed, n) -> None:
-        self.rec = _open_run(env, root, name, kind, tags, config, seed, n)
+    def _start(self, env, root, name, kind, agent, tags, config, seed, n, recorder) -> None:
+        self.owned = recorder is None  # a run of its own, or one its caller records and ends
+        self.rec = (
+            _open_run(env, root, name, kind, tags, config, seed, n) if self.owned else recorder
+        )
         self.book = EpisodeBook(self.rec, agent, env.setting.name, n)
         self._finished = False
-        atexit.register(self._at_exit)
+        if self.owned:
+            atexit.register(self._at_exit)
 
     @property
     def run_id(self) -> str:
@@ -175,9 +180,10 @@ class _Recording:
         if self._finished:
             return
         self._finished = True
-        atexit.unregister(self._at_exit)
         self.book.flush()
-        self.rec.close(status, error)
+        if self.owned:
+            atexit.unregister(self._at_exit)
+            self.rec.close(status, error)
 
     def _at_exit(self) -> None:
         self.finish("interrupted", "the process ended before the run was closed")
@@ -212,13 +218,14 @@ class RecordEpisodes(_Recording, gym.Wrapper):
         tags: dict[str, str] | None = None,
         config: dict[str, Any] | None = None,
         seed: int | None = None,
+        recorder: Recorder | None = None,
     ):
         if not isinstance(env.unwrapped, RacetrackEnv):
             raise RacelogError(
                 f"RecordEpisodes records racelog's environments, not {type(env.unwrapped).__name__}"
             )
         gym.Wrapper.__init__(self, env)
-        self._start(env.unwrapped, root, name, kind, agent, tags, config, seed, 1)
+        self._start(env.unwrapped, root, name, kind, agent, tags, config, seed, 1, recorder)
         self._slot = np.zeros(1, dtype=np.int64)
 
     def reset(self, **kwargs):
@@ -261,6 +268,7 @@ class RecordVectorEpisodes(_Recording, VectorWrapper):
         tags: dict[str, str] | None = None,
         config: dict[str, Any] | None = None,
         seed: int | None = None,
+        recorder: Recorder | None = None,
     ):
         if not isinstance(env.unwrapped, RacetrackVectorEnv):
             raise RacelogError(
@@ -268,7 +276,9 @@ class RecordVectorEpisodes(_Recording, VectorWrapper):
                 f"{type(env.unwrapped).__name__}"
             )
         VectorWrapper.__init__(self, env)
-        self._start(env.unwrapped, root, name, kind, agent, tags, config, seed, env.num_envs)
+        self._start(
+            env.unwrapped, root, name, kind, agent, tags, config, seed, env.num_envs, recorder
+        )
         self._all = np.arange(env.num_envs)
 
     def reset(self, **kwargs):

@@ -13,12 +13,76 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import asdict, dataclass
 from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from racelog.configs import in_range, setting
 from racelog.errors import RacelogError
-from racelog.integrations.record import _Recording
+from racelog.integrations.record import RecordEpisodes, _Recording
+from racelog.model.env import RacetrackEnv
+from racelog.model.physics import GAMMA, MAX_STEPS, NOISE_PROB
+from racelog.model.settings import DEFAULT_SPEED_BOUND
+from racelog.model.track import Track
+from racelog.store.recorder import Recorder
+
+ALGOS = ("PPO", "DQN", "A2C")
+
+
+@dataclass
+class SB3Config:
+    """An SB3 learner's settings: the algorithm's own defaults but the paper's discount."""
+
+    algo: str = setting("PPO", "Stable-Baselines3 algorithm: PPO, DQN or A2C")
+    mode: str = setting("RS-N", "training mode: RS-N, RS-D, NS-D or NS-N")
+    timesteps: int = setting(1_000_000, "training moves (SB3's total_timesteps)")
+    seed: int = setting(0, "seed of the run (network init, exploration, starts, noise)")
+    gamma: float = setting(GAMMA, "discount factor (the paper's)")
+    learning_rate: float = setting(0.0, "learning rate (0: the algorithm's default)")
+    max_steps: int = setting(MAX_STEPS, "step cap of a training episode (truncated)")
+    noise_prob: float = setting(NOISE_PROB, "probability that the acceleration is not applied")
+    speed_bound: int = setting(DEFAULT_SPEED_BOUND, "B of random-velocity starts")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def check(self) -> None:
+        """One clear error for a value outside its range."""
+        if self.algo not in ALGOS:
+            raise RacelogError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        for field in ("timesteps", "max_steps"):
+            in_range(self, field, 1)
+        in_range(self, "gamma", 0, 1)
+        in_range(self, "learning_rate", 0)
+
+
+def train(track: Track, cfg: SB3Config, rec: Recorder, progress=None) -> dict[str, Any]:
+    """Train ``cfg.algo`` on the map in ``cfg.mode``, every episode recorded into ``rec``,
+    `best` and `final` saved in its agents folder; the training facts."""
+    import time
+
+    import stable_baselines3
+
+    env = RecordEpisodes(
+        RacetrackEnv(track, cfg.mode, cfg.noise_prob, cfg.speed_bound, cfg.max_steps),
+        recorder=rec,
+        agent=cfg.algo.lower(),
+    )
+    extra = {"learning_rate": cfg.learning_rate} if cfg.learning_rate > 0 else {}
+    algo = getattr(stable_baselines3, cfg.algo)
+    model = algo("MlpPolicy", env, gamma=cfg.gamma, seed=cfg.seed, device="cpu", **extra)
+    t0 = time.perf_counter()
+    model.learn(cfg.timesteps, callback=RecordCallback(env, progress=progress))
+    book = env.book
+    return {
+        "episodes": book.done,
+        "transitions": int(model.num_timesteps),
+        "seconds": round(time.perf_counter() - t0, 2),
+        "best_mean_return_100": book.window.best if math.isfinite(book.window.best) else None,
+        "best_at_episode": book.best_episode,
+        "goal_episodes": book.goals,
+    }
 
 
 def _recording_of(env: Any) -> _Recording:
@@ -41,9 +105,13 @@ class RecordCallback(BaseCallback):
     """SB3's logger values as racelog metrics, `best` and `final` saved, the run finished
     when training ends (``finish=False`` leaves it open, e.g. for more ``learn`` calls)."""
 
-    def __init__(self, record: _Recording | None = None, finish: bool = True, verbose: int = 0):
+    def __init__(
+        self, record: _Recording | None = None, finish: bool = True, progress=None, verbose=0
+    ):
         super().__init__(verbose)
         self.record, self.finish = record, finish
+        self.progress = progress  # progress(moves, episodes done) after every rollout
+        self._moves = 0
         self._best_seen = -1
         self._best_state: dict | None = None
 
@@ -61,6 +129,9 @@ class RecordCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         self._log_values()
+        if self.progress is not None:
+            self.progress(self.num_timesteps - self._moves, self.record.book.done)
+            self._moves = self.num_timesteps
 
     def _log_values(self) -> None:
         """SB3's values recorded since its last dump, at the episodes done so far."""
