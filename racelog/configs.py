@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 import types
 import typing
@@ -61,6 +62,44 @@ def in_range(
     raise RacelogError(f"{field} must be {want}, got {value}")
 
 
+# Documented maxima of counts that cost time rather than memory: a run past them would
+# not end on any machine (100,000 episodes, the paper's budget, take minutes).
+MAX_EPISODES = 10**9  # training episodes of a run
+MAX_TIMESTEPS = 10**11  # training moves of a run
+MAX_EPOCHS = 10**6  # epochs or iterations of a learner
+MAX_CONFIG_BYTES = 1 << 20  # a TOML config file
+# Memory of one car in flight (state, features, noise draws, outcome, counters): an
+# evaluation's peak RSS grew by 329 bytes an episode from 100,000 to 1,000,000 episodes
+# of one setting (barto-small, /usr/bin/time -f %M racelog eval --agent expert ...).
+CAR_BYTES = 512
+
+
+def physical_memory() -> int:
+    """Bytes of memory of this machine."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def fits_in_memory(field: str, n: int | None, bytes_each: int, what: str) -> None:
+    """One clear error if ``n`` items (of option ``field``) of ``bytes_each`` bytes
+    (``what`` they are) would take more than half of this machine's memory."""
+    if n is None:
+        return
+    need, have = n * bytes_each, physical_memory()
+    if need > have // 2:
+        raise RacelogError(
+            f"{field} {n:,} needs {_size(need)} for {what}, more than half of this machine's "
+            f"{_size(have)} of memory"
+        )
+
+
+def _size(n: float) -> str:
+    for unit in ("bytes", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1024
+    raise AssertionError
+
+
 def describe(cls: type) -> list[tuple[str, Any, str, str]]:
     """(name, default, type name, help) of every field of a config dataclass."""
     hints = typing.get_type_hints(cls)
@@ -99,7 +138,11 @@ def load_file(path: str | Path) -> dict[str, Any]:
     """A TOML config file as dotted keys (``[dqn]`` ``lr = 1`` -> ``dqn.lr``)."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise RacelogError(f"{path}: a config file is at most {MAX_CONFIG_BYTES:,} bytes")
+        data = tomllib.loads(raw.decode())
     except FileNotFoundError:
         raise RacelogError(f"{path}: no such config file") from None
     except (OSError, UnicodeDecodeError) as exc:

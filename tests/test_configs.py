@@ -147,6 +147,48 @@ def test_bad_config_on_the_command_line_is_one_line(tmp_path, args, message, cli
     assert not (tmp_path / "rec").exists() or not any((tmp_path / "rec").iterdir())
 
 
+LOTS = str(10**20)
+HUGE_GRID = "learning_rate=" + ",".join(f"{k}e-6" for k in range(1, 1002))
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["record", "dqn", "--episodes", LOTS], "dqn.episodes must be in [1, 1e+09]"),
+        (["record", "dqn", "--set", "episodes=1e20"], "dqn.episodes must be in [1, 1e+09]"),
+        (["record", "dqn", "--set", "buffer_size=1000000000000"], "for the replay buffer, more"),
+        (["record", "dqn", "--set", "num_envs=1000000000000"], "for the episodes stepped"),
+        (["record", "dqn", "--set", "batch_size=200000"], "larger than buffer_size 100,000"),
+        (["record", "dqn", "--config", "/dev/zero"], "a config file is at most 1,048,576 bytes"),
+        (["eval", "--agent", "expert", "--episodes", "1000000000"], "of this machine's"),
+        (["record", "mlp", "--dataset", "RS-RV", "--size", LOTS], "for the data set's rows"),
+        (["dataset", "RS-RV", "--size", LOTS], "for the data set's rows"),
+        (["record", "mlp", "--dataset", "RS-RV", "--epochs", LOTS], "bc.epochs must be in"),
+        (["record", "dagger", "--dataset", "RS-RV", "--iterations", LOTS], "iterations must be in"),
+        (["record", "sb3", "--timesteps", LOTS], "sb3.timesteps must be in [1, 1e+11]"),
+        (["sweep", "dqn", "--grid", HUGE_GRID], "a sweep runs at most 1,000 trials"),
+        (["sweep", "dqn", "--grid", "mode=RS-N,NS-D"], "give --mode instead"),
+        (["record", "dqn", "--seeds", "0-100000"], "at most 100 seeds in one command"),
+    ],
+)
+def test_sizes_past_their_bound_are_one_line_before_anything_is_written(
+    tmp_path, args, message, cli
+):
+    """Every size has a bound: memory a machine cannot hold, or a documented maximum."""
+    p = cli(*args, "--root", tmp_path / "rec")
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.count("\n") == 1 and message in p.stderr, p.stderr
+    assert not (tmp_path / "rec").exists() or not any((tmp_path / "rec").iterdir())
+
+
+def test_an_api_sweep_grid_without_values_is_refused():
+    import racelog
+
+    for grid, message in (({}, "a sweep needs a grid"), ({"learning_rate": []}, "has no values")):
+        with pytest.raises(RacelogError, match=message):
+            racelog.sweep(grid=grid, root="/nonexistent-root")
+
+
 @pytest.mark.slow
 def test_a_run_records_its_effective_config_and_where_each_value_came_from(tmp_path, cli):
     (tmp_path / "c.toml").write_text(

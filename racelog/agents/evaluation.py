@@ -16,7 +16,7 @@ import numpy as np
 
 from racelog.agents.policy import Agent
 from racelog.agents.rollout import rollout
-from racelog.configs import in_range, setting
+from racelog.configs import CAR_BYTES, fits_in_memory, in_range, setting
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
@@ -65,6 +65,10 @@ class EvalOptions:
         in_range(self, "episodes", 0)
         in_range(self, "max_steps", 1)
         in_range(self, "validation_episodes", 1)
+        fits_in_memory("episodes", self.episodes, CAR_BYTES, "the episodes of a setting")
+        fits_in_memory(
+            "validation_episodes", self.validation_episodes, CAR_BYTES, "the episodes of a setting"
+        )
 
 
 def initial_states(track: Track, setting: Setting, k: int, n: int, seed: int) -> np.ndarray:

@@ -16,6 +16,7 @@ import numpy as np
 from racelog.agents.evaluation import EvalOptions, pick_best
 from racelog.agents.policy import Agent
 from racelog.agents.saved import save_agent, save_linear
+from racelog.configs import CAR_BYTES, fits_in_memory
 from racelog.errors import RacelogError
 from racelog.experiment.recording import (
     Config,
@@ -76,7 +77,7 @@ def make_dataset(
     default under ``root/datasets/``. ``velocities`` ("reachable" or "start"): how the RV
     recipes sample states (see ``racelog.learners.datasets``)."""
     parsed = datasets.parse_recipe(recipe, velocities)
-    check_positive("size", size)
+    check_size(size)
     track = load_map(map)
     check_model(track, speed_bound, noise)
     path = (
@@ -91,6 +92,12 @@ def make_dataset(
     t0 = time.perf_counter()
     counts = datasets.make(track, parsed, size, seed, path, speed_bound, noise)
     return DatasetResult(path, parsed.name, track.name, counts, time.perf_counter() - t0)
+
+
+def check_size(size: int) -> None:
+    """A data set's rows: positive, and within this machine's memory."""
+    check_positive("size", size)
+    fits_in_memory("size", size, CAR_BYTES, "the data set's rows")
 
 
 def _dataset(
@@ -214,9 +221,9 @@ def record_imitation(
         ("bc.epochs", bc_cfg.epochs),
         ("dagger.iterations", dagger_cfg.iterations),
         ("dagger.states_per_iteration", dagger_cfg.states_per_iteration),
-        ("size", size),
     ):
         check_positive(flag, value)
+    check_size(size)
     track = load_map(map)
     check_model(track, speed_bound, noise)
     eval_cfg = eval_config(opts, seed, speed_bound, noise, zero=True)

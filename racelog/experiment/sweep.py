@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -54,6 +55,33 @@ def parse_grid(items: list[str] | None) -> dict[str, list[str]]:
     if not grid:
         raise RacelogError("a sweep needs at least one --grid KEY=V1,V2,...")
     return grid
+
+
+MAX_SWEEP_RUNS = 1_000  # grid points x seeds of one sweep
+# what a sweep sets itself for every trial: not grid keys (a grid value would be overruled)
+SWEEP_OWN = {"mode": "--mode", "episodes": "--episodes", "seed": "--seeds",
+             "eval.episodes": "--eval-episodes", "eval.settings": "--metric"}  # fmt: skip
+
+
+def check_grid(grid: dict[str, list[str]], seeds: int) -> None:
+    """One clear error for an empty grid, a key the sweep sets itself, or more trials
+    than MAX_SWEEP_RUNS."""
+    if not grid or any(not values for values in grid.values()):
+        empty = [k for k, v in grid.items() if not v]
+        raise RacelogError(
+            f"grid key {empty[0]!r} has no values"
+            if empty
+            else "a sweep needs a grid (--grid KEY=V1,V2)"
+        )
+    for key in grid:
+        own = key.removeprefix("dqn.")
+        if own in SWEEP_OWN:
+            raise RacelogError(
+                f"grid key {key!r} is set by the sweep itself: give {SWEEP_OWN[own]} instead"
+            )
+    trials = math.prod(len(v) for v in grid.values()) * seeds
+    if trials > MAX_SWEEP_RUNS:
+        raise RacelogError(f"a sweep runs at most {MAX_SWEEP_RUNS:,} trials, this grid {trials:,}")
 
 
 @dataclass
@@ -148,6 +176,7 @@ def sweep(
             raise RacelogError(f"sweeps take {', '.join(LEARNERS)}, got {learner!r}")
         grid = parse_grid(grid) if isinstance(grid, list) or grid is None else grid
         grid = {k: [str(v) for v in vs] for k, vs in grid.items()}
+        check_grid(grid, len(parse_seeds(seeds)))
         sections = {k: v for k, v in study_sections().items() if k in ("dqn", "eval")}
         for key, values in grid.items():  # every value of every key, checked now
             for value in values:

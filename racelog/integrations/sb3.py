@@ -18,7 +18,7 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from racelog.configs import in_range, setting
+from racelog.configs import MAX_TIMESTEPS, in_range, setting
 from racelog.errors import RacelogError
 from racelog.integrations.record import RecordEpisodes, _Recording
 from racelog.model.env import RacetrackEnv
@@ -51,8 +51,8 @@ class SB3Config:
         """One clear error for a value outside its range."""
         if self.algo not in ALGOS:
             raise RacelogError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
-        for field in ("timesteps", "max_steps"):
-            in_range(self, field, 1)
+        in_range(self, "timesteps", 1, MAX_TIMESTEPS)
+        in_range(self, "max_steps", 1)
         in_range(self, "gamma", 0, 1)
         in_range(self, "learning_rate", 0)
 

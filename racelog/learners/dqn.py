@@ -43,7 +43,8 @@ import numpy as np
 import torch
 
 from racelog.agents.networks import QNetwork, input_scale
-from racelog.configs import in_range, setting
+from racelog.configs import CAR_BYTES, MAX_EPISODES, fits_in_memory, in_range, setting
+from racelog.errors import RacelogError
 from racelog.learners.rewards import TrainingReward
 from racelog.model.features import N_FEATURES, FeatureTable
 from racelog.model.oracles import simulator_for
@@ -118,6 +119,15 @@ class DQNConfig:
             in_range(self, field, 1)
         in_range(self, "learning_starts", 0)
         in_range(self, "checkpoint_every", 0)
+        in_range(self, "episodes", 1, MAX_EPISODES)
+        fits_in_memory(
+            "buffer_size", self.buffer_size, (2 * N_FEATURES + 3) * 4, "the replay buffer"
+        )
+        fits_in_memory("num_envs", self.num_envs, CAR_BYTES, "the episodes stepped together")
+        if self.batch_size > self.buffer_size:
+            raise RacelogError(
+                f"batch_size {self.batch_size:,} is larger than buffer_size {self.buffer_size:,}"
+            )
         in_range(self, "learning_rate", 0, lo_open=True)
         in_range(self, "gamma", 0, 1)
         in_range(self, "tau", 0, 1, lo_open=True)

@@ -32,7 +32,7 @@ from torch import nn
 from racelog.agents.greedy import LinearPolicy
 from racelog.agents.networks import QNetwork, input_scale, net_policy
 from racelog.agents.rollout import rollout
-from racelog.configs import in_range, setting
+from racelog.configs import CAR_BYTES, MAX_EPOCHS, fits_in_memory, in_range, setting
 from racelog.errors import RacelogError
 from racelog.learners.datasets import Recipe, sampler
 from racelog.model.features import FeatureTable
@@ -97,7 +97,7 @@ class BCConfig:
 
     def check(self) -> None:
         """One clear error for a value outside its range."""
-        in_range(self, "epochs", 1)
+        in_range(self, "epochs", 1, MAX_EPOCHS)
         in_range(self, "batch_size", 1)
         in_range(self, "learning_rate", 0, lo_open=True)
 
@@ -181,9 +181,12 @@ class DAggerConfig:
 
     def check(self) -> None:
         """One clear error for a value outside its range."""
-        in_range(self, "iterations", 0)
-        for field in ("states_per_iteration", "epochs_per_iteration", "max_steps"):
-            in_range(self, field, 1)
+        in_range(self, "iterations", 0, MAX_EPOCHS)
+        in_range(self, "epochs_per_iteration", 1, MAX_EPOCHS)
+        in_range(self, "max_steps", 1)
+        in_range(self, "states_per_iteration", 1)
+        fits_in_memory("states_per_iteration", self.states_per_iteration, CAR_BYTES,
+                       "the states of an iteration")  # fmt: skip
         if self.rollouts not in ROLLOUT_MODELS:
             raise RacelogError(
                 f"dagger.rollouts must be one of {', '.join(ROLLOUT_MODELS)}, got {self.rollouts!r}"
@@ -197,7 +200,7 @@ class LinearConfig:
     max_iter: int = setting(1000, "LR: iterations of the solver")
 
     def check(self) -> None:
-        in_range(self, "max_iter", 1)
+        in_range(self, "max_iter", 1, MAX_EPOCHS)
 
 
 ROLLOUT_MODELS = ("noisy", "deterministic")
