@@ -662,3 +662,18 @@ def test_a_study_without_skipped_jobs_runs_picks_and_reports_the_rest(tmp_path):
     out = tmp_path / "report"
     assert main(["report", "k", "--root", str(tmp_path), "--out", str(out)]) == 0
     assert (out / "report.md").is_file()
+
+
+@pytest.mark.slow
+def test_a_study_on_an_unreachable_ray_ends_in_one_line_and_is_marked_failed(tmp_path, cli):
+    pytest.importorskip("ray")
+    from conftest import free_port
+
+    address = f"127.0.0.1:{free_port()}"
+    p = cli("study", "--scale", "smoke", "--backend", "ray", "--ray-address", address,
+            "--root", tmp_path, "--name", "st", home=tmp_path)  # fmt: skip
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines()[-1].startswith("racelog: error: cannot reach Ray at")
+    assert (
+        json.loads((tmp_path / "studies" / "st" / "study.json").read_text())["status"] == "failed"
+    )

@@ -121,3 +121,46 @@ def test_ray_backend_gives_the_same_sweep(tmp_path):
         tmp_path / "ray",
     )[1]
     assert rates == pytest.approx(sorted(r[0] for r in per_seed))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("listening", [False, True], ids=["closed-port", "silent-listener"])
+def test_a_ray_address_that_does_not_answer_ends_in_one_line_and_marks_the_sweep(
+    tmp_path, cli, listening
+):
+    """Nothing listens, or something listens that is not Ray (Ray itself retries for
+    minutes): one line, exit 2, the sweep failed and none of its trials running."""
+    import socket
+
+    pytest.importorskip("ray")
+    from conftest import free_port
+
+    server = socket.socket()
+    if listening:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        port = server.getsockname()[1]
+    else:
+        port = free_port()
+    try:
+        p = cli(
+            "sweep", "dqn", "--grid", "learning_rate=1e-3", "--episodes", "50",
+            "--map", "barto-small", "--backend", "ray", "--ray-address", f"127.0.0.1:{port}",
+            "--root", tmp_path, "--name", "sw", home=tmp_path,
+        )  # fmt: skip
+    finally:
+        server.close()
+    assert p.returncode == 2
+    last = p.stderr.strip().splitlines()[-1]
+    want = "did not answer within 15 s" if listening else "cannot reach Ray at 127.0.0.1:"
+    assert last.startswith("racelog: error: ") and want in last, p.stderr[-2000:]
+    manifest = json.loads((tmp_path / "sweeps" / "sw" / "sweep.json").read_text())
+    assert manifest["status"] == "failed"
+    assert {j["status"] for j in manifest["jobs"].values()} == {"pending"}
+
+
+def test_a_malformed_ray_address_is_refused_before_any_folder(tmp_path, cli):
+    p = cli("sweep", "dqn", "--grid", "learning_rate=1e-3", "--backend", "ray",
+            "--ray-address", "nonsense", "--root", tmp_path)  # fmt: skip
+    assert p.returncode == 2 and "--ray-address is HOST:PORT" in p.stderr
+    assert not any(tmp_path.iterdir())

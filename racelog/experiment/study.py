@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import os
 import shlex
+import socket
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -28,7 +30,7 @@ from typing import Any
 
 from racelog import configs
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
-from racelog.errors import RacelogError
+from racelog.errors import RacelogError, first_line
 from racelog.experiment import selection
 from racelog.experiment.imitation import LEARNER_OPTIONS
 from racelog.learners.datasets import RECIPES, default_path
@@ -337,13 +339,23 @@ def run_job(function: str, kwargs: dict[str, Any], log_path: str) -> tuple[int, 
     return rc, time.perf_counter() - t0
 
 
-def check_backend(backend: str, jobs: int | None) -> None:
-    """A backend name and a job count a study or sweep can run with (before any folder)."""
+def check_backend(backend: str, jobs: int | None, address: str | None = None) -> None:
+    """A backend name, a job count and a Ray address a study or sweep can run with
+    (before any folder)."""
     most = 4 * (os.cpu_count() or 1)
     if jobs is not None and not 1 <= jobs <= most:
         raise RacelogError(f"jobs must be in [1, {most}] (4 per CPU), got {jobs}")
     if backend not in ("local", "ray"):
         raise RacelogError(f"unknown backend {backend!r}: use local or ray")
+    if address is not None:
+        _host_port(address)
+
+
+def _host_port(address: str) -> tuple[str, int]:
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise RacelogError(f"--ray-address is HOST:PORT (or ray://HOST:PORT), got {address!r}")
+    return host, int(port)
 
 
 def make_backend(backend: str, jobs: int | None, ray_address: str | None):
@@ -402,6 +414,41 @@ def ray_address(address: str | None) -> str:
     return address or "local"
 
 
+RAY_CONNECT_SECONDS = 15.0  # an address given to --ray-address answers within this or fails
+
+
+def start_ray(address: str | None, **options: Any) -> None:
+    """``ray.init`` of a new local Ray (no address) or of the cluster at ``address``. An
+    address that cannot be reached, or does not answer as Ray within RAY_CONNECT_SECONDS
+    (Ray itself retries for minutes), ends in one line."""
+    import ray
+
+    target = ray_address(address)
+    if target == "local":
+        ray.init(address=target, **options)
+        return
+    try:
+        socket.create_connection(_host_port(target), timeout=5).close()
+    except OSError as exc:
+        raise RacelogError(f"cannot reach Ray at {target}: {exc.strerror or exc}") from None
+    outcome: list[BaseException | None] = []
+
+    def connect() -> None:  # in a thread: a Ray that never answers cannot hold the command
+        try:
+            ray.init(address=target, **options)
+            outcome.append(None)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            outcome.append(exc)
+
+    thread = threading.Thread(target=connect, name="racelog-ray-connect", daemon=True)
+    thread.start()
+    thread.join(RAY_CONNECT_SECONDS)
+    if not outcome:
+        raise RacelogError(f"Ray at {target} did not answer within {RAY_CONNECT_SECONDS:.0f} s")
+    if outcome[0] is not None:
+        raise RacelogError(f"cannot join Ray at {target}: {first_line(outcome[0])}")
+
+
 class RayBackend:
     """The same jobs as Ray tasks, one CPU each; all workers must see the same root."""
 
@@ -415,7 +462,7 @@ class RayBackend:
             not ray.is_initialized()
         )  # a Ray instance the caller started is left running
         if self.owns_ray:
-            ray.init(address=ray_address(address), include_dashboard=False, log_to_driver=False)
+            start_ray(address, include_dashboard=False, log_to_driver=False)
         self.slots = jobs or max(1, int(ray.cluster_resources().get("CPU", 1)))
         self.task = ray.remote(num_cpus=1, max_retries=0)(run_job)
 
@@ -657,7 +704,7 @@ def study(
     ``skip`` ("dqn-NS-D,dqn-NS-N"): training jobs not to run, kept by ``resume``."""
     from tqdm import tqdm
 
-    check_backend(backend, jobs)
+    check_backend(backend, jobs, ray_address)
     if seeds is not None:
         return study_seeds(
             seeds, name=name, resume=resume, map=map, scale=scale, root=root, jobs=jobs,
@@ -688,7 +735,11 @@ def study(
             f"study {st.study_id}: {cfg.scale} scale on {cfg.map}, seed {cfg.seed}, "
             f"manifest {st.file}"
         )
-    runner = make_backend(backend, jobs, ray_address)
+    try:
+        runner = make_backend(backend, jobs, ray_address)
+    except BaseException as exc:  # nothing ran: the study is not left running
+        st.finish("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
+        raise
     n_jobs = len(training_jobs(cfg, st.study_id, load_map(cfg.map))) + 3
     bar = tqdm(total=n_jobs, desc=f"study {cfg.scale}", unit="job", disable=not progress)
 
@@ -754,7 +805,7 @@ def study_seeds(
         import ray
 
         if not ray.is_initialized():
-            ray.init(address=ray_address(kwargs.get("ray_address")), include_dashboard=False)
+            start_ray(kwargs.get("ray_address"), include_dashboard=False)
             owned_ray = ray
     results = []
     try:

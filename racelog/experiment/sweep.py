@@ -29,9 +29,9 @@ from racelog.experiment.study import (
     job_ended,
     make_backend,
     pending_jobs,
-    ray_address,
     run_job,
     run_jobs,
+    start_ray,
     study_sections,
 )
 from racelog.model.settings import EVAL_SETTINGS
@@ -167,7 +167,7 @@ def sweep(
 ) -> SweepResult:
     """Train every grid point at every seed as its own recorded run, then tabulate the
     metric (the `best` agent's goal rate in setting ``metric``) per grid point."""
-    check_backend(backend, jobs)
+    check_backend(backend, jobs, ray_address)
     if resume:
         st = Study.reopen(root, resume, folder="sweeps")
         cfg = SweepConfig.of(st.manifest, str(root))
@@ -204,16 +204,11 @@ def sweep(
     st.manifest["backend"] = backend
     st.mark_running()
     st.save()
-    if backend == "ray":
-        failed = run_on_tune(st, trials(cfg, st.study_id), cfg.metric, jobs, ray_address)
-    else:
-        runner = make_backend(backend, jobs, ray_address)
-        try:
-            failed = run_jobs(st, trials(cfg, st.study_id), runner)
-        except BaseException:
-            runner.close(cancel=True)
-            raise
-        runner.close()
+    try:
+        failed = _run_trials(st, cfg, backend, jobs, ray_address)
+    except BaseException as exc:  # the sweep is not left running
+        st.finish("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
+        raise
     if failed:
         st.finish("failed")
         raise RacelogError(
@@ -223,6 +218,20 @@ def sweep(
     st.finish("finished")
     table = run_query("sweep", root, variables={"sweep": st.study_id})
     return SweepResult(st.study_id, st.dir, table)
+
+
+def _run_trials(st: Study, cfg: SweepConfig, backend, jobs, address) -> list[str]:
+    """The sweep's pending trials on its backend; the names of those that failed."""
+    if backend == "ray":
+        return run_on_tune(st, trials(cfg, st.study_id), cfg.metric, jobs, address)
+    runner = make_backend(backend, jobs, address)
+    try:
+        failed = run_jobs(st, trials(cfg, st.study_id), runner)
+    except BaseException:
+        runner.close(cancel=True)
+        raise
+    runner.close()
+    return failed
 
 
 def run_on_tune(
@@ -241,6 +250,10 @@ def run_on_tune(
     state = st.manifest["jobs"]
     if not todo:
         return []
+    owns_ray = not ray.is_initialized()  # a Ray instance the caller started is left running
+    if owns_ray:
+        start_ray(address, include_dashboard=False, log_to_driver=False,
+                  logging_level=logging.WARNING)  # fmt: skip
     for name in todo:
         state[name].update(status="running", started_at=now_iso())
     st.save()
@@ -251,12 +264,6 @@ def run_on_tune(
         rc, seconds = run_job(job.function, job.kwargs, logs[job.name])
         tune.report({"exit_code": rc, "seconds": seconds, metric: _score(job, metric)})
 
-    owns_ray = not ray.is_initialized()  # a Ray instance the caller started is left running
-    if owns_ray:
-        ray.init(
-            address=ray_address(address), include_dashboard=False, log_to_driver=False,
-            logging_level=logging.WARNING,
-        )  # fmt: skip
     try:
         tuner = tune.Tuner(
             tune.with_resources(trial, {"cpu": 1}),
