@@ -220,7 +220,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Render recorded episodes of a run to rerun .rrd files (open them with `rerun FILE.rrd`)."""
     from racelog.views.workers import replay_pool, wants_pool
 
-    options = _pick(args, "root phase agent setting episode where limit out compare training")
+    options = _pick(args, "root phase agent setting episode where limit out compare training exact")
     with contextlib.ExitStack() as stack:
         if wants_pool(args.limit, args.out, args.compare, args.training):
             # workers start before rerun is loaded here (about 0.4 s)
@@ -735,6 +735,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="write the training curves of the run(s) into one file: a panel per quantity "
         "(return, goal rate, epsilon, loss, Q, validation scores), a colour per run",
+    )
+    p.add_argument(
+        "--exact",
+        action="store_true",
+        help="write heat maps of the run's exact goal probability from each start cell at "
+        "zero velocity (--setting, default RS-ZV-N), per agent beside the ceiling and the "
+        "difference from it",
     )
     p.set_defaults(func=cmd_replay)
 

@@ -414,3 +414,44 @@ print("ok", len(list(Path({str(tmp_path)!r}).glob("*.rrd"))))
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split() == ["ok", "70"]
+
+
+def test_exact_heat_maps_show_each_agents_exact_goal_probability_beside_the_ceiling(tmp_path, cli):
+    """`replay RUN --exact`: an image per agent whose cells have the colour of its exact
+    goal probability from the cell (the exact rows), the ceiling's, and the difference."""
+    from racelog.views.exact_map import _rgb, cell_grid
+
+    root = tmp_path / "rec"
+    p = cli("eval", "--agent", "expert", "--agent", "optimal", "--map", "barto-small",
+            "--episodes", "0", "--root", root, "--name", "ex")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    out = tmp_path / "exact.rrd"
+    shown = cli("replay", "ex", "--exact", "--root", root, "--out", out)
+    assert shown.returncode == 0, shown.stderr
+    assert (
+        subprocess.run([str(RERUN), "rrd", "verify", str(out)], capture_output=True).returncode == 0
+    )
+    chunks = _chunks(out)
+    images = {
+        path: batches[0]["Image:buffer"][0][0]
+        for path, batches in chunks.items()
+        if str(path).startswith("/exact/")
+    }
+    assert set(map(str, images)) == {
+        "/exact/ceiling",
+        "/exact/expert",
+        "/exact/expert-minus-ceiling",
+    }
+    track = load_map("barto-small")
+    cols, rows = run_query("SELECT * FROM exact WHERE start_vx = 0 AND start_vy = 0", root)
+    rows = [dict(zip(cols, r, strict=True)) for r in rows]
+    expert = cell_grid(rows, track, "expert", "RS-ZV-N")
+    ceiling = cell_grid(rows, track, "optimal", "RS-ZV-N")
+    assert np.isfinite(expert).sum() == len(track.spawn_cells)  # every free cell a start
+    assert 0 < np.nanmean(expert) < np.nanmean(ceiling) <= 1  # the expert is below it
+    logged = {str(k): np.array(v, dtype=np.uint8) for k, v in images.items()}
+    assert (logged["/exact/expert"] == _rgb(expert, track, "viridis", 0, 1).ravel()).all()
+    diff = _rgb(expert - ceiling, track, "RdBu", -1, 1).ravel()
+    assert (logged["/exact/expert-minus-ceiling"] == diff).all()
+    bad = cli("replay", "ex", "--exact", "--setting", "NS-ZV-Q", "--root", root)
+    assert bad.returncode == 2 and "has no exact figures in NS-ZV-Q" in bad.stderr

@@ -249,6 +249,7 @@ def test_figures_are_real_images(smoke):
         "fig4_traces.png",
         "fig5_training.png",
         "fig6_start_cells.png",
+        "fig8_exact_cells.png",  # the evaluation records exact figures by default
     ]
     md = (out / "report.md").read_text()
     for name in names:

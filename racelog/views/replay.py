@@ -21,6 +21,7 @@ from racelog.views.episodes import (
     select_episodes,
     select_matching,
 )
+from racelog.views.exact_map import HEATMAP_SETTING, write_exact_map
 from racelog.views.training_file import write_training
 from racelog.views.workers import (
     names_one_file,
@@ -69,13 +70,16 @@ def replay(
     out: str | os.PathLike | None = None,
     compare: list[str] | None = None,
     training: bool = False,
+    exact: bool = False,
     progress: bool = True,
     pool=None,
 ) -> ReplayResult:
     """Render recorded episodes of a run to .rrd files (default ``RUN/replays/``; at most
     ``limit`` of them, 10 unless given); with ``training`` the training curves of one or
     more runs in one file; with ``compare`` one episode of several runs or agents
-    (``[LABEL=]RUN[:AGENT]``) overlaid with the expert's optimal path. ``pool``: replay
+    (``[LABEL=]RUN[:AGENT]``) overlaid with the expert's optimal path; with ``exact`` the
+    heat maps of the run's exact goal probability per start cell in ``setting`` (default
+    RS-ZV-N) beside the ceiling (``exact_map``). ``pool``: replay
     workers started earlier (``workers.replay_pool``), else started here if many files
     may be written."""
     runs = [run] if isinstance(run, str) else list(run)
@@ -95,6 +99,11 @@ def replay(
         return ReplayResult([write_training(target, root, runs)], "training")
     run, path = runs[0], paths[0]
     track = run_track(read_manifest(path / "run.json"))
+    if exact:
+        setting = setting or HEATMAP_SETTING
+        target = Path(out) if out else path / "replays" / f"exact-{setting}.rrd"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        return ReplayResult([write_exact_map(target, root, run, track, setting)], "exact")
     limit = limit or max(DEFAULT_LIMIT, len(episodes))
     one_file = names_one_file(out)
     with contextlib.ExitStack() as stack:

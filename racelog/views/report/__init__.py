@@ -70,7 +70,9 @@ def write_report(
     figures.fig_start_cells(data, track, out / "fig6_start_cells.png")
     if data.candidates:
         figures.fig_candidates(data, out / "fig7_candidates.png")
-    skip = ("start_cells", "traces", "training_curve", "per_setting")
+    if data.exact_cells:
+        figures.fig_exact_cells(data, track, out / "fig8_exact_cells.png")
+    skip = ("start_cells", "exact_cells", "traces", "training_curve", "per_setting")
     numbers = {k: v for k, v in vars(data).items() if k not in skip}
     if data.per_setting is not None:
         numbers["per_setting_success"] = data.per_setting.success

@@ -44,7 +44,6 @@ COLORS = {
 }
 QUALITY_SETTINGS = ("NS-ZV-D", "RS-ZV-D", "RS-RV-D")
 TRACE_SETTINGS = ("NS-ZV-D", "RS-ZV-D")
-HEATMAP_SETTING = "RS-ZV-N"
 
 
 def query(name: str, root: Path, runs: list[str]) -> list[dict[str, Any]]:
@@ -63,6 +62,7 @@ class ReportData:
     steps_to_goal: list[dict] = field(default_factory=list)
     action_quality: list[dict] = field(default_factory=list)
     start_cells: list[dict] = field(default_factory=list)
+    exact_cells: list[dict] = field(default_factory=list)  # exact_start_cells, if recorded
     traces: list[dict] = field(default_factory=list)
     training_curve: dict[str, list[dict]] = field(default_factory=dict)  # by job: dqn-NS-D
     ceiling: list[dict] = field(default_factory=list)
@@ -109,6 +109,7 @@ def collect(root: Path, study: Study) -> ReportData:
     data.steps_to_goal = query("steps_to_goal", root, run)
     data.action_quality = query("action_quality", root, run)
     data.start_cells = query("start_cells", root, run)
+    data.exact_cells = query("exact_start_cells", root, run)
     data.traces = query("traces", root, run)
     for name, job in sorted(m["jobs"].items()):
         if name.startswith(("dqn-", "dqnx-")) and job.get("run_id"):

@@ -11,9 +11,9 @@ from racelog.model.oracles import oracle_for
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS
 from racelog.model.track import GOAL, START, WALL, Track
+from racelog.views.exact_map import HEATMAP_SETTING
 from racelog.views.report.data import (
     COLORS,
-    HEATMAP_SETTING,
     LABELS,
     ORDER,
     QUALITY_SETTINGS,
@@ -280,6 +280,46 @@ def fig_start_cells(d: ReportData, track: Track, path: Path) -> None:
     plt.close(fig)
 
 
+def fig_exact_cells(d: ReportData, track: Track, path: Path) -> None:
+    """Per agent its exact goal probability from each cell (zero velocity) and its
+    difference from the ceiling, after the ceiling itself (views.exact_map's grids)."""
+    from racelog.views.exact_map import CEILING, ceiling_grid, cell_grid
+
+    plt = _plt()
+    rows = d.exact_cells
+    have = {r["agent"] for r in rows} - {CEILING}
+    agents = [a for a in ORDER if a in have] + sorted(have - set(ORDER))
+    ceiling = ceiling_grid(rows, track, HEATMAP_SETTING, DEFAULT_SPEED_BOUND)
+    panels = [("optimal (the ceiling)", ceiling, "viridis", 0)]
+    for a in agents:
+        grid = cell_grid(rows, track, a, HEATMAP_SETTING)
+        panels.append((f"{a}: exact", grid, "viridis", 0))
+        panels.append((f"{a} minus the ceiling", grid - ceiling, "RdBu", -1))
+    cols = 5
+    rows_n = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(
+        rows_n, cols, figsize=(2.6 * cols + 2, 3.0 * rows_n), squeeze=False, layout="constrained"
+    )
+    images = {}
+    for ax, (title, grid, cmap, lo) in zip(axes.flat, panels, strict=False):
+        _draw_map(ax, track)
+        images[cmap] = ax.imshow(
+            np.ma.masked_invalid(grid), cmap=cmap, vmin=lo, vmax=1, interpolation="nearest",
+            extent=(-0.5, track.width - 0.5, track.height - 0.5, -0.5),
+        )  # fmt: skip
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for ax in axes.flat[len(panels) :]:
+        ax.axis("off")
+    fig.colorbar(images["viridis"], ax=axes, shrink=0.45, label="goal probability")
+    if "RdBu" in images:
+        fig.colorbar(images["RdBu"], ax=axes, shrink=0.45, label="minus the ceiling")
+    fig.suptitle(f"Exact goal probability by start cell, {HEATMAP_SETTING} (zero velocity)")
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def fig_candidates(d: ReportData, path: Path) -> None:
     """Every candidate's validation goal rate, a strip per method and setting; the overall
     pick (ring) and the per-setting pick (star) marked: how much the choice matters."""
@@ -325,4 +365,5 @@ FIGURES = {
     "fig5_training.png": "DQN training progress (Figure 2)",
     "fig6_start_cells.png": "Goal rate by start cell beside the exact ceiling",
     "fig7_candidates.png": "Validation goal rate of every candidate per method and setting",
+    "fig8_exact_cells.png": "Exact goal probability by start cell beside the ceiling",
 }

@@ -6,7 +6,8 @@ import math
 from pathlib import Path
 
 from racelog.model.settings import EVAL_SETTINGS
-from racelog.views.report.data import HEATMAP_SETTING, ReportData
+from racelog.views.exact_map import HEATMAP_SETTING
+from racelog.views.report.data import ReportData
 from racelog.views.report.figures import FIGURES
 
 
@@ -204,6 +205,7 @@ def markdown(d: ReportData, root: Path) -> str:
         f"Query `start_cells` ({HEATMAP_SETTING}); the first panel is the exact maximal goal "
         "probability from each cell (zero velocity) under noise 0.1.",
         "",
+        *_exact_cells_section(d),
         "## 7. Against the ceiling",
         "",
         "Goal rate beside the exact maximal goal probability over the same initial states "
@@ -296,3 +298,16 @@ def _under(path: str | None, root: Path) -> str | None:
         return str(Path(path).resolve().relative_to(Path(root).resolve()))
     except ValueError:
         return path
+
+
+def _exact_cells_section(d) -> list[str]:
+    """The exact heat maps, where the evaluation recorded exact figures."""
+    if not d.exact_cells:
+        return []
+    return [
+        f"![{FIGURES['fig8_exact_cells.png']}](fig8_exact_cells.png)",
+        "",
+        "Query `exact_start_cells`: each agent's exact goal probability from every cell "
+        "(no sampling noise) and its difference from the ceiling.",
+        "",
+    ]
