@@ -22,7 +22,7 @@ from racelog.agents import external
 from racelog.agents.greedy import MLP, LinearPolicy, greedy_policy, remembered
 from racelog.agents.policy import BUILTIN, Agent, builtin_agent
 from racelog.agents.torchfile import NotATensorFile, read_tensors
-from racelog.errors import RacelogError
+from racelog.errors import RacelogError, first_line
 from racelog.model.features import FEATURE_NAMES, N_FEATURES
 from racelog.model.physics import ACTIONS
 from racelog.model.track import Track
@@ -109,13 +109,8 @@ def load_agent(path: Path, name: str | None = None):
             f"{path}: not a saved racelog agent (needs NAME.pt or NAME.npz beside NAME.json)"
         )
     weights, js = files
-    try:
-        meta = json.loads(js.read_text())
-    except json.JSONDecodeError as exc:
-        raise RacelogError(f"{js}: unreadable agent metadata ({exc})") from None
-    if meta.get("format") != "racelog-agent-1" or meta.get("features") != list(FEATURE_NAMES):
-        raise RacelogError(f"{js}: not a racelog agent or an unknown feature layout")
-    if meta.get("kind") == "linear":
+    meta = read_meta(js)
+    if meta["kind"] == "linear":
         try:
             with np.load(weights, allow_pickle=False) as z:
                 lin = LinearPolicy(z["coef"], z["intercept"], z["mean"], z["scale"], z["classes"])
@@ -131,6 +126,43 @@ def load_agent(path: Path, name: str | None = None):
     except NotATensorFile as exc:
         raise RacelogError(f"{weights}: cannot load agent weights ({exc})") from None
     return SavedAgent(name or weights.stem, _mlp(tensors, hidden, weights), meta)
+
+
+KINDS = ("mlp", "linear")  # a saved agent's kind: a network (.pt) or a linear model (.npz)
+MAX_META_BYTES = 1 << 20
+
+
+def read_meta(js: Path) -> dict[str, Any]:
+    """A saved agent's metadata (NAME.json), checked field by field: one line naming the
+    file and the field for anything else."""
+    try:
+        with open(js, "rb") as fh:
+            raw = fh.read(MAX_META_BYTES + 1)
+        if len(raw) > MAX_META_BYTES:
+            raise RacelogError(f"{js}: agent metadata larger than {MAX_META_BYTES:,} bytes")
+        meta = json.loads(raw.decode("utf-8"))
+    except OSError as exc:
+        raise RacelogError(f"{js}: cannot read agent metadata ({exc.strerror or exc})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RacelogError(f"{js}: unreadable agent metadata ({first_line(exc)})") from None
+    if not isinstance(meta, dict):
+        raise RacelogError(f"{js}: agent metadata must be a JSON object, got {type(meta).__name__}")
+    if meta.get("format") != "racelog-agent-1" or meta.get("features") != list(FEATURE_NAMES):
+        raise RacelogError(f"{js}: not a racelog agent or an unknown feature layout")
+    if meta.get("kind") not in KINDS:
+        raise RacelogError(
+            f"{js}: 'kind' must be one of {', '.join(KINDS)}, got {meta.get('kind')!r}"
+        )
+    trained_on = meta.get("map")
+    if not (
+        isinstance(trained_on, dict)
+        and isinstance(trained_on.get("name"), str)
+        and isinstance(trained_on.get("sha256"), str)
+    ):
+        raise RacelogError(
+            f'{js}: \'map\' must be {{"name": ..., "sha256": ...}}, got {trained_on!r}'[:300]
+        )
+    return meta
 
 
 def _mlp(tensors: dict[str, np.ndarray], hidden: tuple[int, ...], weights: Path) -> MLP:
@@ -184,6 +216,10 @@ def _network_shape(meta: dict[str, Any], js: Path) -> tuple[tuple[int, ...], flo
 def _check_linear(lin: LinearPolicy, weights: Path) -> None:
     """Shapes, finite values and action indices of a saved linear agent."""
     k, n = len(lin.classes), len(FEATURE_NAMES)
+    arrays = {"coef": lin.coef, "intercept": lin.intercept, "mean": lin.mean, "scale": lin.scale}
+    for key, a in {**arrays, "classes": lin.classes}.items():
+        if a.dtype.kind not in "fiu":
+            raise RacelogError(f"{weights}: agent array {key!r} holds {a.dtype}, not numbers")
     shapes = (lin.coef.shape, lin.intercept.shape, lin.mean.shape, lin.scale.shape)
     if shapes != ((k, n), (k,), (n,), (n,)) or lin.classes.ndim != 1 or k == 0:
         raise RacelogError(f"{weights}: agent arrays of the wrong shapes {shapes}")
@@ -271,8 +307,8 @@ def resolve_agent(
             )
         label = path.stem
     saved = load_agent(path)
-    trained_on = saved.meta.get("map", {})
-    if trained_on.get("sha256") != track.sha256:
+    trained_on = saved.meta["map"]
+    if trained_on["sha256"] != track.sha256:
         raise RacelogError(
             f"agent {spec!r} was trained on map {trained_on.get('name')!r}, not {track.name!r}"
         )

@@ -12,7 +12,7 @@ from pathlib import Path
 from racelog.agents import exact as exact_eval
 from racelog.agents.evaluation import EvalConfig, EvalOptions
 from racelog.agents.saved import save_agent
-from racelog.errors import RacelogError
+from racelog.errors import RacelogError, first_line
 from racelog.experiment.recording import (
     Config,
     RunResult,
@@ -165,6 +165,8 @@ def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
         cfg.noise_prob,
         zero=True,
     )
+    if meta is not None:  # the checkpoint must fit before anything of the run is cut
+        _check_checkpoint(found, track, cfg, meta, arrays)
     recorded = meta["recorder"] if meta else {"parts": 0, "counts": {}, "messages": 0}
     with (
         Recorder.resume(
@@ -185,6 +187,22 @@ def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
     where = f"its checkpoint at episode {meta['done']:,}" if meta else "the start (no checkpoint)"
     result.notes.insert(0, f"resumed run {run_id} from {where}")
     return result
+
+
+def _check_checkpoint(path: Path, track: Track, cfg, meta: dict, arrays: dict) -> None:
+    """A checkpoint restored into a trainer of the run's config; one line if it does not
+    fit (tampered with, or of another config)."""
+    from racelog.learners.dqn import DQNTrainer
+
+    try:
+        DQNTrainer(track, cfg).restore(meta, arrays)
+        parts, counts = int(meta["recorder"]["parts"]), dict(meta["recorder"]["counts"])
+    except (KeyError, ValueError, TypeError, IndexError, RuntimeError) as exc:
+        raise RacelogError(
+            f"{path}: the checkpoint does not fit the run ({first_line(exc)})"
+        ) from None
+    if parts < 0 or not all(isinstance(v, int) and v >= 0 for v in counts.values()):
+        raise RacelogError(f"{path}: the checkpoint's recorder state is {meta['recorder']!r}"[:300])
 
 
 def _train_dqn(

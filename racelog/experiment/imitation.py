@@ -4,7 +4,6 @@ snapshot scored on the validation seed, the best one evaluated; and `racelog dat
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from collections.abc import Sequence
@@ -147,10 +146,10 @@ def _sampled_otherwise(path: Path, recipe: datasets.Recipe) -> bool:
     """A data set file under the recipe's default name that was sampled another way (one
     written before the reachable sampling existed): made anew rather than reused."""
     try:
-        meta = json.loads(datasets.sidecar(path).read_text())
-    except (OSError, ValueError):
+        meta = datasets.read_sidecar(path)
+        return datasets.recipe_of(meta).velocities != recipe.velocities
+    except RacelogError:
         return False  # datasets.load says what is wrong with it
-    return isinstance(meta, dict) and datasets.recipe_of(meta).velocities != recipe.velocities
 
 
 def record_imitation(

@@ -15,10 +15,13 @@ import json
 import os
 import secrets
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from racelog.errors import RacelogError, first_line
 
 FOLDER = "checkpoints"
 
@@ -78,8 +81,15 @@ def latest(folder: Path) -> Path | None:
 
 
 def read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """A checkpoint's facts and arrays (no pickles)."""
-    with np.load(path, allow_pickle=False) as data:
-        arrays = {k: data[k] for k in data.files if k != "meta"}
-        meta = json.loads(str(data["meta"]))
+    """A checkpoint's facts and arrays (no pickles); one line naming the file if it is
+    truncated, tampered with or not a checkpoint."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files if k != "meta"}
+            meta = json.loads(str(data["meta"]))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise RacelogError(f"{path}: not a readable checkpoint ({first_line(exc)})") from None
+    recorder = meta.get("recorder") if isinstance(meta, dict) else None
+    if not isinstance(recorder, dict) or not isinstance(meta.get("config"), dict):
+        raise RacelogError(f"{path}: not a racelog checkpoint (no 'recorder' or 'config')")
     return meta, arrays

@@ -225,6 +225,27 @@ def sidecar(path: Path) -> Path:
     return path.with_name(path.name + ".json")
 
 
+def read_sidecar(path: Path) -> dict:
+    """A data set's sidecar (PATH.json), checked: one line naming the file and the field."""
+    side = sidecar(path)
+    try:
+        meta = json.loads(side.read_bytes()[: 1 << 20].decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        raise RacelogError(f"{path}: not a racelog data set (no readable {side.name})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise RacelogError(f"{path}: not a racelog data set ({side.name} has no format {FORMAT})")
+    trained_on = meta.get("map")
+    if not (
+        isinstance(trained_on, dict)
+        and all(isinstance(trained_on.get(k), str) for k in ("name", "sha256"))
+    ):
+        raise RacelogError(f'{side}: \'map\' must be {{"name": ..., "sha256": ...}}')
+    for field in ("recipe", "velocities"):
+        if field in meta and not isinstance(meta[field], str):
+            raise RacelogError(f"{side}: {field!r} must be a string, got {meta[field]!r}"[:300])
+    return meta
+
+
 def default_path(
     root: Path, track: Track, recipe: str, size: int, seed: int, velocities: str = "reachable"
 ) -> Path:
@@ -250,18 +271,12 @@ class Dataset:
 
 def load(path: Path, track: Track) -> Dataset:
     """Read a data set; one clear error if it is not a racelog data set or for another map."""
-    side = sidecar(path)
     if not path.is_file():
         raise RacelogError(f"{path}: no such data set file")
-    try:
-        meta = json.loads(side.read_text())
-    except (OSError, json.JSONDecodeError):
-        raise RacelogError(f"{path}: not a racelog data set (no readable {side.name})") from None
-    if meta.get("format") != FORMAT:
-        raise RacelogError(f"{path}: not a racelog data set ({side.name} has no format {FORMAT})")
-    if meta.get("map", {}).get("sha256") != track.sha256:
+    meta = read_sidecar(path)
+    if meta["map"]["sha256"] != track.sha256:
         raise RacelogError(
-            f"{path}: data set made on map {meta.get('map', {}).get('name')!r}, not {track.name!r}"
+            f"{path}: data set made on map {meta['map']['name']!r}, not {track.name!r}"
         )
     try:
         table = pq.read_table(path, columns=[*FEATURE_NAMES, "action"])

@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 
 from racelog import __version__
-from racelog.errors import RacelogError
+from racelog.errors import RacelogError, first_line
 from racelog.model.track import load_map
 from racelog.store.schema import TABLES
 
@@ -204,11 +204,47 @@ def json_default(obj):
     raise TypeError(f"cannot store {type(obj).__name__} in run.json")
 
 
+MANIFEST_BYTES = 64 << 20  # a run.json larger than this is not one racelog wrote
+# what every run.json holds, by field: the types racelog writes (None where allowed)
+MANIFEST_FIELDS: dict[str, tuple[type, ...]] = {
+    "run_id": (str,),
+    "kind": (str,),
+    "status": (str,),
+    "config": (dict, type(None)),
+    "counts": (dict,),
+    "tags": (dict, type(None)),
+    "map": (dict, type(None)),
+    "seed": (int, type(None)),
+    "started_at": (str, type(None)),
+    "episodes_by_phase": (dict,),
+}
+REQUIRED_FIELDS = ("run_id", "kind", "status", "counts")
+
+
 def read_manifest(path: Path) -> dict[str, Any]:
+    """A run's manifest, checked at the door: one line naming the file and the field for
+    anything racelog did not write."""
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise RacelogError(f"{path}: unreadable run manifest ({exc})") from None
+        with open(path, "rb") as fh:
+            raw = fh.read(MANIFEST_BYTES + 1)
+        if len(raw) > MANIFEST_BYTES:
+            raise RacelogError(f"{path}: a run manifest larger than {MANIFEST_BYTES:,} bytes")
+        manifest = json.loads(raw.decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RacelogError(f"{path}: unreadable run manifest ({first_line(exc)})") from None
+    if not isinstance(manifest, dict):
+        raise RacelogError(f"{path}: not a run manifest (a JSON {type(manifest).__name__})")
+    for field in REQUIRED_FIELDS:
+        if field not in manifest:
+            raise RacelogError(f"{path}: not a run manifest (no {field!r})")
+    for field, types in MANIFEST_FIELDS.items():
+        value = manifest.get(field)
+        if field in manifest and (not isinstance(value, types) or isinstance(value, bool)):
+            raise RacelogError(f"{path}: run manifest field {field!r} is {value!r}"[:300])
+    counts = manifest["counts"]
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in counts.values()):
+        raise RacelogError(f"{path}: run manifest field 'counts' is {counts!r}"[:300])
+    return manifest
 
 
 def pid_alive(pid: int) -> bool:
@@ -257,8 +293,6 @@ def list_runs(root: str | os.PathLike) -> list[dict[str, Any]]:
     for path in run_manifests(root):
         try:
             m = read_manifest(path)
-            if not isinstance(m, dict) or "run_id" not in m:
-                raise RacelogError(f"{path}: not a run manifest")
             status = effective_status(m)
         except (RacelogError, ValueError, TypeError) as exc:
             runs.append({"run_id": path.parent.name, "status": "corrupt", "error": str(exc)})
@@ -434,9 +468,13 @@ def _writable(root: str | os.PathLike, run_id: str) -> tuple[Path, dict[str, Any
     """A run that no process is writing, and its manifest."""
     path = find_run(root, run_id)
     manifest = read_manifest(path / "run.json")
+    _not_running(run_id, manifest)
+    return path, manifest
+
+
+def _not_running(run_id: str, manifest: dict[str, Any]) -> None:
     if effective_status(manifest) == "running":
         raise RacelogError(f"run {run_id} is running (pid {manifest.get('pid')}); wait for it")
-    return path, manifest
 
 
 def tag_run(root: str | os.PathLike, run_id: str, tags: dict[str, str]) -> dict[str, str]:
@@ -448,10 +486,17 @@ def tag_run(root: str | os.PathLike, run_id: str, tags: dict[str, str]) -> dict[
 
 
 def remove_run(root: str | os.PathLike, run_id: str, purge: bool = False) -> Path | None:
-    """Move a run that is not running to ROOT/trash/ (or delete it with ``purge``)."""
+    """Move a run that is not running to ROOT/trash/ (or delete it with ``purge``); a run
+    whose manifest is corrupt (``racelog runs`` says so) can be removed too."""
     import shutil
 
-    path, _ = _writable(root, run_id)
+    path = find_run(root, run_id)
+    try:
+        manifest = read_manifest(path / "run.json")
+    except RacelogError:
+        manifest = None  # not a manifest racelog writes: no process of racelog's is writing it
+    if manifest is not None:
+        _not_running(run_id, manifest)
     if purge:
         shutil.rmtree(path)
         return None

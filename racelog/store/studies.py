@@ -12,7 +12,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from racelog.errors import RacelogError
+from racelog.errors import RacelogError, first_line
 from racelog.store.runs import (
     check_root,
     effective_status,
@@ -54,6 +54,32 @@ def _taken(path: Path, what: str, manifest: str) -> str:
 
 def study_dir(root: str | os.PathLike, study_id: str, folder: str = "studies") -> Path:
     return Path(root) / folder / study_id
+
+
+# the config fields a study's or a sweep's manifest must hold, with their types
+CONFIG_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
+    "studies": {"map": str, "scale": str, "seed": int, "settings": (dict, list), "skip": list},
+    "sweeps": {"learner": str, "grid": dict, "seeds": list, "map": str, "mode": str,
+               "episodes": int, "eval_episodes": int, "metric": str},
+}  # fmt: skip
+
+
+def check_manifest(path: Path, manifest: Any, config_fields: dict) -> None:
+    """A study.json or sweep.json as racelog writes it: one line naming the file and the
+    field for anything else."""
+    if not isinstance(manifest, dict):
+        raise RacelogError(f"{path}: not a manifest (a JSON {type(manifest).__name__})")
+    for field, types in (("status", str), ("config", dict), ("jobs", dict)):
+        if not isinstance(manifest.get(field), types):
+            raise RacelogError(f"{path}: manifest field {field!r} is {manifest.get(field)!r}"[:300])
+    config = manifest["config"]
+    for field, types in config_fields.items():
+        value = config.get(field)
+        if not isinstance(value, types) or isinstance(value, bool):
+            raise RacelogError(f"{path}: manifest field 'config.{field}' is {value!r}"[:300])
+    for name, job in manifest["jobs"].items():
+        if not isinstance(job, dict) or not isinstance(job.get("status"), str):
+            raise RacelogError(f"{path}: manifest field 'jobs.{name}' is {job!r}"[:300])
 
 
 class Study:
@@ -129,9 +155,10 @@ class Study:
                 f"no {what} {study_id!r} under {root} ({folder} there: {', '.join(have) or 'none'})"
             )
         try:
-            manifest = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise RacelogError(f"{path}: not a valid study manifest ({exc.msg})") from None
+            manifest = json.loads(path.read_bytes().decode("utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RacelogError(f"{path}: not a valid {what} manifest ({first_line(exc)})") from None
+        check_manifest(path, manifest, CONFIG_FIELDS[folder])
         return cls(root, study_id, manifest, folder)
 
     @classmethod
