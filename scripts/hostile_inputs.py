@@ -52,8 +52,77 @@ def run(args: list[str], expect: str, timeout: float = 60.0) -> tuple[str, str]:
 
 
 def trials(root: Path) -> list[tuple[str, list[str], str]]:
-    """(name, arguments, expected end): the named cases, then the matrix."""
-    return [*named(root), *matrix(root)]
+    """(name, arguments, expected end): the named cases, the doors, then the matrix."""
+    return [*named(root), *doors(root), *matrix(root)]
+
+
+def doors(root: Path) -> list[tuple[str, list[str], str]]:
+    """Run ids that reach outside the root, sizes past their bounds, malformed files at
+    the door, Ray addresses that do not answer (files from ``prepare_doors``)."""
+    r = ["--root", root]
+    victim = "../outside/victim"
+    small = ["--map", "barto-small"]
+    lots = str(10**20)
+    grid = "learning_rate=" + ",".join(f"{k}e-6" for k in range(1, 1002))
+    out = [
+        ("tag a run outside the root", ["tag", victim, "owned=yes", *r], "error"),
+        ("rm --purge a run outside the root", ["rm", victim, "--purge", *r], "error"),
+        (
+            "rm an absolute path",
+            ["rm", str(root.parent / "outside" / "victim"), "--purge", *r],
+            "error",
+        ),
+        ("rm '.'", ["rm", ".", *r], "error"),
+        ("resume a run outside the root", ["record", "dqn", "--resume", victim, *r], "error"),
+        ("replay a run outside the root", ["replay", victim, *r], "error"),
+        (
+            "an agent of a run outside the root",
+            ["eval", "--agent", f"{victim}:best", *small, *r],
+            "error",
+        ),
+        ("--episodes 1e20", ["record", "dqn", "--episodes", lots, *small, *r], "error"),
+        ("--set episodes=1e20", ["record", "dqn", "--set", "episodes=1e20", *small, *r], "error"),
+        (
+            "eval --episodes 1e9",
+            ["eval", "--agent", "expert", "--episodes", "1000000000", *r],
+            "error",
+        ),
+        (
+            "--set buffer_size=1e12",
+            ["record", "dqn", "--set", "buffer_size=1000000000000", *r],
+            "error",
+        ),
+        ("--config /dev/zero", ["record", "dqn", "--config", "/dev/zero", *r], "error"),
+        ("sweep of 1,001 grid points", ["sweep", "dqn", "--grid", grid, *r], "error"),
+        (
+            "sweep grid key the sweep sets",
+            ["sweep", "dqn", "--grid", "mode=RS-N,NS-D", *r],
+            "error",
+        ),
+        ("dataset --size 1e20", ["dataset", "RS-RV", "--size", lots, *r], "error"),
+        ("record sb3 --timesteps 1e12", ["record", "sb3", "--timesteps", str(10**12), *r], "error"),
+        ("--seeds 0-100000", ["record", "dqn", "--seeds", "0-100000", *r], "error"),
+    ]
+    for case in ("mapnull", "mapstr", "list", "binary", "weird"):
+        out.append((f"agent json: {case}", ["eval", "--agent", root / f"door-{case}.pt", *small,
+                                            "--episodes", "5", *r], "error"))  # fmt: skip
+    out.append(("linear agent with a string array",
+                ["eval", "--agent", root / "door-str.npz", *small, *r], "error"))  # fmt: skip
+    for command in (["show", "listrun"], ["repair", "listrun"], ["replay", "listrun"]):
+        out.append((f"run.json a list: {command[0]}", [*command, *r], "error"))
+    out.append(("study.json without config.map: resume", ["study", "--resume", "nomap", *r],
+                "error"))  # fmt: skip
+    out.append(("study.json without config.map: report",
+                ["report", "nomap", "--out", root.parent / "rep", *r], "error"))  # fmt: skip
+    for case in ("truncated", "tampered"):
+        out.append((f"checkpoint {case}: resume", ["record", "dqn", "--resume", f"ck-{case}", *r],
+                    "error"))  # fmt: skip
+    sweep = ["sweep", "dqn", "--grid", "learning_rate=1e-3", "--episodes", "20", *small, *r]
+    out.append(("ray address nobody listens on", [*sweep, "--backend", "ray", "--ray-address",
+                                                  "127.0.0.1:1"], "error"))  # fmt: skip
+    out.append(("ray address malformed", [*sweep, "--backend", "ray", "--ray-address", "x"],
+                "error"))  # fmt: skip
+    return out
 
 
 def named(root: Path) -> list[tuple[str, list[str], str]]:
@@ -464,12 +533,74 @@ def prepare(root: Path) -> None:
     (root / "mistyped.toml").write_text('batch_size = "many"\n')
 
 
+def prepare_doors(root: Path) -> None:
+    """The files of ``doors``: a victim run outside the root, malformed agent files,
+    run.json and study.json, truncated and tampered checkpoints."""
+    import shutil
+
+    outside = root.parent / "outside"
+    outside.mkdir(exist_ok=True)
+    subprocess.run([*RACELOG, "eval", "--agent", "expert", "--episodes", "5", "--map",
+                    "barto-small", "--root", outside, "--name", "victim"], capture_output=True,
+                   check=True)  # fmt: skip
+    src = root / "agentsrc" / "agents"
+    meta = json.loads((src / "best.json").read_text())
+    cases = {"mapnull": {**meta, "map": None}, "mapstr": {**meta, "map": "str"},
+             "list": [meta], "weird": {**meta, "kind": "weird"}}  # fmt: skip
+    for case, value in cases.items():
+        (root / f"door-{case}.json").write_text(json.dumps(value))
+    (root / "door-binary.json").write_bytes(b"\x00\xff\xfe binary")
+    for case in (*cases, "binary"):
+        shutil.copy(src / "best.pt", root / f"door-{case}.pt")
+    lin = next((root / "linsrc" / "agents").glob("*.npz"))
+    with np.load(lin) as z:
+        arrays = dict(z)
+    arrays["coef"] = np.full(arrays["coef"].shape, "a")
+    np.savez(root / "door-str.npz", **arrays)
+    shutil.copy(lin.with_suffix(".json"), root / "door-str.json")
+    shutil.copytree(root / "agentsrc", root / "listrun")
+    (root / "listrun" / "run.json").write_text("[1, 2]")
+    subprocess.run([*RACELOG, "study", "--scale", "smoke", "--map", "barto-small", "--root",
+                    root, "--name", "nomap", "--skip", "dqn-NS-D,dqn-NS-N,dqnx-NS-D,dqnx-NS-N"],
+                   capture_output=True)  # fmt: skip
+    study = root / "studies" / "nomap" / "study.json"
+    manifest = json.loads(study.read_text())
+    manifest["config"].pop("map", None)
+    study.write_text(json.dumps(manifest))
+    dqn = [*RACELOG, "record", "dqn", "--map", "barto-small", "--episodes", "3000", "--set",
+           "checkpoint_every=500", "--eval-episodes", "5", "--root", root]  # fmt: skip
+    proc = subprocess.Popen([*dqn, "--name", "ck-truncated"], stderr=subprocess.DEVNULL)
+    folder = root / "ck-truncated" / "checkpoints"
+    while not list(folder.glob("ckpt-*.npz")) and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.kill()
+    proc.wait()
+    shutil.copytree(root / "ck-truncated", root / "ck-tampered")
+    ckpt = sorted(folder.glob("ckpt-*.npz"))[-1]
+    whole = ckpt.read_bytes()
+    ckpt.write_bytes(whole[: len(whole) // 3])
+    tampered = sorted((root / "ck-tampered" / "checkpoints").glob("ckpt-*.npz"))[-1]
+    with np.load(tampered) as z:
+        arrays = dict(z)
+    arrays["online"] = arrays["online"][:10]
+    np.savez(tampered.with_suffix(""), **arrays)
+
+
+def untouched_outside(root: Path, before: bytes) -> bool:
+    """The victim run outside the root is as it was."""
+    run = root.parent / "outside" / "victim" / "run.json"
+    return run.is_file() and run.read_bytes() == before
+
+
 def main() -> int:
     Path(RAN_CODE).unlink(missing_ok=True)
     only = sys.argv[1] if len(sys.argv) > 1 else ""  # a substring of the trials to run
     with tempfile.TemporaryDirectory(prefix="racelog-hostile-") as tmp:
         root = Path(tmp) / "root"
         prepare(root)
+        prepare_doors(root)
+        before = (root.parent / "outside" / "victim" / "run.json").read_bytes()
         counts: dict[str, int] = {}
         for name, args, expect in trials(root):
             if only not in name:
@@ -477,6 +608,9 @@ def main() -> int:
             verdict, detail = run(args, expect)
             counts[verdict] = counts.get(verdict, 0) + 1
             print(f"{verdict:<9} {name:<48} {detail}"[:220], flush=True)
+        if not untouched_outside(root, before):
+            counts["outside touched"] = 1
+            print("BAD       the run outside the root was changed or removed")
         if Path(RAN_CODE).exists():
             counts["code ran"] = 1
             print(f"BAD       a tampered agent file ran code: {RAN_CODE} exists")
