@@ -242,7 +242,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     """Run the paper's whole study on a map as parallel jobs: train every method, pick one
     agent per method on a validation seed, evaluate the picks beside expert and optimal."""
-    names = "map scale seed seeds root name jobs backend ray_address resume skip argv"
+    names = "map scale seed seeds root name jobs backend ray_address resume skip methods argv"
     options = _pick(args, names)
     result = _api().study(**options, config=args.settings_, config_file=args.config)
     print(result.text())
@@ -803,6 +803,16 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="JOB[,JOB]",
         help="training jobs not to run, e.g. dqn-NS-D,dqn-NS-N (the paper's DQN from the start "
         "line: on barto-big its agents stand still, and they take half of a paper-scale study)",
+    )
+    p.add_argument(
+        "--method",
+        dest="methods",
+        action="append",
+        metavar="NAME=sb3:ALGO",
+        help="a method beyond the paper's, repeatable (ppo=sb3:PPO; racelog[sb3]): trained "
+        "like DQN in the four modes (the scale's sb3 timesteps), picked by the same rule, "
+        "evaluated and reported beside the paper's methods; the paper's claims are still "
+        "judged on the paper's methods",
     )
     _config_args(p)
     p.set_defaults(func=cmd_study)

@@ -678,3 +678,38 @@ def test_a_study_on_an_unreachable_ray_ends_in_one_line_and_is_marked_failed(tmp
     assert (
         json.loads((tmp_path / "studies" / "st" / "study.json").read_text())["status"] == "failed"
     )
+
+
+@pytest.mark.slow
+def test_a_method_beyond_the_paper_is_trained_picked_evaluated_and_reported(tmp_path, cli):
+    """--method ppo=sb3:PPO: four SB3 runs like DQN's modes, a pick by the same rule, the
+    shared evaluation and the report's tables; the paper's claims stay on its methods."""
+    skip = "dqn-NS-D,dqn-NS-N,dqnx-NS-D,dqnx-NS-N"
+    p = cli("study", "--scale", "smoke", "--map", "barto-small", "--method", "ppo=sb3:PPO",
+            "--skip", skip, "--root", tmp_path, "--name", "m", "--jobs", "2")  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    study = Study.load(tmp_path, "m")
+    m = study.manifest
+    assert m["config"]["methods"] == {"ppo": "sb3:PPO"}
+    for mode in ("NS-D", "NS-N", "RS-D", "RS-N"):
+        run = json.loads((tmp_path / f"m-ppo-{mode}" / "run.json").read_text())
+        assert run["kind"] == "sb3" and run["status"] == "finished"
+        assert run["config"]["sb3"]["timesteps"] == SMOKE.sb3_timesteps
+    pick = m["picks"]["ppo"]
+    assert pick["candidate"].startswith("ppo.") and pick["agent"].startswith("m-ppo-")
+    assert pick["validation_goal_rate"] == max(pick["candidates"].values())
+    ep = _episodes(tmp_path, m["eval_run"])
+    key = ["start_x", "start_y", "start_vx", "start_vy"]
+    for s in EVAL_SETTINGS:  # the same starts as every other agent
+        mine = (ep["agent"] == "ppo") & (ep["setting"] == s)
+        ref = (ep["agent"] == "optimal") & (ep["setting"] == s)
+        assert mine.sum() == SMOKE.eval_episodes
+        assert all(np.array_equal(ep[k][mine], ep[k][ref]) for k in key)
+    report = racelog.report("m", root=tmp_path, out=tmp_path / "report")
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "| ppo " in text or "ppo |" in text
+    assert report.findings and not any("ppo" in f["claim"].lower() for f in report.findings)
+    again = cli("study", "--resume", "m", "--method", "a2c=sb3:A2C", "--root", tmp_path)
+    assert again.returncode == 2 and "go with a new study" in again.stderr
+    bad = cli("study", "--method", "dqn=sb3:PPO", "--root", tmp_path)
+    assert bad.returncode == 2 and "one of the paper's" in bad.stderr

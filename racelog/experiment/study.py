@@ -16,6 +16,7 @@ jobs that are missing.
 from __future__ import annotations
 
 import os
+import re
 import shlex
 import socket
 import threading
@@ -60,15 +61,16 @@ class Scale:
     epochs: int
     dagger_iterations: int
     dagger_states: int
+    sb3_timesteps: int  # training moves of a method beyond the paper (--method NAME=sb3:ALGO)
 
 
 SCALES = {
     # the paper's budgets (section 4): 1e5 DQN episodes, 1e5-entry data sets, 1e4 eval episodes
-    "paper": Scale("paper", 100_000, 100_000, 10_000, 1_000, 20, 20, 5_000),
+    "paper": Scale("paper", 100_000, 100_000, 10_000, 1_000, 20, 20, 5_000, 1_000_000),
     # the same pipeline with smaller budgets
-    "small": Scale("small", 30_000, 50_000, 5_000, 500, 20, 20, 2_500),
+    "small": Scale("small", 30_000, 50_000, 5_000, 500, 20, 20, 2_500, 300_000),
     # a check of the pipeline: what the tests run
-    "smoke": Scale("smoke", 150, 2_000, 100, 40, 2, 2, 300),
+    "smoke": Scale("smoke", 150, 2_000, 100, 40, 2, 2, 300, 1_000),
 }
 
 
@@ -80,6 +82,7 @@ class StudyConfig:
     root: str = "recordings"
     settings: dict[str, Any] = field(default_factory=dict)  # config keys for every job
     skip: list[str] = field(default_factory=list)  # training jobs not run (see select_jobs)
+    methods: dict[str, str] = field(default_factory=dict)  # beyond the paper: name -> sb3:ALGO
 
     def budgets(self) -> Scale:
         if self.scale not in SCALES:
@@ -90,7 +93,12 @@ class StudyConfig:
     def of(cls, study: Study) -> StudyConfig:
         c = study.manifest["config"]
         settings, skip = c.get("settings", {}), c.get("skip", [])
-        return cls(c["map"], c["scale"], c["seed"], str(study.root), settings, skip)
+        methods = c.get("methods", {})
+        return cls(c["map"], c["scale"], c["seed"], str(study.root), settings, skip, methods)
+
+    def all_methods(self) -> tuple[str, ...]:
+        """The paper's methods, then those added with --method."""
+        return (*METHODS, *self.methods)
 
     def settings_for(self, sections: tuple[str, ...]) -> dict[str, Any] | None:
         """The study's config keys a job of these sections takes (None: none)."""
@@ -140,6 +148,7 @@ class _Nothing:
 COMMANDS = {
     "make_dataset": ["dataset"],
     "record_dqn": ["record", "dqn"],
+    "record_sb3": ["record", "sb3"],
     "evaluate": ["eval"],
 }
 POSITIONAL = {"make_dataset": ("recipe",), "record_imitation": ("learner",)}
@@ -188,7 +197,8 @@ class Job:
 
 def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
     """Data sets, DQN in the four modes (and from the start line with exploring starts),
-    and the imitation learners on the six data sets."""
+    the methods added with --method in the four modes, and the imitation learners on the
+    six data sets."""
     b = cfg.budgets()
     root = str(Path(cfg.root).resolve())
     common = {"map": cfg.map, "seed": cfg.seed, "root": root}
@@ -211,6 +221,13 @@ def training_jobs(cfg: StudyConfig, study_id: str, track: Track) -> list[Job]:
         cost = 40.0 if method == "dqn" and mode.startswith("NS") else 15.0
         kwargs |= common | tagged | quiet
         jobs.append(Job(f"{method}-{mode}", "record_dqn", kwargs, run_id, cost=cost))
+    for method, spec in cfg.methods.items():  # beyond the paper: trained like DQN
+        for mode in DQN_MODES:
+            run_id = f"{study_id}-{method}-{mode}"
+            kwargs = {"algo": spec.removeprefix("sb3:"), "mode": mode, "name": run_id,
+                      "timesteps": b.sb3_timesteps, "eval_episodes": 0}  # fmt: skip
+            kwargs |= common | tagged | quiet
+            jobs.append(Job(f"{method}-{mode}", "record_sb3", kwargs, run_id, cost=10.0))
     for learner in IMITATION:
         for recipe in RECIPES:
             run_id = f"{study_id}-{learner}-{recipe}"
@@ -257,6 +274,28 @@ def select_jobs(jobs: list[Job], skip: list[str]) -> list[Job]:
     return kept
 
 
+def parse_methods(methods: list[str] | dict[str, str] | None) -> dict[str, str]:
+    """``["ppo=sb3:PPO"]`` (or a dict) as name -> spec: methods beyond the paper's, each a
+    Stable-Baselines3 algorithm trained like DQN in the four modes."""
+    from racelog.integrations.sb3 import ALGOS
+
+    pairs = methods.items() if isinstance(methods, dict) else (
+        m.partition("=")[::2] for m in methods or []
+    )  # fmt: skip
+    out = {}
+    for name, spec in pairs:
+        name, spec = name.strip(), spec.strip()
+        if not re.fullmatch(r"[a-z][a-z0-9_]{0,19}", name) or name in METHODS:
+            taken = f" ({name} is one of the paper's)" if name in METHODS else ""
+            raise RacelogError(
+                f"--method NAME=sb3:ALGO: NAME is a lowercase word{taken}, got {name!r}"
+            )
+        if spec.removeprefix("sb3:") not in ALGOS or not spec.startswith("sb3:"):
+            raise RacelogError(f"--method {name}=...: use sb3:{'|'.join(ALGOS)}, got {spec!r}")
+        out[name] = spec
+    return out
+
+
 def parse_skip(skip: str | list[str] | None) -> list[str]:
     """``dqn-NS-D,dqn-NS-N`` (or a list) as distinct job names, in order."""
     if skip is None:
@@ -272,7 +311,7 @@ def candidates(jobs: list[Job]) -> dict[str, str]:
     """Validation label -> agent spec: DQN's best and final of each mode, each run's best."""
     out = {}
     for job in jobs:
-        if job.function == "record_dqn":
+        if job.function in ("record_dqn", "record_sb3"):
             for agent in ("best", "final"):
                 out[f"{job.name.replace('-', '.', 1)}.{agent}"] = f"{job.run_id}:{agent}"
         elif job.run_id:
@@ -301,6 +340,8 @@ def eval_job(
         "config": cfg.settings_for(("eval",)),
         "progress": False,
     }
+    if cfg.methods:  # SB3's files of the study's own runs: SB3 unpickles them
+        kwargs["trust"] = True
     return Job(name, "evaluate", kwargs, run_id, cost=2.0)
 
 
@@ -620,7 +661,7 @@ def run_study(study: Study, backend, progress=None) -> None:
             f"study {study.study_id}: the validation evaluation failed; "
             f"see {study.log_path('validation')}"
         )
-    picks = selection.overall_picks(study.root, val_run, METHODS)
+    picks = selection.overall_picks(study.root, val_run, cfg.all_methods())
     for pick in picks.values():
         pick["agent"] = cands[pick["candidate"]]
     scores = selection.candidate_scores(study.root, val_run, cands, snapshot_runs(jobs))
@@ -695,13 +736,16 @@ def study(
     progress: bool = True,
     seeds: str | list[int] | None = None,
     skip: str | list[str] | None = None,
+    methods: list[str] | dict[str, str] | None = None,
 ) -> StudyResult | SeedsStudyResult:
     """Run the paper's whole study on a map as parallel jobs (or ``resume`` a stopped one):
     train every method, pick one agent per method on a validation seed, evaluate the picks
     beside expert and optimal. ``config`` / ``config_file`` set config keys of every job
     (``dqn.tau``, ``bc.batch_size``, ``eval.max_steps``, ...); the scale's budgets win.
     ``seeds`` ("0-4"): one study per seed, NAME-s0, NAME-s1, ... (see ``study_seeds``).
-    ``skip`` ("dqn-NS-D,dqn-NS-N"): training jobs not to run, kept by ``resume``."""
+    ``skip`` ("dqn-NS-D,dqn-NS-N"): training jobs not to run, kept by ``resume``.
+    ``methods`` (["ppo=sb3:PPO"]): methods beyond the paper's, trained like DQN in the four
+    modes, picked by the same rule and evaluated beside the paper's (racelog[sb3])."""
     from tqdm import tqdm
 
     check_backend(backend, jobs, ray_address)
@@ -709,22 +753,26 @@ def study(
         return study_seeds(
             seeds, name=name, resume=resume, map=map, scale=scale, root=root, jobs=jobs,
             backend=backend, ray_address=ray_address, config=config, config_file=config_file,
-            argv=argv, progress=progress, skip=skip,
+            argv=argv, progress=progress, skip=skip, methods=methods,
         )  # fmt: skip
     if resume:
-        if skip:
-            raise RacelogError("--skip goes with a new study: a resumed one keeps its jobs")
+        if skip or methods:
+            raise RacelogError(
+                "--skip and --method go with a new study: a resumed one keeps its jobs"
+            )
         st = Study.reopen(root, resume)
     else:
         settings = study_settings(config, config_file)
-        cfg = StudyConfig(map, scale, seed, str(root), settings, parse_skip(skip))
+        cfg = StudyConfig(
+            map, scale, seed, str(root), settings, parse_skip(skip), parse_methods(methods)
+        )
         budgets = cfg.budgets()
         track = load_map(cfg.map)  # a bad map fails here, before any job starts
         training_jobs(cfg, "check", track)  # and so does a bad --skip
         manifest_config = asdict(cfg) | {"budgets": asdict(budgets)}
         call = {"map": map, "scale": scale, "seed": seed, "root": str(root), "name": name}
         call["skip"] = ",".join(cfg.skip) or None
-        argv = argv or command_line_of_study(call, cfg.settings)
+        argv = argv or command_line_of_study(call, cfg.settings, cfg.methods)
         st = Study.create(root, manifest_config, seed, argv, name)
     cfg = StudyConfig.of(st)
     st.manifest["backend"] = backend
@@ -790,6 +838,7 @@ def study_seeds(
     name: str | None = None,
     resume: str | None = None,
     skip: str | list[str] | None = None,
+    methods: list[str] | dict[str, str] | None = None,
     **kwargs,
 ) -> SeedsStudyResult:
     """The study at each seed, one after another, as studies NAME-s0, NAME-s1, ...;
@@ -814,15 +863,19 @@ def study_seeds(
             if study_dir(root, sid).is_dir():
                 results.append(study(resume=sid, **kwargs))
             else:
-                results.append(study(seed=seed, name=sid, skip=skip, **kwargs))
+                results.append(study(seed=seed, name=sid, skip=skip, methods=methods, **kwargs))
     finally:
         if owned_ray is not None:
             owned_ray.shutdown()
     return SeedsStudyResult(group, Path(root), results)
 
 
-def command_line_of_study(call: dict[str, Any], settings: dict[str, Any]) -> list[str]:
+def command_line_of_study(
+    call: dict[str, Any], settings: dict[str, Any], methods: dict[str, str]
+) -> list[str]:
     argv = ["study"]
+    for name, spec in methods.items():
+        argv += ["--method", f"{name}={spec}"]
     for key, value in call.items():
         if value is not None:
             argv += [f"--{key.replace('_', '-')}", str(value)]
