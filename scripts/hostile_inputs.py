@@ -10,6 +10,7 @@ kind of bad value (negative, not a number, NaN, empty, out of range, malformed m
 configs and SQL). Prints one line per trial and a summary.
 
     .venv/bin/python scripts/hostile_inputs.py [SUBSTRING]   # only trials whose name has it
+    .venv/bin/python scripts/hostile_inputs.py door:         # the doors: ids, sizes, files, Ray
 """
 
 from __future__ import annotations
@@ -122,7 +123,7 @@ def doors(root: Path) -> list[tuple[str, list[str], str]]:
                                                   "127.0.0.1:1"], "error"))  # fmt: skip
     out.append(("ray address malformed", [*sweep, "--backend", "ray", "--ray-address", "x"],
                 "error"))  # fmt: skip
-    return out
+    return [(f"door: {name}", args, expect) for name, args, expect in out]  # `door:` runs these
 
 
 def named(root: Path) -> list[tuple[str, list[str], str]]:
