@@ -24,10 +24,8 @@ from racelog.experiment.recording import (
     live_view,
     progress_bar,
     run_configs,
-)
-from racelog.model.settings import (
-    TRAIN_MODES,
-    parse_setting,
+    train_mode,
+    training_run_config,
 )
 from racelog.model.track import Track, load_map
 from racelog.store.recorder import Recorder
@@ -90,26 +88,13 @@ def record_dqn(
     )
     cfg, opts = sections["dqn"], sections["eval"]
     check_positive("replays", replays, allow_zero=True)
-    setting = parse_setting(cfg.mode)
-    if setting.random_velocity or len(cfg.mode.split("-")) != 2:
-        raise RacelogError(f"unknown mode {cfg.mode!r}: use {', '.join(TRAIN_MODES)}")
-    cfg.mode = setting.name.replace("-ZV", "")
+    cfg.mode = train_mode(cfg.mode)
     if cfg.shaping not in SHAPINGS:
         raise RacelogError(f"unknown shaping {cfg.shaping!r}: use {', '.join(SHAPINGS)}")
     track = load_map(map)
     check_model(track, cfg.speed_bound, cfg.noise_prob)
     eval_cfg = eval_config(opts, cfg.seed, cfg.speed_bound, cfg.noise_prob, zero=True)
-    run_config = {
-        "map": track.name,
-        "dqn": cfg.as_dict(),
-        "eval": {
-            "settings": list(eval_cfg.settings),
-            "episodes": opts.episodes,
-            "max_steps": eval_cfg.max_steps,
-            "agents": ["best", "final", "expert", "optimal"],
-        },
-        "replays": replays,
-    }
+    run_config = training_run_config(track, "dqn", cfg, opts, eval_cfg, replays)
     check_live(live)
     with Recorder(root, "dqn", run_config, cfg.seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)

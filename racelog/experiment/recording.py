@@ -19,6 +19,7 @@ from racelog.agents.saved import resolve_agent
 from racelog.errors import RacelogError
 from racelog.model.physics import Simulator
 from racelog.model.settings import (
+    TRAIN_MODES,
     check_speed_bound,
     parse_setting,
 )
@@ -211,6 +212,30 @@ def finish_run(
     ]
     result.success, result.exact = evaluate_into(rec, track, agents, cfg, progress)
     result.replays = write_replays(rec, track, replays)
+
+
+def train_mode(mode: str) -> str:
+    """A training mode (RS-N, NS-D, ...) as its canonical name; one line for anything else."""
+    setting = parse_setting(mode)
+    if setting.random_velocity or len(mode.split("-")) != 2:
+        raise RacelogError(f"unknown mode {mode!r}: use {', '.join(TRAIN_MODES)}")
+    return setting.name.replace("-ZV", "")
+
+
+def training_run_config(track: Track, section: str, cfg, opts, eval_cfg, replays: int) -> dict:
+    """The config a training run records: its learner's section, then the evaluation of
+    `best` and `final` beside `expert` and `optimal`."""
+    return {
+        "map": track.name,
+        section: cfg.as_dict(),
+        "eval": {
+            "settings": list(eval_cfg.settings),
+            "episodes": opts.episodes,
+            "max_steps": eval_cfg.max_steps,
+            "agents": ["best", "final", "expert", "optimal"],
+        },
+        "replays": replays,
+    }
 
 
 def check_live(live: bool | str) -> None:

@@ -18,8 +18,9 @@ from racelog.experiment.recording import (
     finish_run,
     progress_bar,
     run_configs,
+    train_mode,
+    training_run_config,
 )
-from racelog.model.settings import TRAIN_MODES, parse_setting
 from racelog.model.track import load_map
 from racelog.store.recorder import Recorder
 
@@ -71,23 +72,11 @@ def record_sb3(
     )
     cfg, opts = sections["sb3"], sections["eval"]
     check_positive("replays", replays, allow_zero=True)
-    setting = parse_setting(cfg.mode)
-    if setting.random_velocity or len(cfg.mode.split("-")) != 2:
-        raise RacelogError(f"unknown mode {cfg.mode!r}: use {', '.join(TRAIN_MODES)}")
+    cfg.mode = train_mode(cfg.mode)
     track = load_map(map)
     check_model(track, cfg.speed_bound, cfg.noise_prob)
     eval_cfg = eval_config(opts, cfg.seed, cfg.speed_bound, cfg.noise_prob, zero=True)
-    run_config = {
-        "map": track.name,
-        "sb3": cfg.as_dict(),
-        "eval": {
-            "settings": list(eval_cfg.settings),
-            "episodes": opts.episodes,
-            "max_steps": eval_cfg.max_steps,
-            "agents": ["best", "final", "expert", "optimal"],
-        },
-        "replays": replays,
-    }
+    run_config = training_run_config(track, "sb3", cfg, opts, eval_cfg, replays)
     with Recorder(root, "sb3", run_config, cfg.seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources)
         with progress_bar(cfg.timesteps, f"{cfg.algo} {cfg.mode}", "move", progress) as bar:
