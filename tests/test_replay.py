@@ -208,6 +208,7 @@ def test_compare_labels_and_coinciding_traces(run, tmp_path, cli):
     assert widths["expert"] > widths["again"] > widths["random"]
     text = chunks["/facts/compare"][0]["TextDocument:text"][0][0]
     assert "**again**" in text and "the expert's optimal path" in text
+    assert text.startswith("### RS-ZV-D, episode 2:") and "run r)" in text  # what it shows
 
 
 def _series(chunks, path):
@@ -303,6 +304,9 @@ def test_training_view_of_two_runs(tmp_path, cli):
     assert _series(chunks, "/training/goal_rate_100/s2")[-1] == pytest.approx(goals / 100)
     bad = cli("replay", "s1", "s2", "--root", root, home=tmp_path)
     assert bad.returncode == 2 and "only with --training" in bad.stderr
+    for pair, name in ((("s1", "s2"), "training-s2.rrd"), (("s1",), "training.rrd")):
+        shown = cli("replay", *pair, "--training", "--root", root, home=tmp_path)
+        assert shown.returncode == 0 and (root / "s1" / "replays" / name).is_file()
 
 
 @pytest.mark.parametrize("args, message", [

@@ -42,7 +42,12 @@ def write_compare(
     bases = [f"episodes/{label}" for label in labels] + [EXPERT_BASE] * (expert is not None)
     rec, memory = new_recording(track_beside(right, bases))
     log_map(rec, track)
-    lines = ["### traces from one initial state\n"]
+    first = episodes[0]
+    start = tuple(int(first.cols[c][0]) for c in ("x", "y", "vx", "vy"))
+    lines = [
+        f"### {first.setting}, episode {first.episode}: traces from one initial state\n",
+        f"start (x, y, vx, vy) = {start}\n",
+    ]
     n = len(episodes)
     for i, (ep, label) in enumerate(zip(episodes, labels, strict=True)):
         color = AGENT_COLORS[i % len(AGENT_COLORS)]
@@ -52,8 +57,8 @@ def write_compare(
         rec.log(series, rr.SeriesLines(colors=[color], names=[label]), static=True)
         log_speed(rec, ep, series)
         lines.append(
-            f"- **{label}** ({COLOR_NAMES[i % len(COLOR_NAMES)]}): {ep.outcome} in {ep.steps} "
-            f"steps, discounted return {ep.discounted_return:.3f}"
+            f"- **{label}** ({COLOR_NAMES[i % len(COLOR_NAMES)]}, run {ep.run_id}): "
+            f"{ep.outcome} in {ep.steps} steps, discounted return {ep.discounted_return:.3f}"
         )
     if expert is not None:
         log_episode(rec, expert, track, EXPERT_BASE, EXPERT_COLOR, trail_only=True, width=0.05)

@@ -94,7 +94,10 @@ def replay(
         return _replay_compare(runs[0], compare, root, setting, episodes, out)
     paths = [find_run(root, r) for r in runs]
     if training:
-        target = Path(out) if out else paths[0] / "replays" / "training.rrd"
+        # one run: RUN/replays/training.rrd; several: named by all of them, so another
+        # pair never overwrites it
+        others = "".join(f"-{r}" for r in runs[1:])
+        target = Path(out) if out else paths[0] / "replays" / f"training{others}.rrd"
         target.parent.mkdir(parents=True, exist_ok=True)
         return ReplayResult([write_training(target, root, runs)], "training")
     run, path = runs[0], paths[0]

@@ -65,10 +65,11 @@ def fig_success(d: ReportData, path: Path) -> None:
         ax.set_xlim(0, 1)
     for ax in axes.flat[len(settings) :]:
         ax.axis("off")
-    axes.flat[0].legend(loc="lower right", fontsize=8)
+    handles, names = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="upper right", ncol=3, fontsize=9, frameon=False)  # off the bars
     fig.suptitle("Success rate per setting (goal / crash / timeout)")
     fig.supxlabel("fraction of evaluation episodes")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
