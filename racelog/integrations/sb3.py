@@ -51,6 +51,7 @@ class SB3Config:
         """One clear error for a value outside its range."""
         if self.algo not in ALGOS:
             raise RacelogError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        in_range(self, "timesteps", 1)
         in_range(self, "timesteps", 1, MAX_TIMESTEPS)
         in_range(self, "max_steps", 1)
         in_range(self, "gamma", 0, 1)

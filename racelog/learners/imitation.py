@@ -97,6 +97,7 @@ class BCConfig:
 
     def check(self) -> None:
         """One clear error for a value outside its range."""
+        in_range(self, "epochs", 1)  # the lower bound alone first: "must be positive"
         in_range(self, "epochs", 1, MAX_EPOCHS)
         in_range(self, "batch_size", 1)
         in_range(self, "learning_rate", 0, lo_open=True)
@@ -181,7 +182,9 @@ class DAggerConfig:
 
     def check(self) -> None:
         """One clear error for a value outside its range."""
+        in_range(self, "iterations", 0)
         in_range(self, "iterations", 0, MAX_EPOCHS)
+        in_range(self, "epochs_per_iteration", 1)
         in_range(self, "epochs_per_iteration", 1, MAX_EPOCHS)
         in_range(self, "max_steps", 1)
         in_range(self, "states_per_iteration", 1)
@@ -200,6 +203,7 @@ class LinearConfig:
     max_iter: int = setting(1000, "LR: iterations of the solver")
 
     def check(self) -> None:
+        in_range(self, "max_iter", 1)
         in_range(self, "max_iter", 1, MAX_EPOCHS)
 
 
