@@ -218,7 +218,7 @@ MANIFEST_FIELDS: dict[str, tuple[type, ...]] = {
     "started_at": (str, type(None)),
     "episodes_by_phase": (dict,),
 }
-REQUIRED_FIELDS = ("run_id", "kind", "status", "counts")
+REQUIRED_FIELDS = ("run_id", "status")  # what every reader of a run needs
 
 
 def read_manifest(path: Path) -> dict[str, Any]:
@@ -241,7 +241,7 @@ def read_manifest(path: Path) -> dict[str, Any]:
         value = manifest.get(field)
         if field in manifest and (not isinstance(value, types) or isinstance(value, bool)):
             raise RacelogError(f"{path}: run manifest field {field!r} is {value!r}"[:300])
-    counts = manifest["counts"]
+    counts = manifest.get("counts", {})
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in counts.values()):
         raise RacelogError(f"{path}: run manifest field 'counts' is {counts!r}"[:300])
     return manifest
