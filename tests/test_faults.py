@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import RACELOG, tmpfs
+from conftest import RACELOG, interruptible, tmpfs
 
 from racelog.learners import datasets
 from racelog.model.track import load_map
@@ -196,5 +196,8 @@ def test_a_signal_inside_a_deferred_block_is_handled_when_the_block_ends(signum,
         "    done.append(type(exc).__name__)\n"
         "print(*done, signal.getsignal(signal.SIGINT) is signal.default_int_handler)\n"
     )
-    p = subprocess.run([sys.executable, "-c", program, signum], capture_output=True, text=True)
+    p = subprocess.run(
+        [sys.executable, "-c", program, signum], capture_output=True, text=True,
+        preexec_fn=interruptible,  # a shell that ran the tests in the background ignores SIGINT
+    )  # fmt: skip
     assert p.stdout.split() == ["inside", raised, "True"], p.stderr

@@ -89,7 +89,8 @@ def read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
             meta = json.loads(str(data["meta"]))
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise RacelogError(f"{path}: not a readable checkpoint ({first_line(exc)})") from None
-    recorder = meta.get("recorder") if isinstance(meta, dict) else None
-    if not isinstance(recorder, dict) or not isinstance(meta.get("config"), dict):
-        raise RacelogError(f"{path}: not a racelog checkpoint (no 'recorder' or 'config')")
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+        raise RacelogError(f"{path}: not a racelog checkpoint (no 'config')")
+    if not isinstance(meta.get("recorder", {}), dict):  # a recorded run's parts and counts
+        raise RacelogError(f"{path}: not a racelog checkpoint ('recorder' is not an object)")
     return meta, arrays
