@@ -370,7 +370,7 @@ def test_real_viewer_screenshot_is_not_blank(run, tmp_path, cli):
         ],
         capture_output=True,
         text=True,
-        timeout=180,
+        timeout=600,  # a guard against a hang: software rendering crawls on a loaded machine
         env={**os.environ, "HOME": str(tmp_path)},
     )
     assert p.returncode == 0 and png.is_file(), p.stderr[-2000:]
