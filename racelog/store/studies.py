@@ -58,10 +58,11 @@ def study_dir(root: str | os.PathLike, study_id: str, folder: str = "studies") -
 
 # the config fields a study's or a sweep's manifest must hold, with their types
 CONFIG_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
-    "studies": {"map": str, "scale": str, "seed": int, "settings": (dict, list), "skip": list},
+    "studies": {"map": str, "scale": str, "seed": int},
     "sweeps": {"learner": str, "grid": dict, "seeds": list, "map": str, "mode": str,
                "episodes": int, "eval_episodes": int, "metric": str},
 }  # fmt: skip
+OPTIONAL_CONFIG = {"settings": (dict, list), "skip": list, "methods": dict}  # where present
 
 
 def check_manifest(path: Path, manifest: Any, config_fields: dict) -> None:
@@ -73,7 +74,8 @@ def check_manifest(path: Path, manifest: Any, config_fields: dict) -> None:
         if not isinstance(manifest.get(field), types):
             raise RacelogError(f"{path}: manifest field {field!r} is {manifest.get(field)!r}"[:300])
     config = manifest["config"]
-    for field, types in config_fields.items():
+    present = {f: t for f, t in OPTIONAL_CONFIG.items() if f in config}
+    for field, types in {**config_fields, **present}.items():
         value = config.get(field)
         if not isinstance(value, types) or isinstance(value, bool):
             raise RacelogError(f"{path}: manifest field 'config.{field}' is {value!r}"[:300])
