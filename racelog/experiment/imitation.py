@@ -143,8 +143,8 @@ def _refuse_others(learner: str, **given: int | None) -> None:
 
 
 def _sampled_otherwise(path: Path, recipe: datasets.Recipe) -> bool:
-    """A data set file under the recipe's default name that was sampled another way (one
-    written before the reachable sampling existed): made anew rather than reused."""
+    """A data set file under the recipe's default name that was sampled another way (its
+    sidecar names another velocity law): made anew rather than reused."""
     try:
         meta = datasets.read_sidecar(path)
         return datasets.recipe_of(meta).velocities != recipe.velocities

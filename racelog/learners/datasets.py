@@ -256,8 +256,8 @@ def default_path(
 
 
 def recipe_of(meta: dict) -> Recipe:
-    """A data set's recipe from its sidecar (sidecars without ``velocities`` predate the
-    reachable sampling: they were sampled with the start law)."""
+    """A data set's recipe from its sidecar (a sidecar without ``velocities`` names a
+    data set sampled with the start law)."""
     return parse_recipe(meta.get("recipe", "RS-RV"), meta.get("velocities", "start"))
 
 

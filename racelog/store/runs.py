@@ -337,8 +337,8 @@ def episodes_by_phase(run: Path) -> dict[str, int] | None:
 
 
 def recorded_phases(root: str | os.PathLike, manifest: dict) -> dict[str, int]:
-    """A run's episodes per phase: from its manifest, or from its Parquet parts for a run
-    recorded before manifests counted them apart."""
+    """A run's episodes per phase: from its manifest, or from its Parquet parts for a
+    manifest without ``episodes_by_phase``."""
     phases = manifest.get("episodes_by_phase")
     if phases is None:
         phases = episodes_by_phase(Path(root) / manifest["run_id"]) or {}
