@@ -129,7 +129,8 @@ def test_a_ray_address_that_does_not_answer_ends_in_one_line_and_marks_the_sweep
     tmp_path, cli, listening
 ):
     """Nothing listens, or something listens that is not Ray (Ray itself retries for
-    minutes): one line, exit 2, the sweep failed and none of its trials running."""
+    minutes, or gives up at once with an authentication error, depending on timing): one
+    line, exit 2, the sweep failed and none of its trials running."""
     import socket
 
     pytest.importorskip("ray")
@@ -152,8 +153,12 @@ def test_a_ray_address_that_does_not_answer_ends_in_one_line_and_marks_the_sweep
         server.close()
     assert p.returncode == 2
     last = p.stderr.strip().splitlines()[-1]
-    want = "did not answer within 15 s" if listening else "cannot reach Ray at 127.0.0.1:"
-    assert last.startswith("racelog: error: ") and want in last, p.stderr[-2000:]
+    assert last.startswith("racelog: error: ") and f"Ray at 127.0.0.1:{port}" in last, p.stderr
+    if listening:
+        assert "did not answer within 15 s" in last or "cannot join Ray" in last, last
+    else:
+        assert "cannot reach Ray" in last, last
+    assert len(last) < 300, last
     manifest = json.loads((tmp_path / "sweeps" / "sw" / "sweep.json").read_text())
     assert manifest["status"] == "failed"
     assert {j["status"] for j in manifest["jobs"].values()} == {"pending"}

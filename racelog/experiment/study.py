@@ -487,7 +487,8 @@ def start_ray(address: str | None, **options: Any) -> None:
     if not outcome:
         raise RacelogError(f"Ray at {target} did not answer within {RAY_CONNECT_SECONDS:.0f} s")
     if outcome[0] is not None:
-        raise RacelogError(f"cannot join Ray at {target}: {first_line(outcome[0])}")
+        reason = first_line(outcome[0]).split(". ")[0].rstrip(".")  # Ray's advice runs on
+        raise RacelogError(f"cannot join Ray at {target}: {reason}")
 
 
 class RayBackend:
