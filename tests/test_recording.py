@@ -645,3 +645,26 @@ def test_a_full_disk_ends_the_run_with_one_line(tmp_path, cli):
         manifest = json.loads((disk / "full" / "run.json").read_text())
         assert manifest["status"] == "failed"
         assert not list((disk / "full").rglob(".*tmp")), "a temporary file was left behind"
+
+
+def test_a_run_whose_pid_was_reused_is_interrupted_in_runs_and_in_sql(tmp_path):
+    """Liveness is the recorded pid and that process's start: a live process that took
+    the pid later does not keep a dead writer's run 'running', in `runs` and in SQL."""
+    import socket
+
+    from racelog.store.runs import process_start
+
+    me, started = os.getpid(), process_start(os.getpid())
+    assert started and started == process_start(me)
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                           capture_output=True, text=True, check=True)  # fmt: skip
+    assert process_start(int(child.stdout)) is None  # gone: /proc cannot tell
+    cases = {"alive": started, "reused": started.rsplit(":", 1)[0] + ":1", "unrecorded": None}
+    for name, start in cases.items():
+        (tmp_path / name).mkdir()
+        manifest = {"run_id": name, "status": "running", "host": socket.gethostname(),
+                    "pid": me, "pid_start": start, "counts": {}}  # fmt: skip
+        (tmp_path / name / "run.json").write_text(json.dumps(manifest))
+    want = {"alive": "running", "reused": "interrupted", "unrecorded": "running"}
+    assert {m["run_id"]: m["status"] for m in list_runs(tmp_path)} == want
+    assert dict(run_query("SELECT run_id, status FROM runs", tmp_path)[1]) == want

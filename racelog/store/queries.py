@@ -24,7 +24,13 @@ import duckdb
 
 from racelog.errors import RacelogError, first_line
 from racelog.resources import QUERIES_DIR
-from racelog.store.runs import check_root, readable_runs, run_folder
+from racelog.store.runs import (
+    check_root,
+    effective_status,
+    read_manifest,
+    readable_runs,
+    run_folder,
+)
 from racelog.store.schema import TABLES
 
 # The views over a run's tables; episodes listed before steps (see ``_views_without``).
@@ -142,9 +148,11 @@ def _views_without(con, base: Path, runs: list[str], skip: set[str], views) -> N
     episode row in view has its steps in view, however the queries run meanwhile."""
     if "runs" in views:
         manifests = [str(base / r / "run.json") for r in runs]
+        con.register("_gone", _gone_runs(base, runs))
         con.execute(
-            f"CREATE OR REPLACE VIEW runs AS SELECT * FROM read_json({_listed(manifests)}, "
-            "union_by_name = true, format = 'auto')"
+            "CREATE OR REPLACE VIEW runs AS SELECT r.* REPLACE (CASE WHEN r.run_id IN "
+            "(SELECT run_id FROM _gone) THEN 'interrupted' ELSE r.status END AS status) "
+            f"FROM read_json({_listed(manifests)}, union_by_name = true, format = 'auto') r"
         )
     for table in VIEW_TABLES:
         if table not in views:
@@ -159,6 +167,22 @@ def _views_without(con, base: Path, runs: list[str], skip: set[str], views) -> N
             f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM read_parquet({_listed(files)}, "
             "union_by_name = true)"
         )
+
+
+def _gone_runs(base: Path, runs: list[str]):
+    """The runs whose manifest says 'running' but whose writer is gone, as a table of
+    run_id: the SQL view shows them interrupted, as ``racelog runs`` does."""
+    import pyarrow as pa
+
+    gone = []
+    for run in runs:
+        try:
+            manifest = read_manifest(base / run / "run.json")
+            if manifest["status"] == "running" and effective_status(manifest) != "running":
+                gone.append(manifest["run_id"])
+        except (RacelogError, ValueError, TypeError):
+            continue  # the view shows what read_json makes of it
+    return pa.table({"run_id": pa.array(gone, pa.string())})
 
 
 _BAD_PART = re.compile(r"""['"]([^'"]+/part-\d+\.parquet)['"]""")

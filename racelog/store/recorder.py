@@ -39,6 +39,7 @@ from racelog.store.runs import (
     json_default,
     new_run_id,
     now_iso,
+    process_start,
     read_manifest,
     remove_leftovers,
     rename_into_place,
@@ -120,6 +121,7 @@ class Recorder:
             "versions": versions(),
             "host": socket.gethostname(),
             "pid": os.getpid(),
+            "pid_start": process_start(os.getpid()),
             "started_at": now_iso(),
             "finished_at": None,
             "heartbeat_at": now_iso(),
@@ -180,6 +182,7 @@ class Recorder:
             episodes_by_phase=self.phases,
             host=socket.gethostname(),
             pid=os.getpid(),
+            pid_start=process_start(os.getpid()),
             heartbeat_at=now_iso(),
         )
         self._manifest_lock = threading.Lock()

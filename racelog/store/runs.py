@@ -217,6 +217,8 @@ MANIFEST_FIELDS: dict[str, tuple[type, ...]] = {
     "seed": (int, type(None)),
     "started_at": (str, type(None)),
     "episodes_by_phase": (dict,),
+    "pid": (int,),
+    "pid_start": (str, type(None)),
 }
 REQUIRED_FIELDS = ("run_id", "status")  # what every reader of a run needs
 
@@ -247,8 +249,21 @@ def read_manifest(path: Path) -> dict[str, Any]:
     return manifest
 
 
-def pid_alive(pid: int) -> bool:
-    """Whether a process of this host with that pid exists (a zombie counts as gone)."""
+def process_start(pid: int) -> str | None:
+    """When process ``pid`` started: this boot's id and the clock ticks from boot to its
+    start, or None where /proc cannot tell. A pid reused by a later process (or after a
+    reboot) gives another value."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        ticks = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+    return f"{boot}:{ticks}"
+
+
+def pid_alive(pid: int, started: str | None = None) -> bool:
+    """Whether a process of this host with that pid exists (a zombie counts as gone) and,
+    given ``started`` (its ``process_start`` when it was recorded), is that same process."""
     if pid <= 0:
         return False
     try:
@@ -258,9 +273,18 @@ def pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     try:  # a process whose parent died and that no one reaped
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+            return False
     except (OSError, IndexError):
         return True
+    now = process_start(pid) if started else None
+    return now is None or now == started
+
+
+def pid_start_of(manifest: dict[str, Any]) -> str | None:
+    """The writer's recorded start (a manifest from before it was recorded has none)."""
+    value = manifest.get("pid_start")
+    return value if isinstance(value, str) else None
 
 
 def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> str:
@@ -269,7 +293,8 @@ def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> st
     if status != "running":
         return status
     if manifest.get("host") == socket.gethostname():
-        return "running" if pid_alive(int(manifest.get("pid", -1))) else "interrupted"
+        alive = pid_alive(int(manifest.get("pid", -1)), pid_start_of(manifest))
+        return "running" if alive else "interrupted"
     beat = manifest.get("heartbeat_at")
     if beat:
         age = (datetime.now(UTC) - datetime.fromisoformat(beat)).total_seconds()

@@ -19,6 +19,8 @@ from racelog.store.runs import (
     list_runs,
     now_iso,
     pid_alive,
+    pid_start_of,
+    process_start,
     read_manifest,
     remove_leftovers,
     rename_into_place,
@@ -177,7 +179,8 @@ class Study:
         still alive on this host (two processes would write the same runs)."""
         m, what = self.manifest, _what(self.manifest)
         here = m.get("host") == socket.gethostname()
-        if m.get("status") == "running" and here and pid_alive(int(m.get("pid") or -1)):
+        alive = pid_alive(int(m.get("pid") or -1), pid_start_of(m))
+        if m.get("status") == "running" and here and alive:
             raise RacelogError(
                 f"{what} {self.study_id} is still running (pid {m['pid']}); stop it first"
             )
@@ -196,7 +199,9 @@ class Study:
 
     def mark_running(self) -> None:
         """This process runs the study now: its pid and host, for check_stopped."""
-        self.manifest.update(pid=os.getpid(), host=socket.gethostname())
+        self.manifest.update(
+            pid=os.getpid(), pid_start=process_start(os.getpid()), host=socket.gethostname()
+        )
 
     def encoded(self) -> bytes:
         return json.dumps(self.manifest, indent=2, default=str).encode()
