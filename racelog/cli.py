@@ -963,9 +963,9 @@ def _run(args: argparse.Namespace) -> int:
     """A parsed command, its failures as one line and an exit code."""
     try:
         return int(args.func(args) or 0)
-    except RacelogError as exc:
+    except RacelogError as exc:  # bad input 2, a write the disk refused 1 (WriteFailed)
         print(f"racelog: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
     except Terminated as exc:
         print("racelog: terminated" + _next_step(exc), file=sys.stderr)
         return 143

@@ -2,7 +2,16 @@
 
 
 class RacelogError(Exception):
-    """Bad input or a failed precondition; the CLI prints it as one line and exits non-zero."""
+    """Bad input or a failed precondition; the CLI prints it as one line and exits 2."""
+
+    exit_code = 2
+
+
+class WriteFailed(RacelogError):
+    """The disk refused a write (full, read-only, gone): one line naming the file, exit 1,
+    as for any other OS error; the input was fine."""
+
+    exit_code = 1
 
 
 def first_line(exc: BaseException) -> str:

@@ -23,7 +23,8 @@ EVAL = ["eval", "--agent", "expert", "--episodes", "200", "--map", "barto-small"
 
 
 def _one_line_error(p: subprocess.CompletedProcess, *words: str) -> None:
-    assert p.returncode != 0 and "Traceback" not in p.stderr
+    """A write the disk refused: one line naming it, exit 1 (bad input is 2)."""
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
     (line,) = [x for x in p.stderr.splitlines() if x.startswith("racelog: error:")]
     assert all(w in line for w in words), line
 

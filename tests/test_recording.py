@@ -639,7 +639,7 @@ def test_a_full_disk_ends_the_run_with_one_line(tmp_path, cli):
             "full",
             timeout=600,  # ends rather than hangs; how fast is benchmarks' business
         )
-        assert p.returncode != 0 and "Traceback" not in p.stderr
+        assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
         last = p.stderr.strip().splitlines()[-1]
         assert last.startswith("racelog: error:") and "No space left on device" in last
         manifest = json.loads((disk / "full" / "run.json").read_text())

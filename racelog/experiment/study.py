@@ -31,7 +31,7 @@ from typing import Any
 
 from racelog import configs
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
-from racelog.errors import RacelogError, first_line
+from racelog.errors import RacelogError, WriteFailed, first_line
 from racelog.experiment import selection
 from racelog.experiment.imitation import LEARNER_OPTIONS
 from racelog.learners.datasets import RECIPES, default_path
@@ -804,7 +804,7 @@ def study(
     except OSError as exc:  # a full or read-only disk under the study's own files
         runner.close(cancel=True)
         where = exc.filename or st.dir
-        raise RacelogError(
+        raise WriteFailed(
             f"study {st.study_id}: {exc.strerror or exc} writing {where}; the finished jobs "
             f"are kept: free space and continue with --resume {st.study_id}"
         ) from None

@@ -34,7 +34,7 @@ from racelog import __version__
 from racelog.agents.policy import expert_policy
 from racelog.agents.rollout import rollout
 from racelog.configs import setting
-from racelog.errors import RacelogError
+from racelog.errors import RacelogError, WriteFailed
 from racelog.model.features import FEATURE_NAMES, FeatureTable
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
@@ -215,7 +215,7 @@ def write(path: Path, cols: dict[str, np.ndarray], meta: dict) -> Path:
             tmp.replace(path)
     except OSError as exc:  # pyarrow's errors name no file
         reason = str(exc).rpartition("] ")[2]  # "Error writing ... [errno 28] No space left"
-        raise RacelogError(f"cannot write the data set {path}: {reason}") from None
+        raise WriteFailed(f"cannot write the data set {path}: {reason}") from None
     finally:
         tmp.unlink(missing_ok=True)
     return path

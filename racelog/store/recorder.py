@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from racelog.errors import RacelogError
+from racelog.errors import RacelogError, WriteFailed
 from racelog.signals import deferred
 from racelog.store.runs import (
     check_tags,
@@ -101,7 +101,7 @@ class Recorder:
         except OSError as exc:  # a read-only or full disk: say where, leave nothing
             shutil.rmtree(self.path, ignore_errors=True)
             why = exc.strerror or type(exc).__name__
-            raise RacelogError(f"cannot create run {self.run_id} in {self.root}: {why}") from None
+            raise WriteFailed(f"cannot create run {self.run_id} in {self.root}: {why}") from None
         self.flush_seconds = flush_seconds
         self.max_rows = max_rows
         self._arenas: dict[str, Arena] = {}
@@ -350,7 +350,7 @@ class Recorder:
                 path.unlink(missing_ok=True)
             if isinstance(exc, OSError):
                 kept = f"{self.counts['episodes']:,} episodes kept"
-                raise RacelogError(f"{_os_error(exc)} in run {self.run_id} ({kept})") from None
+                raise WriteFailed(f"{_os_error(exc)} in run {self.run_id} ({kept})") from None
             raise
         self.parts = part
         for t in tables:
@@ -394,7 +394,7 @@ class Recorder:
         except OSError as exc:  # the writer died; its own report, if any, comes first
             self._acks.join(timeout=5)
             self._raise_writer_error()
-            raise RacelogError(f"writing run {self.run_id} failed: {exc}") from None
+            raise WriteFailed(f"writing run {self.run_id} failed: {exc}") from None
         with self._acked:  # counted once sent: Ctrl-C before this never leaves a wait behind
             self._pending += 1
             self._sent += 1
@@ -407,7 +407,7 @@ class Recorder:
 
     def _raise_writer_error(self) -> None:
         if self._writer_error is not None:
-            raise RacelogError(f"writing run {self.run_id} failed: {self._writer_error}")
+            raise WriteFailed(f"writing run {self.run_id} failed: {self._writer_error}")
 
     def _read_acks(self) -> None:
         """Acknowledgements from the writer process: counts, heartbeats, errors. Whatever
@@ -500,7 +500,7 @@ class Recorder:
                 if status == "finished":
                     raise
         if closing:
-            raise RacelogError(f"writing run {self.run_id} failed: {closing}")
+            raise WriteFailed(f"writing run {self.run_id} failed: {closing}")
 
     def _release_writer(self) -> str | None:
         """End this run in the writer process; keep the process for the next run if

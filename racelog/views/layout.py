@@ -11,7 +11,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from racelog.errors import RacelogError
+from racelog.errors import WriteFailed
 from racelog.model.track import FREE, GOAL, START, WALL, Track
 from racelog.store.runs import write_atomic
 from racelog.views import rerun_columns as cols
@@ -156,5 +156,5 @@ def write_file(path: Path, rec: rr.RecordingStream, memory) -> Path:
     try:
         write_atomic(path, data, durable=False)
     except OSError as exc:
-        raise RacelogError(f"cannot write the replay {path}: {exc.strerror or exc}") from None
+        raise WriteFailed(f"cannot write the replay {path}: {exc.strerror or exc}") from None
     return path
