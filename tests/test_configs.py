@@ -168,6 +168,8 @@ HUGE_GRID = "learning_rate=" + ",".join(f"{k}e-6" for k in range(1, 1002))
         (["record", "sb3", "--timesteps", LOTS], "sb3.timesteps must be in [1, 1e+11]"),
         (["sweep", "dqn", "--grid", HUGE_GRID], "a sweep runs at most 1,000 trials"),
         (["sweep", "dqn", "--grid", "mode=RS-N,NS-D"], "give --mode instead"),
+        (["sweep", "--grid", "tau=0.1", "--grid", "dqn.tau=0.2"], "'dqn.tau' given twice"),
+        (["sweep", "--grid", "tau=0.1,0.2,0.1"], "grid key 'tau' lists '0.1' twice"),
         (["record", "dqn", "--seeds", "0-100000"], "at most 100 seeds in one command"),
     ],
 )

@@ -51,7 +51,14 @@ def parse_grid(items: list[str] | None) -> dict[str, list[str]]:
         parts = [v.strip() for v in values.split(",") if v.strip()]
         if not eq or not key.strip() or not parts:
             raise RacelogError(f"--grid takes KEY=V1,V2,..., got {item!r}")
-        grid[key.strip()] = parts
+        key = key.strip()
+        same = [k for k in grid if k.removeprefix("dqn.") == key.removeprefix("dqn.")]
+        if same:  # the later one would silently replace the earlier
+            raise RacelogError(f"grid key {key!r} given twice (also as {same[0]!r})")
+        twice = sorted({v for v in parts if parts.count(v) > 1})
+        if twice:  # the same trial twice
+            raise RacelogError(f"grid key {key!r} lists {twice[0]!r} twice")
+        grid[key] = parts
     if not grid:
         raise RacelogError("a sweep needs at least one --grid KEY=V1,V2,...")
     return grid
