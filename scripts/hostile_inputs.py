@@ -100,6 +100,12 @@ def doors(root: Path) -> list[tuple[str, list[str], str]]:
             ["sweep", "dqn", "--grid", "mode=RS-N,NS-D", *r],
             "error",
         ),
+        (
+            "sweep grid key twice",
+            ["sweep", "--grid", "tau=0.1", "--grid", "dqn.tau=0.2", *r],
+            "error",
+        ),
+        ("sweep grid value twice", ["sweep", "--grid", "tau=0.1,0.1", *r], "error"),
         ("dataset --size 1e20", ["dataset", "RS-RV", "--size", lots, *r], "error"),
         ("record sb3 --timesteps 1e12", ["record", "sb3", "--timesteps", str(10**12), *r], "error"),
         ("--seeds 0-100000", ["record", "dqn", "--seeds", "0-100000", *r], "error"),
