@@ -5,10 +5,11 @@ checks: every Parquet part and MCAP file of every run reads with pyarrow and the
 library's own reader; every episode row has all its steps; no `.columns-*` hand-over
 file is left once the writers are done; `racelog runs` lists the run as interrupted with
 the counts of its parts; no process of the trial is alive a few seconds later; and
-`--resume` then finishes the run (record dqn) or the study.
+`--resume` then finishes the run (record dqn), the study or the sweep.
 
     .venv/bin/python scripts/fault_injection.py --kills 20 --what record
     .venv/bin/python scripts/fault_injection.py --kills 20 --what study --within 8
+    .venv/bin/python scripts/fault_injection.py --kills 20 --what sweep --within 20
 """
 
 from __future__ import annotations
@@ -89,6 +90,11 @@ def trial(kind: str, root: Path, k: int, rng: random.Random, within: float = 12.
         cmd += ["--eval-episodes", "200", "--root", str(root), "--name", name]
         cmd += ["--set", "checkpoint_every=1000"]
         resume = [*RACELOG, "record", "dqn", "--resume", name, "--root", str(root)]
+    elif kind == "sweep":
+        cmd = [*RACELOG, "sweep", "dqn", "--grid", "learning_rate=1e-3,5e-4", "--jobs", "2"]
+        cmd += ["--episodes", "3000", "--eval-episodes", "200", "--map", "barto-small"]
+        cmd += ["--root", str(root), "--name", name]
+        resume = [*RACELOG, "sweep", "--resume", name, "--root", str(root), "--jobs", "2"]
     else:
         cmd = [*RACELOG, "study", "--scale", "smoke", "--map", "barto-small", "--jobs", "2"]
         cmd += ["--root", str(root), "--name", name]
@@ -111,7 +117,7 @@ def trial(kind: str, root: Path, k: int, rng: random.Random, within: float = 12.
     if listed.returncode != 0:
         problems.append(f"racelog runs failed: {listed.stderr.strip()}")
     resumed = subprocess.run(resume, capture_output=True, text=True)
-    never = f"no run '{name}'" in resumed.stderr or f"no study '{name}'" in resumed.stderr
+    never = any(f"no {what} '{name}'" in resumed.stderr for what in ("run", "study", "sweep"))
     if cut and resumed.returncode == 2 and never and not runs:
         status = "killed before it wrote anything"
     elif cut and kind == "record" and resumed.returncode == 2 and "no checkpoint" in resumed.stderr:
@@ -139,7 +145,7 @@ def trial(kind: str, root: Path, k: int, rng: random.Random, within: float = 12.
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--kills", type=int, default=20)
-    p.add_argument("--what", choices=("record", "study"), default="record")
+    p.add_argument("--what", choices=("record", "study", "sweep"), default="record")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--within", type=float, default=12.0, help="kill at a uniform moment in 1..WITHIN s"
