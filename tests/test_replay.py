@@ -217,6 +217,11 @@ def _series(chunks, path):
     return [x for row in rows for x in row]
 
 
+def _steps(chunks, path):
+    """The `step` of each row of a series, in order."""
+    return [t for ch in chunks[path] if "Scalars:scalars" in ch for t in ch["step"]]
+
+
 def _style(chunks, path, kind="SeriesLines"):
     return next(ch for ch in chunks[path] if f"{kind}:names" in ch)[f"{kind}:names"][0]
 
@@ -250,6 +255,8 @@ def test_per_step_panels_have_their_own_series(run, tmp_path, cli, setting):
         # three point series of one entity: row t holds the code of step t's class at
         # that class's instance, NaN (drawn as nothing) at the other two
         names = _style(chunks, "/plots/action_class", "SeriesPoints")
+        moves = list(range(1, n + 1))  # move k's value at step k in every panel
+        assert _steps(chunks, "/plots/action_class") == _steps(chunks, "/plots/reward") == moves
         assert names == ["optimal", "secure", "fatal"]
         rows = np.array(_series(chunks, "/plots/action_class")).reshape(n, 3)
         codes = np.nanmax(rows, axis=1)

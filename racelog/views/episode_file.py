@@ -214,7 +214,7 @@ def _log_step_plots(rec: rr.RecordingStream, ep: Episode, moves: np.ndarray) -> 
     for name, code in CLASS_CODES.items():
         values[c["action_class"] == name, code] = code
     points = {scalars: cols.vectors(values), **_named(rr.SeriesPoints, CLASS_SERIES, n)}
-    cols.send(rec, "plots/action_class", np.arange(n), points)
+    cols.send(rec, "plots/action_class", moves, points)  # move k's class at k, like the rest
 
 
 def _facts(ep: Episode) -> str:
