@@ -301,6 +301,9 @@ def test_training_view_of_two_runs(tmp_path, cli):
     for run_id in ("s1", "s2"):
         for metric in ("mean_return_100", "goal_rate_100", "epsilon", "loss", "q_max"):
             assert _series(chunks, f"/training/{metric}/{run_id}"), (metric, run_id)
+        # the legend names the run (the panel's title its quantity), a shared panel both
+        assert _style(chunks, f"/training/goal_rate_100/{run_id}") == [run_id]
+        assert _style(chunks, f"/training/q_max/{run_id}") == [f"{run_id} q_max"]
     from racelog.store.queries import run_query
 
     goals = run_query(

@@ -12,16 +12,34 @@ import rerun.blueprint as rrb
 from racelog.errors import RacelogError
 from racelog.views.layout import AGENT_COLORS, new_recording, steps_axis, write_file
 
-# Training-view panels: title -> the metrics drawn in it (each run its own colour).
-TRAINING_PANELS = {
-    "mean discounted return of the last 100 episodes": ["mean_return_100"],
-    "goal rate of the last 100 episodes": ["goal_rate_100"],
-    "epsilon": ["epsilon"],
-    "loss (MSE of the learning step)": ["loss"],
-    "TD error (mean |Q - target| of the batch)": ["td_error"],
-    "Q of the replayed actions (mean, max)": ["q_mean", "q_max"],
-    "validation goal rate of each snapshot": ["val_goal_rate", "val_goal_rate_iteration"],
+# Training-view panels: title -> the metrics drawn in it (each run its own colour), the
+# value axis (None: the viewer's fit) and the legend's corner, where the curve seldom is
+# (returns and rates rise, epsilon and losses fall).
+RATE = (-0.02, 1.02)
+TRAINING_PANELS: dict[str, tuple[list[str], tuple[float, float] | None, str]] = {
+    "mean discounted return of the last 100 episodes": (["mean_return_100"], None, "RightBottom"),
+    "goal rate of the last 100 episodes": (["goal_rate_100"], RATE, "RightBottom"),
+    "epsilon": (["epsilon"], RATE, "RightTop"),
+    "loss (MSE of the learning step)": (["loss"], None, "RightTop"),
+    "TD error (mean |Q - target| of the batch)": (["td_error"], None, "RightTop"),
+    "Q of the replayed actions (mean, max)": (["q_mean", "q_max"], None, "RightBottom"),
+    "validation goal rate of each snapshot": (
+        ["val_goal_rate", "val_goal_rate_iteration"],
+        RATE,
+        "RightBottom",
+    ),
 }
+
+
+def _panel(title: str, metrics: list[str], top: int, value_range, corner: str):
+    return rrb.TimeSeriesView(
+        name=title,
+        origin="/training",
+        contents=[f"/training/{m}/**" for m in metrics],
+        axis_x=steps_axis(top),
+        axis_y=None if value_range is None else rrb.ScalarAxis(range=value_range),
+        plot_legend=rrb.PlotLegend(corner=getattr(rrb.components.Corner2D, corner)),
+    )
 
 
 def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> Path:
@@ -36,31 +54,19 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
         raise RacelogError(f"run {', '.join(run_ids)} has no training metrics")
     metrics = set(rows["metric"].tolist())
     top = max(int(rows["index"].max()), 1)
-    shown = {m for ms in TRAINING_PANELS.values() for m in ms} | {"learning_step"}
+    shown = {m for ms, _, _ in TRAINING_PANELS.values() for m in ms} | {"learning_step"}
     panels = [
-        rrb.TimeSeriesView(
-            name=title,
-            origin="/training",
-            contents=[f"/training/{m}/**" for m in ms],
-            axis_x=steps_axis(top),
-        )
-        for title, ms in TRAINING_PANELS.items()
+        _panel(title, ms, top, value_range, corner)
+        for title, (ms, value_range, corner) in TRAINING_PANELS.items()
         if metrics & set(ms)
     ]
     others = sorted(metrics - shown)
     if others:
-        panels.append(
-            rrb.TimeSeriesView(
-                name=f"other metrics ({', '.join(others)})",
-                origin="/training",
-                contents=[f"/training/{m}/**" for m in others],
-                axis_x=steps_axis(top),
-            )
-        )
+        panels.append(_panel(f"other metrics ({', '.join(others)})", others, top, None, "RightTop"))
     rec, memory = new_recording(
         rrb.Blueprint(
             rrb.Grid(*panels),
-            rrb.TimePanel(timeline="episode", state="collapsed"),
+            rrb.TimePanel(timeline="episode", play_state="following", state="collapsed"),
             collapse_panels=True,
         )
     )
@@ -73,7 +79,9 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
             who = run_id if len(run_ids) > 1 else agent
             color = colors.setdefault(who, AGENT_COLORS[len(colors) % len(AGENT_COLORS)])
             entity = f"training/{metric}/{who}".replace(":", "_")
-            style = rr.SeriesLines(colors=[color], names=[f"{who} {metric}"])
+            # a panel of one metric names it in its title; the legend names the run
+            alone = any(ms == [metric] for ms, _, _ in TRAINING_PANELS.values())
+            style = rr.SeriesLines(colors=[color], names=[who if alone else f"{who} {metric}"])
             rec.log(entity, style, static=True)
             index, value = _thinned(rows["index"][lo:i], rows["value"][lo:i])
             rec.send_columns(
