@@ -7,11 +7,15 @@ class RacelogError(Exception):
     exit_code = 2
 
 
-class WriteFailed(RacelogError):
-    """The disk refused a write (full, read-only, gone): one line naming the file, exit 1,
-    as for any other OS error; the input was fine."""
+class Failed(RacelogError):
+    """The input was fine but the work failed (a job of a study or sweep): exit 1."""
 
     exit_code = 1
+
+
+class WriteFailed(Failed):
+    """The disk refused a write (full, read-only, gone): one line naming the file, exit 1,
+    as for any other OS error."""
 
 
 def first_line(exc: BaseException) -> str:

@@ -3,6 +3,7 @@
 (Kills, a full disk and damaged files are tested beside the code they hit: test_dqn,
 test_study, test_recording, test_runs, test_queries.)"""
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -144,6 +145,22 @@ def test_a_full_disk_under_a_data_set_or_replays_is_one_line_naming_the_file(
     p = cli("replay", "src", "--root", tmp_path, "--limit", "200", "--out", out)
     _one_line_error(p, "cannot write the replay", str(out), "No space left on device")
     assert not [f for f in out.iterdir() if f.name.startswith(".")]  # no temporary left
+
+
+def test_a_full_disk_under_a_new_study_or_sweep_leaves_no_hidden_folder(small_disk, cli):
+    """The folder of a study or sweep is built under a hidden name: on a full disk that
+    name is removed again, and the one line names where."""
+    with open(small_disk / "filler", "wb") as fh, contextlib.suppress(OSError):
+        while True:
+            fh.write(b"x" * 65536)
+            fh.flush()
+    for command, what in (
+        (["sweep", "--grid", "tau=0.1", "--episodes", "20", "--map", "barto-small"], "sweep"),
+        (["study", "--scale", "smoke", "--map", "barto-small"], "study"),
+    ):
+        p = cli(*command, "--root", small_disk, "--name", "full")
+        _one_line_error(p, f"cannot create {what} full in {small_disk}", "No space left")
+    assert sorted(p.name for p in small_disk.rglob(".*")) == []
 
 
 def test_a_terminated_that_code_swallows_still_ends_the_process(tmp_path):

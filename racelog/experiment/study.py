@@ -31,7 +31,7 @@ from typing import Any
 
 from racelog import configs
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
-from racelog.errors import RacelogError, WriteFailed, first_line
+from racelog.errors import Failed, RacelogError, WriteFailed, first_line
 from racelog.experiment import selection
 from racelog.experiment.imitation import LEARNER_OPTIONS
 from racelog.learners.datasets import RECIPES, default_path
@@ -647,7 +647,7 @@ def run_study(study: Study, backend, progress=None) -> None:
     failed = run_jobs(study, jobs, backend, progress)
     if failed:
         study.finish("failed")
-        raise RacelogError(
+        raise Failed(
             f"study {study.study_id}: {len(failed)} job(s) failed ({', '.join(failed[:4])}"
             f"{', ...' if len(failed) > 4 else ''}); logs in {study.dir / 'logs'}; "
             f"fix and rerun with --resume {study.study_id}"

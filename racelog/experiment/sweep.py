@@ -22,7 +22,7 @@ from typing import Any
 
 from racelog import configs
 from racelog.configs import parse_seeds
-from racelog.errors import RacelogError
+from racelog.errors import Failed, RacelogError
 from racelog.experiment.study import (
     Job,
     check_backend,
@@ -218,7 +218,7 @@ def sweep(
         raise
     if failed:
         st.finish("failed")
-        raise RacelogError(
+        raise Failed(
             f"sweep {st.study_id}: {len(failed)} trial(s) failed; logs in {st.dir / 'logs'}; "
             f"rerun with --resume {st.study_id}"
         )

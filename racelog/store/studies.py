@@ -12,7 +12,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from racelog.errors import RacelogError, first_line
+from racelog.errors import RacelogError, WriteFailed, first_line
 from racelog.store.runs import (
     check_root,
     effective_status,
@@ -142,8 +142,15 @@ class Study:
         # leaves no folder that blocks the name without saying what it is
         remove_leftovers(path.parent)
         tmp = temp_twin(path)
-        (tmp / "logs").mkdir(parents=True)
-        write_atomic(tmp / MANIFESTS[folder], study.encoded())
+        try:
+            (tmp / "logs").mkdir(parents=True)
+            write_atomic(tmp / MANIFESTS[folder], study.encoded())
+        except OSError as exc:  # a full or read-only disk: say where, leave nothing
+            shutil.rmtree(tmp, ignore_errors=True)
+            why = exc.strerror or type(exc).__name__
+            raise WriteFailed(
+                f"cannot create {prefix} {study_id} in {path.parent}: {why}"
+            ) from None
         if not rename_into_place(tmp, path):  # a folder of that name appeared meanwhile
             raise RacelogError(_taken(path, prefix, MANIFESTS[folder]))
         return study
