@@ -63,6 +63,8 @@ def test_a_sweep_records_every_trial_and_tabulates_them(tmp_path, cli):
         (["--grid", "batch_size"], "--grid takes KEY=V1,V2"),
         (["--grid", "tau=1", "--seeds", "x"], "seeds are like 0-4"),
         (["--grid", "tau=1", "--metric", "RS-N"], "the metric is an evaluation setting"),
+        (["--grid", "tau=1", "--mode", "XX-N"], "unknown setting 'XX-N'"),
+        (["--grid", "tau=1", "--mode", "RS-RV-N"], "unknown mode 'RS-RV-N'"),
         (["--resume", "nothing"], "no sweep 'nothing'"),
         (["--grid", "tau=1", "--name", "x" * 75], "is 75 characters: at most 56"),
     ],

@@ -23,6 +23,7 @@ from typing import Any
 from racelog import configs
 from racelog.configs import parse_seeds
 from racelog.errors import Failed, RacelogError
+from racelog.experiment.recording import train_mode
 from racelog.experiment.study import (
     Job,
     check_backend,
@@ -192,6 +193,7 @@ def sweep(
             raise RacelogError(
                 f"the metric is an evaluation setting ({', '.join(EVAL_SETTINGS)}), got {metric!r}"
             )
+        mode = train_mode(mode)  # one line now, not a failed trial later
         cfg = SweepConfig(
             learner=learner,
             grid=grid,
