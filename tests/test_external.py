@@ -73,6 +73,27 @@ def test_a_plain_function_and_a_torch_module(tmp_path):
     assert sources[0]["source"].endswith("idle")
 
 
+def test_a_torch_module_acts_on_one_thread_and_leaves_the_callers_setting(tmp_path):
+    """Small batches on one thread (a second one waits ~10 ms a layer beside other
+    work); the caller's thread count is restored after every call."""
+    torch = pytest.importorskip("torch")
+    seen = []
+
+    class Counting(torch.nn.Module):
+        def forward(self, x):
+            seen.append(torch.get_num_threads())
+            return torch.zeros(len(x), 9)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        _eval([Counting()], tmp_path / "R")
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_an_onnx_export_acts_like_its_saved_network(tmp_path):
     torch = pytest.importorskip("torch")
     pytest.importorskip("onnxruntime")

@@ -12,7 +12,9 @@ records of each agent (kind, source, class, sha256 of its file).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -124,11 +126,25 @@ def _is_torch_module(obj: Any) -> bool:
     return torch is not None and isinstance(obj, torch.nn.Module)
 
 
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Torch on one thread for a call: an evaluation step is a small batch, and beside
+    other work torch's second thread cost about 10 ms a layer here (52 us on one)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _module_policy(module, input_scale: float) -> Policy:
     import torch
 
     def act(features, states, t):
-        with torch.no_grad():
+        with torch.no_grad(), one_torch_thread():
             x = torch.as_tensor(np.asarray(features, dtype=np.float32) / np.float32(input_scale))
             values = module(x)
         if tuple(values.shape) != (len(states), 9):
@@ -142,7 +158,8 @@ def _module_policy(module, input_scale: float) -> Policy:
 
 def _sb3_policy(model) -> Policy:
     def act(features, states, t):
-        actions, _ = model.predict(np.asarray(features, dtype=np.float32), deterministic=True)
+        with one_torch_thread():
+            actions, _ = model.predict(np.asarray(features, dtype=np.float32), deterministic=True)
         return np.asarray(actions).reshape(-1)
 
     return act
@@ -183,7 +200,11 @@ def onnx_agent(path: Path, name: str) -> Agent:
     if not path.is_file():
         raise RacelogError(f"unknown agent 'onnx:{path}': no such file")
     try:
-        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        options = ort.SessionOptions()  # small batches: one thread, as for torch
+        options.intra_op_num_threads = options.inter_op_num_threads = 1
+        session = ort.InferenceSession(
+            str(path), sess_options=options, providers=["CPUExecutionProvider"]
+        )
     except Exception as exc:  # noqa: BLE001 - onnxruntime's own errors
         raise RacelogError(f"onnx:{path}: not a readable ONNX model ({first_line(exc)})") from None
     inputs = session.get_inputs()
