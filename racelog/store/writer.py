@@ -178,16 +178,28 @@ def arrow_table(table: str, constants: dict[str, str], cols: dict[str, np.ndarra
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
+# How parts are encoded, chosen with benchmarks/bench_parquet.py (docs/benchmarks.md): zstd
+# at level 1 with dictionaries everywhere is a third of the bytes of LZ4 with dictionaries
+# for the strings only, at about twice the writer's encoding CPU and the same DuckDB scan.
+PARQUET_OPTIONS: dict[str, Any] = {"compression": "zstd", "compression_level": 1,
+                                   "use_dictionary": True}  # fmt: skip
+
+
+def parquet_options(schema: pa.Schema, options: dict[str, Any] = PARQUET_OPTIONS) -> dict:
+    """``pq.write_table`` keywords of ``options`` for a table of ``schema``."""
+    opts = {"write_statistics": STATISTICS, **options}
+    if opts.get("use_dictionary") == "strings":
+        opts["use_dictionary"] = [f.name for f in schema if pa.types.is_dictionary(f.type)]
+    return opts
+
+
 def write_parquet(run_path: Path, table: str, arrow: pa.Table, part: int, commit: bool = True):
     """A table's part file, under a hidden name of this process until ``commit`` (removed
     if the write fails); returns (temporary, final) paths."""
     path = run_path / table / f"part-{part:06d}.parquet"
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    strings = [f.name for f in arrow.schema if pa.types.is_dictionary(f.type)]
     try:
-        pq.write_table(
-            arrow, tmp, compression="lz4", use_dictionary=strings, write_statistics=STATISTICS
-        )
+        pq.write_table(arrow, tmp, **parquet_options(arrow.schema))
     except BaseException:  # a full disk mid-file: no partial file left behind
         tmp.unlink(missing_ok=True)
         raise
