@@ -153,13 +153,16 @@ def main() -> None:
     args = p.parse_args()
     rng = random.Random(args.seed)
     root = Path(tempfile.mkdtemp(prefix="racelog-faults-"))
-    results = [trial(args.what, root, k, rng, args.within) for k in range(args.kills)]
-    bad = [r for r in results if r["problems"]]
-    for r in results:
+    results = []
+    for k in range(args.kills):  # each trial's line as it ends
+        r = trial(args.what, root, k, rng, args.within)
+        results.append(r)
         mark = "ok " if not r["problems"] else "BAD"
         print(f"{mark} {r['trial']:<12} killed after {r['killed_after_s']:>4} s: {r['status']}")
         for problem in r["problems"]:
             print(f"      {problem}")
+        sys.stdout.flush()
+    bad = [r for r in results if r["problems"]]
     print(f"{len(results) - len(bad)} of {len(results)} trials left nothing wrong (root {root})")
 
 
