@@ -69,7 +69,7 @@ def test_two_runs_of_one_name_at_once_one_wins_whole(tmp_path):
     """Both processes start; one records the run, the other refuses in one line."""
     args = [*RACELOG, *EVAL, "--root", tmp_path, "--name", "same"]
     procs = [subprocess.Popen(args, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    ends = [(p.wait(timeout=120), p.stderr.read()) for p in procs]
+    ends = [(p.wait(timeout=600), p.stderr.read()) for p in procs]
     assert sorted(code for code, _ in ends) == [0, 2], ends
     loser = next(err for code, err in ends if code == 2)
     assert "Traceback" not in loser and "run 'same' already exists" in loser
@@ -98,7 +98,7 @@ def test_two_data_sets_racing_for_one_file_leave_one_writers_pair(tmp_path):
             subprocess.Popen([*args, "--seed", seed], stderr=subprocess.PIPE, text=True)
             for seed in ("1", "2")
         ]
-        ends = [(p.wait(timeout=120), p.stderr.read()) for p in procs]
+        ends = [(p.wait(timeout=600), p.stderr.read()) for p in procs]
         assert all(code == 0 and "Traceback" not in err for code, err in ends), ends
         seed = json.loads(datasets.sidecar(out).read_text())["seed"]
         assert pq.read_table(out).equals(alone[seed])

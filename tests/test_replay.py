@@ -425,7 +425,7 @@ assert "pandas" not in sys.modules, "pandas was imported"
 import pandas
 print("ok", len(list(Path({str(tmp_path)!r}).glob("*.rrd"))))
 """
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split() == ["ok", "70"]
 

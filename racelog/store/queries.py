@@ -148,11 +148,13 @@ def _views_without(con, base: Path, runs: list[str], skip: set[str], views) -> N
     episode row in view has its steps in view, however the queries run meanwhile."""
     if "runs" in views:
         manifests = [str(base / r / "run.json") for r in runs]
-        con.register("_gone", _gone_runs(base, runs))
+        # a variable, not a registered table: registering makes DuckDB import pandas
+        con.execute("SET VARIABLE racelog_gone = ?::VARCHAR[]", [_gone_runs(base, runs)])
         con.execute(
-            "CREATE OR REPLACE VIEW runs AS SELECT r.* REPLACE (CASE WHEN r.run_id IN "
-            "(SELECT run_id FROM _gone) THEN 'interrupted' ELSE r.status END AS status) "
-            f"FROM read_json({_listed(manifests)}, union_by_name = true, format = 'auto') r"
+            "CREATE OR REPLACE VIEW runs AS SELECT r.* REPLACE (CASE WHEN list_contains("
+            "getvariable('racelog_gone'), r.run_id) THEN 'interrupted' ELSE r.status END "
+            f"AS status) FROM read_json({_listed(manifests)}, union_by_name = true, "
+            "format = 'auto') r"
         )
     for table in VIEW_TABLES:
         if table not in views:
@@ -169,11 +171,9 @@ def _views_without(con, base: Path, runs: list[str], skip: set[str], views) -> N
         )
 
 
-def _gone_runs(base: Path, runs: list[str]):
-    """The runs whose manifest says 'running' but whose writer is gone, as a table of
-    run_id: the SQL view shows them interrupted, as ``racelog runs`` does."""
-    import pyarrow as pa
-
+def _gone_runs(base: Path, runs: list[str]) -> list[str]:
+    """The runs whose manifest says 'running' but whose writer is gone: the SQL view
+    shows them interrupted, as ``racelog runs`` does."""
     gone = []
     for run in runs:
         try:
@@ -182,7 +182,7 @@ def _gone_runs(base: Path, runs: list[str]):
                 gone.append(manifest["run_id"])
         except (RacelogError, ValueError, TypeError):
             continue  # the view shows what read_json makes of it
-    return pa.table({"run_id": pa.array(gone, pa.string())})
+    return gone
 
 
 _BAD_PART = re.compile(r"""['"]([^'"]+/part-\d+\.parquet)['"]""")
