@@ -30,7 +30,7 @@ from racelog.store.recorder import Recorder
 from racelog.store.writer import PARQUET_OPTIONS, parquet_options
 
 VARIANTS = {
-    "lz4, dictionary for strings": {"compression": "lz4", "use_dictionary": "strings"},  # 7fc8279
+    "lz4, dictionary for strings": {"compression": "lz4", "use_dictionary": "strings"},
     "lz4, dictionary everywhere": {"compression": "lz4", "use_dictionary": True},
     "zstd 1, dictionary for strings": {
         "compression": "zstd",

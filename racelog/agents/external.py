@@ -129,7 +129,7 @@ def _is_torch_module(obj: Any) -> bool:
 @contextlib.contextmanager
 def one_torch_thread() -> Iterator[None]:
     """Torch on one thread for a call: an evaluation step is a small batch, and beside
-    other work torch's second thread cost about 10 ms a layer here (52 us on one)."""
+    other work a second thread waits for it (docs/benchmarks.md, 7995619)."""
     import torch
 
     before = torch.get_num_threads()
