@@ -35,6 +35,7 @@ from racelog.model.track import map_summaries
 from racelog.store.queries import query_arrow
 from racelog.store.repair import Repair, repair_run
 from racelog.store.runs import (
+    compact_runs,
     find_run,
     read_manifest,
     remove_run,
@@ -55,6 +56,7 @@ __all__ = [
     "StudyResult",
     "SeedsRunResult",
     "RunDiff",
+    "compact",
     "config_toml",
     "diff",
     "evaluate",
@@ -216,6 +218,15 @@ def repair(run_id: str, root: str | os.PathLike = "recordings") -> Repair:
     """Repair a run whose processes died: write the parts it had handed over and never
     written, complete its ``run.mcap``, correct its counts and status."""
     return repair_run(find_run(root, run_id))
+
+
+def compact(
+    runs: list[str] | None = None, root: str | os.PathLike = "recordings"
+) -> dict[str, Any]:
+    """Compact finished runs' Parquet parts into one file per table (every run under the
+    root if none are named; a run compacts itself when it finishes): per run the files
+    replaced, or the status of a run that has not finished (left as it is)."""
+    return compact_runs(root, runs)
 
 
 def maps() -> list[dict[str, Any]]:

@@ -391,6 +391,23 @@ def cmd_rm(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compact(args: argparse.Namespace) -> int:
+    """Compact the Parquet parts of finished runs into one file per table, sorted, in
+    row groups of DuckDB's size (a run does this itself when it finishes; this is for
+    runs recorded before, or cut while they compacted). Every run under the root if none
+    are named; runs that have not finished are left as they are."""
+    done = _api().compact(args.runs or None, root=args.root)
+    for run_id, n in done.items():
+        if isinstance(n, str):
+            print(f"left run {run_id} as it is: {n}, not finished")
+        elif n:
+            print(f"compacted run {run_id}: {n} files into one per table")
+    files = sum(n for n in done.values() if not isinstance(n, str))
+    runs = f"{len(done):,} run{'' if len(done) == 1 else 's'}"
+    print(f"compacted {files:,} files ({runs} under {args.root})")
+    return 0
+
+
 def cmd_repair(args: argparse.Namespace) -> int:
     """Repair a run whose processes were killed: write the parts it had handed to its
     writer process and that were never written (left as hidden .columns-* files), complete
@@ -905,6 +922,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--purge", action="store_true", help="delete it instead of moving it")
     p.set_defaults(func=cmd_rm)
+
+    p = sub.add_parser(
+        "compact", help="compact finished runs' parts into one file per table",
+        description=cmd_compact.__doc__,
+    )  # fmt: skip
+    p.add_argument("runs", nargs="*", metavar="RUN", help="run ids (default: every run)")
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.set_defaults(func=cmd_compact)
 
     p = sub.add_parser(
         "repair", help="finish the files of a run whose processes were killed",

@@ -10,6 +10,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 
 class Terminated(KeyboardInterrupt):
@@ -124,3 +125,35 @@ def kill_group(pgid: int, timeout: float = 30.0) -> set[int]:
     while (left := live_in_group(pgid)) and time.monotonic() < deadline:
         time.sleep(0.05)
     return left
+
+
+def process_start(pid: int) -> str | None:
+    """When process ``pid`` started: this boot's id and the clock ticks from boot to its
+    start, or None where /proc cannot tell. A pid reused by a later process (or after a
+    reboot) gives another value."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        ticks = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+    return f"{boot}:{ticks}"
+
+
+def pid_alive(pid: int, started: str | None = None) -> bool:
+    """Whether a process of this host with that pid exists (a zombie counts as gone) and,
+    given ``started`` (its ``process_start`` when it was recorded), is that same process."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a process whose parent died and that no one reaped
+        if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+            return False
+    except (OSError, IndexError):
+        return True
+    now = process_start(pid) if started else None
+    return now is None or now == started

@@ -27,6 +27,7 @@ import duckdb
 import pyarrow.parquet as pq
 
 from racelog.signals import kill_group, live_in_group
+from racelog.store.parts import table_files
 from racelog.store.runs import pid_alive
 
 RACELOG = [sys.executable, "-m", "racelog"]
@@ -43,6 +44,9 @@ def check_run(run: Path) -> list[str]:
             pq.read_table(part)
         except Exception as exc:  # noqa: BLE001 - reported, not raised
             problems.append(f"unreadable {part.name}: {exc}")
+    files = {t: [str(p) for p in table_files(run, t)] for t in ("episodes", "steps")}
+    if not files["episodes"] or not files["steps"]:
+        return [*problems, "no episodes or steps file"]
     mcap_episodes = 0
     try:  # complete (the writer process finishes it after the recording one is killed)
         with open(run / "run.mcap", "rb") as fh:
@@ -54,13 +58,13 @@ def check_run(run: Path) -> list[str]:
     except Exception as exc:  # noqa: BLE001
         problems.append(f"unreadable run.mcap: {exc}")
     parquet_episodes = duckdb.sql(
-        f"SELECT count(*) FROM read_parquet('{run}/episodes/*.parquet')"
+        f"SELECT count(*) FROM read_parquet({files['episodes']})"
     ).fetchall()[0][0]
     if mcap_episodes < parquet_episodes:
         problems.append(f"run.mcap holds {mcap_episodes} of {parquet_episodes} episode rows")
     partial = duckdb.sql(
-        f"SELECT count(*) FROM read_parquet('{run}/episodes/*.parquet') e WHERE e.steps != "
-        f"(SELECT count(*) FROM read_parquet('{run}/steps/*.parquet') s WHERE "
+        f"SELECT count(*) FROM read_parquet({files['episodes']}) e WHERE e.steps != "
+        f"(SELECT count(*) FROM read_parquet({files['steps']}) s WHERE "
         "s.phase = e.phase AND s.agent = e.agent AND s.setting = e.setting AND "
         "s.episode = e.episode)"
     ).fetchall()[0][0]

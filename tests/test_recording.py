@@ -139,10 +139,18 @@ def test_mcap_matches_parquet_message_for_message(recorded):
         c: np.concatenate([np.asarray(getattr(m, c)) for m in decoded["/steps"]]) for c in cols
     }
     agents = np.concatenate([[m.agent] * len(m.episode) for m in decoded["/steps"]])
+    settings = np.concatenate([[m.setting] * len(m.episode) for m in decoded["/steps"]])
     outcome = np.concatenate([np.asarray(m.outcome) for m in decoded["/steps"]])
+    # the compacted Parquet file is sorted, run.mcap in the order of moves: both by key
+    order = np.lexsort((from_mcap["step"], from_mcap["episode"], settings, agents))
+    from_mcap = {c: v[order] for c, v in from_mcap.items()}
+    agents, outcome = agents[order], outcome[order]
     table = (
         duckdb.connect()
-        .execute(f"SELECT * FROM read_parquet('{rec.path}/steps/part-*.parquet')")
+        .execute(
+            f"SELECT * FROM read_parquet('{rec.path}/steps/part-*.parquet') "
+            "ORDER BY agent, setting, episode, step"
+        )
         .fetchnumpy()
     )
     assert len(table["x"]) == len(from_mcap["x"]) == rec.counts["steps"]
@@ -312,7 +320,7 @@ def test_a_resumed_run_keeps_the_messages_of_its_checkpoint(tmp_path):
         rec.flush()
     kept, parts, counts = rec.messages, rec.parts, dict(rec.counts)
     rec.metrics("dqn", 99, epsilon=99.0)  # after the "checkpoint": dropped on resume
-    rec.close()
+    rec.close("interrupted")  # cut (a finished run is compacted, and resumes from nothing)
     with Recorder.resume(tmp_path, "r", parts, counts, kept) as rec:
         rec.metrics("dqn", 3, epsilon=3.0)
     with open(tmp_path / "r" / "run.mcap", "rb") as fh:
@@ -583,7 +591,7 @@ def test_parts_written_by_the_recording_thread_appear_in_order_and_in_the_mcap(
         original(staged)
 
     monkeypatch.setattr(recorder, "commit", commit)
-    with Recorder(tmp_path, "stress", {}, 0, name="here", flush_seconds=1e9) as rec:
+    with Recorder(tmp_path, "stress", {}, 0, name="here", flush_seconds=1e9, compact=False) as rec:
         for part in range(6):
             _steps(rec, part)
             rec._enqueue()
@@ -652,7 +660,7 @@ def test_a_run_whose_pid_was_reused_is_interrupted_in_runs_and_in_sql(tmp_path):
     the pid later does not keep a dead writer's run 'running', in `runs` and in SQL."""
     import socket
 
-    from racelog.store.runs import process_start
+    from racelog.signals import process_start
 
     me, started = os.getpid(), process_start(os.getpid())
     assert started and started == process_start(me)

@@ -24,6 +24,7 @@ import duckdb
 
 from racelog.errors import RacelogError, first_line
 from racelog.resources import QUERIES_DIR
+from racelog.store.parts import table_files
 from racelog.store.runs import (
     check_root,
     effective_status,
@@ -119,14 +120,25 @@ def _views(con, base: Path, runs: list[str], skip: list[str] | None, views) -> N
     """The ``views`` (of runs, episodes, steps, metrics, exact) over the files on disk now
     (a snapshot: see ``_views_without``). With ``skip`` (a list) an unreadable Parquet
     part is added to it with one warning line and left out, instead of failing."""
-    while True:  # an unreadable part shows when a query reads it (``_fetch`` skips it)
+    for attempt in range(RELISTS + 1):  # an unreadable part shows when a query reads it
         try:
             _views_without(con, base, runs, set(skip or ()), views)
             return
         except duckdb.Error as exc:
+            if attempt < RELISTS and _vanished(exc, base):
+                continue
             if skip is None:
                 raise
             _skip_part(exc, base, skip)
+
+
+RELISTS = 5  # times the files are listed again when one vanished (a compaction's)
+
+
+def _vanished(exc: duckdb.Error, base: Path) -> bool:
+    """Whether an error names a part that is gone: compacted since it was listed."""
+    part = _unreadable_part(exc, base)
+    return part is not None and not Path(part).exists()
 
 
 def _skip_part(exc: duckdb.Error, base: Path, skip: list[str]) -> None:
@@ -159,7 +171,7 @@ def _views_without(con, base: Path, runs: list[str], skip: set[str], views) -> N
     for table in VIEW_TABLES:
         if table not in views:
             continue
-        files = [str(p) for r in runs for p in sorted((base / r / table).glob("part-*.parquet"))]
+        files = [str(p) for r in runs for p in table_files(base / r, table)]
         files = [f for f in files if f not in skip]
         if not files:  # runs recorded before the table existed: an empty view of its columns
             con.register(f"_empty_{table}", TABLES[table].empty_table())
@@ -185,7 +197,7 @@ def _gone_runs(base: Path, runs: list[str]) -> list[str]:
     return gone
 
 
-_BAD_PART = re.compile(r"""['"]([^'"]+/part-\d+\.parquet)['"]""")
+_BAD_PART = re.compile(r"""['"]([^'"]+/part-\d+(?:-\d+)?\.parquet)['"]""")
 
 
 def _unreadable_part(exc: duckdb.Error, base: Path) -> str | None:
@@ -267,6 +279,7 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
     if not named and not unsafe:
         check_read_only(sql)
     skip: list[str] | None = None if runs else []  # named runs: an unreadable part fails
+    relists = 0
     while True:
         con = connect(root, runs, variables, unsafe, skip, sql)
         try:
@@ -274,6 +287,9 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
                 con, lambda c: fetch(c.sql(sql, params=params) if params else c.sql(sql))
             )
         except duckdb.Error as exc:
+            if relists < RELISTS and _vanished(exc, Path(root).resolve()):
+                relists += 1  # compacted meanwhile: list the files again
+                continue
             try:
                 if skip is None:
                     raise

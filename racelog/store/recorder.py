@@ -30,16 +30,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 from racelog.errors import RacelogError, WriteFailed
-from racelog.signals import deferred
+from racelog.signals import deferred, process_start
+from racelog.store.parts import compact_run, span, table_files
 from racelog.store.runs import (
     check_tags,
     episodes_by_phase,
     json_default,
     new_run_id,
     now_iso,
-    process_start,
     read_manifest,
     remove_leftovers,
     rename_into_place,
@@ -83,8 +84,10 @@ class Recorder:
         max_rows: int = 131_072,
         argv: list[str] | None = None,
         tags: dict[str, str] | None = None,
+        compact: bool = True,
     ):
         tags = check_tags(tags or {})
+        self.compact = compact  # its parts compacted when it finishes (store.parts)
         self.root = Path(root)
         self.run_id = validate_name(name) if name is not None else new_run_id(kind)
         final = self.root / self.run_id
@@ -153,10 +156,15 @@ class Recorder:
         ``parts`` and the MCAP messages after the first ``messages`` (recorded after it)
         are removed, and recording goes on from there."""
         self = cls.__new__(cls)
+        self.compact = True
         self.root = Path(root)
         self.run_id = run_id
         self.path = self.root / run_id
         self.manifest = read_manifest(self.path / "run.json")
+        files = [p for table in TABLES for p in table_files(self.path, table)]
+        if any(span(p)[0] <= parts < span(p)[1] for p in files):  # only finished runs are
+            raise RacelogError(f"run {run_id} was compacted; it cannot resume")
+        later = [p for p in files if span(p)[0] > parts]
         self.flush_seconds = float(self.manifest.get("flush_seconds", 2.0))
         self.max_rows = 131_072
         self._arenas = {}
@@ -167,10 +175,8 @@ class Recorder:
         for stray in self.path.glob(".*"):  # columns handed over and never written, temp files
             if stray.is_file():
                 stray.unlink()
-        for table in TABLES:
-            for part in (self.path / table).glob("part-*.parquet"):
-                if int(part.stem.split("-")[1]) > parts:
-                    part.unlink()
+        for part in later:
+            part.unlink()
         self.phases = episodes_by_phase(self.path) or {}
         resumed = self.manifest.setdefault("resumed", [])
         resumed.append({"at": now_iso(), "from_part": parts, "pid": os.getpid()})
@@ -501,6 +507,14 @@ class Recorder:
                     raise
         if closing:
             raise WriteFailed(f"writing run {self.run_id} failed: {closing}")
+        if status == "finished" and self.compact:
+            self._compact()
+
+    def _compact(self) -> None:
+        """The finished run's parts as one file per table. A full disk leaves the parts
+        as they are (every row is still there): compaction only makes queries faster."""
+        with contextlib.suppress(OSError, pa.ArrowException):
+            compact_run(self.path)
 
     def _release_writer(self) -> str | None:
         """End this run in the writer process; keep the process for the next run if

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from racelog.errors import RacelogError
+from racelog.store.parts import part_on_disk
 from racelog.store.runs import (
     counts_on_disk,
     effective_status,
@@ -82,7 +83,7 @@ def repair_run(path: Path, by_its_writer: bool = False) -> Repair:
         relog.close()
         done.mcap_completed = not complete
     for h in handovers:
-        if not all((path / t / f"part-{h['part']:06d}.parquet").exists() for t in h["layout"]):
+        if not all(part_on_disk(path, t, h["part"]) for t in h["layout"]):
             commit(stage_tables(path, h["part"], unpack(path, h["layout"])))
             done.parts_written.append(h["part"])
         release(path, h)

@@ -22,8 +22,10 @@ import numpy as np
 import pyarrow as pa
 
 from racelog import __version__
-from racelog.errors import RacelogError, first_line
+from racelog.errors import RacelogError, WriteFailed, first_line
 from racelog.model.track import load_map
+from racelog.signals import pid_alive
+from racelog.store.parts import compact_run, table_files
 from racelog.store.schema import TABLES
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
@@ -249,38 +251,6 @@ def read_manifest(path: Path) -> dict[str, Any]:
     return manifest
 
 
-def process_start(pid: int) -> str | None:
-    """When process ``pid`` started: this boot's id and the clock ticks from boot to its
-    start, or None where /proc cannot tell. A pid reused by a later process (or after a
-    reboot) gives another value."""
-    try:
-        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-        ticks = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
-    except (OSError, IndexError):
-        return None
-    return f"{boot}:{ticks}"
-
-
-def pid_alive(pid: int, started: str | None = None) -> bool:
-    """Whether a process of this host with that pid exists (a zombie counts as gone) and,
-    given ``started`` (its ``process_start`` when it was recorded), is that same process."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a process whose parent died and that no one reaped
-        if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
-            return False
-    except (OSError, IndexError):
-        return True
-    now = process_start(pid) if started else None
-    return now is None or now == started
-
-
 def pid_start_of(manifest: dict[str, Any]) -> str | None:
     """The writer's recorded start (a manifest from before it was recorded has none)."""
     value = manifest.get("pid_start")
@@ -339,7 +309,7 @@ def counts_on_disk(run: Path) -> dict[str, int] | None:
     try:
         for table in TABLES:
             counts[table] = sum(
-                pq.ParquetFile(p).metadata.num_rows for p in (run / table).glob("part-*.parquet")
+                pq.ParquetFile(p).metadata.num_rows for p in table_files(run, table)
             )
     except (OSError, pa.ArrowException):
         return None
@@ -352,7 +322,7 @@ def episodes_by_phase(run: Path) -> dict[str, int] | None:
 
     out: dict[str, int] = {}
     try:
-        for part in (run / "episodes").glob("part-*.parquet"):
+        for part in table_files(run, "episodes"):
             phases = pq.read_table(part, columns=["phase"]).column("phase")
             for entry in phases.value_counts().to_pylist():
                 out[entry["values"]] = out.get(entry["values"], 0) + entry["counts"]
@@ -530,3 +500,28 @@ def remove_run(root: str | os.PathLike, run_id: str, purge: bool = False) -> Pat
     target = trash / f"{run_id}.{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
     path.rename(target)
     return target
+
+
+def compact_runs(root: str | os.PathLike, run_ids: list[str] | None = None) -> dict[str, Any]:
+    """Compact the parts of finished runs into one file per table (every run under the
+    root if none are named): per run the number of files replaced, or its status if it
+    has not finished (its parts are kept: an interrupted run resumes from them)."""
+    check_root(root)
+    if run_ids is None:
+        run_ids = [path.parent.name for path in run_manifests(root)]
+    paths = {run_id: find_run(root, run_id) for run_id in run_ids}  # all named runs exist
+    done: dict[str, Any] = {}
+    for run_id, path in paths.items():
+        try:
+            status = effective_status(read_manifest(path / "run.json"))
+        except RacelogError:  # `racelog runs` shows it corrupt
+            status = "corrupt"
+        if status != "finished":
+            done[run_id] = status
+            continue
+        try:
+            done[run_id] = compact_run(path)
+        except OSError as exc:
+            why = exc.strerror or type(exc).__name__
+            raise WriteFailed(f"cannot compact run {run_id}: {why}") from None
+    return done

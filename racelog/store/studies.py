@@ -13,14 +13,13 @@ from pathlib import Path
 from typing import Any
 
 from racelog.errors import RacelogError, WriteFailed, first_line
+from racelog.signals import pid_alive, process_start
 from racelog.store.runs import (
     check_root,
     effective_status,
     list_runs,
     now_iso,
-    pid_alive,
     pid_start_of,
-    process_start,
     read_manifest,
     remove_leftovers,
     rename_into_place,

@@ -183,20 +183,24 @@ def watch(
     """Follow a run's recorded parts into a viewer until the run stops; the parts sent."""
     import pyarrow.parquet as pq
 
+    from racelog.store.parts import span, table_files
     from racelog.store.runs import effective_status, find_run, read_manifest, run_track
 
     path = find_run(root, run_id)
     manifest = read_manifest(path / "run.json")
     view = LiveView(run_id, run_track(manifest), connect=connect, period=0.0)
-    seen: set[Path] = set()
+    seen: dict[str, set[int]] = {"metrics": set(), "episodes": set()}  # parts sent
     try:
         while True:
             status = effective_status(read_manifest(path / "run.json"))
-            for table in ("metrics", "episodes"):
-                for part in sorted((path / table).glob("part-*.parquet")):
-                    if part in seen:
+            for table, sent in seen.items():
+                for part in table_files(path, table):
+                    first, last = span(part)
+                    covered = set(range(first, last + 1))
+                    new = not covered & sent  # a compacted file of parts partly sent: skipped
+                    sent |= covered
+                    if not new:
                         continue
-                    seen.add(part)
                     cols = pq.read_table(part).to_pydict()
                     if not cols.get("run_id"):
                         continue
@@ -206,7 +210,7 @@ def watch(
                         _send_episodes(view, cols)
             view._maybe_send(force=True)
             if status != "running":
-                return len(seen)
+                return sum(len(sent) for sent in seen.values())
             time.sleep(poll)
     finally:
         view.close()

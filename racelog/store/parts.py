@@ -1,0 +1,149 @@
+"""A run's Parquet files of one table: the parts its writer commits while it records,
+and the one file they are compacted into when the run has finished.
+
+A part is ``TABLE/part-K.parquet``; a compacted file ``TABLE/part-A-B.parquet`` holds
+the rows of parts A..B, sorted within row groups of DuckDB's size. It appears with one
+atomic rename, hides the parts it covers from then on, and those are removed after it:
+whatever moment a process is killed, every row is listed exactly once (``table_files``).
+A glob of ``TABLE/*.parquet`` (plain DuckDB) sees both only if a SIGKILL lands in the
+milliseconds between that rename and the last removal; ``racelog compact`` then removes
+the parts left.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from racelog.signals import deferred, pid_alive
+from racelog.store.schema import TABLES
+
+PART = re.compile(r"^part-(\d+)(?:-(\d+))?\.parquet$")
+TEMPORARY = re.compile(r"^\.part-[\d-]+\.parquet\.(\d+)\.tmp$")  # write_parquet's, ours
+ROW_GROUP_ROWS = 122_880  # DuckDB's row group: its unit of parallel scan and skipping
+SORT_KEYS = {  # the order of rows within a row group of a compacted file
+    "steps": ("phase", "agent", "setting", "episode", "step"),
+    "episodes": ("phase", "agent", "setting", "episode"),
+    "metrics": ("agent", "metric", "index"),
+    "exact": ("agent", "setting", "start_x", "start_y", "start_vx", "start_vy"),
+}
+
+
+def span(path: Path) -> tuple[int, int] | None:
+    """The parts a file holds (first, last), or None if it is not a part's name."""
+    found = PART.match(path.name)
+    if found is None:
+        return None
+    first = int(found.group(1))
+    return first, int(found.group(2) or first)
+
+
+def _spans(folder: Path) -> list[tuple[tuple[int, int], Path]]:
+    try:
+        names = list(folder.iterdir())
+    except OSError:
+        return []
+    return sorted((s, p) for p in names if (s := span(p)) is not None)
+
+
+def _visible(spans: list[tuple[tuple[int, int], Path]]) -> list[Path]:
+    """The files not covered by a compacted file of a wider span, in order of parts."""
+    wide = [s for s, _ in spans if s[0] != s[1]]
+    return [p for s, p in spans if not any(w != s and w[0] <= s[0] and s[1] <= w[1] for w in wide)]
+
+
+def table_files(run: Path, table: str) -> list[Path]:
+    """The files that hold a table's rows now, in order of parts: every row once."""
+    return _visible(_spans(run / table))
+
+
+def part_on_disk(run: Path, table: str, part: int) -> bool:
+    """Whether part ``part`` of a table is committed (itself, or in a compacted file)."""
+    return any(s[0] <= part <= s[1] for s, _ in _spans(run / table))
+
+
+def compact_table(run: Path, table: str) -> int:
+    """The table's files as one compacted file; the number of files it replaced (0 when
+    there was nothing to do: one file, or parts of different schemas left as they are)."""
+    import pyarrow.parquet as pq
+
+    from racelog.store.writer import parquet_options
+
+    folder = run / table
+    _remove_dead_temporaries(folder)
+    spans = _spans(folder)
+    files = _visible(spans)
+    if len(files) < 2:
+        _remove_covered(spans, files)
+        return 0
+    schema = pq.read_schema(files[0])
+    if any(not pq.read_schema(f).equals(schema) for f in files[1:]):
+        return 0
+    first, last = span(files[0])[0], span(files[-1])[1]
+    final = folder / f"part-{first:06d}-{last:06d}.parquet"
+    tmp = final.with_name(f".{final.name}.{os.getpid()}.tmp")
+    try:
+        with pq.ParquetWriter(tmp, schema, **parquet_options(schema)) as out:
+            for rows in _row_groups(files):
+                out.write_table(_sorted(rows, table), row_group_size=ROW_GROUP_ROWS)
+        with deferred():  # in place and its parts removed together: only SIGKILL cuts it
+            os.replace(tmp, final)
+            _remove_covered(_spans(folder), [final])
+    except BaseException:  # a full disk or Ctrl-C: the parts stay, no partial file
+        tmp.unlink(missing_ok=True)
+        raise
+    return len(files)
+
+
+def _row_groups(files: list[Path]):
+    """The files' rows in order, about ROW_GROUP_ROWS at a time (memory stays bounded)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    held, rows = [], 0
+    for f in files:
+        t = pq.read_table(f)
+        held.append(t)
+        rows += t.num_rows
+        if rows >= ROW_GROUP_ROWS:
+            yield pa.concat_tables(held).unify_dictionaries().combine_chunks()
+            held, rows = [], 0
+    if held:
+        yield pa.concat_tables(held).unify_dictionaries().combine_chunks()
+
+
+def _sorted(rows, table: str):
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    keys = [k for k in SORT_KEYS[table] if k in rows.column_names]
+    plain = {
+        k: rows[k].cast(pa.string())
+        if pa.types.is_dictionary(rows.schema.field(k).type)
+        else rows[k]
+        for k in keys
+    }
+    order = pc.sort_indices(pa.table(plain), [(k, "ascending") for k in keys])
+    return rows.take(order)
+
+
+def _remove_covered(spans, kept: list[Path]) -> None:
+    """Remove the files the kept ones cover (left by a compaction that was cut)."""
+    keep = {span(p) for p in kept}
+    for s, p in spans:
+        if p not in kept and any(k[0] <= s[0] and s[1] <= k[1] for k in keep):
+            p.unlink(missing_ok=True)
+
+
+def _remove_dead_temporaries(folder: Path) -> None:
+    """Remove the temporary files of processes that are gone (a compaction killed)."""
+    for p in folder.glob(".part-*.tmp"):
+        found = TEMPORARY.match(p.name)
+        if found and not pid_alive(int(found.group(1))):
+            p.unlink(missing_ok=True)
+
+
+def compact_run(run: Path) -> int:
+    """Every table of a finished run compacted; the number of files replaced."""
+    return sum(compact_table(run, table) for table in TABLES)

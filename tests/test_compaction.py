@@ -1,0 +1,164 @@
+"""Compaction: a finished run's parts become one file per table, every row once at every
+moment (racelog.store.parts)."""
+
+import random
+import shutil
+import signal
+import subprocess
+import time
+
+import duckdb
+import pyarrow.parquet as pq
+import pytest
+from conftest import RACELOG, SETTINGS
+
+from racelog.agents.evaluation import EvalConfig, evaluate
+from racelog.agents.policy import builtin_agent
+from racelog.model.track import load_map
+from racelog.store import queries
+from racelog.store.parts import SORT_KEYS, compact_run, span, table_files
+from racelog.store.recorder import Recorder
+from racelog.store.runs import counts_on_disk
+from racelog.store.schema import TABLES
+
+
+def _record(root, name: str, compact: bool):
+    """The same evaluation (same seed) in many small parts: flushes every 400 rows."""
+    track = load_map("barto-small")
+    cfg = EvalConfig(settings=SETTINGS, episodes=60, seed=7)
+    agents = [builtin_agent(a, track, 5, 0.1, 7) for a in ("random", "expert")]
+    with Recorder(root, "eval", {}, 7, track, name=name, max_rows=400, compact=compact) as rec:
+        evaluate(track, agents, cfg, rec)
+    return rec
+
+
+def _rows(path, table: str) -> list[tuple]:
+    """A table's rows without run_id, in one canonical order."""
+    files = [str(p) for p in table_files(path, table)]
+    sql = f"SELECT * EXCLUDE (run_id) FROM read_parquet({files}) ORDER BY ALL"
+    return duckdb.sql(sql).fetchall()
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    root = tmp_path_factory.mktemp("compaction")
+    return root, _record(root, "parts", compact=False), _record(root, "compacted", compact=True)
+
+
+def test_a_finished_run_is_one_file_per_table_with_the_same_rows(pair):
+    root, parts, compacted = pair
+    for table in ("steps", "episodes"):
+        many = table_files(parts.path, table)
+        (one,) = table_files(compacted.path, table)
+        assert len(many) > 5  # the uncompacted twin really had many parts
+        assert span(one) == (0, max(span(p)[1] for p in many))
+        assert list((compacted.path / table).iterdir()) == [one]  # the parts are gone
+        assert _rows(compacted.path, table) == _rows(parts.path, table)
+    assert counts_on_disk(compacted.path) == counts_on_disk(parts.path) == compacted.counts
+
+
+def test_rows_of_a_compacted_file_are_sorted_within_each_row_group(pair):
+    _, _, compacted = pair
+    for table in ("steps", "episodes"):
+        (one,) = table_files(compacted.path, table)
+        f = pq.ParquetFile(one)
+        for g in range(f.num_row_groups):
+            cols = f.read_row_group(g, columns=list(SORT_KEYS[table])).to_pydict()
+            keys = list(zip(*cols.values(), strict=True))
+            assert keys == sorted(keys)
+
+
+def test_a_compaction_cut_at_any_step_lists_every_row_once(tmp_path, pair):
+    """Between the compacted file's rename and the last part's removal, every state a kill
+    can leave counts each row once; compacting again finishes the job."""
+    _, parts, _ = pair
+    run = tmp_path / "cut"
+    shutil.copytree(parts.path, run)
+    compact_run(run)
+    steps = run / "steps"
+    (one,) = table_files(run, "steps")
+    first, last = span(one)
+    originals = sorted(parts.path.joinpath("steps").iterdir())
+    for k in range(0, len(originals) + 1, 5):  # parts k.. still there: removed up to k
+        for p in steps.iterdir():
+            if p != one:
+                p.unlink()
+        for p in originals[k:]:
+            shutil.copy(p, steps / p.name)
+        (steps / f".{one.name}.12345.tmp").write_bytes(b"half a file")  # another's temporary
+        assert counts_on_disk(run) == parts.counts
+        assert queries.run_query("SELECT count(*) FROM steps", run.parent, [run.name])[1] == [
+            (parts.counts["steps"],)
+        ]
+        assert table_files(run, "steps") == [one]
+        (steps / f".{one.name}.12345.tmp").unlink()
+    compact_run(run)
+    assert sorted(steps.iterdir()) == [one] and span(one) == (first, last)
+
+
+def test_a_query_lists_the_files_again_when_a_compaction_removed_one(tmp_path, pair, monkeypatch):
+    """A query whose files were listed just before the run compacted reads the new file."""
+    _, parts, _ = pair
+    run = tmp_path / "late"
+    shutil.copytree(parts.path, run)
+    real = queries.connect
+    calls = []
+
+    def connect_then_compact(*args, **kwargs):
+        con = real(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            compact_run(run)  # after the views listed the parts, before the query reads them
+        return con
+
+    monkeypatch.setattr(queries, "connect", connect_then_compact)
+    n = queries.run_query("SELECT count(*) FROM steps", tmp_path, [run.name])[1][0][0]
+    assert n == parts.counts["steps"] and len(calls) == 2
+
+
+def test_sigkill_at_any_moment_of_racelog_compact_leaves_every_row_once(tmp_path, pair, cli):
+    _, parts, _ = pair
+    root = tmp_path / "root"
+    rng = random.Random(5)
+    t0 = time.monotonic()
+    shutil.copytree(parts.path, root / "whole")
+    assert cli("compact", "whole", "--root", root).returncode == 0
+    took = time.monotonic() - t0
+    for trial in range(3):
+        run = root / f"k{trial}"
+        shutil.copytree(parts.path, run)
+        proc = subprocess.Popen([*RACELOG, "compact", run.name, "--root", root])
+        time.sleep(rng.uniform(0, took))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert counts_on_disk(run) == parts.counts, f"trial {trial}"
+        for table in TABLES:
+            assert _rows(run, table) == _rows(parts.path, table), f"trial {trial} {table}"
+        done = cli("compact", run.name, "--root", root)
+        assert done.returncode == 0, done.stderr
+        assert all(len(list((run / t).iterdir())) == 1 for t in TABLES)
+        assert counts_on_disk(run) == parts.counts
+
+
+def test_racelog_compact_leaves_runs_that_have_not_finished_and_names_unknown_ones(
+    tmp_path, pair, cli
+):
+    _, parts, _ = pair
+    root = tmp_path / "root"
+    shutil.copytree(parts.path, root / "old")
+    shutil.copytree(parts.path, root / "cut")
+    manifest = (root / "cut" / "run.json").read_text()
+    (root / "cut" / "run.json").write_text(manifest.replace('"finished"', '"interrupted"', 1))
+    before = sorted((root / "cut" / "steps").iterdir())
+    p = cli("compact", "--root", root)
+    assert p.returncode == 0, p.stderr
+    assert "left run cut as it is: interrupted" in p.stdout
+    assert "compacted run old:" in p.stdout
+    assert sorted((root / "cut" / "steps").iterdir()) == before
+    assert len(list((root / "old" / "steps").iterdir())) == 1
+    again = cli("compact", "old", "--root", root)
+    assert again.returncode == 0 and "compacted 0 files (1 run under" in again.stdout
+    missing = cli("compact", "nope", "--root", root)
+    assert missing.returncode == 2 and "Traceback" not in missing.stderr
+    assert missing.stderr.strip().splitlines() == [missing.stderr.strip()]
+    assert "no run 'nope'" in missing.stderr
