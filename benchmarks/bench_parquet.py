@@ -4,7 +4,8 @@ Records the built-in expert on the six settings once (one part), then writes its
 table with each option set in turn (interleaved, `--repeats` rounds) and prints per set
 the bytes a step row, the median CPU seconds of the write (ns a row) and of a DuckDB
 aggregate over the file, each also as a ratio to racelog's own writer options
-(`racelog.store.writer.PARQUET_OPTIONS`).
+(`racelog.store.writer.PARQUET_OPTIONS`). The last row is the file compaction makes of
+the run's parts (`racelog.store.parts`: the same options, rows sorted within row groups).
 
     .venv/bin/python benchmarks/bench_parquet.py [--episodes 10000] [--repeats 5]
 """
@@ -26,6 +27,7 @@ from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.model.oracles import oracle_for
 from racelog.model.track import load_map
+from racelog.store.parts import ROW_GROUP_ROWS, sort_rows
 from racelog.store.recorder import Recorder
 from racelog.store.writer import PARQUET_OPTIONS, parquet_options
 
@@ -48,10 +50,19 @@ VARIANTS = {
         "use_dictionary": True,
     },
 }
+COMPACTED = "compacted: writer's, rows sorted"
 SCAN = (
     "SELECT agent, setting, count(*), avg(reward), count(*) FILTER (WHERE outcome = 'goal') "
     "FROM read_parquet(?) GROUP BY ALL"
 )
+
+
+def _compacted(table, name: str):
+    """The rows as compaction orders them: sorted within each row group."""
+    import pyarrow as pa
+
+    groups = range(0, table.num_rows, ROW_GROUP_ROWS)
+    return pa.concat_tables([sort_rows(table.slice(i, ROW_GROUP_ROWS), name) for i in groups])
 
 
 def _cpu(fn, *args) -> float:
@@ -76,19 +87,24 @@ def main() -> None:
     agent = builtin_agent("expert", track, cfg.speed_bound, cfg.noise_prob, 0)
     root = Path(tempfile.mkdtemp(prefix="racelog-bench-"))
     try:
-        with Recorder(root, "bench", {}, 0, track, max_rows=1 << 24) as rec:
+        with Recorder(root, "bench", {}, 0, track, max_rows=1 << 24, compact=False) as rec:
             evaluate(track, [agent], cfg, rec)
         table = pq.read_table(rec.path / "steps", schema=pq.read_schema(
             next((rec.path / "steps").glob("part-*.parquet"))))  # fmt: skip
         rows = table.num_rows
+        compacted = _compacted(table, "steps")
         variants = {"racelog's writer": PARQUET_OPTIONS, **VARIANTS}
+        variants[COMPACTED] = PARQUET_OPTIONS
         size, write, scan = {}, {k: [] for k in variants}, {k: [] for k in variants}
         con = duckdb.connect()
         for _ in range(args.repeats):
             for name, variant in variants.items():
                 path = root / f"{len(size)}-{abs(hash(name))}.parquet"
                 opts = parquet_options(table.schema, variant)
-                write[name].append(_cpu(functools.partial(pq.write_table, **opts), table, path))
+                if name == COMPACTED:
+                    opts["row_group_size"] = ROW_GROUP_ROWS
+                rows_of = compacted if name == COMPACTED else table
+                write[name].append(_cpu(functools.partial(pq.write_table, **opts), rows_of, path))
                 size[name] = path.stat().st_size
                 scan[name].append(_cpu(_scan, con, path))
                 path.unlink()

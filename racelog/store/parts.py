@@ -86,7 +86,7 @@ def compact_table(run: Path, table: str) -> int:
     try:
         with pq.ParquetWriter(tmp, schema, **parquet_options(schema)) as out:
             for rows in _row_groups(files):
-                out.write_table(_sorted(rows, table), row_group_size=ROW_GROUP_ROWS)
+                out.write_table(sort_rows(rows, table), row_group_size=ROW_GROUP_ROWS)
         with deferred():  # in place and its parts removed together: only SIGKILL cuts it
             os.replace(tmp, final)
             _remove_covered(_spans(folder), [final])
@@ -113,7 +113,9 @@ def _row_groups(files: list[Path]):
         yield pa.concat_tables(held).unify_dictionaries().combine_chunks()
 
 
-def _sorted(rows, table: str):
+def sort_rows(rows, table: str):
+    """A table's rows in compaction's order (SORT_KEYS; Arrow sorts no dictionary column,
+    so by their strings)."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
