@@ -1,17 +1,24 @@
 """Queries as runs pile up: roots of N short runs, racelog's query against plain DuckDB.
 
-Builds (once, under --dir) roots of each size in --sizes, every run a short evaluation
-recorded through ``Recorder`` (--episodes episodes of the expert in two settings), then
-prints per size the median of --repeats: ``run_query("success_rate")`` in this process
-(CPU seconds), the same over one named run, and plain DuckDB globbing the episode files
-with the same SQL. Run it with each commit's interpreter side by side to compare.
+Builds (once, under --dir) a root of the largest size in --sizes, every run a short
+evaluation recorded through ``Recorder`` (--episodes episodes of the expert in two
+settings), and the smaller roots as copies of its first runs. Then prints per size the
+median of --repeats, in CPU seconds: ``run_query("success_rate")`` in this process, the
+same over one named run, the whole ``racelog query success_rate`` process, plain DuckDB
+globbing the episode files with the same SQL, and DuckDB over one file holding every
+run's episodes (the floor); and the Parquet bytes a step row. Run it with each commit's
+code side by side (each builds its own roots: a commit that compacts writes other files):
 
-    .venv/bin/python benchmarks/bench_scale.py --sizes 1,100,1000 --dir /tmp/scale
+    PYTHONPATH=.:benchmarks .venv/bin/python -P benchmarks/bench_scale.py --dir /tmp/scale
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
+import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -37,8 +44,33 @@ def build(root: Path, n: int, episodes: int) -> None:
             evaluate(track, [expert], cfg, rec)
 
 
+def copy_first(big: Path, root: Path, n: int) -> None:
+    """A root of the first ``n`` runs of ``big`` (kept)."""
+    if root.is_dir():
+        return
+    tmp = root.with_name(root.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for k in range(n):
+        shutil.copytree(big / f"run-{k:05d}", tmp / f"run-{k:05d}")
+    tmp.rename(root)
+
+
 def cpu_seconds(fn, repeats: int) -> float:
     return median_seconds(fn, repeats, clock=time.process_time)
+
+
+def child_cpu_seconds(cmd: list[str], repeats: int) -> float:
+    """Median CPU seconds (user + system) of a command's whole process tree."""
+
+    def used() -> float:
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
+    def run() -> None:
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+
+    return median_seconds(run, repeats, clock=used)
 
 
 def main() -> None:
@@ -49,18 +81,39 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     sql = (QUERIES_DIR / "success_rate.sql").read_text()
-    print("runs  racelog CPU s  one named run CPU s  plain DuckDB CPU s  ratio")
-    for n in (int(s) for s in args.sizes.split(",")):
-        root = Path(args.dir) / f"root-{n}"
-        build(root, n, args.episodes)
+    sizes = sorted(int(s) for s in args.sizes.split(","))
+    big = Path(args.dir) / f"root-{sizes[-1]}"
+    build(big, sizes[-1], args.episodes)
+    print(
+        "  runs  in process  one named run  racelog query  plain DuckDB  one file  "
+        "in process / one file  step B/row"
+    )
+    for n in sizes:
+        root = big if n == sizes[-1] else Path(args.dir) / f"root-{n}"
+        copy_first(big, root, n)
         ours = cpu_seconds(lambda root=root: run_query("success_rate", root), args.repeats)
         one = cpu_seconds(
             lambda root=root: run_query("success_rate", root, ["run-00000"]), args.repeats
         )
+        cmd = [sys.executable, "-m", "racelog", "query", "success_rate", "--root", str(root)]
+        process = child_cpu_seconds(cmd, args.repeats)
         glob = str(root / "*" / "episodes" / "*.parquet")
         plain_sql = sql.replace("FROM episodes", f"FROM read_parquet('{glob}')")
         plain = cpu_seconds(lambda q=plain_sql: duckdb.connect().sql(q).fetchall(), args.repeats)
-        print(f"{n:5d}  {ours:13.3f}  {one:19.3f}  {plain:18.3f}  {ours / plain:5.2f}")
+        single = root.with_name(root.name + "-episodes.parquet")
+        if not single.is_file():
+            duckdb.sql(f"COPY (SELECT * FROM read_parquet('{glob}')) TO '{single}'")
+        floor_sql = sql.replace("FROM episodes", f"FROM read_parquet('{single}')")
+        floor = cpu_seconds(lambda q=floor_sql: duckdb.connect().sql(q).fetchall(), args.repeats)
+        steps = list(root.glob("*/steps/*.parquet"))
+        rows = duckdb.sql(
+            f"SELECT count(*) FROM read_parquet({[str(f) for f in steps]})"
+        ).fetchall()[0][0]
+        per_row = sum(f.stat().st_size for f in steps) / max(rows, 1)
+        print(
+            f"{n:6d}  {ours:10.3f}  {one:13.3f}  {process:13.3f}  {plain:12.3f}  {floor:8.3f}  "
+            f"{ours / floor:21.2f}  {per_row:10.2f}"
+        )
 
 
 if __name__ == "__main__":
