@@ -6,17 +6,20 @@ import shutil
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import duckdb
 import pyarrow.parquet as pq
 import pytest
 from conftest import RACELOG, SETTINGS
+from hypothesis import given
+from hypothesis import strategies as st
 
 from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.model.track import load_map
 from racelog.store import queries
-from racelog.store.parts import SORT_KEYS, compact_run, span, table_files
+from racelog.store.parts import SORT_KEYS, _visible, compact_run, span, table_files
 from racelog.store.recorder import Recorder
 from racelog.store.runs import counts_on_disk
 from racelog.store.schema import TABLES
@@ -94,6 +97,29 @@ def test_a_compaction_cut_at_any_step_lists_every_row_once(tmp_path, pair):
         (steps / f".{one.name}.12345.tmp").unlink()
     compact_run(run)
     assert sorted(steps.iterdir()) == [one] and span(one) == (first, last)
+
+
+@given(
+    n=st.integers(1, 40),
+    data=st.data(),
+)
+def test_every_part_is_listed_once_in_every_state_compaction_passes_through(n, data):
+    """Parts 0..n-1, maybe a compacted file of parts 0..c (itself maybe compacted again
+    later with the parts after it), and any subset of the covered files already removed:
+    each part number is held by exactly one listed file."""
+    c = data.draw(st.integers(0, n - 1))
+    files = [(k, k) for k in range(n)]
+    if c > 0 and data.draw(st.booleans()):  # a compacted file holds two parts or more
+        files.append((0, c))
+        if n - 1 > c and data.draw(st.booleans()):
+            files.append((0, n - 1))  # a second compaction over the first and the rest
+    widest = max(files, key=lambda s: s[1] - s[0])
+    covered = [s for s in files if s != widest and widest[0] <= s[0] and s[1] <= widest[1]]
+    gone = set(data.draw(st.lists(st.sampled_from(covered), unique=True))) if covered else set()
+    on_disk = [(s, Path(f"part-{s[0]:06d}-{s[1]:06d}.parquet")) for s in files if s not in gone]
+    listed = [s for s, p in on_disk if p in _visible(sorted(on_disk))]
+    held = sorted(k for first, last in listed for k in range(first, last + 1))
+    assert held == list(range(n))
 
 
 def test_a_query_lists_the_files_again_when_a_compaction_removed_one(tmp_path, pair, monkeypatch):
