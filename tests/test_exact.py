@@ -244,11 +244,21 @@ def _mcap_matches_parquet(root):
     with open(run / "run.mcap", "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         msgs = [m for *_, m in reader.iter_decoded_messages(topics=["/exact"])]
-    table = duckdb.sql(f"SELECT * FROM read_parquet('{run}/exact/*.parquet')").fetchnumpy()
+    key = ("agent", "setting", "start_x", "start_y", "start_vx", "start_vy")
+    table = duckdb.sql(  # compacted: sorted by key, where run.mcap is in the order written
+        f"SELECT * FROM read_parquet('{run}/exact/*.parquet') ORDER BY {', '.join(key)}"
+    ).fetchnumpy()
     assert sum(len(m.p_goal) for m in msgs) == len(table["p_goal"]) > 0
-    for column in ("start_x", "start_vy", "weight", "p_goal", "expected_return"):
-        got = np.concatenate([np.asarray(getattr(m, column)) for m in msgs])
-        assert np.array_equal(got.astype(float), np.asarray(table[column], dtype=float)), column
+
+    def column(name: str) -> np.ndarray:
+        if name in ("agent", "setting"):
+            return np.concatenate([[getattr(m, name)] * len(m.p_goal) for m in msgs])
+        return np.concatenate([np.asarray(getattr(m, name)) for m in msgs])
+
+    order = np.lexsort([column(k) for k in reversed(key)])
+    for name in ("start_x", "start_vy", "weight", "p_goal", "expected_return"):
+        got = column(name)[order].astype(float)
+        assert np.array_equal(got, np.asarray(table[name], dtype=float)), name
 
 
 def test_eval_exact_without_episodes(tmp_path, cli):
