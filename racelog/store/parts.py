@@ -75,7 +75,7 @@ def compact_table(run: Path, table: str) -> int:
     spans = _spans(folder)
     files = _visible(spans)
     if len(files) < 2:
-        _remove_covered(spans, files)
+        _remove_hidden(spans)
         return 0
     schema = pq.read_schema(files[0])
     if any(not pq.read_schema(f).equals(schema) for f in files[1:]):
@@ -89,7 +89,7 @@ def compact_table(run: Path, table: str) -> int:
                 out.write_table(sort_rows(rows, table), row_group_size=ROW_GROUP_ROWS)
         with deferred():  # in place and its parts removed together: only SIGKILL cuts it
             os.replace(tmp, final)
-            _remove_covered(_spans(folder), [final])
+            _remove_hidden(_spans(folder))
     except BaseException:  # a full disk or Ctrl-C: the parts stay, no partial file
         tmp.unlink(missing_ok=True)
         raise
@@ -130,11 +130,11 @@ def sort_rows(rows, table: str):
     return rows.take(order)
 
 
-def _remove_covered(spans, kept: list[Path]) -> None:
-    """Remove the files the kept ones cover (left by a compaction that was cut)."""
-    keep = {span(p) for p in kept}
-    for s, p in spans:
-        if p not in kept and any(k[0] <= s[0] and s[1] <= k[1] for k in keep):
+def _remove_hidden(spans) -> None:
+    """Remove the files a compacted file covers (left by a compaction that was cut)."""
+    shown = set(_visible(spans))
+    for _, p in spans:
+        if p not in shown:
             p.unlink(missing_ok=True)
 
 
