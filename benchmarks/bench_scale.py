@@ -1,13 +1,16 @@
 """Queries as runs pile up: roots of N short runs, racelog's query against plain DuckDB.
 
-Builds (once, under --dir) a root of the largest size in --sizes, every run a short
-evaluation recorded through ``Recorder`` (--episodes episodes of the expert in two
-settings), and the smaller roots as copies of its first runs. Then prints per size the
-median of --repeats, in CPU seconds: ``run_query("success_rate")`` in this process, the
-same over one named run, the whole ``racelog query success_rate`` process, plain DuckDB
-globbing the episode files with the same SQL, and DuckDB over one file holding every
-run's episodes (the floor); and the Parquet bytes a step row. Run it with each commit's
-code side by side (each builds its own roots: a commit that compacts writes other files):
+Builds (once, under --dir) a root of min(largest size in --sizes, --record) runs, every
+run a short evaluation recorded through ``Recorder`` (--episodes episodes of the expert
+in two settings); smaller roots are copies of its first runs, larger ones repeat them
+under new names (their Parquet files hard links, each with a run.json of its own). Then
+prints per size, in CPU seconds: the first ``run_query("success_rate")`` in this process
+over a root without a catalog (store.catalog: the query makes it), the median of
+--repeats after it, the same over one named run, the whole ``racelog query
+success_rate`` process, plain DuckDB globbing the episode files with the same SQL, and
+DuckDB over one file holding every run's episodes (the floor); and the Parquet bytes a
+step row. Run it with each commit's code side by side (each builds its own roots: a
+commit that compacts writes other files):
 
     PYTHONPATH=.:benchmarks .venv/bin/python -P benchmarks/bench_scale.py --dir /tmp/scale
 """
@@ -15,6 +18,8 @@ code side by side (each builds its own roots: a commit that compacts writes othe
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import resource
 import shutil
 import subprocess
@@ -44,16 +49,23 @@ def build(root: Path, n: int, episodes: int) -> None:
             evaluate(track, [expert], cfg, rec)
 
 
-def copy_first(big: Path, root: Path, n: int) -> None:
-    """A root of the first ``n`` runs of ``big`` (kept)."""
+def copy_first(big: Path, root: Path, n: int, recorded: int) -> None:
+    """A root of ``n`` runs (kept): the first of ``big``, repeated when it has fewer."""
     if root.is_dir():
         return
     tmp = root.with_name(root.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     for k in range(n):
-        shutil.copytree(big / f"run-{k:05d}", tmp / f"run-{k:05d}")
+        source, name = big / f"run-{k % recorded:05d}", f"run-{k:05d}"
+        shutil.copytree(source, tmp / name, copy_function=os.link, ignore=_manifest)
+        manifest = json.loads((source / "run.json").read_text())
+        (tmp / name / "run.json").write_text(json.dumps({**manifest, "run_id": name}))
     tmp.rename(root)
+
+
+def _manifest(folder: str, names: list[str]) -> list[str]:
+    return ["run.json"] if "run.json" in names else []
 
 
 def cpu_seconds(fn, repeats: int) -> float:
@@ -75,22 +87,28 @@ def child_cpu_seconds(cmd: list[str], repeats: int) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--sizes", default="1,100,1000")
+    p.add_argument("--sizes", default="1,10,100,1000,10000")
+    p.add_argument("--record", type=int, default=1000, help="runs recorded; more are copies")
     p.add_argument("--dir", default="/tmp/racelog-scale")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     sql = (QUERIES_DIR / "success_rate.sql").read_text()
     sizes = sorted(int(s) for s in args.sizes.split(","))
-    big = Path(args.dir) / f"root-{sizes[-1]}"
-    build(big, sizes[-1], args.episodes)
+    recorded = min(sizes[-1], args.record)
+    big = Path(args.dir) / f"root-{recorded}"
+    build(big, recorded, args.episodes)
     print(
-        "  runs  in process  one named run  racelog query  plain DuckDB  one file  "
-        "in process / one file  step B/row"
+        "  runs  first query  in process  one named run  racelog query  plain DuckDB  "
+        "one file  in process / one file  step B/row"
     )
     for n in sizes:
-        root = big if n == sizes[-1] else Path(args.dir) / f"root-{n}"
-        copy_first(big, root, n)
+        root = big if n == recorded else Path(args.dir) / f"root-{n}"
+        copy_first(big, root, n, recorded)
+        shutil.rmtree(root / ".catalog", ignore_errors=True)
+        start = time.process_time()
+        run_query("success_rate", root)
+        first = time.process_time() - start
         ours = cpu_seconds(lambda root=root: run_query("success_rate", root), args.repeats)
         one = cpu_seconds(
             lambda root=root: run_query("success_rate", root, ["run-00000"]), args.repeats
@@ -111,8 +129,8 @@ def main() -> None:
         ).fetchall()[0][0]
         per_row = sum(f.stat().st_size for f in steps) / max(rows, 1)
         print(
-            f"{n:6d}  {ours:10.3f}  {one:13.3f}  {process:13.3f}  {plain:12.3f}  {floor:8.3f}  "
-            f"{ours / floor:21.2f}  {per_row:10.2f}"
+            f"{n:6d}  {first:11.3f}  {ours:10.3f}  {one:13.3f}  {process:13.3f}  "
+            f"{plain:12.3f}  {floor:8.3f}  {ours / floor:21.2f}  {per_row:10.2f}"
         )
 
 

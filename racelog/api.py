@@ -229,6 +229,18 @@ def compact(
     return compact_runs(root, runs)
 
 
+def catalog(root: str | os.PathLike = "recordings", rebuild: bool = False) -> dict[str, Any]:
+    """Bring the root's catalog of runs up to date (``rebuild``: make it anew from the run
+    folders); where it is, and how many runs it holds by status."""
+    from racelog.store.catalog import CATALOG, refresh
+
+    held = refresh(root, rebuild)
+    by_status: dict[str, int] = {}
+    for entry in held.entries.values():
+        by_status[entry.status] = by_status.get(entry.status, 0) + 1
+    return {"path": Path(root) / CATALOG, "runs": len(held.entries), "by_status": by_status}
+
+
 def maps() -> list[dict[str, Any]]:
     """The shipped maps with their sizes and cell counts."""
     return map_summaries()

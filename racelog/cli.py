@@ -391,6 +391,17 @@ def cmd_rm(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_catalog(args: argparse.Namespace) -> int:
+    """Bring the root's catalog up to date: ROOT/.catalog, what queries read instead of
+    every run folder (each run.json's stamp tells which runs changed). Runs that are still
+    running are not in it: queries read them from their folders. --rebuild makes it anew
+    from the run folders (after run folders were copied in or edited by hand)."""
+    held = _api().catalog(args.root, rebuild=args.rebuild)
+    counts = ", ".join(f"{n:,} {status}" for status, n in sorted(held["by_status"].items()))
+    print(f"catalog of {held['runs']:,} runs ({counts or 'none'}) in {held['path']}")
+    return 0
+
+
 def cmd_compact(args: argparse.Namespace) -> int:
     """Compact the Parquet parts of finished runs into one file per table, sorted, in
     row groups of DuckDB's size (a run does this itself when it finishes; this is for
@@ -922,6 +933,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")
     p.add_argument("--purge", action="store_true", help="delete it instead of moving it")
     p.set_defaults(func=cmd_rm)
+
+    p = sub.add_parser(
+        "catalog", help="bring the root's catalog of runs up to date",
+        description=cmd_catalog.__doc__,
+    )  # fmt: skip
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--rebuild", action="store_true", help="make it anew from the run folders")
+    p.set_defaults(func=cmd_catalog)
 
     p = sub.add_parser(
         "compact", help="compact finished runs' parts into one file per table",

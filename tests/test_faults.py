@@ -77,7 +77,8 @@ def test_two_runs_of_one_name_at_once_one_wins_whole(tmp_path):
     assert manifest["status"] == "finished"
     n = run_query("SELECT count(*) FROM episodes", tmp_path, ["same"])[1][0][0]
     assert n == 6 * 200 == manifest["counts"]["episodes"]  # the expert in six settings
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    hidden = [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
+    assert hidden in ([], [".catalog"])  # no leftover: the catalog is the root's own
 
 
 def test_two_data_sets_racing_for_one_file_leave_one_writers_pair(tmp_path):

@@ -1,6 +1,7 @@
 """The SQL in queries/ over recorded runs, checked against numbers computed in Python."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -241,12 +242,16 @@ def test_a_closed_pipe_ends_quietly(recorded):
 
 
 def test_a_connection_sees_the_files_of_its_moment(tmp_path, recorded):
-    """Parts committed after a connection was opened stay out of its views (a snapshot in
-    which every episode has its steps), and the next connection sees them."""
+    """Parts a running run commits after a connection was opened stay out of its views (a
+    snapshot in which every episode has its steps), and the next connection sees them."""
+    from racelog.signals import process_start
     from racelog.store.queries import connect
 
     root, rec, _ = recorded
     shutil.copytree(rec.path, tmp_path / rec.run_id)
+    manifest = json.loads((tmp_path / rec.run_id / "run.json").read_text())
+    manifest.update(status="running", pid=os.getpid(), pid_start=process_start(os.getpid()))
+    (tmp_path / rec.run_id / "run.json").write_text(json.dumps(manifest))  # this process writes
     con = connect(tmp_path)
     before = con.execute("SELECT count(*) FROM episodes").fetchall()[0][0]
     episodes = tmp_path / rec.run_id / "episodes"

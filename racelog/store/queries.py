@@ -17,13 +17,16 @@ import re
 import sys
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import duckdb
+import pyarrow as pa
 
 from racelog.errors import RacelogError, first_line
 from racelog.resources import QUERIES_DIR
+from racelog.store import catalog
 from racelog.store.parts import table_files
 from racelog.store.runs import (
     check_root,
@@ -77,6 +80,7 @@ def connect(
     unsafe: bool = False,
     skip: list[str] | None = None,
     sql: str | None = None,
+    from_disk: set[str] | None = None,
 ) -> duckdb.DuckDBPyConnection:
     """A DuckDB connection with the views runs, episodes, steps, metrics, exact over
     ``root`` (only those ``sql`` reads, if given: a root of many runs lists only the files
@@ -84,12 +88,16 @@ def connect(
 
     The connection reaches no file outside the root: external access is off except for
     the root, extensions are neither installed nor loaded, and the configuration is
-    locked (``unsafe`` leaves DuckDB as it is). ``skip``: Parquet parts left out."""
+    locked (``unsafe`` leaves DuckDB as it is). ``skip``: Parquet parts left out.
+    Which runs there are and what files they hold comes from the root's catalog
+    (store.catalog), but for ``from_disk``: runs whose files are listed again."""
     root = Path(root)
     for run in runs or []:
         if not (run_folder(root, run) / "run.json").is_file():
             raise RacelogError(f"no run {run!r} under {root} (see 'racelog runs --root {root}')")
-    runs = list(runs) if runs else readable_runs(root)  # a folder without run.json: no run
+    snap = _snapshot(root, runs)
+    if not runs:  # every readable run: a folder without a readable run.json is none
+        runs = readable_runs(root) if snap is None else snap.runs
     if not runs:
         raise RacelogError(f"no runs under {root} (record one first, or pass --root)")
     base = root.resolve()
@@ -105,34 +113,90 @@ def connect(
             con.execute("SET allowed_directories = ?", [[f"{base}{os.sep}"]])
             con.execute("SET enable_external_access = false")
             con.execute("SET lock_configuration = true")
-        con.execute("SET VARIABLE racelog_runs = ?", [[str(base / r) for r in runs]])
+        con.execute("SET VARIABLE racelog_runs = ?", [[f"{base}/{r}" for r in runs]])
         for name, value in (variables or {}).items():
             con.execute(f"SET VARIABLE racelog_{_checked(name)} = ?", [value])
         views = None if sql is None else views_of(con, sql)
-        _views(con, base, runs, skip, ALL_VIEWS if views is None else views)
+        listing = _Listing(base, runs, snap, from_disk or set())
+        _views(con, listing, skip, ALL_VIEWS if views is None else views)
     except duckdb.Error as exc:
         con.close()
         raise RacelogError(f"cannot read the runs under {root}: {first_line(exc)}") from None
     return con
 
 
-def _views(con, base: Path, runs: list[str], skip: list[str] | None, views) -> None:
+def _snapshot(root: Path, runs: list[str] | None) -> catalog.Snapshot | None:
+    """The catalog's view of the runs, or None where it cannot be read (then every run is
+    read from its folder)."""
+    try:
+        return catalog.snapshot(root, runs)
+    except (OSError, ValueError, pa.ArrowException):
+        return None
+
+
+@dataclass
+class _Listing:
+    """The runs a connection's views cover, and where their files are listed from."""
+
+    base: Path
+    runs: list[str]
+    snap: catalog.Snapshot | None
+    from_disk: set[str]
+
+    def files(self, table: str) -> list[tuple[str, str | None]]:
+        """The table's files of every run, with their schema id where the catalog has it."""
+        entries = {} if self.snap is None else self.snap.entries
+        out = []
+        for run in self.runs:
+            entry = entries.get(run)
+            if entry is None or run in self.from_disk:
+                out += [(str(p), None) for p in table_files(self.base / run, table)]
+            else:
+                folder = f"{self.base}/{run}/{table}"
+                out += [(f"{folder}/{f}", sid) for f, sid in entry.files[table]]
+        return out
+
+    def manifests(self) -> str:
+        """The argument of read_json that reads the runs' manifests."""
+        whole = self.snap is not None and self.snap.manifests is not None
+        if whole and self.runs == self.snap.runs and not self.from_disk:
+            path = str(self.snap.manifests).replace("'", "''")
+            return f"'{path}', format = 'newline_delimited', sample_size = -1"
+        files = [str(self.base / r / "run.json") for r in self.runs]
+        return f"{_listed(files)}, union_by_name = true, format = 'auto'"
+
+    def maybe_running(self) -> list[str]:
+        """The runs the catalog does not hold: only those can be running."""
+        entries = {} if self.snap is None else self.snap.entries
+        return [r for r in self.runs if r not in entries]
+
+
+def _views(con, listing: _Listing, skip: list[str] | None, views) -> None:
     """The ``views`` (of runs, episodes, steps, metrics, exact) over the files on disk now
     (a snapshot: see ``_views_without``). With ``skip`` (a list) an unreadable Parquet
     part is added to it with one warning line and left out, instead of failing."""
     for attempt in range(RELISTS + 1):  # an unreadable part shows when a query reads it
         try:
-            _views_without(con, base, runs, set(skip or ()), views)
+            _views_without(con, listing, set(skip or ()), views)
             return
         except duckdb.Error as exc:
-            if attempt < RELISTS and _vanished(exc, base):
+            if attempt < RELISTS and _vanished(exc, listing.base):
+                listing.from_disk.add(_relisted(exc, listing.base))
                 continue
             if skip is None:
                 raise
-            _skip_part(exc, base, skip)
+            _skip_part(exc, listing.base, skip)
 
 
 RELISTS = 5  # times the files are listed again when one vanished (a compaction's)
+
+
+def _relisted(exc: duckdb.Error, base: Path) -> str:
+    """The run of the vanished part an error names, its catalog entry brought up to date
+    (a compaction that was cut before it told the catalog); its files are listed again."""
+    run = Path(_unreadable_part(exc, base)).relative_to(base).parts[0]
+    catalog.note(base, [run])
+    return run
 
 
 def _vanished(exc: duckdb.Error, base: Path) -> bool:
@@ -154,33 +218,42 @@ def _listed(paths: list[str]) -> str:
     return "[" + ", ".join("'" + p.replace("'", "''") + "'" for p in paths) + "]"
 
 
-def _views_without(con, base: Path, runs: list[str], skip: set[str], views) -> None:
+def _views_without(con, listing: _Listing, skip: set[str], views) -> None:
     """The views over the files listed now, without the skipped parts. Episodes are
     listed before steps: a writer commits a part's steps before its episodes, so every
     episode row in view has its steps in view, however the queries run meanwhile."""
     if "runs" in views:
-        manifests = [str(base / r / "run.json") for r in runs]
+        gone = _gone_runs(listing.base, listing.maybe_running())
         # a variable, not a registered table: registering makes DuckDB import pandas
-        con.execute("SET VARIABLE racelog_gone = ?::VARCHAR[]", [_gone_runs(base, runs)])
+        con.execute("SET VARIABLE racelog_gone = ?::VARCHAR[]", [gone])
         con.execute(
             "CREATE OR REPLACE VIEW runs AS SELECT r.* REPLACE (CASE WHEN list_contains("
             "getvariable('racelog_gone'), r.run_id) THEN 'interrupted' ELSE r.status END "
-            f"AS status) FROM read_json({_listed(manifests)}, union_by_name = true, "
-            "format = 'auto') r"
+            f"AS status) FROM read_json({listing.manifests()}) r"
         )
     for table in VIEW_TABLES:
         if table not in views:
             continue
-        files = [str(p) for r in runs for p in table_files(base / r, table)]
-        files = [f for f in files if f not in skip]
+        files = [(f, sid) for f, sid in listing.files(table) if f not in skip]
         if not files:  # runs recorded before the table existed: an empty view of its columns
             con.register(f"_empty_{table}", TABLES[table].empty_table())
             con.execute(f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM _empty_{table}")
             continue
-        con.execute(
-            f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM read_parquet({_listed(files)}, "
-            "union_by_name = true)"
-        )
+        con.execute(f"CREATE OR REPLACE VIEW {table} AS {_scan(files)}")
+
+
+def _scan(files: list[tuple[str, str | None]]) -> str:
+    """SQL reading the files: those of one schema id in one read_parquet (no union by
+    name to bind, which reads every file's footer), the rest by name, all unioned by name
+    in the order of the files."""
+    groups: dict[str | None, list[str]] = {}
+    for f, sid in files:
+        groups.setdefault(sid, []).append(f)
+    return " UNION ALL BY NAME ".join(
+        f"SELECT * FROM read_parquet({_listed(paths)}"
+        + (", union_by_name = true)" if sid is None and len(paths) > 1 else ")")
+        for sid, paths in groups.items()
+    )
 
 
 def _gone_runs(base: Path, runs: list[str]) -> list[str]:
@@ -279,9 +352,9 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
     if not named and not unsafe:
         check_read_only(sql)
     skip: list[str] | None = None if runs else []  # named runs: an unreadable part fails
-    relists = 0
+    relists, from_disk = 0, set()
     while True:
-        con = connect(root, runs, variables, unsafe, skip, sql)
+        con = connect(root, runs, variables, unsafe, skip, sql, from_disk)
         try:
             return interruptible(
                 con, lambda c: fetch(c.sql(sql, params=params) if params else c.sql(sql))
@@ -289,6 +362,7 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
         except duckdb.Error as exc:
             if relists < RELISTS and _vanished(exc, Path(root).resolve()):
                 relists += 1  # compacted meanwhile: list the files again
+                from_disk.add(_relisted(exc, Path(root).resolve()))
                 continue
             try:
                 if skip is None:

@@ -34,6 +34,7 @@ import pyarrow as pa
 
 from racelog.errors import RacelogError, WriteFailed
 from racelog.signals import deferred, process_start
+from racelog.store import catalog
 from racelog.store.parts import compact_run, span, table_files
 from racelog.store.runs import (
     check_tags,
@@ -509,6 +510,7 @@ class Recorder:
             raise WriteFailed(f"writing run {self.run_id} failed: {closing}")
         if status == "finished" and self.compact:
             self._compact()
+        catalog.note(self.path.parent, [self.run_id])
 
     def _compact(self) -> None:
         """The finished run's parts as one file per table. A full disk leaves the parts

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from racelog.errors import RacelogError
+from racelog.store import catalog
 from racelog.store.parts import part_on_disk
 from racelog.store.runs import (
     counts_on_disk,
@@ -101,6 +102,7 @@ def repair_run(path: Path, by_its_writer: bool = False) -> Repair:
         manifest.setdefault("repaired", []).append({"at": now_iso(), **_summary(done)})
         data = json.dumps(manifest, indent=2, default=json_default).encode()
         write_atomic(path / "run.json", data)
+        catalog.note(path.parent, [path.name])
     return done
 
 

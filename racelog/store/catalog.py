@@ -1,0 +1,319 @@
+"""The catalog of a recordings root: what queries need to know of every run without
+opening it (its manifest, its Parquet files and their schemas), kept in ``ROOT/.catalog``.
+
+The run folders stay the truth; the catalog is a cache of them that knows when it is
+stale. An entry holds the stamp of its run.json (modification time, size, inode): a
+query stats each run.json (about 3 us each) and reads again only the runs whose stamp
+changed, that are new or gone, or that are still running (their files change; they are
+read from disk every time and never written to the catalog). Finishing, compacting,
+tagging, removing and repairing a run update it at once (``update``);
+``racelog catalog --rebuild`` makes it anew from the run folders.
+
+A generation is a folder ``gen-N-TOKEN/`` holding ``entries.parquet`` (one row per run)
+and ``runs.ndjson`` (the readable manifests, one a line, for DuckDB's ``read_json``);
+``current`` names the generation in use and is replaced atomically, under an advisory
+lock on the catalog folder, so concurrent writers never lose each other's entries and
+readers always see one whole generation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import json
+import os
+import secrets
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from racelog.errors import RacelogError
+from racelog.store.parts import table_files
+from racelog.store.runs import NAME_RE, RESERVED, folder_lock, write_atomic
+from racelog.store.schema import TABLES
+
+CATALOG = ".catalog"
+KEEP_SECONDS = 60.0  # an old generation outlives its replacement this long (readers in flight)
+_ENTRY_SCHEMA = pa.schema(
+    [("run_id", pa.string()), ("stamp", pa.string()), ("status", pa.string())]
+    + [("files", pa.string()), ("line", pa.int64())]
+)
+
+
+@dataclass(frozen=True)
+class Entry:
+    """What the catalog knows of one run."""
+
+    run_id: str
+    stamp: str  # of run.json: a changed, replaced or removed manifest shows
+    status: str  # the manifest's status; 'unreadable' for a run.json racelog cannot read
+    listing: str  # JSON of {table: [[file under the run, schema id], ...]}
+    manifest: str | None = None  # the manifest as one JSON line (None: unreadable)
+
+    @functools.cached_property
+    def files(self) -> dict[str, list[tuple[str, str]]]:
+        """The run's files by table (read when asked: a query naming one run of many
+        reads one)."""
+        return {t: [tuple(f) for f in fs] for t, fs in json.loads(self.listing).items()}
+
+
+@dataclass
+class Catalog:
+    """The entries of a root's runs, and the generation they were read from or written to."""
+
+    entries: dict[str, Entry] = field(default_factory=dict)
+    generation: Path | None = None  # None: not written (a root this process cannot write)
+
+    @property
+    def manifests(self) -> Path | None:
+        """The NDJSON of the readable manifests, in the order of ``entries``."""
+        return None if self.generation is None else self.generation / "runs.ndjson"
+
+
+def stamp(run: Path | str) -> str | None:
+    """The stamp of a run's run.json, or None if it has none."""
+    try:
+        st = os.stat(f"{run}/run.json")
+    except OSError:
+        return None
+    return f"{st.st_mtime_ns}:{st.st_size}:{st.st_ino}"
+
+
+def runs_on_disk(root: Path) -> dict[str, str]:
+    """Every run folder under the root with its run.json's stamp (a hidden folder, a run
+    being created, and the root's own folders are none)."""
+    out = {}
+    with os.scandir(root) as entries:
+        names = [e.name for e in entries if not e.name.startswith(".") and e.is_dir()]
+    for name in names:
+        s = stamp(f"{root}/{name}")
+        if s is not None and name not in RESERVED and NAME_RE.match(name):
+            out[name] = s
+    return out
+
+
+def schema_id(path: Path) -> str:
+    """A short id of a Parquet file's schema (files of one id need no union by name)."""
+    text = pq.read_schema(path).remove_metadata().to_string(show_schema_metadata=False)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def read_entry(root: Path, run_id: str, files: bool = True) -> Entry | None:
+    """A run's entry from its folder now (without its files if not ``files``), or None
+    if it has no run.json. Readable is what queries read: a JSON object (``racelog runs``
+    checks it further)."""
+    run = root / run_id
+    before = stamp(run)
+    if before is None:
+        return None
+    try:
+        manifest = json.loads((run / "run.json").read_bytes())
+    except (OSError, ValueError):
+        manifest = None
+    if not isinstance(manifest, dict):
+        return Entry(run_id, before, "unreadable", "{}")
+    status = str(manifest.get("status"))
+    found = {}
+    if files and status != "running":  # a running run's files change: read at each query
+        for table in TABLES:
+            try:
+                found[table] = [(p.name, schema_id(p)) for p in table_files(run, table)]
+            except (OSError, pa.ArrowException):  # compacted meanwhile: a stale stamp
+                return Entry(run_id, "", status, "{}")
+    line = json.dumps(manifest, separators=(",", ":"))
+    return Entry(run_id, before, status, json.dumps(found, separators=(",", ":")), line)
+
+
+def _current(folder: Path) -> Path | None:
+    try:
+        name = (folder / "current").read_text().strip()
+    except OSError:
+        return None
+    return folder / name if name.startswith("gen-") and "/" not in name else None
+
+
+def load(root: Path) -> Catalog:
+    """The catalog as it stands (empty if there is none, or it cannot be read)."""
+    for _ in range(3):  # a generation removed between reading its name and its files
+        generation = _current(root / CATALOG)
+        if generation is None:
+            return Catalog()
+        try:
+            table = _read(generation / "entries.parquet")
+        except (OSError, pa.ArrowException):
+            continue
+        columns = table.to_pydict()
+        entries = {}
+        for run_id, st, status, files in zip(
+            columns["run_id"], columns["stamp"], columns["status"], columns["files"], strict=True
+        ):
+            entries[run_id] = Entry(run_id, st, status, files)
+        return Catalog(entries, generation)
+    return Catalog()
+
+
+def _read(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """An entries file (through ParquetFile: pq.read_table imports pandas, 0.4 s)."""
+    table = pq.ParquetFile(path).read(columns=columns)
+    if columns is None and not table.schema.equals(_ENTRY_SCHEMA):
+        raise pa.ArrowInvalid(f"{path}: not a catalog's entries")
+    return table
+
+
+def _lines(catalog: Catalog) -> dict[str, str]:
+    """The manifest lines of a loaded catalog, by run id."""
+    if catalog.generation is None:
+        return {}
+    table = _read(catalog.generation / "entries.parquet", ["run_id", "line"])
+    lines = (catalog.generation / "runs.ndjson").read_text().splitlines()
+    ids, at = table.column("run_id").to_pylist(), table.column("line").to_pylist()
+    return {r: lines[i] for r, i in zip(ids, at, strict=True) if i >= 0}
+
+
+def _write(folder: Path, entries: dict[str, Entry], lines: dict[str, str]) -> Path:
+    """A new generation of ``entries`` made current; its folder."""
+    name = f"gen-{time.time_ns()}-{secrets.token_hex(3)}"
+    tmp = folder / f".{name}.{os.getpid()}.tmp"
+    tmp.mkdir()
+    try:
+        order = sorted(entries)
+        text, at = [], []
+        for run_id in order:
+            line = entries[run_id].manifest or lines.get(run_id)
+            at.append(len(text) if line is not None else -1)
+            if line is not None:
+                text.append(line)
+        (tmp / "runs.ndjson").write_text("".join(f"{t}\n" for t in text))
+        columns = {
+            "run_id": order,
+            "stamp": [entries[r].stamp for r in order],
+            "status": [entries[r].status for r in order],
+            "files": [entries[r].listing for r in order],
+            "line": at,
+        }
+        pq.write_table(pa.table(columns, schema=_ENTRY_SCHEMA), tmp / "entries.parquet")
+        os.rename(tmp, folder / name)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    write_atomic(folder / "current", name.encode(), durable=False)
+    _remove_old(folder, name)
+    return folder / name
+
+
+def _remove_old(folder: Path, keep: str) -> None:
+    """Generations replaced more than KEEP_SECONDS ago, and dead temporaries."""
+    now = time.time()
+    for p in folder.iterdir():
+        if p.name in (keep, "current") or not p.name.startswith(("gen-", ".gen-")):
+            continue
+        with contextlib.suppress(OSError):
+            if now - p.stat().st_mtime > KEEP_SECONDS:
+                shutil.rmtree(p, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _locked(root: Path):
+    folder = root / CATALOG
+    folder.mkdir(exist_ok=True)
+    with folder_lock(folder):
+        yield folder
+
+
+def update(root: str | os.PathLike, run_ids: list[str] | None = None) -> Catalog:
+    """Read the named runs (all, with None: a rebuild) from their folders into the
+    catalog, dropping those that are gone; the catalog written. Running runs are left
+    out (they are read from disk at each query). Raises OSError where it cannot write."""
+    root = Path(root)
+    with _locked(root) as folder:
+        old = Catalog() if run_ids is None else load(root)
+        entries = dict(old.entries)
+        names = runs_on_disk(root) if run_ids is None else run_ids
+        for run_id in names:
+            entry = read_entry(root, run_id)
+            if entry is None or entry.status == "running" or not entry.stamp:
+                entries.pop(run_id, None)
+            else:
+                entries[run_id] = entry
+        lines = {r: line for r, line in _lines(old).items() if r not in names}
+        generation = _write(folder, entries, lines)
+    return Catalog({r: _without_line(e) for r, e in entries.items()}, generation)
+
+
+def _without_line(entry: Entry) -> Entry:
+    return Entry(entry.run_id, entry.stamp, entry.status, entry.listing)
+
+
+def note(root: str | os.PathLike, run_ids: list[str]) -> None:
+    """Bring the named runs' entries up to date after a change (best effort: a root this
+    process cannot write keeps a stale catalog, which the next query reads past)."""
+    with contextlib.suppress(OSError, pa.ArrowException, RacelogError):
+        if (Path(root) / CATALOG / "current").exists():
+            update(root, run_ids)
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """The runs a query covers, as the catalog and the disk agree on them now."""
+
+    runs: list[str]  # readable runs, in order of id
+    entries: dict[str, Entry]  # those the catalog holds fresh (never a running one)
+    manifests: Path | None  # an NDJSON of exactly ``runs``' manifests, or None
+
+
+def snapshot(root: str | os.PathLike, runs: list[str] | None = None) -> Snapshot:
+    """The catalog's entries for ``runs`` (every run under the root if None), after
+    reading into it those whose run.json changed, that are new or that are gone. Where
+    the catalog cannot be written, they are read from disk for this query only."""
+    root = Path(root)
+    if runs is None:
+        on_disk = runs_on_disk(root)
+    else:
+        on_disk = {r: s for r in runs if (s := stamp(root / r)) is not None}
+    catalog = load(root)
+    held = catalog.entries
+    stale = [r for r, s in on_disk.items() if (held.get(r) or _NONE).stamp != s]
+    now = {r: read_entry(root, r, files=False) for r in stale}
+    changed = [r for r, e in now.items() if e is None or e.status != "running"]
+    changed += [r for r in held if runs is None and r not in on_disk]
+    if changed:
+        try:
+            catalog = update(root, None if len(changed) > len(held) else changed)
+        except OSError:  # a root this process cannot write
+            catalog = Catalog({r: e for r, e in held.items() if r in on_disk}, None)
+    entries = catalog.entries
+    readable = sorted(
+        r
+        for r, s in on_disk.items()
+        if (e := now.get(r) or entries.get(r)) is not None and e.status != "unreadable"
+    )
+    fresh = {
+        r: e
+        for r in readable
+        if (e := entries.get(r)) is not None and e.stamp == on_disk[r] and e.status != "running"
+    }
+    whole = (
+        runs is None
+        and catalog.generation is not None
+        and len(fresh) == len(readable) == sum(e.status != "unreadable" for e in entries.values())
+    )
+    return Snapshot(readable, fresh, catalog.manifests if whole else None)
+
+
+_NONE = Entry("", "", "", "{}")
+
+
+def refresh(root: str | os.PathLike, rebuild: bool = False) -> Catalog:
+    """The catalog brought up to date with the run folders (made anew with ``rebuild``)."""
+    from racelog.store.runs import check_root
+
+    check_root(root)
+    if rebuild:
+        return update(root, None)
+    snapshot(root)
+    return load(Path(root))

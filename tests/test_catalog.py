@@ -1,0 +1,182 @@
+"""The root's catalog (store.catalog): queries read it instead of every run folder, and
+give the rows they give without it, however runs change, appear, go or write at once."""
+
+import json
+import multiprocessing
+import os
+import shutil
+
+import duckdb
+import pyarrow.parquet as pq
+import pytest
+
+from racelog.agents.evaluation import EvalConfig, evaluate
+from racelog.agents.policy import builtin_agent
+from racelog.model.track import load_map
+from racelog.resources import QUERIES_DIR
+from racelog.signals import process_start
+from racelog.store import catalog
+from racelog.store.queries import run_query
+from racelog.store.recorder import Recorder
+
+QUERIES = (
+    "success_rate",
+    "SELECT run_id, agent, setting, count(*), sum(reward) FROM steps GROUP BY ALL ORDER BY ALL",
+    "SELECT run_id, status, kind, tags, seed FROM runs ORDER BY run_id",
+    "SELECT run_id, count(*) FROM metrics GROUP BY ALL ORDER BY ALL",
+)
+
+
+def _record(root, name: str, agent: str, seed: int) -> None:
+    track = load_map("barto-small")
+    cfg = EvalConfig(settings=("NS-ZV-N", "RS-RV-N"), episodes=40, seed=seed)
+    with Recorder(root, "eval", {"agent": agent}, seed, track, name=name) as rec:
+        evaluate(track, [builtin_agent(agent, track, 5, 0.1, seed)], cfg, rec)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Three finished runs; the tests copy them into roots of their own."""
+    root = tmp_path_factory.mktemp("catalog")
+    for i, agent in enumerate(("random", "expert", "optimal")):
+        _record(root, f"r{i}", agent, i)
+    return root
+
+
+def _copy(runs, tmp_path, names=("r0", "r1", "r2")):
+    root = tmp_path / "root"
+    root.mkdir()
+    for name in names:
+        shutil.copytree(runs / name, root / name)
+    return root
+
+
+def _plain(root, sql: str) -> list[tuple]:
+    """The query by plain DuckDB: queries/views.sql globbing the run folders."""
+    if " " not in sql:  # a query of queries/
+        sql = (QUERIES_DIR / f"{sql}.sql").read_text().replace("{where}", "true")
+    con = duckdb.connect()
+    con.execute("SET file_search_path = ?", [str(root)])
+    con.execute((QUERIES_DIR / "views.sql").read_text())
+    return con.sql(sql).fetchall()
+
+
+def _all(root) -> list[list[tuple]]:
+    return [run_query(sql, root)[1] for sql in QUERIES]
+
+
+def test_queries_give_what_plain_duckdb_gives_before_and_after_the_catalog(runs, tmp_path):
+    root = _copy(runs, tmp_path)
+    first = _all(root)  # builds the catalog
+    assert (root / catalog.CATALOG / "current").is_file()
+    assert sorted(catalog.load(root).entries) == ["r0", "r1", "r2"]
+    assert _all(root) == first  # read from the catalog
+    assert first == [_plain(root, sql) for sql in QUERIES]
+    assert len(first[0]) == 3 * 2 and len(first[2]) == 3
+
+
+def test_the_runs_view_has_the_columns_and_types_of_the_manifests(runs, tmp_path):
+    root = _copy(runs, tmp_path)
+    run_query("SELECT 1 FROM runs", root)
+    described = run_query("DESCRIBE SELECT * FROM runs", root)[1]
+    assert described == _plain(root, "DESCRIBE SELECT * FROM runs")
+    entry = catalog.load(root).entries["r1"]
+    assert catalog.snapshot(root).manifests is not None and entry.status == "finished"
+
+
+def test_a_changed_new_removed_or_unreadable_run_shows_at_the_next_query(runs, tmp_path, cli):
+    root = _copy(runs, tmp_path, ("r0", "r1"))
+    run_query("success_rate", root)
+    assert cli("tag", "r0", "team=a", "--root", root).returncode == 0
+    shutil.copytree(runs / "r2", root / "r2")  # a run copied in
+    (root / "r1" / "run.json").write_text("{not json")  # racelog runs calls it corrupt
+    rows = run_query("SELECT run_id, tags.team FROM runs ORDER BY run_id", root)[1]
+    assert rows == [("r0", "a"), ("r2", None)]
+    assert {r[0] for r in run_query("success_rate", root)[1]} == {"r0", "r2"}
+    shutil.rmtree(root / "r0")
+    assert run_query("SELECT list(run_id) FROM runs", root)[1] == [(["r2"],)]
+    assert sorted(catalog.load(root).entries) == ["r1", "r2"]  # r1 unreadable, not re-read
+    assert catalog.load(root).entries["r1"].status == "unreadable"
+
+
+def test_a_running_run_is_read_from_its_folder_and_never_cataloged(runs, tmp_path):
+    root = _copy(runs, tmp_path)
+    manifest = json.loads((root / "r2" / "run.json").read_text())
+    manifest.update(status="running", pid=os.getpid(), pid_start=process_start(os.getpid()))
+    (root / "r2" / "run.json").write_text(json.dumps(manifest))  # this process writes r2
+    before = run_query("SELECT count(*) FROM episodes WHERE run_id = 'r2'", root)[1]
+    part = next((root / "r2" / "episodes").glob("*.parquet"))
+    shutil.copy(part, root / "r2" / "episodes" / "part-999999.parquet")  # it commits a part
+    after = run_query("SELECT count(*) FROM episodes WHERE run_id = 'r2'", root)[1]
+    assert after[0][0] == before[0][0] + pq.read_metadata(part).num_rows
+    assert sorted(catalog.load(root).entries) == ["r0", "r1"]
+    status = run_query("SELECT status FROM runs WHERE run_id = 'r2'", root)[1]
+    assert status == [("running",)]
+
+
+def test_a_catalog_that_names_a_vanished_file_is_read_past_and_corrected(runs, tmp_path):
+    root = _copy(runs, tmp_path)
+    want = _all(root)
+    for table in ("episodes", "steps"):  # a hand-made split: files the catalog never saw
+        (old,) = (root / "r1" / table).glob("*.parquet")
+        rows = pq.read_table(old)
+        pq.write_table(rows.slice(0, 10), old.with_name("part-000000.parquet"))
+        pq.write_table(rows.slice(10), old.with_name("part-000001.parquet"))
+        old.unlink()
+    assert _all(root) == want  # the vanished files are listed again from the folder
+    files = catalog.load(root).entries["r1"].files
+    assert [f for f, _ in files["episodes"]] == ["part-000000.parquet", "part-000001.parquet"]
+
+
+def test_a_corrupt_catalog_is_made_anew(runs, tmp_path, cli):
+    root = _copy(runs, tmp_path)
+    want = _all(root)
+    generation = catalog.load(root).generation
+    (generation / "entries.parquet").write_bytes(b"garbage")
+    assert _all(root) == want
+    p = cli("catalog", "--root", root, "--rebuild")
+    assert p.returncode == 0 and p.stderr == ""
+    assert p.stdout.strip() == f"catalog of 3 runs (3 finished) in {root / catalog.CATALOG}"
+    assert _all(root) == want
+
+
+def test_a_hand_edited_finished_run_shows_after_a_rebuild(runs, tmp_path, cli):
+    """A finished run's files change only through racelog (which tells the catalog); one
+    edited by hand, its run.json untouched, shows once the catalog is made anew."""
+    root = _copy(runs, tmp_path)
+    n = run_query("SELECT count(*) FROM episodes", root)[1][0][0]
+    (part,) = (root / "r0" / "episodes").glob("*.parquet")
+    shutil.copy(part, part.with_name("part-999999.parquet"))
+    assert run_query("SELECT count(*) FROM episodes", root)[1][0][0] == n
+    assert cli("catalog", "--root", root, "--rebuild").returncode == 0
+    extra = pq.read_metadata(part).num_rows
+    assert run_query("SELECT count(*) FROM episodes", root)[1][0][0] == n + extra
+
+
+def _note_many(root: str, names: list[str], start) -> None:
+    start.wait()
+    for name in names:
+        catalog.update(root, [name])
+
+
+def test_concurrent_writers_lose_no_entry(runs, tmp_path):
+    """Eight processes, each cataloging its own runs at once under the catalog's lock."""
+    root = tmp_path / "root"
+    root.mkdir()
+    names = [f"c{i}-{k}" for i in range(8) for k in range(4)]
+    for name in names:
+        shutil.copytree(runs / "r0", root / name)
+    ctx = multiprocessing.get_context("spawn")
+    start = ctx.Barrier(8)
+    procs = [
+        ctx.Process(target=_note_many, args=(str(root), names[4 * i : 4 * i + 4], start))
+        for i in range(8)
+    ]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(600)
+    assert [p.exitcode for p in procs] == [0] * 8
+    assert sorted(catalog.load(root).entries) == sorted(names)
+    lines = catalog.load(root).manifests.read_text().splitlines()
+    assert len(lines) == len(names)
