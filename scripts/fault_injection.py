@@ -4,8 +4,11 @@ Each trial starts a command, SIGKILLs its whole process group at a random moment
 checks: every Parquet part and MCAP file of every run reads with pyarrow and the mcap
 library's own reader; every episode row has all its steps; no `.columns-*` hand-over
 file is left once the writers are done; `racelog runs` lists the run as interrupted with
-the counts of its parts; no process of the trial is alive a few seconds later; and
-`--resume` then finishes the run (record dqn), the study or the sweep.
+the counts of its parts; a query over the whole root (through its catalog) counts each
+run's episode rows as its files hold them, before and after the resume; no process of
+the trial is alive a few seconds later; and `--resume` then finishes the run (record
+dqn), the study or the sweep. With ``--episodes 1500 --within 25`` a record trial ends
+within the window, so kills land in its evaluation and its compaction too.
 
     .venv/bin/python scripts/fault_injection.py --kills 20 --what record
     .venv/bin/python scripts/fault_injection.py --kills 20 --what study --within 8
@@ -28,7 +31,8 @@ import pyarrow.parquet as pq
 
 from racelog.signals import kill_group, live_in_group
 from racelog.store.parts import table_files
-from racelog.store.runs import pid_alive
+from racelog.store.queries import run_query
+from racelog.store.runs import pid_alive, run_manifests
 
 RACELOG = [sys.executable, "-m", "racelog"]
 
@@ -73,6 +77,25 @@ def check_run(run: Path) -> list[str]:
     return problems
 
 
+def check_root(root: Path) -> list[str]:
+    """Whether a query over the whole root counts every run's episode rows as its files
+    hold them (the catalog neither loses nor repeats a run)."""
+    want = {}
+    for manifest in run_manifests(root):
+        files = [str(p) for p in table_files(manifest.parent, "episodes")]
+        if files:
+            n = duckdb.sql(f"SELECT count(*) FROM read_parquet({files})").fetchall()[0][0]
+            want[manifest.parent.name] = n
+    if not want:
+        return []
+    try:
+        rows = run_query("SELECT run_id, count(*) FROM episodes GROUP BY 1", root)[1]
+    except Exception as exc:  # noqa: BLE001 - reported, not raised
+        return [f"the query over the root failed: {exc}"]
+    got = dict(rows)
+    return [] if got == want else [f"the query over the root counts {got}, the files {want}"]
+
+
 def wait_quiet(run: Path, limit: float = 20.0) -> list[str]:
     """Wait until the run's writer process has ended (an orphaned writer finishes the
     parts it was handed and completes run.mcap) and no hand-over file is left."""
@@ -87,10 +110,12 @@ def wait_quiet(run: Path, limit: float = 20.0) -> list[str]:
     return [f"left {len(list(run.glob('.columns-*')))} .columns files"]
 
 
-def trial(kind: str, root: Path, k: int, rng: random.Random, within: float = 12.0) -> dict:
+def trial(
+    kind: str, root: Path, k: int, rng: random.Random, within: float = 12.0, episodes: int = 6000
+) -> dict:
     name = f"{kind}-{k}"
     if kind == "record":
-        cmd = [*RACELOG, "record", "dqn", "--map", "barto-small", "--episodes", "6000"]
+        cmd = [*RACELOG, "record", "dqn", "--map", "barto-small", "--episodes", str(episodes)]
         cmd += ["--eval-episodes", "200", "--root", str(root), "--name", name]
         cmd += ["--set", "checkpoint_every=1000"]
         resume = [*RACELOG, "record", "dqn", "--resume", name, "--root", str(root)]
@@ -117,6 +142,7 @@ def trial(kind: str, root: Path, k: int, rng: random.Random, within: float = 12.
     runs = [p.parent for p in root.glob(f"{name}*/run.json")]
     for run in runs:
         problems += wait_quiet(run) + check_run(run)
+    problems += check_root(root)
     listed = subprocess.run([*RACELOG, "runs", "--root", str(root)], capture_output=True, text=True)
     if listed.returncode != 0:
         problems.append(f"racelog runs failed: {listed.stderr.strip()}")
@@ -138,6 +164,7 @@ def trial(kind: str, root: Path, k: int, rng: random.Random, within: float = 12.
         manifest = json.loads((run / "run.json").read_text())
         if manifest.get("status") == "running":
             problems.append(f"{run.name} still marked running")
+    problems += check_root(root)
     return {
         "trial": name,
         "killed_after_s": round(delay, 1),
@@ -154,12 +181,13 @@ def main() -> None:
     p.add_argument(
         "--within", type=float, default=12.0, help="kill at a uniform moment in 1..WITHIN s"
     )
+    p.add_argument("--episodes", type=int, default=6000, help="training episodes of a record")
     args = p.parse_args()
     rng = random.Random(args.seed)
     root = Path(tempfile.mkdtemp(prefix="racelog-faults-"))
     results = []
     for k in range(args.kills):  # each trial's line as it ends
-        r = trial(args.what, root, k, rng, args.within)
+        r = trial(args.what, root, k, rng, args.within, args.episodes)
         results.append(r)
         mark = "ok " if not r["problems"] else "BAD"
         print(f"{mark} {r['trial']:<12} killed after {r['killed_after_s']:>4} s: {r['status']}")

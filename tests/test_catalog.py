@@ -180,3 +180,57 @@ def test_concurrent_writers_lose_no_entry(runs, tmp_path):
     assert sorted(catalog.load(root).entries) == sorted(names)
     lines = catalog.load(root).manifests.read_text().splitlines()
     assert len(lines) == len(names)
+
+
+@pytest.fixture
+def packing(monkeypatch):
+    """Packs of two runs (PACK_RUNS is 64): a root of three makes one."""
+    monkeypatch.setattr(catalog, "PACK_RUNS", 2)
+
+
+def test_packs_copy_the_small_tables_and_queries_give_the_same_rows(runs, tmp_path, packing):
+    root = _copy(runs, tmp_path)
+    want = [_plain(root, sql) for sql in QUERIES]
+    assert _all(root) == want  # the first query packs the three runs
+    held = catalog.load(root)
+    (name,) = held.packs
+    assert held.packs[name] == ["r0", "r1", "r2"]
+    assert {e.pack for e in held.entries.values()} == {name}
+    episodes = pq.read_table(catalog.pack_file(root, name, "episodes"))
+    assert episodes.num_rows == sum(r[4] for r in run_query("success_rate", root)[1])
+    assert _all(root) == want
+    (own,) = (root / "r1" / "episodes").glob("*.parquet")
+    own.rename(own.with_name(".moved"))  # the whole root's query reads the pack instead
+    assert run_query("success_rate", root)[1] == want[0]
+
+
+def test_a_run_changed_or_removed_after_packing_is_counted_once(runs, tmp_path, packing, cli):
+    root = _copy(runs, tmp_path)
+    _all(root)
+    assert cli("tag", "r1", "team=b", "--root", root).returncode == 0  # r1 leaves the pack
+    shutil.rmtree(root / "r2")
+    assert _all(root) == [_plain(root, sql) for sql in QUERIES]
+    held = catalog.load(root)
+    assert held.entries["r1"].pack == "" and held.entries["r0"].pack != ""
+
+
+def test_packs_merge_into_one(runs, tmp_path, packing, monkeypatch):
+    monkeypatch.setattr(catalog, "MAX_PACKS", 1)
+    root = _copy(runs, tmp_path, ("r0", "r1"))
+    _all(root)
+    shutil.copytree(runs / "r2", root / "r2")
+    for name in ("r3", "r4"):  # copies under new names: their rows twice, as a glob sees them
+        shutil.copytree(runs / "r2", root / name)
+    assert _all(root) == [_plain(root, sql) for sql in QUERIES]
+    (name,) = catalog.load(root).packs
+    assert catalog.load(root).packs[name] == ["r0", "r1", "r2", "r3", "r4"]
+    packs = sorted(p.name for p in (root / catalog.CATALOG / "packs").iterdir())
+    assert packs[-1].startswith(name) and len(packs) <= 6  # older ones go after KEEP_SECONDS
+
+
+def test_a_corrupt_pack_is_read_past(runs, tmp_path, packing):
+    root = _copy(runs, tmp_path)
+    want = _all(root)
+    (name,) = catalog.load(root).packs
+    catalog.pack_file(root, name, "episodes").write_bytes(b"PAR1 not a parquet file")
+    assert _all(root) == want

@@ -41,8 +41,11 @@ CATALOG = ".catalog"
 KEEP_SECONDS = 60.0  # an old generation outlives its replacement this long (readers in flight)
 _ENTRY_SCHEMA = pa.schema(
     [("run_id", pa.string()), ("stamp", pa.string()), ("status", pa.string())]
-    + [("files", pa.string()), ("line", pa.int64())]
+    + [("files", pa.string()), ("line", pa.int64()), ("pack", pa.string())]
 )
+PACKED = ("episodes", "metrics", "exact")  # the tables packs copy (steps stay in the runs)
+PACK_RUNS = 64  # finished runs outside a pack that make a new one
+MAX_PACKS = 8  # more packs than this are merged into one
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,7 @@ class Entry:
     status: str  # the manifest's status; 'unreadable' for a run.json racelog cannot read
     listing: str  # JSON of {table: [[file under the run, schema id], ...]}
     manifest: str | None = None  # the manifest as one JSON line (None: unreadable)
+    pack: str = ""  # the pack holding a copy of its PACKED tables' rows, if any
 
     @functools.cached_property
     def files(self) -> dict[str, list[tuple[str, str]]]:
@@ -68,6 +72,7 @@ class Catalog:
 
     entries: dict[str, Entry] = field(default_factory=dict)
     generation: Path | None = None  # None: not written (a root this process cannot write)
+    packs: dict[str, list[str]] = field(default_factory=dict)  # pack: the runs it holds
 
     @property
     def manifests(self) -> Path | None:
@@ -137,8 +142,9 @@ def _current(folder: Path) -> Path | None:
     return folder / name if name.startswith("gen-") and "/" not in name else None
 
 
-def load(root: Path) -> Catalog:
-    """The catalog as it stands (empty if there is none, or it cannot be read)."""
+def load(root: Path, only: list[str] | None = None) -> Catalog:
+    """The catalog as it stands (empty if there is none, or it cannot be read); with
+    ``only``, the entries of those runs alone and no packs (a part, never written back)."""
     for _ in range(3):  # a generation removed between reading its name and its files
         generation = _current(root / CATALOG)
         if generation is None:
@@ -147,13 +153,21 @@ def load(root: Path) -> Catalog:
             table = _read(generation / "entries.parquet")
         except (OSError, pa.ArrowException):
             continue
-        columns = table.to_pydict()
+        c = table.to_pydict()  # no pyarrow.compute: its arrays from lists import pandas
+        wanted = None if only is None else set(only)
         entries = {}
-        for run_id, st, status, files in zip(
-            columns["run_id"], columns["stamp"], columns["status"], columns["files"], strict=True
+        for run_id, st, status, files, pack in zip(
+            c["run_id"], c["stamp"], c["status"], c["files"], c["pack"], strict=True
         ):
-            entries[run_id] = Entry(run_id, st, status, files)
-        return Catalog(entries, generation)
+            if wanted is None or run_id in wanted:
+                entries[run_id] = Entry(run_id, st, status, files, None, pack)
+        if only is not None:
+            return Catalog(entries, generation)
+        try:
+            packs = json.loads((generation / "packs.json").read_text())
+        except (OSError, ValueError):
+            continue
+        return Catalog(entries, generation, packs)
     return Catalog()
 
 
@@ -175,8 +189,11 @@ def _lines(catalog: Catalog) -> dict[str, str]:
     return {r: lines[i] for r, i in zip(ids, at, strict=True) if i >= 0}
 
 
-def _write(folder: Path, entries: dict[str, Entry], lines: dict[str, str]) -> Path:
-    """A new generation of ``entries`` made current; its folder."""
+def _write(
+    folder: Path, entries: dict[str, Entry], lines: dict[str, str], packs: dict[str, list[str]]
+) -> Path:
+    """A new generation of ``entries`` made current (with the packs any entry is in); its
+    folder."""
     name = f"gen-{time.time_ns()}-{secrets.token_hex(3)}"
     tmp = folder / f".{name}.{os.getpid()}.tmp"
     tmp.mkdir()
@@ -189,12 +206,15 @@ def _write(folder: Path, entries: dict[str, Entry], lines: dict[str, str]) -> Pa
             if line is not None:
                 text.append(line)
         (tmp / "runs.ndjson").write_text("".join(f"{t}\n" for t in text))
+        used = {e.pack for e in entries.values()}
+        (tmp / "packs.json").write_text(json.dumps({k: v for k, v in packs.items() if k in used}))
         columns = {
             "run_id": order,
             "stamp": [entries[r].stamp for r in order],
             "status": [entries[r].status for r in order],
             "files": [entries[r].listing for r in order],
             "line": at,
+            "pack": [entries[r].pack for r in order],
         }
         pq.write_table(pa.table(columns, schema=_ENTRY_SCHEMA), tmp / "entries.parquet")
         os.rename(tmp, folder / name)
@@ -207,7 +227,8 @@ def _write(folder: Path, entries: dict[str, Entry], lines: dict[str, str]) -> Pa
 
 
 def _remove_old(folder: Path, keep: str) -> None:
-    """Generations replaced more than KEEP_SECONDS ago, and dead temporaries."""
+    """Generations replaced more than KEEP_SECONDS ago, packs none of the generations
+    left uses, and dead temporaries."""
     now = time.time()
     for p in folder.iterdir():
         if p.name in (keep, "current") or not p.name.startswith(("gen-", ".gen-")):
@@ -215,6 +236,14 @@ def _remove_old(folder: Path, keep: str) -> None:
         with contextlib.suppress(OSError):
             if now - p.stat().st_mtime > KEEP_SECONDS:
                 shutil.rmtree(p, ignore_errors=True)
+    used = set()
+    for gen in folder.glob("gen-*"):
+        with contextlib.suppress(OSError, ValueError):
+            used |= set(json.loads((gen / "packs.json").read_text()))
+    for p in (folder / "packs").glob("*.parquet") if (folder / "packs").is_dir() else []:
+        with contextlib.suppress(OSError):
+            if p.name.split(".")[0] not in used and now - p.stat().st_mtime > KEEP_SECONDS:
+                p.unlink()
 
 
 @contextlib.contextmanager
@@ -241,12 +270,12 @@ def update(root: str | os.PathLike, run_ids: list[str] | None = None) -> Catalog
             else:
                 entries[run_id] = entry
         lines = {r: line for r, line in _lines(old).items() if r not in names}
-        generation = _write(folder, entries, lines)
-    return Catalog({r: _without_line(e) for r, e in entries.items()}, generation)
+        generation = _write(folder, entries, lines, old.packs)
+    return Catalog({r: _without_line(e) for r, e in entries.items()}, generation, old.packs)
 
 
 def _without_line(entry: Entry) -> Entry:
-    return Entry(entry.run_id, entry.stamp, entry.status, entry.listing)
+    return Entry(entry.run_id, entry.stamp, entry.status, entry.listing, None, entry.pack)
 
 
 def note(root: str | os.PathLike, run_ids: list[str]) -> None:
@@ -257,6 +286,84 @@ def note(root: str | os.PathLike, run_ids: list[str]) -> None:
             update(root, run_ids)
 
 
+def _signature(entry: Entry) -> tuple:
+    return tuple((t, tuple(sorted({sid for _, sid in entry.files.get(t, [])}))) for t in PACKED)
+
+
+def pack(root: str | os.PathLike) -> Catalog:
+    """Copy the PACKED tables of finished runs outside a pack into a new pack (when there
+    are PACK_RUNS of them), and merge the packs into one when there are more than
+    MAX_PACKS: a query over the whole root then reads a few files, not one a run.
+    A pack holds the runs of one schema (the most common); its rows carry ``_run``, the
+    run folder's name, so that a run changed since (its entry read again) is left out."""
+    root = Path(root)
+    with _locked(root) as folder:
+        held = load(root)
+        if held.generation is None:
+            return held
+        loose = [e for e in held.entries.values() if e.status == "finished" and not e.pack]
+        by_kind: dict[tuple, list[Entry]] = {}
+        for e in loose:
+            by_kind.setdefault(_signature(e), []).append(e)
+        members = max(by_kind.values(), key=len, default=[])
+        merge = len(held.packs) + 1 > MAX_PACKS
+        if len(members) < PACK_RUNS and not (merge and members):
+            return held
+        if merge:
+            members += [e for e in held.entries.values() if e.pack]
+        name = f"pack-{time.time_ns()}-{secrets.token_hex(3)}"
+        _write_pack(folder, name, members)
+        entries = dict(held.entries)
+        for e in members:
+            entries[e.run_id] = Entry(e.run_id, e.stamp, e.status, e.listing, None, name)
+        packs = {**held.packs, name: sorted(e.run_id for e in members)}
+        packs = {k: v for k, v in packs.items() if k in {e.pack for e in entries.values()}}
+        generation = _write(folder, entries, _lines(held), packs)
+    return Catalog(entries, generation, packs)
+
+
+def pack_file(root: Path, name: str, table: str) -> Path:
+    return root / CATALOG / "packs" / f"{name}.{table}.parquet"
+
+
+def _write_pack(folder: Path, name: str, members: list[Entry]) -> None:
+    """The pack's files, one a PACKED table, each renamed into place whole."""
+    import numpy as np
+    import pyarrow.compute as pc
+
+    from racelog.store.parts import ROW_GROUP_ROWS
+    from racelog.store.writer import parquet_options
+
+    (folder / "packs").mkdir(exist_ok=True)
+    root = folder.parent
+    for table in PACKED:
+        pieces = []
+        for old in sorted({e.pack for e in members if e.pack}):  # a merge: packs' own rows
+            rows = pq.ParquetFile(pack_file(root, old, table)).read()
+            keep = [e.run_id for e in members if e.pack == old]
+            pieces.append(rows.filter(pc.is_in(rows["_run"].cast(pa.string()), pa.array(keep))))
+        for e in members:
+            if e.pack:
+                continue
+            for f, _ in e.files.get(table, []):
+                rows = pq.ParquetFile(root / e.run_id / table / f).read()
+                codes = pa.array(np.zeros(rows.num_rows, np.int32))
+                run = pa.DictionaryArray.from_arrays(codes, pa.array([e.run_id]))
+                pieces.append(rows.append_column("_run", run))
+        if not pieces:
+            continue
+        rows = pa.concat_tables(pieces).unify_dictionaries().combine_chunks()
+        rows = rows.take(pc.sort_indices(rows["_run"].cast(pa.string())))  # stable: runs whole
+        final = pack_file(root, name, table)
+        tmp = final.with_name(f".{final.name}.{os.getpid()}.tmp")
+        try:
+            pq.write_table(rows, tmp, row_group_size=ROW_GROUP_ROWS, **parquet_options(rows.schema))
+            os.replace(tmp, final)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+
 @dataclass(frozen=True)
 class Snapshot:
     """The runs a query covers, as the catalog and the disk agree on them now."""
@@ -264,6 +371,7 @@ class Snapshot:
     runs: list[str]  # readable runs, in order of id
     entries: dict[str, Entry]  # those the catalog holds fresh (never a running one)
     manifests: Path | None  # an NDJSON of exactly ``runs``' manifests, or None
+    packs: dict[str, list[str]] = field(default_factory=dict)  # pack: runs (whole root only)
 
 
 def snapshot(root: str | os.PathLike, runs: list[str] | None = None) -> Snapshot:
@@ -275,7 +383,7 @@ def snapshot(root: str | os.PathLike, runs: list[str] | None = None) -> Snapshot
         on_disk = runs_on_disk(root)
     else:
         on_disk = {r: s for r in runs if (s := stamp(root / r)) is not None}
-    catalog = load(root)
+    catalog = load(root, runs)
     held = catalog.entries
     stale = [r for r, s in on_disk.items() if (held.get(r) or _NONE).stamp != s]
     now = {r: read_entry(root, r, files=False) for r in stale}
@@ -286,6 +394,9 @@ def snapshot(root: str | os.PathLike, runs: list[str] | None = None) -> Snapshot
             catalog = update(root, None if len(changed) > len(held) else changed)
         except OSError:  # a root this process cannot write
             catalog = Catalog({r: e for r, e in held.items() if r in on_disk}, None)
+    if runs is None and catalog.generation is not None and _packing_due(catalog):
+        with contextlib.suppress(OSError):
+            catalog = pack(root)
     entries = catalog.entries
     readable = sorted(
         r
@@ -302,7 +413,14 @@ def snapshot(root: str | os.PathLike, runs: list[str] | None = None) -> Snapshot
         and catalog.generation is not None
         and len(fresh) == len(readable) == sum(e.status != "unreadable" for e in entries.values())
     )
-    return Snapshot(readable, fresh, catalog.manifests if whole else None)
+    if not whole:
+        return Snapshot(readable, fresh, None)
+    return Snapshot(readable, fresh, catalog.manifests, catalog.packs)
+
+
+def _packing_due(catalog: Catalog) -> bool:
+    loose = sum(e.status == "finished" and not e.pack for e in catalog.entries.values())
+    return loose >= PACK_RUNS or len(catalog.packs) > MAX_PACKS
 
 
 _NONE = Entry("", "", "", "{}")

@@ -143,17 +143,27 @@ class _Listing:
     snap: catalog.Snapshot | None
     from_disk: set[str]
 
-    def files(self, table: str) -> list[tuple[str, str | None]]:
-        """The table's files of every run, with their schema id where the catalog has it."""
+    def files(self, table: str) -> list[tuple[str, str | None, list[str] | None]]:
+        """The table's files of every run: (path, schema id where the catalog has it, and
+        for a pack the runs to take from it if not all it holds)."""
         entries = {} if self.snap is None else self.snap.entries
-        out = []
+        whole = self.snap is not None and self.runs == self.snap.runs and not self.from_disk
+        packs = self.snap.packs if whole and table in catalog.PACKED else {}
+        out, packed = [], {}
         for run in self.runs:
             entry = entries.get(run)
             if entry is None or run in self.from_disk:
-                out += [(str(p), None) for p in table_files(self.base / run, table)]
+                out += [(str(p), None, None) for p in table_files(self.base / run, table)]
+            elif entry.pack in packs:
+                packed.setdefault(entry.pack, []).append(run)
             else:
                 folder = f"{self.base}/{run}/{table}"
-                out += [(f"{folder}/{f}", sid) for f, sid in entry.files[table]]
+                out += [(f"{folder}/{f}", sid, None) for f, sid in entry.files[table]]
+        for name, runs in packed.items():
+            path = catalog.pack_file(self.base, name, table)
+            if path.exists():  # none: its runs have no rows of the table
+                only = None if len(runs) == len(packs[name]) else runs
+                out.insert(0, (str(path), f"pack:{name}", only))
         return out
 
     def manifests(self) -> str:
@@ -183,12 +193,21 @@ def _views(con, listing: _Listing, skip: list[str] | None, views) -> None:
             if attempt < RELISTS and _vanished(exc, listing.base):
                 listing.from_disk.add(_relisted(exc, listing.base))
                 continue
+            if attempt < RELISTS and PACKS_OFF not in listing.from_disk and _in_pack(exc):
+                listing.from_disk.add(PACKS_OFF)
+                continue
             if skip is None:
                 raise
             _skip_part(exc, listing.base, skip)
 
 
 RELISTS = 5  # times the files are listed again when one vanished (a compaction's)
+PACKS_OFF = ".packs"  # in ``from_disk`` (no run's name): read no pack, only the runs' files
+
+
+def _in_pack(exc: duckdb.Error) -> bool:
+    """Whether an error names one of the catalog's packs (a copy: the runs hold the rows)."""
+    return f"/{catalog.CATALOG}/packs/" in str(exc)
 
 
 def _relisted(exc: duckdb.Error, base: Path) -> str:
@@ -234,7 +253,7 @@ def _views_without(con, listing: _Listing, skip: set[str], views) -> None:
     for table in VIEW_TABLES:
         if table not in views:
             continue
-        files = [(f, sid) for f, sid in listing.files(table) if f not in skip]
+        files = [f for f in listing.files(table) if f[0] not in skip]
         if not files:  # runs recorded before the table existed: an empty view of its columns
             con.register(f"_empty_{table}", TABLES[table].empty_table())
             con.execute(f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM _empty_{table}")
@@ -242,18 +261,25 @@ def _views_without(con, listing: _Listing, skip: set[str], views) -> None:
         con.execute(f"CREATE OR REPLACE VIEW {table} AS {_scan(files)}")
 
 
-def _scan(files: list[tuple[str, str | None]]) -> str:
+def _scan(files: list[tuple[str, str | None, list[str] | None]]) -> str:
     """SQL reading the files: those of one schema id in one read_parquet (no union by
-    name to bind, which reads every file's footer), the rest by name, all unioned by name
-    in the order of the files."""
+    name to bind, which reads every file's footer), the rest by name, a pack without
+    its ``_run`` column (and the runs no longer its own), all unioned by name in the
+    order of the files."""
     groups: dict[str | None, list[str]] = {}
-    for f, sid in files:
-        groups.setdefault(sid, []).append(f)
-    return " UNION ALL BY NAME ".join(
+    scans = []
+    for f, sid, only in files:
+        if sid is not None and sid.startswith("pack:"):
+            where = "" if only is None else f" WHERE _run IN ({_listed(only)[1:-1]})"
+            scans.append(f"SELECT * EXCLUDE (_run) FROM read_parquet({_listed([f])}){where}")
+        else:
+            groups.setdefault(sid, []).append(f)
+    scans += [
         f"SELECT * FROM read_parquet({_listed(paths)}"
         + (", union_by_name = true)" if sid is None and len(paths) > 1 else ")")
         for sid, paths in groups.items()
-    )
+    ]
+    return " UNION ALL BY NAME ".join(scans)
 
 
 def _gone_runs(base: Path, runs: list[str]) -> list[str]:
@@ -363,6 +389,9 @@ def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe
             if relists < RELISTS and _vanished(exc, Path(root).resolve()):
                 relists += 1  # compacted meanwhile: list the files again
                 from_disk.add(_relisted(exc, Path(root).resolve()))
+                continue
+            if PACKS_OFF not in from_disk and _in_pack(exc):
+                from_disk.add(PACKS_OFF)
                 continue
             try:
                 if skip is None:
