@@ -32,6 +32,7 @@ from racelog.model.oracles import map_facts
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import DEFAULT_SPEED_BOUND
 from racelog.model.track import map_summaries
+from racelog.store import catalog
 from racelog.store.queries import query_arrow
 from racelog.store.repair import Repair, repair_run
 from racelog.store.runs import (
@@ -57,6 +58,7 @@ __all__ = [
     "SeedsRunResult",
     "RunDiff",
     "compact",
+    "refresh_catalog",
     "config_toml",
     "diff",
     "evaluate",
@@ -205,13 +207,17 @@ runs = find_runs  # the manifests of the runs under a root that match every filt
 
 def tag(run_id: str, tags: dict[str, str], root: str | os.PathLike = "recordings") -> dict:
     """Add or change tags of a run that is not running; its tags afterwards."""
-    return tag_run(root, run_id, tags)
+    tags = tag_run(root, run_id, tags)
+    catalog.note(root, [run_id])
+    return tags
 
 
 def remove(run_id: str, root: str | os.PathLike = "recordings", purge: bool = False):
     """Move a run that is not running to ``root/trash/`` (``purge``: delete it); the new
     place, or None when purged."""
-    return remove_run(root, run_id, purge)
+    where = remove_run(root, run_id, purge)
+    catalog.note(root, [run_id])
+    return where
 
 
 def repair(run_id: str, root: str | os.PathLike = "recordings") -> Repair:
@@ -226,19 +232,21 @@ def compact(
     """Compact finished runs' Parquet parts into one file per table (every run under the
     root if none are named; a run compacts itself when it finishes): per run the files
     replaced, or the status of a run that has not finished (left as it is)."""
-    return compact_runs(root, runs)
+    done = compact_runs(root, runs)
+    catalog.note(root, [r for r, n in done.items() if isinstance(n, int) and n > 0])
+    return done
 
 
-def catalog(root: str | os.PathLike = "recordings", rebuild: bool = False) -> dict[str, Any]:
+def refresh_catalog(
+    root: str | os.PathLike = "recordings", rebuild: bool = False
+) -> dict[str, Any]:
     """Bring the root's catalog of runs up to date (``rebuild``: make it anew from the run
     folders); where it is, and how many runs it holds by status."""
-    from racelog.store.catalog import CATALOG, refresh
-
-    held = refresh(root, rebuild)
+    held = catalog.refresh(root, rebuild)
     by_status: dict[str, int] = {}
     for entry in held.entries.values():
         by_status[entry.status] = by_status.get(entry.status, 0) + 1
-    return {"path": Path(root) / CATALOG, "runs": len(held.entries), "by_status": by_status}
+    return {"path": Path(root) / catalog.CATALOG, "runs": len(held.entries), "by_status": by_status}
 
 
 def maps() -> list[dict[str, Any]]:

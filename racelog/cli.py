@@ -396,7 +396,7 @@ def cmd_catalog(args: argparse.Namespace) -> int:
     every run folder (each run.json's stamp tells which runs changed). Runs that are still
     running are not in it: queries read them from their folders. --rebuild makes it anew
     from the run folders (after run folders were copied in or edited by hand)."""
-    held = _api().catalog(args.root, rebuild=args.rebuild)
+    held = _api().refresh_catalog(args.root, rebuild=args.rebuild)
     counts = ", ".join(f"{n:,} {status}" for status, n in sorted(held["by_status"].items()))
     print(f"catalog of {held['runs']:,} runs ({counts or 'none'}) in {held['path']}")
     return 0

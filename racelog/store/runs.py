@@ -477,15 +477,7 @@ def tag_run(root: str | os.PathLike, run_id: str, tags: dict[str, str]) -> dict[
     path, manifest = _writable(root, run_id)
     manifest["tags"] = (manifest.get("tags") or {}) | check_tags(tags)
     write_atomic(path / "run.json", json.dumps(manifest, indent=2, default=json_default).encode())
-    _catalog_note(root, [run_id])
     return manifest["tags"]
-
-
-def _catalog_note(root: str | os.PathLike, run_ids: list[str]) -> None:
-    """Tell the root's catalog that these runs changed (store.catalog)."""
-    from racelog.store import catalog  # it reads runs through this module
-
-    catalog.note(root, run_ids)
 
 
 def remove_run(root: str | os.PathLike, run_id: str, purge: bool = False) -> Path | None:
@@ -502,13 +494,11 @@ def remove_run(root: str | os.PathLike, run_id: str, purge: bool = False) -> Pat
         _not_running(run_id, manifest)
     if purge:
         shutil.rmtree(path)
-        _catalog_note(root, [run_id])
         return None
     trash = Path(root) / "trash"
     trash.mkdir(exist_ok=True)
     target = trash / f"{run_id}.{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
     path.rename(target)
-    _catalog_note(root, [run_id])
     return target
 
 
@@ -534,5 +524,4 @@ def compact_runs(root: str | os.PathLike, run_ids: list[str] | None = None) -> d
         except OSError as exc:
             why = exc.strerror or type(exc).__name__
             raise WriteFailed(f"cannot compact run {run_id}: {why}") from None
-    _catalog_note(root, [r for r, n in done.items() if isinstance(n, int) and n > 0])
     return done
