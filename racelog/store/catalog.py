@@ -263,7 +263,7 @@ def update(root: str | os.PathLike, run_ids: list[str] | None = None) -> Catalog
         old = Catalog() if run_ids is None else load(root)
         entries = dict(old.entries)
         names = runs_on_disk(root) if run_ids is None else run_ids
-        for run_id in names:
+        for run_id in _progress(names, "cataloging runs"):
             entry = read_entry(root, run_id)
             if entry is None or entry.status == "running" or not entry.stamp:
                 entries.pop(run_id, None)
@@ -272,6 +272,18 @@ def update(root: str | os.PathLike, run_ids: list[str] | None = None) -> Catalog
         lines = {r: line for r, line in _lines(old).items() if r not in names}
         generation = _write(folder, entries, lines, old.packs)
     return Catalog({r: _without_line(e) for r, e in entries.items()}, generation, old.packs)
+
+
+def _progress(items, desc: str):
+    """A progress bar on a terminal for the long reads (a root's first catalog)."""
+    if len(items) < PROGRESS_FROM:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit="run", leave=False, disable=None)
+
+
+PROGRESS_FROM = 500  # runs
 
 
 def _without_line(entry: Entry) -> Entry:
@@ -342,7 +354,7 @@ def _write_pack(folder: Path, name: str, members: list[Entry]) -> None:
             rows = pq.ParquetFile(pack_file(root, old, table)).read()
             keep = [e.run_id for e in members if e.pack == old]
             pieces.append(rows.filter(pc.is_in(rows["_run"].cast(pa.string()), pa.array(keep))))
-        for e in members:
+        for e in _progress(members, f"packing {table}"):
             if e.pack:
                 continue
             for f, _ in e.files.get(table, []):
@@ -386,9 +398,12 @@ def snapshot(root: str | os.PathLike, runs: list[str] | None = None) -> Snapshot
     catalog = load(root, runs)
     held = catalog.entries
     stale = [r for r, s in on_disk.items() if (held.get(r) or _NONE).stamp != s]
-    now = {r: read_entry(root, r, files=False) for r in stale}
-    changed = [r for r, e in now.items() if e is None or e.status != "running"]
-    changed += [r for r in held if runs is None and r not in on_disk]
+    if runs is None and catalog.generation is None:  # none yet: made from the folders
+        now, changed = {}, stale
+    else:
+        now = {r: read_entry(root, r, files=False) for r in stale}
+        changed = [r for r, e in now.items() if e is None or e.status != "running"]
+        changed += [r for r in held if runs is None and r not in on_disk]
     if changed:
         try:
             catalog = update(root, None if len(changed) > len(held) else changed)
@@ -398,6 +413,9 @@ def snapshot(root: str | os.PathLike, runs: list[str] | None = None) -> Snapshot
         with contextlib.suppress(OSError):
             catalog = pack(root)
     entries = catalog.entries
+    for r in on_disk:  # running runs the update passed over
+        if r not in now and r not in entries:
+            now[r] = read_entry(root, r, files=False)
     readable = sorted(
         r
         for r, s in on_disk.items()
