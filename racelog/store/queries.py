@@ -26,7 +26,7 @@ import pyarrow as pa
 
 from racelog.errors import RacelogError, first_line
 from racelog.resources import QUERIES_DIR
-from racelog.store import catalog
+from racelog.store import catalog, urls
 from racelog.store.parts import table_files
 from racelog.store.runs import (
     check_root,
@@ -90,7 +90,10 @@ def connect(
     the root, extensions are neither installed nor loaded, and the configuration is
     locked (``unsafe`` leaves DuckDB as it is). ``skip``: Parquet parts left out.
     Which runs there are and what files they hold comes from the root's catalog
-    (store.catalog), but for ``from_disk``: runs whose files are listed again."""
+    (store.catalog), but for ``from_disk``: runs whose files are listed again. A root
+    given as a URL is read through pyarrow's filesystems (store.urls)."""
+    if urls.is_url(root):
+        return _connect_url(root, runs, variables, unsafe, sql)
     root = Path(root)
     for run in runs or []:
         if not (run_folder(root, run) / "run.json").is_file():
@@ -101,27 +104,57 @@ def connect(
     if not runs:
         raise RacelogError(f"no runs under {root} (record one first, or pass --root)")
     base = root.resolve()
-    guard = (
-        {}
-        if unsafe
-        else {"autoinstall_known_extensions": False, "autoload_known_extensions": False}
-    )
-    con = duckdb.connect(config=guard)
+    con = _guarded(unsafe, base)
     try:
-        con.execute("SET file_search_path = ?", [str(base)])
-        if not unsafe:
-            con.execute("SET allowed_directories = ?", [[f"{base}{os.sep}"]])
-            con.execute("SET enable_external_access = false")
-            con.execute("SET lock_configuration = true")
         con.execute("SET VARIABLE racelog_runs = ?", [[f"{base}/{r}" for r in runs]])
-        for name, value in (variables or {}).items():
-            con.execute(f"SET VARIABLE racelog_{_checked(name)} = ?", [value])
+        _variables(con, variables)
         views = None if sql is None else views_of(con, sql)
         listing = _Listing(base, runs, snap, from_disk or set())
         _views(con, listing, skip, ALL_VIEWS if views is None else views)
     except duckdb.Error as exc:
         con.close()
         raise RacelogError(f"cannot read the runs under {root}: {first_line(exc)}") from None
+    return con
+
+
+def _guarded(unsafe: bool, base: Path | None) -> duckdb.DuckDBPyConnection:
+    """A connection that reaches no file but under ``base`` (none: no file at all), with
+    extensions neither installed nor loaded and its configuration locked; ``unsafe``
+    leaves DuckDB as it is."""
+    guard = (
+        {}
+        if unsafe
+        else {"autoinstall_known_extensions": False, "autoload_known_extensions": False}
+    )
+    con = duckdb.connect(config=guard)
+    if base is not None:
+        con.execute("SET file_search_path = ?", [str(base)])
+    if not unsafe:
+        allowed = [] if base is None else [f"{base}{os.sep}"]
+        con.execute("SET allowed_directories = ?::VARCHAR[]", [allowed])
+        con.execute("SET enable_external_access = false")
+        con.execute("SET lock_configuration = true")
+    return con
+
+
+def _variables(con: duckdb.DuckDBPyConnection, variables: dict[str, Any] | None) -> None:
+    for name, value in (variables or {}).items():
+        con.execute(f"SET VARIABLE racelog_{_checked(name)} = ?", [value])
+
+
+def _connect_url(url: str, runs, variables, unsafe: bool, sql) -> duckdb.DuckDBPyConnection:
+    """The views over a root URL: DuckDB scans what pyarrow reads, and reaches no file."""
+    con = _guarded(unsafe, None)
+    try:
+        _variables(con, variables)
+        views = None if sql is None else views_of(con, sql)
+        urls.views(con, url, runs, ALL_VIEWS if views is None else views)
+    except (duckdb.Error, pa.ArrowException, OSError) as exc:
+        con.close()
+        raise RacelogError(f"cannot read the runs under {url}: {first_line(exc)}") from None
+    except RacelogError:
+        con.close()
+        raise
     return con
 
 
@@ -370,7 +403,8 @@ def _checked(name: str) -> str:
 def _fetch(name_or_sql, root, runs, params, where, fetch, variables=None, unsafe=False):
     """Run a named query or SQL text over the runs and ``fetch`` from its result. A part
     that cannot be read is left out with one warning line, unless the runs were named."""
-    check_root(root)
+    if not urls.is_url(root):
+        check_root(root)
     named = _NAME.fullmatch(name_or_sql)
     if where is not None:
         check_condition(where)
