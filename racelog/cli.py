@@ -965,7 +965,10 @@ def build_parser() -> argparse.ArgumentParser:
         "name",
         help="a query of queries/ (" + ", ".join(available_queries()) + ") or SQL text",
     )
-    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument(
+        "--root", default="recordings",
+        help="recordings root (recordings): a folder, or a URL pyarrow reads (file://, s3://)",
+    )  # fmt: skip
     p.add_argument("--run", action="append", help="restrict to this run id (repeatable)")
     p.add_argument("--sweep", help="the sweep the query 'sweep' tabulates (default: all)")
     p.add_argument(
