@@ -152,6 +152,8 @@ def trial(
         status = "killed before it wrote anything"
     elif cut and kind == "record" and resumed.returncode == 2 and "no checkpoint" in resumed.stderr:
         status = "cut before its first checkpoint"
+    elif cut and resumed.returncode == 2 and "has finished; there is nothing" in resumed.stderr:
+        status = "cut after it finished (compacting, cataloging or printing)"
     elif resumed.returncode == 0 or (not cut and "nothing to resume" in resumed.stderr):
         status = "resumed" if cut else "had finished"
     else:
