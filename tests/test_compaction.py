@@ -19,7 +19,7 @@ from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.model.track import load_map
 from racelog.store import queries
-from racelog.store.parts import SORT_KEYS, _visible, compact_run, span, table_files
+from racelog.store.parts import SORT_KEYS, compact_run, span, table_files, visible
 from racelog.store.recorder import Recorder
 from racelog.store.runs import counts_on_disk
 from racelog.store.schema import TABLES
@@ -117,7 +117,7 @@ def test_every_part_is_listed_once_in_every_state_compaction_passes_through(n, d
     covered = [s for s in files if s != widest and widest[0] <= s[0] and s[1] <= widest[1]]
     gone = set(data.draw(st.lists(st.sampled_from(covered), unique=True))) if covered else set()
     on_disk = [(s, Path(f"part-{s[0]:06d}-{s[1]:06d}.parquet")) for s in files if s not in gone]
-    listed = [s for s, p in on_disk if p in _visible(sorted(on_disk))]
+    listed = [s for s, p in on_disk if p in visible(sorted(on_disk))]
     held = sorted(k for first, last in listed for k in range(first, last + 1))
     assert held == list(range(n))
 

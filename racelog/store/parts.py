@@ -47,7 +47,7 @@ def _spans(folder: Path) -> list[tuple[tuple[int, int], Path]]:
     return sorted((s, p) for p in names if (s := span(p)) is not None)
 
 
-def _visible(spans: list[tuple[tuple[int, int], Path]]) -> list[Path]:
+def visible(spans: list[tuple[tuple[int, int], Path]]) -> list[Path]:
     """The files not covered by a compacted file of a wider span, in order of parts."""
     wide = [s for s, _ in spans if s[0] != s[1]]
     return [p for s, p in spans if not any(w != s and w[0] <= s[0] and s[1] <= w[1] for w in wide)]
@@ -55,7 +55,7 @@ def _visible(spans: list[tuple[tuple[int, int], Path]]) -> list[Path]:
 
 def table_files(run: Path, table: str) -> list[Path]:
     """The files that hold a table's rows now, in order of parts: every row once."""
-    return _visible(_spans(run / table))
+    return visible(_spans(run / table))
 
 
 def part_on_disk(run: Path, table: str, part: int) -> bool:
@@ -73,7 +73,7 @@ def compact_table(run: Path, table: str) -> int:
     folder = run / table
     _remove_dead_temporaries(folder)
     spans = _spans(folder)
-    files = _visible(spans)
+    files = visible(spans)
     if len(files) < 2:
         _remove_hidden(spans)
         return 0
@@ -132,7 +132,7 @@ def sort_rows(rows, table: str):
 
 def _remove_hidden(spans) -> None:
     """Remove the files a compacted file covers (left by a compaction that was cut)."""
-    shown = set(_visible(spans))
+    shown = set(visible(spans))
     for _, p in spans:
         if p not in shown:
             p.unlink(missing_ok=True)

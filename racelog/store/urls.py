@@ -13,7 +13,7 @@ import duckdb
 import pyarrow as pa
 
 from racelog.errors import RacelogError, first_line
-from racelog.store.parts import _visible, span
+from racelog.store.parts import span, visible
 from racelog.store.runs import NAME_RE, RESERVED
 from racelog.store.schema import TABLES
 
@@ -84,7 +84,7 @@ def table_files(fs, base: str, run: str, table: str) -> list[str]:
         s = span(PurePosixPath(info.path))
         if s is not None:
             spans.append((s, info.path))
-    return [str(p) for p in _visible(sorted(spans))]
+    return [str(p) for p in visible(sorted(spans))]
 
 
 def _manifests(fs, base: str, runs: list[str]) -> pa.Table:
