@@ -234,3 +234,14 @@ def test_a_corrupt_pack_is_read_past(runs, tmp_path, packing):
     (name,) = catalog.load(root).packs
     catalog.pack_file(root, name, "episodes").write_bytes(b"PAR1 not a parquet file")
     assert _all(root) == want
+
+
+def test_a_query_naming_runs_reads_their_entries_alone(runs, tmp_path, monkeypatch):
+    monkeypatch.setattr(catalog, "ENTRY_GROUP", 2)  # three runs: two row groups
+    root = _copy(runs, tmp_path)
+    want = {r: run_query("success_rate", root, [r])[1] for r in ("r0", "r1", "r2")}
+    assert pq.ParquetFile(catalog.load(root).generation / "entries.parquet").num_row_groups == 2
+    for names in (["r2"], ["r0", "r2"], ["r1"]):
+        part = catalog.load(root, names)
+        assert sorted(part.entries) == sorted(names) and part.packs == {}
+        assert run_query("success_rate", root, names)[1] == [x for r in names for x in want[r]]

@@ -18,6 +18,7 @@ readers always see one whole generation.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import functools
 import hashlib
@@ -150,7 +151,7 @@ def load(root: Path, only: list[str] | None = None) -> Catalog:
         if generation is None:
             return Catalog()
         try:
-            table = _read(generation / "entries.parquet")
+            table = _read(generation / "entries.parquet", only=only)
         except (OSError, pa.ArrowException):
             continue
         c = table.to_pydict()  # no pyarrow.compute: its arrays from lists import pandas
@@ -171,12 +172,28 @@ def load(root: Path, only: list[str] | None = None) -> Catalog:
     return Catalog()
 
 
-def _read(path: Path, columns: list[str] | None = None) -> pa.Table:
-    """An entries file (through ParquetFile: pq.read_table imports pandas, 0.4 s)."""
-    table = pq.ParquetFile(path).read(columns=columns)
+def _read(path: Path, columns: list[str] | None = None, only=None) -> pa.Table:
+    """An entries file (through ParquetFile: pq.read_table imports pandas, 0.4 s); with
+    ``only``, the row groups holding those runs (a query naming one run of 10,000 reads
+    one group of ENTRY_GROUP rows)."""
+    f = pq.ParquetFile(path)
+    if only is None:
+        table = f.read(columns=columns)
+    else:
+        ids = f.read(columns=["run_id"]).column(0).to_pylist()
+        wanted, ends, total = set(only), [], 0
+        for k in range(f.num_row_groups):
+            total += f.metadata.row_group(k).num_rows
+            ends.append(total)
+        groups = sorted({bisect.bisect_right(ends, i) for i, r in enumerate(ids) if r in wanted})
+        empty = f.schema_arrow.empty_table()
+        table = f.read_row_groups(groups, columns=columns) if groups else empty
     if columns is None and not table.schema.equals(_ENTRY_SCHEMA):
         raise pa.ArrowInvalid(f"{path}: not a catalog's entries")
     return table
+
+
+ENTRY_GROUP = 1024  # rows of a row group of entries.parquet
 
 
 def _lines(catalog: Catalog) -> dict[str, str]:
@@ -216,7 +233,8 @@ def _write(
             "line": at,
             "pack": [entries[r].pack for r in order],
         }
-        pq.write_table(pa.table(columns, schema=_ENTRY_SCHEMA), tmp / "entries.parquet")
+        entries_table = pa.table(columns, schema=_ENTRY_SCHEMA)
+        pq.write_table(entries_table, tmp / "entries.parquet", row_group_size=ENTRY_GROUP)
         os.rename(tmp, folder / name)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
