@@ -395,10 +395,11 @@ def cmd_catalog(args: argparse.Namespace) -> int:
     """Bring the root's catalog up to date: ROOT/.catalog, what queries read instead of
     every run folder (each run.json's stamp tells which runs changed). Runs that are still
     running are not in it: queries read them from their folders. --rebuild makes it anew
-    from the run folders (after run folders were copied in or edited by hand)."""
+    from the run folders (after a finished run's files were edited by hand)."""
     held = _api().refresh_catalog(args.root, rebuild=args.rebuild)
     counts = ", ".join(f"{n:,} {status}" for status, n in sorted(held["by_status"].items()))
-    print(f"catalog of {held['runs']:,} runs ({counts or 'none'}) in {held['path']}")
+    runs = f"{held['runs']:,} run{'' if held['runs'] == 1 else 's'}"
+    print(f"catalog of {runs} ({counts or 'none'}) in {held['path']}")
     return 0
 
 
