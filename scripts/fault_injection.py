@@ -83,7 +83,8 @@ def check_root(root: Path) -> list[str]:
     want = {}
     for manifest in run_manifests(root):
         files = [str(p) for p in table_files(manifest.parent, "episodes")]
-        n = duckdb.sql(f"SELECT count(*) FROM read_parquet({files})").fetchall()[0][0] if files else 0
+        sql = f"SELECT count(*) FROM read_parquet({files})"
+        n = duckdb.sql(sql).fetchall()[0][0] if files else 0
         if n:  # a run without episode rows has no group in the query
             want[manifest.parent.name] = n
     if not want:
