@@ -27,7 +27,7 @@ import os
 import secrets
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import pyarrow as pa
@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 
 from racelog.errors import RacelogError
 from racelog.store.parts import table_files
-from racelog.store.runs import NAME_RE, RESERVED, folder_lock, write_atomic
+from racelog.store.runs import NAME_RE, RESERVED, check_root, folder_lock, write_atomic
 from racelog.store.schema import TABLES
 
 CATALOG = ".catalog"
@@ -305,7 +305,7 @@ PROGRESS_FROM = 500  # runs
 
 
 def _without_line(entry: Entry) -> Entry:
-    return Entry(entry.run_id, entry.stamp, entry.status, entry.listing, None, entry.pack)
+    return replace(entry, manifest=None)
 
 
 def note(root: str | os.PathLike, run_ids: list[str]) -> None:
@@ -345,7 +345,7 @@ def pack(root: str | os.PathLike) -> Catalog:
         _write_pack(folder, name, members)
         entries = dict(held.entries)
         for e in members:
-            entries[e.run_id] = Entry(e.run_id, e.stamp, e.status, e.listing, None, name)
+            entries[e.run_id] = replace(e, manifest=None, pack=name)
         packs = {**held.packs, name: sorted(e.run_id for e in members)}
         packs = {k: v for k, v in packs.items() if k in {e.pack for e in entries.values()}}
         generation = _write(folder, entries, _lines(held), packs)
@@ -464,8 +464,6 @@ _NONE = Entry("", "", "", "{}")
 
 def refresh(root: str | os.PathLike, rebuild: bool = False) -> Catalog:
     """The catalog brought up to date with the run folders (made anew with ``rebuild``)."""
-    from racelog.store.runs import check_root
-
     check_root(root)
     if rebuild:
         return update(root, None)

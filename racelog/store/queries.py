@@ -148,7 +148,8 @@ def _connect_url(url: str, runs, variables, unsafe: bool, sql) -> duckdb.DuckDBP
     try:
         _variables(con, variables)
         views = None if sql is None else views_of(con, sql)
-        urls.views(con, url, runs, ALL_VIEWS if views is None else views)
+        wanted = ALL_VIEWS if views is None else views
+        urls.views(con, url, runs, [v for v in ("runs", *VIEW_TABLES) if v in wanted])
     except (duckdb.Error, pa.ArrowException, OSError) as exc:
         con.close()
         raise RacelogError(f"cannot read the runs under {url}: {first_line(exc)}") from None

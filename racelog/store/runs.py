@@ -356,15 +356,21 @@ def run_folder(root: str | os.PathLike, run_id: str) -> Path:
     """The one door from a run id to its folder: a folder directly under the root, after
     links are resolved. '..', '.', absolute paths, separators and the root's own folders
     are refused in one line, before anything is read."""
+    check_run_id(run_id)
+    path = Path(root) / run_id
+    if path.exists() and path.resolve().parent != Path(root).resolve():
+        raise RacelogError(f"run {run_id!r} links outside the recordings root {root}")
+    return path
+
+
+def check_run_id(run_id: str) -> str:
+    """A run id that names a folder directly under a root, or one line saying why not."""
     if not isinstance(run_id, str) or not NAME_RE.match(run_id) or run_id in RESERVED:
         raise RacelogError(
             f"invalid run id {run_id!r}: a run is a folder directly under the root, named "
             "with letters, digits, '.', '_' or '-' (no '/', no '..')"
         )
-    path = Path(root) / run_id
-    if path.exists() and path.resolve().parent != Path(root).resolve():
-        raise RacelogError(f"run {run_id!r} links outside the recordings root {root}")
-    return path
+    return run_id
 
 
 def find_run(root: str | os.PathLike, run_id: str) -> Path:

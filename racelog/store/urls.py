@@ -14,7 +14,7 @@ import pyarrow as pa
 
 from racelog.errors import RacelogError, first_line
 from racelog.store.parts import span, visible
-from racelog.store.runs import NAME_RE, RESERVED
+from racelog.store.runs import NAME_RE, RESERVED, check_run_id
 from racelog.store.schema import TABLES
 
 URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
@@ -54,10 +54,7 @@ def find_runs(fs, base: str, runs: list[str] | None, url: str) -> list[str]:
     import pyarrow.fs as pafs
 
     if runs:
-        bad = [r for r in runs if not NAME_RE.match(r) or r in RESERVED]
-        if bad:
-            raise RacelogError(f"invalid run id {bad[0]!r}: a run is a folder under the root")
-        names = list(runs)
+        names = [check_run_id(r) for r in runs]
     else:
         names = sorted(
             i.base_name
@@ -100,8 +97,11 @@ def _manifests(fs, base: str, runs: list[str]) -> pa.Table:
     return pa.Table.from_pylist(rows)
 
 
-def views(con: duckdb.DuckDBPyConnection, url: str, runs: list[str] | None, wanted) -> None:
-    """The views over a root URL: each one a pyarrow dataset (or table) DuckDB scans."""
+def views(
+    con: duckdb.DuckDBPyConnection, url: str, runs: list[str] | None, wanted: list[str]
+) -> None:
+    """The views ``wanted`` (runs, then tables in the order given) over a root URL: each
+    one a pyarrow dataset (or table) DuckDB scans."""
     import pyarrow.dataset as ds
 
     fs, base = open_root(url)
@@ -110,9 +110,7 @@ def views(con: duckdb.DuckDBPyConnection, url: str, runs: list[str] | None, want
     if "runs" in wanted:
         con.register("_runs", _manifests(fs, base, names))
         con.execute("CREATE OR REPLACE VIEW runs AS SELECT * FROM _runs")
-    for table in ("episodes", "steps", "metrics", "exact"):
-        if table not in wanted:
-            continue
+    for table in (t for t in wanted if t != "runs"):
         files = [f for r in names for f in table_files(fs, base, r, table)]
         data = (
             ds.dataset(files, schema=_nullable(TABLES[table]), format="parquet", filesystem=fs)
