@@ -186,8 +186,7 @@ def _read(path: Path, columns: list[str] | None = None, only=None) -> pa.Table:
             total += f.metadata.row_group(k).num_rows
             ends.append(total)
         groups = sorted({bisect.bisect_right(ends, i) for i, r in enumerate(ids) if r in wanted})
-        empty = f.schema_arrow.empty_table()
-        table = f.read_row_groups(groups, columns=columns) if groups else empty
+        table = f.read_row_groups(groups, columns=columns)
     if columns is None and not table.schema.equals(_ENTRY_SCHEMA):
         raise pa.ArrowInvalid(f"{path}: not a catalog's entries")
     return table

@@ -35,7 +35,7 @@ from racelog.store.runs import (
     readable_runs,
     run_folder,
 )
-from racelog.store.schema import TABLES
+from racelog.store.schema import TABLES, empty_table
 
 # The views over a run's tables; episodes listed before steps (see ``_views_without``).
 VIEW_TABLES = ("episodes", "steps", "metrics", "exact")
@@ -289,7 +289,7 @@ def _views_without(con, listing: _Listing, skip: set[str], views) -> None:
             continue
         files = [f for f in listing.files(table) if f[0] not in skip]
         if not files:  # runs recorded before the table existed: an empty view of its columns
-            con.register(f"_empty_{table}", TABLES[table].empty_table())
+            con.register(f"_empty_{table}", empty_table(TABLES[table]))
             con.execute(f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM _empty_{table}")
             continue
         con.execute(f"CREATE OR REPLACE VIEW {table} AS {_scan(files)}")

@@ -50,7 +50,7 @@ from racelog.store.runs import (
     versions,
     write_atomic,
 )
-from racelog.store.schema import TABLES
+from racelog.store.schema import TABLES, empty_table
 from racelog.store.writer import (
     Arena,
     RunLog,
@@ -136,7 +136,7 @@ class Recorder:
         }
         self._manifest_lock = threading.Lock()
         for table, schema in TABLES.items():  # empty parts: SQL over the run binds from the start
-            write_parquet(self.path, table, schema.empty_table(), 0)
+            write_parquet(self.path, table, empty_table(schema), 0)
         RunLog(self.path).close()  # a complete, empty run.mcap until the writer takes it over
         self._write_manifest()
         if not rename_into_place(self.path, final):  # two runs never share a folder

@@ -95,3 +95,8 @@ def stored_dtype(schema: pa.Schema, name: str) -> np.dtype:
     if name in CODED or name == "applied_action":
         return np.dtype(np.int8)
     return np.dtype(schema.field(name).type.to_pandas_dtype())
+
+
+def empty_table(schema: pa.Schema) -> pa.Table:
+    """A table of no rows (``Schema.empty_table`` imports pandas, 0.4 s of a fresh process)."""
+    return pa.Table.from_batches([], schema)

@@ -15,7 +15,7 @@ import pyarrow as pa
 from racelog.errors import RacelogError, first_line
 from racelog.store.parts import span, visible
 from racelog.store.runs import NAME_RE, RESERVED, check_run_id
-from racelog.store.schema import TABLES
+from racelog.store.schema import TABLES, empty_table
 
 URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 
@@ -115,7 +115,7 @@ def views(
         data = (
             ds.dataset(files, schema=_nullable(TABLES[table]), format="parquet", filesystem=fs)
             if files
-            else TABLES[table].empty_table()
+            else empty_table(TABLES[table])
         )
         con.register(f"_{table}", data)
         con.execute(f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM _{table}")
