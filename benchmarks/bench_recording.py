@@ -5,14 +5,17 @@ reports median wall times of `--repeats` interleaved runs, the number of step
 rows recorded, step rows per second with recording on, and the on/off ratio. With
 `--stages`, also where recording's time goes: each stage of the recording path timed
 alone (median of `--repeats`) on the rows of one recorded evaluation, beside the
-evaluation itself.
+evaluation itself. With `--cpu`, recording's CPU (this process and its writer
+process, on minus off) against the bare encoders' floor: `pq.write_table` (zstd) of the
+run's tables and an MCAP file of its messages written by the mcap library, nothing else.
 
-    .venv/bin/python benchmarks/bench_recording.py [--stages]
+    .venv/bin/python benchmarks/bench_recording.py [--stages] [--cpu]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import tempfile
@@ -38,6 +41,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=10_000)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--stages", action="store_true", help="time each stage of recording alone")
+    p.add_argument("--cpu", action="store_true", help="recording's CPU against the encoders'")
     args = p.parse_args()
     track = load_map(args.map)
     cfg = EvalConfig(episodes=args.episodes)
@@ -63,6 +67,8 @@ def main() -> None:
     print(f"  on / off       {t_on / t_off:.2f}x")
     if args.stages:
         stages(track, agent, cfg, args.repeats, t_off)
+    if args.cpu:
+        cpu_against_floor(track, agent, cfg, args.repeats)
 
 
 def _recorded_runs(run: Path) -> dict[str, list[tuple[dict, dict]]]:
@@ -161,6 +167,87 @@ def stages(track, agent, cfg, repeats: int, t_off: float) -> None:
         print(f"  {'all stages':<52} {total:.3f} s  {total / t_off:.2f}x the evaluation")
     finally:
         shutil.rmtree(root)
+
+
+def _process_cpu(pid: int) -> float:
+    """User + system CPU seconds of a live process (``/proc/PID/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _recorded_cpu(track, agent, cfg, root: Path) -> tuple[float, float, Path]:
+    """CPU of one recorded evaluation: this process's (Recorder start to close, its
+    compaction and catalog update included) and its writer process's; the run's folder."""
+    import racelog.store.writer_process as wp
+
+    c0 = time.process_time()
+    rec = Recorder(root, "bench", {}, 0, track)
+    writer = rec._process.pid
+    w0 = _process_cpu(writer)
+    with rec:
+        evaluate(track, [agent], cfg, rec)
+    here = time.process_time() - c0
+    assert any(p.pid == writer for p in wp._IDLE_WRITERS), "the writer process was not kept"
+    return here, _process_cpu(writer) - w0, rec.path
+
+
+def _floor_cpu(run: Path) -> float:
+    """CPU of the bare encoders on a recorded run's rows: one ``pq.write_table`` (zstd)
+    per table and one MCAP file of the run's messages through the mcap library."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    tables = {
+        t: pa.concat_tables(pq.ParquetFile(f).read() for f in files).unify_dictionaries()
+        for t in TABLES
+        if (files := sorted((run / t).glob("*.parquet")))
+    }
+    with open(run / "run.mcap", "rb") as fh:
+        messages = [(c.topic, m.data) for _, c, m in make_reader(fh).iter_messages()]
+    out = run.parent / "floor"
+    out.mkdir()
+    c0 = time.process_time()
+    for t, table in tables.items():
+        pq.write_table(table, out / f"{t}.parquet", compression="zstd")
+    with open(out / "run.mcap", "wb") as fh:
+        w = Writer(fh, compression=CompressionType.LZ4, chunk_size=4 << 20)
+        w.start()
+        channels = {}
+        for topic, data in messages:
+            if topic not in channels:
+                schema = w.register_schema(name=topic, encoding="protobuf", data=b"")
+                channels[topic] = w.register_channel(topic, "protobuf", schema)
+            w.add_message(channels[topic], log_time=0, data=data, publish_time=0)
+        w.finish()
+    return time.process_time() - c0
+
+
+def cpu_against_floor(track, agent, cfg, repeats: int) -> None:
+    """Recording's CPU (on minus off, both processes) against the bare encoders'."""
+    off, here, writer, floor = [], [], [], []
+    for k in range(repeats + 1):  # the first round starts the writer process: not counted
+        c0 = time.process_time()
+        evaluate(track, [agent], cfg)
+        root = Path(tempfile.mkdtemp(prefix="racelog-bench-"))
+        try:
+            t_off = time.process_time() - c0
+            t_here, t_writer, run = _recorded_cpu(track, agent, cfg, root)
+            t_floor = _floor_cpu(run)
+        finally:
+            shutil.rmtree(root)
+        if k:
+            off.append(t_off), here.append(t_here), writer.append(t_writer), floor.append(t_floor)
+    m = statistics.median
+    extra = [h + w - o for h, w, o in zip(here, writer, off, strict=True)]
+    print(f"CPU seconds, median of {repeats} (the writer process already started)")
+    print(f"  evaluation, recording off          {m(off):.3f}")
+    print(f"  evaluation, recording on: here     {m(here):.3f}")
+    print(f"                            writer   {m(writer):.3f}")
+    print(f"  recording (on minus off)           {m(extra):.3f}")
+    print(f"  bare encoders (Parquet + MCAP)     {m(floor):.3f}")
+    print(f"  recording / encoders               {m(extra) / m(floor):.2f}x")
 
 
 if __name__ == "__main__":

@@ -229,9 +229,9 @@ def repair(run_id: str, root: str | os.PathLike = "recordings") -> Repair:
 def compact(
     runs: list[str] | None = None, root: str | os.PathLike = "recordings"
 ) -> dict[str, Any]:
-    """Compact finished runs' Parquet parts into one file per table (every run under the
-    root if none are named; a run compacts itself when it finishes): per run the files
-    replaced, or the status of a run that has not finished (left as it is)."""
+    """Compact finished runs' small Parquet parts into one file (every run under the root
+    if none are named; a run compacts itself when it finishes): per run the files merged
+    or removed, or the status of a run that has not finished (left as it is)."""
     done = compact_runs(root, runs)
     catalog.note(root, [r for r, n in done.items() if isinstance(n, int) and n > 0])
     return done

@@ -404,8 +404,9 @@ def cmd_catalog(args: argparse.Namespace) -> int:
 
 
 def cmd_compact(args: argparse.Namespace) -> int:
-    """Compact the Parquet parts of finished runs into one file per table, sorted, in
-    row groups of DuckDB's size (a run does this itself when it finishes; this is for
+    """Compact the small Parquet parts of finished runs into one file, sorted, in row
+    groups of DuckDB's size; parts of half a row group or more stay as they are (a run
+    does this itself when it finishes; this is for
     runs recorded before, or cut while they compacted). Every run under the root if none
     are named; runs that have not finished are left as they are."""
     done = _api().compact(args.runs or None, root=args.root)
@@ -413,7 +414,7 @@ def cmd_compact(args: argparse.Namespace) -> int:
         if isinstance(n, str):
             print(f"left run {run_id} as it is: {n}, not finished")
         elif n:
-            print(f"compacted run {run_id}: {n} files into one per table")
+            print(f"compacted run {run_id}: {n} files merged or removed")
     files = sum(n for n in done.values() if not isinstance(n, str))
     runs = f"{len(done):,} run{'' if len(done) == 1 else 's'}"
     print(f"compacted {files:,} files ({runs} under {args.root})")
@@ -944,7 +945,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_catalog)
 
     p = sub.add_parser(
-        "compact", help="compact finished runs' parts into one file per table",
+        "compact", help="merge finished runs' small parts into one file",
         description=cmd_compact.__doc__,
     )  # fmt: skip
     p.add_argument("runs", nargs="*", metavar="RUN", help="run ids (default: every run)")

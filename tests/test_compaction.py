@@ -1,5 +1,5 @@
-"""Compaction: a finished run's parts become one file per table, every row once at every
-moment (racelog.store.parts)."""
+"""Compaction: a finished run's small parts become one file, every row once at every
+moment; parts big enough to be a row group stay (racelog.store.parts)."""
 
 import random
 import shutil
@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 
 import duckdb
+import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import RACELOG, SETTINGS
@@ -18,19 +20,20 @@ from hypothesis import strategies as st
 from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.model.track import load_map
+from racelog.store import parts as parts_module
 from racelog.store import queries
-from racelog.store.parts import SORT_KEYS, compact_run, span, table_files, visible
+from racelog.store.parts import SORT_KEYS, compact_run, sort_rows, span, table_files, visible
 from racelog.store.recorder import Recorder
 from racelog.store.runs import counts_on_disk
 from racelog.store.schema import TABLES
 
 
-def _record(root, name: str, compact: bool):
+def _record(root, name: str, compact: bool, max_rows: int = 400):
     """The same evaluation (same seed) in many small parts: flushes every 400 rows."""
     track = load_map("barto-small")
     cfg = EvalConfig(settings=SETTINGS, episodes=60, seed=7)
     agents = [builtin_agent(a, track, 5, 0.1, 7) for a in ("random", "expert")]
-    with Recorder(root, "eval", {}, 7, track, name=name, max_rows=400, compact=compact) as rec:
+    with Recorder(root, "eval", {}, 7, track, name=name, max_rows=max_rows, compact=compact) as rec:
         evaluate(track, agents, cfg, rec)
     return rec
 
@@ -69,6 +72,71 @@ def test_rows_of_a_compacted_file_are_sorted_within_each_row_group(pair):
             cols = f.read_row_group(g, columns=list(SORT_KEYS[table])).to_pydict()
             keys = list(zip(*cols.values(), strict=True))
             assert keys == sorted(keys)
+
+
+def test_each_part_is_written_in_order_within_its_runs_of_shared_strings(pair):
+    """Batched moves come time-major; the writer gathers each episode's rows."""
+    _, parts, _ = pair
+    for table in ("steps", "episodes"):
+        for f in table_files(parts.path, table):
+            cols = pq.ParquetFile(f).read(columns=list(SORT_KEYS[table])).to_pydict()
+            rows = list(zip(*cols.values(), strict=True))
+            for key in dict.fromkeys(r[:3] for r in rows):
+                keys = [r[3:] for r in rows if r[:3] == key]
+                assert keys == sorted(keys), f"{f.name} {key}"
+
+
+def test_sort_rows_is_duckdbs_order_by_for_dictionaries_in_any_order():
+    rng = np.random.default_rng(3)
+    names = ["zeta", "alpha", "mid", "beta"]  # a dictionary not in alphabetical order
+    n = 500
+    codes = rng.integers(0, len(names), n).astype(np.int32)
+    setting = pa.DictionaryArray.from_arrays(pa.array(codes), pa.array(names))
+    rows = pa.table({
+        "phase": pa.array(["eval"] * n).dictionary_encode(),
+        "agent": setting, "setting": setting.cast(pa.string()).dictionary_encode(),
+        "episode": pa.array(rng.integers(0, 5, n).astype(np.int32)),
+        "step": pa.array(rng.permutation(n).astype(np.int32)),
+    })  # fmt: skip
+    got = sort_rows(rows, "steps").to_pydict()
+    keys = ", ".join(SORT_KEYS["steps"])
+    expected = duckdb.sql(f"SELECT * FROM rows ORDER BY {keys}").to_arrow_table()
+    assert got == expected.to_pydict()
+
+
+@pytest.mark.parametrize("keep", [300, 5000])
+def test_parts_of_keep_rows_stay_and_the_small_ones_between_are_merged(
+    tmp_path, pair, monkeypatch, keep
+):
+    """With parts of 400 rows: KEEP_ROWS 300 leaves every full part and merges nothing but
+    stretches of small tails; KEEP_ROWS 5000 merges everything into one file."""
+    _, parts, _ = pair
+    monkeypatch.setattr(parts_module, "KEEP_ROWS", keep)
+    run = tmp_path / "run"
+    shutil.copytree(parts.path, run)
+    before = {t: table_files(run, t) for t in TABLES}
+    sizes = {t: [pq.ParquetFile(f).metadata.num_rows for f in before[t]] for t in TABLES}
+    compact_run(run)
+    for table in TABLES:
+        after = table_files(run, table)
+        assert sorted(after) == sorted(p for p in (run / table).iterdir()), "a part was left"
+        assert _rows(run, table) == _rows(parts.path, table)
+        kept = [f for f, n in zip(before[table], sizes[table], strict=True) if n >= keep]
+        assert set(kept) <= set(after)  # untouched, by name
+        small_left = [f for f in before[table] if f in after and f not in kept]
+        for a, b in zip(small_left, small_left[1:], strict=False):  # two small ones side by side
+            assert before[table].index(b) != before[table].index(a) + 1, f"{a.name} {b.name}"
+        merged = [f for f in after if f not in before[table]]
+        for f in merged:
+            pf = pq.ParquetFile(f)
+            for g in range(pf.num_row_groups):
+                cols = pf.read_row_group(g, columns=list(SORT_KEYS[table])).to_pydict()
+                keys = list(zip(*cols.values(), strict=True))
+                assert keys == sorted(keys)
+    if keep == 5000:
+        assert all(len(table_files(run, t)) == 1 for t in ("steps", "episodes"))
+    else:
+        assert any(f in table_files(run, "steps") for f in before["steps"])
 
 
 def test_a_compaction_cut_at_any_step_lists_every_row_once(tmp_path, pair):

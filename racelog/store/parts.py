@@ -1,8 +1,10 @@
 """A run's Parquet files of one table: the parts its writer commits while it records,
-and the one file they are compacted into when the run has finished.
+and the files they are compacted into when the run has finished.
 
-A part is ``TABLE/part-K.parquet``; a compacted file ``TABLE/part-A-B.parquet`` holds
-the rows of parts A..B, sorted within row groups of DuckDB's size. It appears with one
+A part is ``TABLE/part-K.parquet``, its rows sorted by SORT_KEYS within each run of
+shared strings; a compacted file ``TABLE/part-A-B.parquet`` holds the rows of the small
+parts A..B, sorted within row groups of DuckDB's size (a part of KEEP_ROWS rows or more
+already is one, and stays). It appears with one
 atomic rename, hides the parts it covers from then on, and those are removed after it:
 whatever moment a process is killed, every row is listed exactly once (``table_files``).
 A glob of ``TABLE/*.parquet`` (plain DuckDB) sees both only if a SIGKILL lands in the
@@ -64,19 +66,52 @@ def part_on_disk(run: Path, table: str, part: int) -> bool:
 
 
 def compact_table(run: Path, table: str) -> int:
-    """The table's files as one compacted file; the number of files it replaced (0 when
-    there was nothing to do: one file, or parts of different schemas left as they are)."""
+    """The table's small files merged: each stretch of two or more consecutive files of
+    fewer than KEEP_ROWS rows becomes one file, rows sorted within row groups of DuckDB's
+    size. A file of KEEP_ROWS rows or more is left as it is: its rows were sorted when it
+    was written (the writer orders each part's rows), so it already is a row group of a
+    compacted file, and rewriting it would encode every row a second time. The number of
+    files replaced (0: nothing to merge, or files of different schemas)."""
     import pyarrow.parquet as pq
-
-    from racelog.store.writer import parquet_options
 
     folder = run / table
     _remove_dead_temporaries(folder)
     spans = _spans(folder)
     files = visible(spans)
-    if len(files) < 2:
-        _remove_hidden(spans)
-        return 0
+    rows = [pq.ParquetFile(f).metadata.num_rows for f in files]
+    stretches = _small_stretches(files, rows)
+    replaced = sum(_merge(folder, table, group) for group in stretches)
+    merged = {f for group in stretches for f in group}
+    for f, n in zip(files, rows, strict=True):
+        if n == 0 and f not in merged and len(files) > 1:  # no rows: listed or not, the same
+            f.unlink(missing_ok=True)
+            replaced += 1
+    _remove_hidden(_spans(folder))
+    return replaced
+
+
+KEEP_ROWS = ROW_GROUP_ROWS // 2  # a file this big stays as it is (see compact_table)
+
+
+def _small_stretches(files: list[Path], rows: list[int]) -> list[list[Path]]:
+    """Maximal stretches of two or more consecutive files of fewer than KEEP_ROWS rows."""
+    stretches, current = [], []
+    for f, n in zip([*files, None], [*rows, KEEP_ROWS], strict=True):
+        if n < KEEP_ROWS:
+            current.append(f)
+            continue
+        if len(current) > 1:
+            stretches.append(current)
+        current = []
+    return stretches
+
+
+def _merge(folder: Path, table: str, files: list[Path]) -> int:
+    """``files`` (consecutive) as one file ``part-A-B.parquet``; how many it replaced."""
+    import pyarrow.parquet as pq
+
+    from racelog.store.writer import parquet_options
+
     schema = pq.read_schema(files[0])
     if any(not pq.read_schema(f).equals(schema) for f in files[1:]):
         return 0
@@ -103,7 +138,7 @@ def _row_groups(files: list[Path]):
 
     held, rows = [], 0
     for f in files:
-        t = pq.read_table(f)
+        t = pq.ParquetFile(f).read()  # pq.read_table imports pandas (0.4 s)
         held.append(t)
         rows += t.num_rows
         if rows >= ROW_GROUP_ROWS:
@@ -114,20 +149,22 @@ def _row_groups(files: list[Path]):
 
 
 def sort_rows(rows, table: str):
-    """A table's rows in compaction's order (SORT_KEYS; Arrow sorts no dictionary column,
-    so by their strings)."""
+    """A table's rows in compaction's order (SORT_KEYS; a dictionary column by its
+    strings, through the ranks of its dictionary: Arrow's sort of strings is 6x slower)."""
+    import numpy as np
     import pyarrow as pa
-    import pyarrow.compute as pc
 
-    keys = [k for k in SORT_KEYS[table] if k in rows.column_names]
-    plain = {
-        k: rows[k].cast(pa.string())
-        if pa.types.is_dictionary(rows.schema.field(k).type)
-        else rows[k]
-        for k in keys
-    }
-    order = pc.sort_indices(pa.table(plain), [(k, "ascending") for k in keys])
-    return rows.take(order)
+    keys = []
+    for k in (k for k in SORT_KEYS[table] if k in rows.column_names):
+        column = rows[k].combine_chunks()
+        if pa.types.is_dictionary(column.type):
+            names = np.array(column.dictionary.to_pylist(), dtype=object)
+            rank = np.append(np.argsort(np.argsort(names, kind="stable")), len(names))
+            codes = column.indices.fill_null(len(names)).to_numpy()  # a null sorts last
+            keys.append(rank[codes])
+        else:
+            keys.append(column.to_numpy(zero_copy_only=False))
+    return rows.take(np.lexsort(keys[::-1])) if keys else rows
 
 
 def _remove_hidden(spans) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import json
 import os
 import platform
@@ -56,6 +57,12 @@ def validate_name(name: str) -> str:
 
 
 def versions() -> dict[str, str | None]:
+    """What a run's manifest records of the software and processor that made it."""
+    return dict(_versions())
+
+
+@functools.cache  # once a process: its code and packages do not change under it (git: 20 ms)
+def _versions() -> dict[str, str | None]:
     def version(pkg: str) -> str | None:
         try:
             return metadata.version(pkg)

@@ -30,6 +30,7 @@ from racelog.model.physics import ACTIONS
 from racelog.model.physics import OUTCOMES as MOVE_OUTCOMES
 from racelog.model.planning import ACTION_CLASSES  # code 3 (or -1) = not computed
 from racelog.store import mcapcodec
+from racelog.store.parts import SORT_KEYS
 from racelog.store.schema import (
     BUFFERED,
     EPISODE_OUTCOMES,
@@ -111,7 +112,7 @@ def write_handover(
     handover = {"part": part, "stamp": time.time_ns(), "rows": rows, "layout": layout}
     handover["phases"] = phases
     with open(handover_path(run_path, part), "x") as fh:
-        json.dump(handover, fh)
+        fh.write(json.dumps(handover))  # json.dump encodes in Python, dumps in C
     return handover
 
 
@@ -141,9 +142,20 @@ def unpack(run_path: Path, layout: dict[str, dict]) -> dict[str, list[tuple[dict
                 dtype, off = where[name]
                 column = np.frombuffer(body, dtype=dtype, count=rows, offset=off)
                 cols[name] = column[lo:hi]
-            runs.append((constants, _with_accelerations(cols)))
+            runs.append((constants, _in_order(table, constants, _with_accelerations(cols))))
         merged[table] = runs
     return merged
+
+
+def _in_order(table: str, constants: dict[str, str], cols: dict[str, np.ndarray]) -> dict:
+    """A run's rows in compaction's order (``parts.SORT_KEYS``; its constants are shared):
+    steps come time-major from batched moves, so each episode's rows are gathered, which
+    makes a part as small and as fast to scan as a compacted file."""
+    keys = [cols[k] for k in SORT_KEYS[table] if k not in constants and k in cols]
+    if not keys:
+        return cols
+    order = np.lexsort(keys[::-1])
+    return {name: column[order] for name, column in cols.items()}
 
 
 _AX, _AY = ACTIONS[:, 0].astype(np.int8), ACTIONS[:, 1].astype(np.int8)
