@@ -8,7 +8,12 @@ into a temporary root, then:
   (recorded in memory, written whole) and through rerun's file sink (``rec.save``, the
   way before), medians over ``--blocks`` blocks and their ratio;
 - the wall time of ``racelog.replay(RUN, limit=--files)`` (workers included), median of
-  ``--repeats``.
+  ``--repeats``;
+- against a bare rerun script (``bare_file``: the same episodes, the same entities and
+  values, logged with ``rr.log`` per step and saved with ``rec.save``, in this process):
+  the bytes of the ``--files`` files each way (racelog's with the folder's
+  ``layout.rbl``) and the CPU seconds of writing them (racelog's worker processes
+  included), median of ``--repeats``.
 
     .venv/bin/python benchmarks/bench_replay.py
 """
@@ -16,6 +21,7 @@ into a temporary root, then:
 from __future__ import annotations
 
 import argparse
+import resource
 import shutil
 import statistics
 import tempfile
@@ -30,7 +36,7 @@ from racelog.agents.policy import builtin_agent
 from racelog.model.track import load_map
 from racelog.store.recorder import Recorder
 from racelog.views import episode_file, layout
-from racelog.views.episodes import select_episodes
+from racelog.views.episodes import has_classes, select_episodes
 from racelog.views.replay import replay
 
 
@@ -39,6 +45,50 @@ def through_file_sink(path: Path, track, ep) -> None:
     rec = rr.RecordingStream(layout.APPLICATION, recording_id=str(path), send_properties=False)
     rec.save(path)
     episode_file.log_episode_file(rec, track, ep)
+    rec.flush()
+    rec.disconnect()
+
+
+def bare_file(path: Path, track, ep) -> None:
+    """The episode as a bare rerun script writes it: the map image, the facts and the path
+    once, then at each step ``rr.log`` of the car, its last segment, the cells the move
+    crossed, its arrows and the three panels' values; rerun's batcher makes the chunks."""
+    import numpy as np
+
+    rec = rr.RecordingStream(layout.APPLICATION, recording_id=str(path), send_properties=False)
+    rec.save(path)
+    palette = np.array([layout.CELL_COLORS[c] for c in range(4)], dtype=np.uint8)
+    rec.log("map", rr.Image(palette[track.grid]), static=True)
+    rec.log("facts", rr.TextDocument(episode_file._facts(ep), media_type="text/markdown"),
+            static=True)  # fmt: skip
+    c, pos = ep.cols, ep.positions(track)
+    rec.log("path", rr.LineStrips2D([pos]), static=True)
+    cells, counts = ep.move_cells(track)
+    ends = np.cumsum(counts)
+    n = len(c["x"])
+    classes = has_classes(ep)
+    for k in range(n + 1):
+        rec.set_time("step", sequence=k)
+        rec.log("car", rr.Points2D(pos[k : k + 1]))
+        v = (c["vx"][0], c["vy"][0]) if k == 0 else (c["next_vx"][k - 1], c["next_vy"][k - 1])
+        if k < n:
+            accel = [(c["ax"][k], c["ay"][k]), (c["applied_ax"][k], c["applied_ay"][k])]
+            rec.log("arrows", rr.Arrows2D(origins=[pos[k]] * 3, vectors=[v, *accel]))
+        else:
+            rec.log("arrows", rr.Arrows2D(origins=[pos[k]], vectors=[v]))
+        if k == 0:
+            continue
+        rec.log("trail", rr.LineStrips2D([pos[k - 1 : k + 1]]))
+        rec.log("visited", rr.Points2D(cells[ends[k - 1] - counts[k - 1] : ends[k - 1]]))
+        rec.log("plots/reward", rr.Scalars(float(c["reward"][k - 1])))
+        vx, vy = int(c["next_vx"][k - 1]), int(c["next_vy"][k - 1])
+        rec.log("plots/motion", rr.Scalars([max(abs(vx), abs(vy)), vx, vy]))
+        if classes:
+            code = layout.CLASS_CODES[c["action_class"][k - 1]]
+            rec.log("plots/action_class", rr.Scalars([code if i == code else np.nan
+                                                       for i in range(3)]))  # fmt: skip
+    if ep.outcome in ("goal", "crash"):
+        rec.log(ep.outcome, rr.Points2D(pos[-1:], labels=[ep.outcome]))
     rec.flush()
     rec.disconnect()
 
@@ -97,8 +147,40 @@ def main() -> None:
         files = min(args.files, len(episodes))
         t = median_seconds(replay_all, args.repeats)
         print(f"{files:,} files with racelog.replay (workers included): {t:.2f} s")
+        against_bare(track, episodes[:files], root, out, args.repeats)
     finally:
         shutil.rmtree(root, ignore_errors=True)
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and of its children that have ended."""
+    own, kids = (resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def against_bare(track, episodes, root: Path, out: Path, repeats: int) -> None:
+    """Bytes and CPU of the same files, racelog's against the bare script's."""
+    bare = root / "bare"
+    cpu: dict[str, list[float]] = {"racelog": [], "bare": []}
+    for _ in range(repeats):
+        shutil.rmtree(out, ignore_errors=True)
+        c = _cpu()
+        replay("expert", root=root, limit=len(episodes), out=out, progress=False)
+        cpu["racelog"].append(_cpu() - c)
+        shutil.rmtree(bare, ignore_errors=True)
+        bare.mkdir()
+        c = _cpu()
+        for i, ep in enumerate(episodes):
+            bare_file(bare / f"{i}.rrd", track, ep)
+        episode_file.release_recordings()
+        cpu["bare"].append(_cpu() - c)
+    size = {w: sum(f.stat().st_size for f in d.iterdir()) for w, d in (("racelog", out),
+                                                                       ("bare", bare))}  # fmt: skip
+    ours, theirs = (statistics.median(cpu[w]) for w in ("racelog", "bare"))
+    print(f"{len(episodes):,} files against a bare rerun script (CPU median of {repeats}):")
+    print(f"  racelog  {size['racelog'] / 1e6:7.2f} MB  {ours:6.2f} s CPU (layout.rbl included)")
+    print(f"  bare     {size['bare'] / 1e6:7.2f} MB  {theirs:6.2f} s CPU")
+    print(f"  ratio    {size['racelog'] / size['bare']:7.2f}x     {ours / theirs:6.2f}x")
 
 
 if __name__ == "__main__":

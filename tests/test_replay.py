@@ -36,6 +36,27 @@ def _chunks(path):
     return out
 
 
+def _view_names(path) -> set[str]:
+    """The names of the views in a file's one blueprint."""
+    reader = rrc.RrdReader(path)
+    (blueprint,) = reader.blueprints()
+    names = set()
+    for chunk in reader.stream(store=blueprint):
+        for key, values in chunk.to_record_batch().to_pydict().items():
+            if key.endswith("display_name"):
+                names.update(v for row in values for v in (row or []))
+    return names
+
+
+EPISODE_VIEWS = {
+    "track",
+    "reward of each move",
+    "speed and velocity after each move",
+    "action class: 0 optimal, 1 secure, 2 fatal",
+    "episode",
+}
+
+
 def test_episode_replay_matches_recorded_episode(run, tmp_path, cli):
     root, results = run
     ep = results["expert", "NS-ZV-N"]
@@ -67,6 +88,9 @@ def test_episode_replay_matches_recorded_episode(run, tmp_path, cli):
     from rerun import bindings
 
     assert bindings.check_for_rrd_footer(str(out))  # written whole, with rerun's index
+    # a file named by --out stands alone: its layout is inside (no action classes under noise)
+    assert _view_names(out) == EPISODE_VIEWS - {"action class: 0 optimal, 1 secure, 2 fatal"}
+    assert not (tmp_path / "layout.rbl").exists()
     chunks = _chunks(out)
     base = "/episodes/episode"
     car = chunks[f"{base}/car"][0]
@@ -159,8 +183,10 @@ def test_many_episodes_and_compare(run, tmp_path, cli):
     assert len(files) == 5
     ids = {rrc.RrdReader(f).recordings()[0].recording_id for f in files}
     assert len(ids) == 5  # one recording id per file
-    # each file carries its layout, not only the first one a process writes
-    assert [len(rrc.RrdReader(f).blueprints()) for f in files] == [1] * 5
+    # the folder's files share one layout beside them; a file opened alone has none
+    assert [len(rrc.RrdReader(f).blueprints()) for f in files] == [0] * 5
+    assert _view_names(tmp_path / "many" / "layout.rbl") == EPISODE_VIEWS
+    assert "layout.rbl" in p.stdout  # the command says how to open them with it
     out = tmp_path / "cmp.rrd"
     p = cli(
         "replay",
@@ -403,7 +429,8 @@ def test_many_replays_through_worker_processes(run, tmp_path, cli):
     files = sorted(out.glob("*.rrd"))
     assert len(files) == 70 and not list(out.glob(".*"))
     readers = [rrc.RrdReader(f) for f in files]
-    assert [len(r.blueprints()) for r in readers] == [1] * 70
+    assert [len(r.blueprints()) for r in readers] == [0] * 70
+    assert _view_names(out / "layout.rbl") == EPISODE_VIEWS
     assert len({r.recordings()[0].recording_id for r in readers}) == 70
 
 

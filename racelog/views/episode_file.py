@@ -1,7 +1,9 @@
 """One .rrd file per recorded episode (each with its own recording id, so the viewer
 keeps them apart): the car's path and arrows, the step plots (speed, action classes,
 reward) and its facts, sent as columns (``rerun_columns``): a handful of chunks per
-episode, not one per step; many files are written by worker processes."""
+episode, not one per step; many files are written by worker processes. The files of a
+folder share one layout, ``layout.rbl`` beside them (a blueprint is about 60 KB, more
+than an episode's data): ``rerun FOLDER/layout.rbl FOLDER/*.rrd``."""
 
 from __future__ import annotations
 
@@ -14,7 +16,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from racelog.errors import WriteFailed
 from racelog.model.track import Track
+from racelog.store.runs import write_atomic
 from racelog.views import rerun_columns as cols
 from racelog.views.episodes import Episode, has_classes
 from racelog.views.layout import (
@@ -38,14 +42,32 @@ from racelog.views.workers import (
     replay_pool,
 )
 
+LAYOUT_FILE = "layout.rbl"  # the layout of a folder's episode files, beside them
 
-def _episode_blueprint(ep: Episode) -> bytes:
-    """The blueprint of an episode file as .rbl bytes, one per kind of episode (with or
-    without action classes, largest speed) and process: building one costs more than a
-    short episode."""
-    c = ep.cols
-    vmax = int(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
-    return _stored_blueprint(has_classes(ep), vmax)
+
+def _episode_blueprint(episodes: list[Episode]) -> bytes:
+    """The blueprint of episode files as .rbl bytes: the action-class panel if any has
+    classes, the motion axis to the largest speed; one per kind and process (building
+    one costs more than a short episode)."""
+    vmax = max(
+        int(
+            max(
+                np.abs(ep.cols["next_vx"]).max(initial=0), np.abs(ep.cols["next_vy"]).max(initial=0)
+            )
+        )
+        for ep in episodes
+    )
+    return _stored_blueprint(any(has_classes(ep) for ep in episodes), vmax)
+
+
+def write_layout(folder: Path, episodes: list[Episode]) -> Path:
+    """The shared layout of a folder of episode files, ``FOLDER/layout.rbl``."""
+    path = folder / LAYOUT_FILE
+    try:
+        write_atomic(path, _episode_blueprint(episodes), durable=False)
+    except OSError as exc:
+        raise WriteFailed(f"cannot write the replay layout {path}: {exc.strerror or exc}") from None
+    return path
 
 
 @lru_cache(maxsize=64)
@@ -250,20 +272,22 @@ RELEASE_EVERY = 16  # files between releases of closed recordings (see release_r
 _WRITTEN = itertools.count(1)  # numbers the files this process writes
 
 
-def write_episode(path: Path, track: Track, ep: Episode) -> Path:
-    """One episode to one .rrd file."""
+def write_episode(path: Path, track: Track, ep: Episode, layout: bool = True) -> Path:
+    """One episode to one .rrd file (with its layout in it, unless ``layout`` is False: a
+    folder's files share ``layout.rbl``)."""
     rec, memory = new_recording()
-    log_episode_file(rec, track, ep)
+    log_episode_file(rec, track, ep, layout)
     write_file(path, rec, memory)
     if next(_WRITTEN) % RELEASE_EVERY == 0:
         release_recordings()
     return path
 
 
-def log_episode_file(rec: rr.RecordingStream, track: Track, ep: Episode) -> None:
-    """What an episode file holds, logged to ``rec``: its layout, the map, the episode's
-    facts, the car's path and the per-step panels."""
-    rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
+def log_episode_file(rec: rr.RecordingStream, track: Track, ep: Episode, layout=True) -> None:
+    """What an episode file holds, logged to ``rec``: its layout (if ``layout``), the map,
+    the episode's facts, the car's path and the per-step panels."""
+    if layout:
+        rr.log_file_from_contents("episode.rbl", _episode_blueprint([ep]), recording=rec)
     log_map(rec, track)
     rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
     log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
@@ -284,13 +308,16 @@ def write_episodes(
     workers: int | None = None,
     progress: bool = False,
     pool=None,
+    shared_layout: bool = True,
 ) -> None:
     """Many episode files, split between this process and worker processes (rerun's
     per-file cost is Python-bound; by default one worker less than the CPUs, as this
     process writes too; ``pool`` from replay_pool if started earlier), with a progress
-    bar from MANY files on if ``progress``."""
+    bar from MANY files on if ``progress``. With ``shared_layout`` each folder gets one
+    ``layout.rbl`` and the files none; else each file holds its layout."""
     from tqdm import tqdm
 
+    embed = not shared_layout
     if workers is None:
         workers = default_workers()
     with (
@@ -299,9 +326,11 @@ def write_episodes(
         ) as bar,
         pandas_hidden(),
     ):
+        if shared_layout:
+            _write_layouts(jobs)
         if len(jobs) < MANY or workers < 1:
             for path, ep in jobs:
-                write_episode(path, track, ep)
+                write_episode(path, track, ep, embed)
                 bar.update()
             return
         from concurrent.futures import as_completed
@@ -310,7 +339,7 @@ def write_episodes(
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
         pool = pool or replay_pool(workers)
         try:
-            futures = [pool.submit(_write_chunk, track, chunk) for chunk in chunks]
+            futures = [pool.submit(_write_chunk, track, chunk, embed) for chunk in chunks]
             for fut in futures:
                 fut.add_done_callback(_counted(bar))
             # this process writes chunks from the end while the workers start and work,
@@ -318,13 +347,22 @@ def write_episodes(
             for chunk, fut in zip(reversed(chunks), reversed(futures), strict=True):
                 if not fut.cancel():
                     break
-                bar.update(_write_chunk(track, chunk))
+                bar.update(_write_chunk(track, chunk, embed))
             for fut in as_completed([f for f in futures if not f.cancelled()]):
                 fut.result()  # a worker's error, raised here
         except BaseException:  # a full disk, say: the files not begun are not tried
             pool.shutdown(wait=True, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
+
+
+def _write_layouts(jobs: list[tuple[Path, Episode]]) -> None:
+    """One ``layout.rbl`` per folder the jobs write into, for the episodes written there."""
+    folders: dict[Path, list[Episode]] = {}
+    for path, ep in jobs:
+        folders.setdefault(path.parent, []).append(ep)
+    for folder, episodes in folders.items():
+        write_layout(folder, episodes)
 
 
 def _counted(bar):
@@ -338,7 +376,7 @@ def _counted(bar):
     return count
 
 
-def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]]) -> int:
+def _write_chunk(track: Track, jobs: list[tuple[Path, Episode]], layout: bool) -> int:
     for path, ep in jobs:
-        write_episode(path, track, ep)
+        write_episode(path, track, ep, layout)
     return len(jobs)

@@ -13,7 +13,7 @@ from pathlib import Path
 from racelog.errors import RacelogError
 from racelog.store.runs import find_run, read_manifest, run_track
 from racelog.views.compare_file import write_compare
-from racelog.views.episode_file import write_episodes
+from racelog.views.episode_file import LAYOUT_FILE, write_episodes
 from racelog.views.episodes import (
     episode_range,
     expert_episode,
@@ -42,10 +42,13 @@ class ReplayResult:
     def text(self) -> str:
         if self.what != "episodes":
             return f"wrote {self.paths[0]}  (open with: rerun {self.paths[0]})"
-        where = self.paths[0] if len(self.paths) == 1 else self.paths[0].parent
-        lines = [
-            f"wrote {len(self.paths)} replay file(s) to {where}  (open with: rerun {self.paths[0]})"
-        ]
+        folder, first = self.paths[0].parent, self.paths[0]
+        layout = folder / LAYOUT_FILE
+        files = f"{first} {layout}" if layout.exists() else str(first)
+        where = first if len(self.paths) == 1 else folder
+        lines = [f"wrote {len(self.paths)} replay file(s) to {where}  (open with: rerun {files})"]
+        if len(self.paths) > 1 and layout.exists():
+            lines.append(f"  every episode at once: rerun {folder}/*.rrd {layout}")
         if self.left_out:
             lines.append(
                 f"left out {self.left_out:,} more matching episode(s) (--limit {self.limit}; "
@@ -142,7 +145,8 @@ def _replay_episodes(
         paths = [folder / f"{ep.label}.rrd" for ep in chosen]
     for folder in {p.parent for p in paths}:
         folder.mkdir(parents=True, exist_ok=True)
-    write_episodes(track, list(zip(paths, chosen, strict=True)), progress=progress, pool=pool)
+    jobs = list(zip(paths, chosen, strict=True))
+    write_episodes(track, jobs, progress=progress, pool=pool, shared_layout=not one_file)
     return ReplayResult(paths, "episodes", matching - len(chosen), limit)
 
 
