@@ -594,7 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
         "  racelog record dagger --dataset RS-RV     imitation of the A* expert\n"
         "  racelog runs                              what has been recorded\n"
         "  racelog query success_rate                SQL in queries/ over all runs\n"
-        "  racelog replay RUN_ID --episode 0         .rrd files; open as it says (rerun FILE layout.rbl)\n"
+        "  racelog replay RUN_ID --episode 0         .rrd files; open with: rerun FILE layout.rbl\n"
         "'racelog COMMAND --help' explains each command.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

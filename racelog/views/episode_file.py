@@ -45,33 +45,30 @@ from racelog.views.workers import (
 LAYOUT_FILE = "layout.rbl"  # the layout of a folder's episode files, beside them
 
 
-def _episode_blueprint(episodes: list[Episode]) -> bytes:
-    """The blueprint of episode files as .rbl bytes: the action-class panel if any has
-    classes, the motion axis to the largest speed; one per kind and process (building
-    one costs more than a short episode)."""
-    vmax = max(
-        int(
-            max(
-                np.abs(ep.cols["next_vx"]).max(initial=0), np.abs(ep.cols["next_vy"]).max(initial=0)
-            )
-        )
-        for ep in episodes
-    )
-    return _stored_blueprint(any(has_classes(ep) for ep in episodes), vmax)
+def _episode_blueprint(ep: Episode) -> bytes:
+    """The blueprint of one episode's file as .rbl bytes, one per kind of episode (with or
+    without action classes, largest speed) and process: building one costs more than a
+    short episode."""
+    c = ep.cols
+    vmax = int(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
+    return _stored_blueprint(has_classes(ep), vmax)
 
 
-def write_layout(folder: Path, episodes: list[Episode]) -> Path:
-    """The shared layout of a folder of episode files, ``FOLDER/layout.rbl``."""
+def write_layout(folder: Path) -> Path:
+    """The shared layout of a folder of episode files, ``FOLDER/layout.rbl``: the same for
+    every episode a folder may get (later replays add files to it): the action-class
+    panel (empty for a noisy episode, whose facts say why) and a motion axis that fits
+    the episode shown."""
     path = folder / LAYOUT_FILE
     try:
-        write_atomic(path, _episode_blueprint(episodes), durable=False)
+        write_atomic(path, _stored_blueprint(True, None), durable=False)
     except OSError as exc:
         raise WriteFailed(f"cannot write the replay layout {path}: {exc.strerror or exc}") from None
     return path
 
 
 @lru_cache(maxsize=64)
-def _stored_blueprint(with_classes: bool, vmax: int) -> bytes:
+def _stored_blueprint(with_classes: bool, vmax: int | None) -> bytes:
     """A layout saved as a blueprint file once, for rerun's loader to copy into each
     episode file (an in-memory blueprint can be written into one file only)."""
     with tempfile.TemporaryDirectory(prefix="racelog-blueprint-") as folder:
@@ -80,10 +77,11 @@ def _stored_blueprint(with_classes: bool, vmax: int) -> bytes:
         return path.read_bytes()
 
 
-def _episode_layout(with_classes: bool, vmax: int) -> rrb.Blueprint:
+def _episode_layout(with_classes: bool, vmax: int | None) -> rrb.Blueprint:
     """Track on the left; reward, motion (and action classes) with their own fixed value
-    axes, and the episode's facts on the right. Time axes and legends are the viewer's
-    defaults (the whole episode; each view property is a chunk of every file)."""
+    axes (motion fitted to the data if ``vmax`` is None), and the episode's facts on the
+    right. Time axes and legends are the viewer's defaults (the whole episode; each view
+    property is a chunk of every file)."""
     panels = [
         rrb.TimeSeriesView(
             name="reward of each move",
@@ -93,7 +91,7 @@ def _episode_layout(with_classes: bool, vmax: int) -> rrb.Blueprint:
         rrb.TimeSeriesView(
             name="speed and velocity after each move",
             origin="/plots/motion",
-            axis_y=rrb.ScalarAxis(range=(-vmax - 0.5, vmax + 0.5)),
+            axis_y=None if vmax is None else rrb.ScalarAxis(range=(-vmax - 0.5, vmax + 0.5)),
         ),
     ]
     if with_classes:
@@ -287,7 +285,7 @@ def log_episode_file(rec: rr.RecordingStream, track: Track, ep: Episode, layout=
     """What an episode file holds, logged to ``rec``: its layout (if ``layout``), the map,
     the episode's facts, the car's path and the per-step panels."""
     if layout:
-        rr.log_file_from_contents("episode.rbl", _episode_blueprint([ep]), recording=rec)
+        rr.log_file_from_contents("episode.rbl", _episode_blueprint(ep), recording=rec)
     log_map(rec, track)
     rec.log("facts/episode", rr.TextDocument(_facts(ep), media_type="text/markdown"), static=True)
     log_episode(rec, ep, track, EPISODE_BASE, AGENT_COLORS[0], path=True)
@@ -326,8 +324,8 @@ def write_episodes(
         ) as bar,
         pandas_hidden(),
     ):
-        if shared_layout:
-            _write_layouts(jobs)
+        for folder in dict.fromkeys(path.parent for path, _ in jobs) if shared_layout else []:
+            write_layout(folder)
         if len(jobs) < MANY or workers < 1:
             for path, ep in jobs:
                 write_episode(path, track, ep, embed)
@@ -354,15 +352,6 @@ def write_episodes(
             pool.shutdown(wait=True, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
-
-
-def _write_layouts(jobs: list[tuple[Path, Episode]]) -> None:
-    """One ``layout.rbl`` per folder the jobs write into, for the episodes written there."""
-    folders: dict[Path, list[Episode]] = {}
-    for path, ep in jobs:
-        folders.setdefault(path.parent, []).append(ep)
-    for folder, episodes in folders.items():
-        write_layout(folder, episodes)
 
 
 def _counted(bar):
