@@ -175,13 +175,14 @@ def _process_cpu(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _recorded_cpu(track, agent, cfg, root: Path) -> tuple[float, float, Path]:
+def _recorded_cpu(track, agent, cfg, root: Path, compact: bool) -> tuple[float, float, Path]:
     """CPU of one recorded evaluation: this process's (Recorder start to close, its
-    compaction and catalog update included) and its writer process's; the run's folder."""
+    catalog update and, with ``compact``, its compaction included) and its writer
+    process's; the run's folder."""
     import racelog.store.writer_process as wp
 
     c0 = time.process_time()
-    rec = Recorder(root, "bench", {}, 0, track)
+    rec = Recorder(root, "bench", {}, 0, track, compact=compact)
     writer = rec._process.pid
     w0 = _process_cpu(writer)
     with rec:
@@ -225,20 +226,23 @@ def _floor_cpu(run: Path) -> float:
 
 
 def cpu_against_floor(track, agent, cfg, repeats: int) -> None:
-    """Recording's CPU (on minus off, both processes) against the bare encoders'."""
-    off, here, writer, floor = [], [], [], []
+    """Recording's CPU (on minus off, both processes) against the bare encoders', with
+    the run's compaction and without."""
+    off, here, writer, floor, bare = [], [], [], [], []
     for k in range(repeats + 1):  # the first round starts the writer process: not counted
         c0 = time.process_time()
         evaluate(track, [agent], cfg)
         root = Path(tempfile.mkdtemp(prefix="racelog-bench-"))
         try:
             t_off = time.process_time() - c0
-            t_here, t_writer, run = _recorded_cpu(track, agent, cfg, root)
+            t_here, t_writer, run = _recorded_cpu(track, agent, cfg, root, compact=True)
             t_floor = _floor_cpu(run)
+            b_here, b_writer, _ = _recorded_cpu(track, agent, cfg, root / "parts", compact=False)
         finally:
             shutil.rmtree(root)
         if k:
             off.append(t_off), here.append(t_here), writer.append(t_writer), floor.append(t_floor)
+            bare.append(b_here + b_writer - t_off)
     m = statistics.median
     extra = [h + w - o for h, w, o in zip(here, writer, off, strict=True)]
     print(f"CPU seconds, median of {repeats} (the writer process already started)")
@@ -248,6 +252,7 @@ def cpu_against_floor(track, agent, cfg, repeats: int) -> None:
     print(f"  recording (on minus off)           {m(extra):.3f}")
     print(f"  bare encoders (Parquet + MCAP)     {m(floor):.3f}")
     print(f"  recording / encoders               {m(extra) / m(floor):.2f}x")
+    print(f"  without compaction (on minus off)  {m(bare):.3f}  {m(bare) / m(floor):.2f}x")
 
 
 if __name__ == "__main__":
