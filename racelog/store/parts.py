@@ -19,17 +19,11 @@ import re
 from pathlib import Path
 
 from racelog.signals import deferred, pid_alive
-from racelog.store.schema import TABLES
+from racelog.store.schema import SORT_KEYS, TABLES
 
 PART = re.compile(r"^part-(\d+)(?:-(\d+))?\.parquet$")
 TEMPORARY = re.compile(r"^\.part-[\d-]+\.parquet\.(\d+)\.tmp$")  # write_parquet's, ours
 ROW_GROUP_ROWS = 122_880  # DuckDB's row group: its unit of parallel scan and skipping
-SORT_KEYS = {  # the order of rows within a row group of a compacted file
-    "steps": ("phase", "agent", "setting", "episode", "step"),
-    "episodes": ("phase", "agent", "setting", "episode"),
-    "metrics": ("agent", "metric", "index"),
-    "exact": ("agent", "setting", "start_x", "start_y", "start_vx", "start_vy"),
-}
 
 
 def span(path: Path) -> tuple[int, int] | None:

@@ -64,6 +64,12 @@ TABLES = {
     "episodes": EPISODE_SCHEMA,
     "exact": EXACT_SCHEMA,
 }
+SORT_KEYS = {  # the order of a table's rows: in each part's runs, in a compacted file's row groups
+    "steps": ("phase", "agent", "setting", "episode", "step"),
+    "episodes": ("phase", "agent", "setting", "episode"),
+    "metrics": ("agent", "metric", "index"),
+    "exact": ("agent", "setting", "start_x", "start_y", "start_vx", "start_vy"),
+}
 CONSTANTS = {  # string columns given once per batch of rows
     "steps": ("run_id", "phase", "agent", "setting"),
     "episodes": ("run_id", "phase", "agent", "setting"),

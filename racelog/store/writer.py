@@ -30,12 +30,12 @@ from racelog.model.physics import ACTIONS
 from racelog.model.physics import OUTCOMES as MOVE_OUTCOMES
 from racelog.model.planning import ACTION_CLASSES  # code 3 (or -1) = not computed
 from racelog.store import mcapcodec
-from racelog.store.parts import SORT_KEYS
 from racelog.store.schema import (
     BUFFERED,
     EPISODE_OUTCOMES,
     MAX_MESSAGE_ROWS,
     MCAP_MESSAGE,
+    SORT_KEYS,
     STATISTICS,
     TABLES,
     stored_dtype,
