@@ -28,8 +28,9 @@ from racelog.store.runs import counts_on_disk
 from racelog.store.schema import TABLES
 
 
-def _record(root, name: str, compact: bool, max_rows: int = 400):
-    """The same evaluation (same seed) in many small parts: flushes every 400 rows."""
+def _record(root, name: str, compact: bool, max_rows: int = 60):
+    """The same evaluation (same seed) in many small parts: a full arena of 60 rows is
+    handed over (steps alone, episodes with the steps before them)."""
     track = load_map("barto-small")
     cfg = EvalConfig(settings=SETTINGS, episodes=60, seed=7)
     agents = [builtin_agent(a, track, 5, 0.1, 7) for a in ("random", "expert")]
@@ -104,12 +105,12 @@ def test_sort_rows_is_duckdbs_order_by_for_dictionaries_in_any_order():
     assert got == expected.to_pydict()
 
 
-@pytest.mark.parametrize("keep", [300, 5000])
+@pytest.mark.parametrize("keep", [50, 5000])
 def test_parts_of_keep_rows_stay_and_the_small_ones_between_are_merged(
     tmp_path, pair, monkeypatch, keep
 ):
-    """With parts of 400 rows: KEEP_ROWS 300 leaves every full part and merges nothing but
-    stretches of small tails; KEEP_ROWS 5000 merges everything into one file."""
+    """With parts of up to 60 rows: KEEP_ROWS 50 leaves the full parts and merges only
+    stretches of smaller ones; KEEP_ROWS 5000 merges everything into one file."""
     _, parts, _ = pair
     monkeypatch.setattr(parts_module, "KEEP_ROWS", keep)
     run = tmp_path / "run"

@@ -92,6 +92,38 @@ def test_action_classes_only_in_deterministic_settings(recorded):
         assert r[cols.index("optimal")] + r[cols.index("fatal")] == pytest.approx(1.0, abs=1e-4)
 
 
+def test_an_episode_row_is_never_in_a_part_before_its_steps(tmp_path):
+    """A full steps arena is handed over alone; the episodes it ends come in a later part,
+    never an earlier one; the rest of a part comes whole (a time flush, the close)."""
+    import pyarrow.parquet as pq
+
+    from racelog.store.parts import span, table_files
+
+    track = load_map("barto-small")
+    cfg = EvalConfig(settings=SETTINGS, episodes=40, seed=3)
+    agents = [builtin_agent(a, track, 5, 0.1, 3) for a in ("random", "expert")]
+    with Recorder(tmp_path, "eval", {}, 3, track, max_rows=200, compact=False) as rec:
+        evaluate(track, agents, cfg, rec)
+
+    def part_of(table):  # (phase, agent, setting, episode) -> the parts holding its rows
+        held = {}
+        for f in table_files(rec.path, table):
+            cols = pq.ParquetFile(f).read(columns=["agent", "setting", "episode"]).to_pydict()
+            for key in zip(*cols.values(), strict=True):
+                held.setdefault(key, set()).add(span(f)[0])
+        return held
+
+    steps, episodes = part_of("steps"), part_of("episodes")
+    step_parts = {span(f)[0] for f in table_files(rec.path, "steps")}
+    episode_parts = {span(f)[0] for f in table_files(rec.path, "episodes")}
+    assert episodes.keys() == steps.keys()
+    for key, (part,) in episodes.items():
+        assert max(steps[key]) <= part, key
+    # episodes wait for a part of their own (not one small part per steps part)
+    assert any(max(steps[key]) < part for key, (part,) in episodes.items())
+    assert len(episode_parts) * 2 < len(step_parts)
+
+
 def test_timeout_episode_ends_with_a_running_step(tmp_path):
     track = load_map("barto-big")
     cfg = EvalConfig(settings=("NS-ZV-D",), episodes=20, max_steps=5)

@@ -221,7 +221,10 @@ class Recorder:
             return
         arena = self._arenas.get(table)
         if arena is not None and arena.rows + n > arena.capacity:
-            self._enqueue()
+            # a full steps arena goes alone: the episodes it ends come with a later part
+            # (never before their steps), so an evaluation's episodes make one part, not one
+            # small part per steps part that compaction then rewrites
+            self._enqueue(only="steps" if table == "steps" else None)
         if arena is None or n > arena.capacity:
             arena = self._arenas[table] = Arena(table, max(self.max_rows, n))
         arena.append({"run_id": self.run_id, **constants}, columns, n)
@@ -336,14 +339,15 @@ class Recorder:
             for phase, n in phases.items():
                 self.phases[phase] = self.phases.get(phase, 0) + n
 
-    def _hand_over(self) -> dict | None:
-        """Close the current part: its hand-over (``write_handover``), None if it has no rows.
-        Ctrl-C waits until it is handed over (or left for the next try)."""
+    def _hand_over(self, only: str | None = None) -> dict | None:
+        """Close the current part (of table ``only`` alone if given): its hand-over
+        (``write_handover``), None if it has no rows. Ctrl-C waits until it is handed over
+        (or left for the next try)."""
         with deferred():
-            return self._hand_over_now()
+            return self._hand_over_now(only)
 
-    def _hand_over_now(self) -> dict | None:
-        tables = [t for t, arena in self._arenas.items() if arena.rows]
+    def _hand_over_now(self, only: str | None = None) -> dict | None:
+        tables = [t for t, a in self._arenas.items() if a.rows and only in (None, t)]
         if not tables:
             return None
         part = self.parts + 1
@@ -351,7 +355,8 @@ class Recorder:
         rows = {t: self._arenas[t].rows for t in tables}
         try:
             layout = {t: self._arenas[t].write_to(paths[t]) for t in tables}
-            handover = write_handover(self.path, part, layout, rows, self._phases_of_part())
+            phases = self._phases_of_part() if "episodes" in tables else {}
+            handover = write_handover(self.path, part, layout, rows, phases)
         except BaseException as exc:  # a full disk: the rows stay for the next try
             for path in [*paths.values(), handover_path(self.path, part)]:
                 path.unlink(missing_ok=True)
@@ -372,14 +377,16 @@ class Recorder:
             phases[constants["phase"]] = phases.get(constants["phase"], 0) + hi - lo
         return phases
 
-    def _enqueue(self) -> None:
-        """Hand the current part to the writer process (a heartbeat if there is none), or,
-        if two parts wait there already, write its Parquet files here rather than wait.
-        If the writer is gone, the part's files stay for ``racelog repair``."""
-        self._last_flush = time.monotonic()
+    def _enqueue(self, only: str | None = None) -> None:
+        """Hand the current part (with ``only``, that table's rows alone) to the writer
+        process (a heartbeat if there is none), or, if two parts wait there already, write
+        its Parquet files here rather than wait. If the writer is gone, the part's files
+        stay for ``racelog repair``."""
+        if only is None:  # every table handed over: the flush timer starts again
+            self._last_flush = time.monotonic()
         self._raise_writer_error()
         self._commit_here()
-        handover = self._hand_over()
+        handover = self._hand_over(only)
         if handover is None:
             self._send({"beat": True})
         elif self._pending >= self.write_here_from:
