@@ -2,6 +2,7 @@
 real gymnasium, real Stable-Baselines3, real Parquet read by DuckDB and real MCAP."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -215,8 +216,12 @@ def test_an_sb3_ppo_training_is_recorded_with_metrics_best_final_and_replays(tmp
 @pytest.mark.slow
 def test_record_sb3_trains_records_and_evaluates_like_racelogs_own_learners(tmp_path, cli):
     args = ["record", "sb3", "--map", "barto-small", "--timesteps", "1200", "--root", tmp_path]
-    p = cli(*args, "--eval-episodes", "20", "--settings", "NS-ZV-D,RS-RV-N", "--name", "a")
+    scratch = tmp_path / "tmp"  # the process's temporary folder: SB3's default logger's
+    scratch.mkdir()
+    env = {**os.environ, "TMPDIR": str(scratch)}
+    p = cli(*args, "--eval-episodes", "20", "--settings", "NS-ZV-D,RS-RV-N", "--name", "a", env=env)
     assert p.returncode == 0, p.stderr
+    assert not list(scratch.glob("SB3-*"))  # nothing left outside the root
     assert "agents saved in" in p.stdout and "recorded run a in" in p.stdout
     m = json.loads((tmp_path / "a" / "run.json").read_text())
     assert m["kind"] == "sb3" and m["config"]["sb3"]["algo"] == "PPO" and m["status"] == "finished"

@@ -64,6 +64,7 @@ def train(track: Track, cfg: SB3Config, rec: Recorder, progress=None) -> dict[st
     import time
 
     import stable_baselines3
+    from stable_baselines3.common.logger import Logger
 
     env = RecordEpisodes(
         RacetrackEnv(track, cfg.mode, cfg.noise_prob, cfg.speed_bound, cfg.max_steps),
@@ -73,6 +74,9 @@ def train(track: Track, cfg: SB3Config, rec: Recorder, progress=None) -> dict[st
     extra = {"learning_rate": cfg.learning_rate} if cfg.learning_rate > 0 else {}
     algo = getattr(stable_baselines3, cfg.algo)
     model = algo("MlpPolicy", env, gamma=cfg.gamma, seed=cfg.seed, device="cpu", **extra)
+    # a logger of no outputs: SB3's default one makes a folder tempdir/SB3-DATE per run; its
+    # values reach the run through RecordCallback
+    model.set_logger(Logger(folder=None, output_formats=[]))
     t0 = time.perf_counter()
     model.learn(cfg.timesteps, callback=RecordCallback(env, progress=progress))
     book = env.book
