@@ -217,7 +217,9 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    """Render recorded episodes of a run to rerun .rrd files (open them with `rerun FILE.rrd`)."""
+    """Render recorded episodes of a run to rerun .rrd files, with the folder's shared
+    layout beside them (open them with `rerun FOLDER/*.rrd FOLDER/layout.rbl`; a file named
+    by --out holds its own)."""
     from racelog.views.workers import replay_pool, wants_pool
 
     options = _pick(args, "root phase agent setting episode where limit out compare training exact")
