@@ -5,8 +5,8 @@ into a temporary root, then:
 
 - the CPU (every thread of this process, rerun's included) and wall time of one
   episode file, in blocks of ``--block`` files taken in turn, as racelog writes it
-  (recorded in memory, written whole) and through rerun's file sink (``rec.save``, the
-  way before), medians over ``--blocks`` blocks and their ratio;
+  (recorded in memory, written whole) and through rerun's file sink (``rec.save``),
+  medians over ``--blocks`` blocks and their ratio;
 - the wall time of ``racelog.replay(RUN, limit=--files)`` (workers included), median of
   ``--repeats``;
 - against a bare rerun script (``bare_file``: the same episodes, the same entities and

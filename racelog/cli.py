@@ -409,7 +409,7 @@ def cmd_compact(args: argparse.Namespace) -> int:
     """Compact the small Parquet parts of finished runs into one file, sorted, in row
     groups of DuckDB's size; parts of half a row group or more stay as they are (a run
     does this itself when it finishes; this is for
-    runs recorded before, or cut while they compacted). Every run under the root if none
+    runs whose compaction was cut, or that never had one). Every run under the root if none
     are named; runs that have not finished are left as they are."""
     done = _api().compact(args.runs or None, root=args.root)
     for run_id, n in done.items():

@@ -609,7 +609,7 @@ class DQNTrainer:
 
     def _starts(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """``n`` initial states and which of them are exploring starts (drawn only when
-        ``explore_starts`` is set, so runs without it draw the same numbers as before)."""
+        ``explore_starts`` is set, so runs without it draw the numbers of plain starts)."""
         states = self.setting.sample(self.track, n, self.rng)
         explored = np.zeros(n, dtype=bool)
         if self.cfg.explore_starts > 0:

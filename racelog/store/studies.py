@@ -243,7 +243,7 @@ def per_setting_label(method: str, setting: str) -> str:
 
 def distinct_candidates(rows: list[dict]) -> list[dict]:
     """Candidate score rows without a run's ``best`` where the run's every snapshot is a
-    candidate too (the same network twice: studies recorded before racelog dropped it)."""
+    candidate too (the same network twice, as a study's rows may hold it)."""
     labels = {r["candidate"] for r in rows}
     prefixes = {label.rsplit(".", 1)[0] for label in labels if label.count(".") >= 2}
     return [r for r in rows if r["candidate"] not in prefixes]
