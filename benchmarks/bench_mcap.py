@@ -15,17 +15,24 @@ import tempfile
 import time
 from pathlib import Path
 
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from timing import median_seconds
 
 from racelog.agents.evaluation import EvalConfig, evaluate
 from racelog.agents.policy import builtin_agent
 from racelog.model.track import load_map
+from racelog.store.parts import table_files
 from racelog.store.recorder import Recorder
+from racelog.store.writer import read_messages
 
 
-def rewrite(messages, path: Path, compression: CompressionType, chunk_size: int) -> None:
+def run_messages(run: Path) -> list[tuple[str, bytes]]:
+    """(topic, encoded message) of a run's run.mcap, in file order."""
+    with open(run / "run.mcap", "rb") as fh:
+        return [(c.topic, m.data) for _, c, m in read_messages(fh)]
+
+
+def rewrite(messages, path: Path, compression: CompressionType, chunk_size: int = 4 << 20) -> None:
     """The messages in a new MCAP file, one channel per topic."""
     with open(path, "wb") as fh:
         w = Writer(fh, compression=compression, chunk_size=chunk_size)
@@ -53,9 +60,8 @@ def main() -> None:
             evaluate(track, [agent], cfg, rec)
         rows = rec.counts["steps"]
         run = rec.path / "run.mcap"
-        with open(run, "rb") as fh:
-            messages = [(c.topic, m.data) for _, c, m in make_reader(fh).iter_messages()]
-        steps = sum(f.stat().st_size for f in (rec.path / "steps").glob("*.parquet"))
+        messages = run_messages(rec.path)
+        steps = sum(f.stat().st_size for f in table_files(rec.path, "steps"))
         print(f"{rows:,} step rows; per step row (run.mcap also holds the episode rows):")
         print(f"  Parquet step files                    {steps / rows:6.2f} B")
         print(f"  run.mcap as recorded (LZ4, 4 MiB)     {run.stat().st_size / rows:6.2f} B")
@@ -63,7 +69,7 @@ def main() -> None:
         for name, kind in (("none", CompressionType.NONE), ("LZ4", CompressionType.LZ4),
                            ("zstd", CompressionType.ZSTD)):  # fmt: skip
             t = median_seconds(
-                lambda k=kind: rewrite(messages, out, k, 4 << 20), args.repeats, time.process_time
+                lambda k=kind: rewrite(messages, out, k), args.repeats, time.process_time
             )
             size = out.stat().st_size
             print(f"  {name:<5} 4 MiB chunks  {size / rows:6.2f} B  {1e9 * t / rows:5.0f} ns CPU")

@@ -197,31 +197,23 @@ def _floor_cpu(run: Path) -> float:
     per table and one MCAP file of the run's messages through the mcap library."""
     import pyarrow as pa
     import pyarrow.parquet as pq
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
+    from bench_mcap import rewrite, run_messages
+    from mcap.writer import CompressionType
+
+    from racelog.store.parts import table_files
 
     tables = {
         t: pa.concat_tables(pq.ParquetFile(f).read() for f in files).unify_dictionaries()
         for t in TABLES
-        if (files := sorted((run / t).glob("*.parquet")))
+        if (files := table_files(run, t))
     }
-    with open(run / "run.mcap", "rb") as fh:
-        messages = [(c.topic, m.data) for _, c, m in make_reader(fh).iter_messages()]
+    messages = run_messages(run)
     out = run.parent / "floor"
     out.mkdir()
     c0 = time.process_time()
     for t, table in tables.items():
         pq.write_table(table, out / f"{t}.parquet", compression="zstd")
-    with open(out / "run.mcap", "wb") as fh:
-        w = Writer(fh, compression=CompressionType.LZ4, chunk_size=4 << 20)
-        w.start()
-        channels = {}
-        for topic, data in messages:
-            if topic not in channels:
-                schema = w.register_schema(name=topic, encoding="protobuf", data=b"")
-                channels[topic] = w.register_channel(topic, "protobuf", schema)
-            w.add_message(channels[topic], log_time=0, data=data, publish_time=0)
-        w.finish()
+    rewrite(messages, out / "run.mcap", CompressionType.LZ4)
     return time.process_time() - c0
 
 

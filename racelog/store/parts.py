@@ -72,9 +72,13 @@ def compact_table(run: Path, table: str) -> int:
     _remove_dead_temporaries(folder)
     spans = _spans(folder)
     files = visible(spans)
-    rows = [pq.ParquetFile(f).metadata.num_rows for f in files]
+    footers = {f: pq.read_metadata(f) for f in files}
+    rows = [footers[f].num_rows for f in files]
     stretches = _small_stretches(files, rows)
-    replaced = sum(_merge(folder, table, group) for group in stretches)
+    replaced = sum(
+        _merge(folder, table, group, [footers[f].schema.to_arrow_schema() for f in group])
+        for group in stretches
+    )
     merged = {f for group in stretches for f in group}
     for f, n in zip(files, rows, strict=True):
         if n == 0 and f not in merged and len(files) > 1:  # no rows: listed or not, the same
@@ -100,14 +104,15 @@ def _small_stretches(files: list[Path], rows: list[int]) -> list[list[Path]]:
     return stretches
 
 
-def _merge(folder: Path, table: str, files: list[Path]) -> int:
-    """``files`` (consecutive) as one file ``part-A-B.parquet``; how many it replaced."""
+def _merge(folder: Path, table: str, files: list[Path], schemas: list) -> int:
+    """``files`` (consecutive, of Arrow ``schemas``) as one file ``part-A-B.parquet``; how
+    many it replaced (none if their schemas differ)."""
     import pyarrow.parquet as pq
 
     from racelog.store.writer import parquet_options
 
-    schema = pq.read_schema(files[0])
-    if any(not pq.read_schema(f).equals(schema) for f in files[1:]):
+    schema = schemas[0]
+    if any(not s.equals(schema) for s in schemas[1:]):
         return 0
     first, last = span(files[0])[0], span(files[-1])[1]
     final = folder / f"part-{first:06d}-{last:06d}.parquet"

@@ -142,13 +142,13 @@ def unpack(run_path: Path, layout: dict[str, dict]) -> dict[str, list[tuple[dict
                 dtype, off = where[name]
                 column = np.frombuffer(body, dtype=dtype, count=rows, offset=off)
                 cols[name] = column[lo:hi]
-            runs.append((constants, _in_order(table, constants, _with_accelerations(cols))))
+            runs.append((constants, _with_accelerations(_in_order(table, constants, cols))))
         merged[table] = runs
     return merged
 
 
 def _in_order(table: str, constants: dict[str, str], cols: dict[str, np.ndarray]) -> dict:
-    """A run's rows in compaction's order (``parts.SORT_KEYS``; its constants are shared):
+    """A run's rows in compaction's order (``schema.SORT_KEYS``; its constants are shared):
     steps come time-major from batched moves, so each episode's rows are gathered, which
     makes a part as small and as fast to scan as a compacted file."""
     keys = [cols[k] for k in SORT_KEYS[table] if k not in constants and k in cols]

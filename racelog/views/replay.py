@@ -38,16 +38,16 @@ class ReplayResult:
     what: str  # "episodes", "training" or "compare"
     left_out: int = 0
     limit: int | None = None
+    layout: Path | None = None  # the folder's shared layout, if the files share one
 
     def text(self) -> str:
         if self.what != "episodes":
             return f"wrote {self.paths[0]}  (open with: rerun {self.paths[0]})"
-        folder, first = self.paths[0].parent, self.paths[0]
-        layout = folder / LAYOUT_FILE
-        files = f"{first} {layout}" if layout.exists() else str(first)
+        folder, first, layout = self.paths[0].parent, self.paths[0], self.layout
+        files = f"{first} {layout}" if layout else str(first)
         where = first if len(self.paths) == 1 else folder
         lines = [f"wrote {len(self.paths)} replay file(s) to {where}  (open with: rerun {files})"]
-        if len(self.paths) > 1 and layout.exists():
+        if len(self.paths) > 1 and layout:
             lines.append(f"  every episode at once: rerun {folder}/*.rrd {layout}")
         if self.left_out:
             lines.append(
@@ -147,7 +147,8 @@ def _replay_episodes(
         folder.mkdir(parents=True, exist_ok=True)
     jobs = list(zip(paths, chosen, strict=True))
     write_episodes(track, jobs, progress=progress, pool=pool, shared_layout=not one_file)
-    return ReplayResult(paths, "episodes", matching - len(chosen), limit)
+    layout = None if one_file else paths[0].parent / LAYOUT_FILE
+    return ReplayResult(paths, "episodes", matching - len(chosen), limit, layout)
 
 
 def _compare_spec(spec: str) -> tuple[str | None, str, str]:
