@@ -120,12 +120,12 @@ def test_a_catalog_that_names_a_vanished_file_is_read_past_and_corrected(runs, t
     for table in ("episodes", "steps"):  # a hand-made split: files the catalog never saw
         (old,) = (root / "r1" / table).glob("*.parquet")
         rows = pq.read_table(old)
-        pq.write_table(rows.slice(0, 10), old.with_name("part-000000.parquet"))
-        pq.write_table(rows.slice(10), old.with_name("part-000001.parquet"))
         old.unlink()
+        pq.write_table(rows.slice(0, 10), old.with_name("part-000100.parquet"))
+        pq.write_table(rows.slice(10), old.with_name("part-000101.parquet"))
     assert _all(root) == want  # the vanished files are listed again from the folder
     files = catalog.load(root).entries["r1"].files
-    assert [f for f, _ in files["episodes"]] == ["part-000000.parquet", "part-000001.parquet"]
+    assert [f for f, _ in files["episodes"]] == ["part-000100.parquet", "part-000101.parquet"]
 
 
 def test_a_corrupt_catalog_is_made_anew(runs, tmp_path, cli):

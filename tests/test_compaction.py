@@ -58,7 +58,7 @@ def test_a_finished_run_is_one_file_per_table_with_the_same_rows(pair):
         many = table_files(parts.path, table)
         (one,) = table_files(compacted.path, table)
         assert len(many) > 5  # the uncompacted twin really had many parts
-        assert span(one) == (0, max(span(p)[1] for p in many))
+        assert span(one)[1] == max(span(p)[1] for p in many)
         assert list((compacted.path / table).iterdir()) == [one]  # the parts are gone
         assert _rows(compacted.path, table) == _rows(parts.path, table)
     assert counts_on_disk(compacted.path) == counts_on_disk(parts.path) == compacted.counts
@@ -140,6 +140,23 @@ def test_parts_of_keep_rows_stay_and_the_small_ones_between_are_merged(
         assert any(f in table_files(run, "steps") for f in before["steps"])
 
 
+def test_a_part_of_no_rows_is_removed_and_its_one_neighbour_left_as_written(tmp_path):
+    """A run's start writes an empty part per table; beside one part of rows it goes, and
+    the part is not encoded again. A table with no rows at all keeps one empty file."""
+    rec = _record(tmp_path, "one-part", compact=False, max_rows=1 << 20)
+    before = {t: table_files(rec.path, t) for t in TABLES}
+    assert [pq.read_metadata(f).num_rows for f in before["steps"]][0] == 0
+    written = {t: [(f, f.stat().st_ino) for f in before[t][1:]] for t in TABLES}
+    compact_run(rec.path)
+    for table in TABLES:
+        after = table_files(rec.path, table)
+        if len(before[table]) == 1:
+            assert after == before[table]
+            continue
+        assert [(f, f.stat().st_ino) for f in after] == written[table], table
+    assert counts_on_disk(rec.path) == rec.counts
+
+
 def test_a_compaction_cut_at_any_step_lists_every_row_once(tmp_path, pair):
     """Between the compacted file's rename and the last part's removal, every state a kill
     can leave counts each row once; compacting again finishes the job."""
@@ -162,7 +179,8 @@ def test_a_compaction_cut_at_any_step_lists_every_row_once(tmp_path, pair):
         assert queries.run_query("SELECT count(*) FROM steps", run.parent, [run.name])[1] == [
             (parts.counts["steps"],)
         ]
-        assert table_files(run, "steps") == [one]
+        listed = table_files(run, "steps")  # with the start's empty part, not yet removed
+        assert [f for f in listed if pq.read_metadata(f).num_rows] == [one]
         (steps / f".{one.name}.12345.tmp").unlink()
     compact_run(run)
     assert sorted(steps.iterdir()) == [one] and span(one) == (first, last)

@@ -61,28 +61,29 @@ def part_on_disk(run: Path, table: str, part: int) -> bool:
 
 def compact_table(run: Path, table: str) -> int:
     """The table's small files merged: each stretch of two or more consecutive files of
-    fewer than KEEP_ROWS rows becomes one file, rows sorted within row groups of DuckDB's
+    one to KEEP_ROWS - 1 rows becomes one file, rows sorted within row groups of DuckDB's
     size. A file of KEEP_ROWS rows or more is left as it is: its rows were sorted when it
     was written (the writer orders each part's rows), so it already is a row group of a
-    compacted file, and rewriting it would encode every row a second time. The number of
-    files replaced (0: nothing to merge, or files of different schemas)."""
+    compacted file, and rewriting it would encode every row a second time. A file of no
+    rows (a run's start writes one per table) is removed, not merged, unless the table
+    has no other. The number of files replaced (0: nothing to merge, or files of
+    different schemas)."""
     import pyarrow.parquet as pq
 
     folder = run / table
     _remove_dead_temporaries(folder)
-    spans = _spans(folder)
-    files = visible(spans)
+    files = visible(_spans(folder))
     footers = {f: pq.read_metadata(f) for f in files}
-    rows = [footers[f].num_rows for f in files]
-    stretches = _small_stretches(files, rows)
+    filled = [f for f in files if footers[f].num_rows]
+    stretches = _small_stretches(filled, [footers[f].num_rows for f in filled])
     replaced = sum(
         _merge(folder, table, group, [footers[f].schema.to_arrow_schema() for f in group])
         for group in stretches
     )
-    merged = {f for group in stretches for f in group}
-    for f, n in zip(files, rows, strict=True):
-        if n == 0 and f not in merged and len(files) > 1:  # no rows: listed or not, the same
-            f.unlink(missing_ok=True)
+    keep = set(filled) or set(files[:1])  # a table of no rows keeps one file: its schema
+    for f in files:
+        if f not in keep and f.exists():  # no rows (one between merged parts went with them)
+            f.unlink()
             replaced += 1
     _remove_hidden(_spans(folder))
     return replaced
