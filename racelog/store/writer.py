@@ -43,15 +43,23 @@ from racelog.store.schema import (
 
 
 def _coded(codes: np.ndarray, names: list[str]) -> pa.Array:
-    codes = np.asarray(codes).astype(np.int32)
+    """Codes as a dictionary of ``names``; a code outside them is null."""
+    codes = np.asarray(codes)
+    if len(codes) and codes.min() >= 0 and codes.max() < len(names):  # no nulls: no mask
+        return pa.DictionaryArray.from_arrays(pa.array(codes.astype(np.int32)), pa.array(names))
     mask = (codes < 0) | (codes >= len(names))
-    return pa.DictionaryArray.from_arrays(
-        pa.array(np.where(mask, 0, codes), mask=mask), pa.array(names)
-    )
+    indices = pa.array(np.where(mask, 0, codes).astype(np.int32), mask=mask)
+    return pa.DictionaryArray.from_arrays(indices, pa.array(names))
+
+
+_ZEROS = np.zeros(1 << 18, dtype=np.int32)  # shared by the constant columns of a part
+_ZEROS.flags.writeable = False
 
 
 def _constant(value: str, n: int) -> pa.Array:
-    return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value]))
+    """``n`` rows of one string; their indices are a slice of one shared array."""
+    indices = _ZEROS[:n] if n <= len(_ZEROS) else np.zeros(n, dtype=np.int32)
+    return pa.DictionaryArray.from_arrays(pa.array(indices), pa.array([value]))
 
 
 class Arena:
@@ -155,7 +163,7 @@ def _in_order(table: str, constants: dict[str, str], cols: dict[str, np.ndarray]
     if not keys:
         return cols
     order = np.lexsort(keys[::-1])
-    return {name: column[order] for name, column in cols.items()}
+    return {name: np.take(column, order) for name, column in cols.items()}
 
 
 _AX, _AY = ACTIONS[:, 0].astype(np.int8), ACTIONS[:, 1].astype(np.int8)
@@ -167,8 +175,8 @@ def _with_accelerations(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return cols
     cols = dict(cols)
     applied, chosen = cols.pop("applied_action"), cols["action"]
-    cols["ax"], cols["ay"] = _AX[chosen], _AY[chosen]
-    cols["applied_ax"], cols["applied_ay"] = _AX[applied], _AY[applied]
+    cols["ax"], cols["ay"] = np.take(_AX, chosen), np.take(_AY, chosen)
+    cols["applied_ax"], cols["applied_ay"] = np.take(_AX, applied), np.take(_AY, applied)
     return cols
 
 
