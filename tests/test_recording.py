@@ -401,6 +401,21 @@ def test_numpy_varints_match_protobuf_own_encoder(signed, unsigned):
     assert varints(np.array(wide, dtype=np.uint64)) == b"".join(map(encoder._VarintBytes, wide))
 
 
+@given(
+    st.lists(st.integers(0, 2**14 - 1), min_size=1, max_size=80),
+    st.sampled_from([np.int32, np.uint16, np.int64]),
+)
+def test_one_and_two_byte_varints_match_protobufs(values, dtype):
+    """Episode and step numbers below 2**14 take a two-byte path (mixed with one-byte
+    values below 128); it must agree with protobuf's encoder."""
+    from google.protobuf.internal import encoder
+
+    from racelog.store.mcapcodec import varints
+
+    want = b"".join(encoder._VarintBytes(v) for v in values)
+    assert varints(np.array(values, dtype=dtype)) == want
+
+
 @given(st.lists(st.integers(-(2**15), 2**15 - 1), max_size=50))
 def test_narrow_columns_zigzag_like_protobuf(values):
     """int16 and int8 columns take a 32-bit zigzag path; it must agree with protobuf's."""
