@@ -2,12 +2,15 @@ from collections import deque
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from racelog.model.physics import ACTIONS, CRASH, GOAL_REACHED, NOOP, action_index, step_single
 from racelog.model.planning import (
     FATAL,
     NEXT_CRASH,
     NEXT_GOAL,
+    NOT_CLASSIFIED,
     OPTIMAL,
     SECURE,
     UNREACHABLE,
@@ -165,3 +168,22 @@ def test_unknown_state_lookup(small):
     assert o.lookup(np.array([[0, 0, 0, 0]])).tolist() == [-1]
     with pytest.raises(KeyError):
         o.steps_to_goal(np.array([[0, 0, 0, 0]]))
+
+
+@given(data=st.data())
+@settings(max_examples=60, deadline=None)
+def test_action_classes_of_known_and_unknown_states(small, data):
+    """A batch of states the oracle holds takes one gather; a batch with others (off the
+    map, too fast) gives those NOT_CLASSIFIED and the rest the oracle's classes."""
+    t, o = small
+    n = data.draw(st.integers(1, 30))
+    rows = data.draw(st.lists(st.integers(0, o.n_states - 1), min_size=n, max_size=n))
+    states = o.states[rows].copy()
+    unknown = data.draw(st.lists(st.booleans(), min_size=n, max_size=n))
+    for i in np.flatnonzero(unknown):
+        states[i] = data.draw(st.sampled_from([(-1, 0, 0, 0), (0, t.height, 0, 0), (1, 1, 99, 0)]))
+    actions = np.array(data.draw(st.lists(st.integers(0, 8), min_size=n, max_size=n)))
+    got = o.action_class(states, actions)
+    for i in range(n):
+        k = int(o.lookup(states[i : i + 1])[0])
+        assert got[i] == (NOT_CLASSIFIED if k < 0 else o.classes[k, actions[i]])

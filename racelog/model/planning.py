@@ -175,10 +175,12 @@ class Oracle:
 
     def action_class(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Class codes of (state, action) pairs; NOT_CLASSIFIED for unknown states."""
-        idx = self.lookup(states)
-        out = np.full(len(idx), NOT_CLASSIFIED, dtype=np.int8)
+        idx, actions = self.lookup(states), np.asarray(actions)
         ok = idx >= 0
-        out[ok] = self.classes[idx[ok], np.asarray(actions)[ok]]
+        if ok.all():
+            return self.classes[idx, actions]
+        out = np.full(len(idx), NOT_CLASSIFIED, dtype=np.int8)
+        out[ok] = self.classes[idx[ok], actions[ok]]
         return out
 
     def expert_actions(self, states: np.ndarray) -> np.ndarray:
