@@ -90,9 +90,11 @@ MCAP_MESSAGE = {
 }
 CODED = {"outcome", "action_class"}  # int code columns stored as strings in Parquet
 MAX_MESSAGE_ROWS = 65_536
-# Row-group min/max only where queries filter (DuckDB skips parts by them); the rest cost
-# a quarter of the Parquet write and filter nothing.
-STATISTICS = ["run_id", "phase", "agent", "setting", "episode", "metric"]
+# Row-group min/max only where they let DuckDB skip a part or row group: a run, a phase
+# (training or evaluation rows), an episode, a metric. The rest cost a quarter of the
+# Parquet write; agent and setting 5% of it (a part holds several settings, so their
+# ranges skip little).
+STATISTICS = ["run_id", "phase", "episode", "metric"]
 
 
 def stored_dtype(schema: pa.Schema, name: str) -> np.dtype:
