@@ -7,9 +7,13 @@ rows recorded, step rows per second with recording on, and the on/off ratio. Wit
 alone (median of `--repeats`) on the rows of one recorded evaluation, beside the
 evaluation itself. With `--cpu`, recording's CPU (this process and its writer
 process, on minus off) against the bare encoders' floor: `pq.write_table` (zstd) of the
-run's tables and an MCAP file of its messages written by the mcap library, nothing else.
+run's tables and an MCAP file of its messages written by the mcap library, nothing else;
+and the same measured directly, without the evaluation's own noise in the difference: the
+calls the evaluation makes of its recorder, kept once and made again into a `Recorder`
+(CPU of both processes), plus the action classes the evaluation computes only when it
+records.
 
-    .venv/bin/python benchmarks/bench_recording.py [--stages] [--cpu]
+    .venv/bin/python benchmarks/bench_recording.py [--stages] [--cpu | --direct]
 """
 
 from __future__ import annotations
@@ -42,11 +46,15 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--stages", action="store_true", help="time each stage of recording alone")
     p.add_argument("--cpu", action="store_true", help="recording's CPU against the encoders'")
+    p.add_argument("--direct", action="store_true", help="only the direct CPU measure of --cpu")
     args = p.parse_args()
     track = load_map(args.map)
     cfg = EvalConfig(episodes=args.episodes)
     oracle_for(track, cfg.speed_bound, cfg.noise_prob)  # built once, outside the timings
     agent = builtin_agent(args.agent, track, cfg.speed_bound, cfg.noise_prob, 0)
+    if args.direct:
+        direct_against_floor(track, agent, cfg, args.repeats)
+        return
     off, on, rows = [], [], 0
     for _ in range(args.repeats):
         t0 = time.perf_counter()
@@ -69,6 +77,7 @@ def main() -> None:
         stages(track, agent, cfg, args.repeats, t_off)
     if args.cpu:
         cpu_against_floor(track, agent, cfg, args.repeats)
+        direct_against_floor(track, agent, cfg, args.repeats)
 
 
 def _recorded_runs(run: Path) -> dict[str, list[tuple[dict, dict]]]:
@@ -215,6 +224,73 @@ def _floor_cpu(run: Path) -> float:
         pq.write_table(table, out / f"{t}.parquet", compression="zstd")
     rewrite(messages, out / "run.mcap", CompressionType.LZ4)
     return time.process_time() - c0
+
+
+class RecorderCalls:
+    """Stands in for a Recorder: keeps every call made of it (a recording's inputs), to
+    be made again into a real one; the arrays are the rollout's own (never changed after)."""
+
+    def __init__(self):
+        self.calls: list[tuple[str, tuple, dict]] = []
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return lambda *args, **kwargs: self.calls.append((name, args, kwargs))
+
+
+def _classes_cpu(track, cfg, calls: RecorderCalls) -> float:
+    """CPU of the action classes of the kept moves (computed only when recording)."""
+    oracle = oracle_for(track, cfg.speed_bound, cfg.noise_prob)
+    moves = [a for name, a, _ in calls.calls if name == "moves" and a[-1] is not None]
+    c0 = time.process_time()
+    for args in moves:
+        oracle.action_class(args[5], args[6])
+    return time.process_time() - c0
+
+
+def _replayed_cpu(track, calls: RecorderCalls, root: Path) -> tuple[float, float, Path]:
+    """CPU of a Recorder given the kept calls (start to close), and of its writer."""
+    import racelog.store.writer_process as wp
+
+    c0 = time.process_time()
+    rec = Recorder(root, "bench", {}, 0, track)
+    writer = rec._process.pid
+    w0 = _process_cpu(writer)
+    with rec:
+        for name, args, kwargs in calls.calls:
+            getattr(rec, name)(*args, **kwargs)
+    here = time.process_time() - c0
+    assert any(p.pid == writer for p in wp._IDLE_WRITERS), "the writer process was not kept"
+    return here, _process_cpu(writer) - w0, rec.path
+
+
+def direct_against_floor(track, agent, cfg, repeats: int) -> None:
+    """Recording's CPU measured directly (the kept calls made again, both processes, and
+    the action classes) against the bare encoders' on the same run."""
+    calls = RecorderCalls()
+    evaluate(track, [agent], cfg, calls)
+    here, writer, classes, floor = [], [], [], []
+    for k in range(repeats + 1):  # the first round starts the writer process: not counted
+        root = Path(tempfile.mkdtemp(prefix="racelog-bench-"))
+        try:
+            t_here, t_writer, run = _replayed_cpu(track, calls, root)
+            t_floor = _floor_cpu(run)
+            t_classes = _classes_cpu(track, cfg, calls)
+        finally:
+            shutil.rmtree(root)
+        if k:
+            here.append(t_here), writer.append(t_writer), classes.append(t_classes)
+            floor.append(t_floor)
+    m = statistics.median
+    total = [h + w + c for h, w, c in zip(here, writer, classes, strict=True)]
+    print(f"CPU seconds measured directly, median of {repeats}")
+    print(f"  recorder given the calls: here     {m(here):.3f}")
+    print(f"                            writer   {m(writer):.3f}")
+    print(f"  action classes                     {m(classes):.3f}")
+    print(f"  recording                          {m(total):.3f}")
+    print(f"  bare encoders (Parquet + MCAP)     {m(floor):.3f}")
+    print(f"  recording / encoders               {m(total) / m(floor):.2f}x")
 
 
 def cpu_against_floor(track, agent, cfg, repeats: int) -> None:
