@@ -199,17 +199,23 @@ def arrow_table(table: str, constants: dict[str, str], cols: dict[str, np.ndarra
 
 
 # How parts are encoded, chosen with benchmarks/bench_parquet.py (docs/benchmarks.md): zstd
-# at level 1 with dictionaries everywhere is a third of the bytes of LZ4 with dictionaries
-# for the strings only, at about twice the writer's encoding CPU and the same DuckDB scan.
+# at level 1 with dictionaries is a third of the bytes of LZ4 with dictionaries for the
+# strings only, at about twice the writer's encoding CPU and the same DuckDB scan. Episode
+# and step numbers and positions, ordered and of many values, go without a dictionary
+# (PLAIN): 0.88x the encoding CPU for 1.04x the bytes of dictionaries everywhere.
+PLAIN = ("episode", "step", "x", "y", "next_x", "next_y")
 PARQUET_OPTIONS: dict[str, Any] = {"compression": "zstd", "compression_level": 1,
-                                   "use_dictionary": True}  # fmt: skip
+                                   "use_dictionary": "all but PLAIN"}  # fmt: skip
 
 
 def parquet_options(schema: pa.Schema, options: dict[str, Any] = PARQUET_OPTIONS) -> dict:
-    """``pq.write_table`` keywords of ``options`` for a table of ``schema``."""
+    """``pq.write_table`` keywords of ``options`` for a table of ``schema``
+    (``use_dictionary`` may also be "strings" or "all but PLAIN")."""
     opts = {"write_statistics": STATISTICS, **options}
     if opts.get("use_dictionary") == "strings":
         opts["use_dictionary"] = [f.name for f in schema if pa.types.is_dictionary(f.type)]
+    elif opts.get("use_dictionary") == "all but PLAIN":
+        opts["use_dictionary"] = [f.name for f in schema if f.name not in PLAIN]
     return opts
 
 
