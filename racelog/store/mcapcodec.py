@@ -112,7 +112,7 @@ def varints(values: np.ndarray) -> bytes:
     top = int(u.max())
     if top < 0x80:
         return u.astype(np.uint8).tobytes()
-    if top < 0x4000:  # one or two bytes (episode and step numbers): 5x the general way
+    if top < 0x4000:  # one or two bytes (episode and step numbers): 4x the general way
         return _two_byte_varints(u.astype(np.uint16))
     kind = np.uint32 if top < 2**32 else np.uint64  # narrower arithmetic where it fits
     u = u.astype(kind, copy=False)
