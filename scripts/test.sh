@@ -13,4 +13,5 @@ python3 -m venv .venv
 .venv/bin/pip install -q -c constraints.txt torch==2.13.0
 .venv/bin/pip install -q -c constraints.txt -e '.[test,ray]'
 .venv/bin/ruff check racelog tests benchmarks
-.venv/bin/python -m pytest -q --durations=25 "$@"
+# two workers (pytest-xdist), each file's tests on one of them: they share its fixtures
+.venv/bin/python -m pytest -q -n 2 --dist loadfile --durations=25 "$@"
