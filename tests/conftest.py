@@ -5,7 +5,10 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 # Small, repeatable hypothesis runs; CI sets no profile of its own.
@@ -93,3 +96,20 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def episode_table(root: Path, run_id: str) -> dict[str, np.ndarray]:
+    """A run's episode table read with pyarrow, not DuckDB."""
+    table = pq.ParquetDataset(sorted((root / run_id / "episodes").glob("*.parquet"))).read()
+    return {c: np.asarray(table.column(c).to_pylist()) for c in table.column_names}
+
+
+def goal_rates(root: Path, run_id: str) -> dict[tuple[str, str], float]:
+    """Goal rate of a run's episodes per (agent, setting)."""
+    ep = episode_table(root, run_id)
+    out = {}
+    for a in np.unique(ep["agent"]):
+        for s in np.unique(ep["setting"]):
+            mine = (ep["agent"] == a) & (ep["setting"] == s)
+            out[a, s] = float(np.mean(ep["outcome"][mine] == "goal"))
+    return out

@@ -1,7 +1,7 @@
 """Faults from outside: a read-only recordings root and writers that race each other.
 
 (Kills, a full disk and damaged files are tested beside the code they hit: test_dqn,
-test_study, test_recording, test_runs, test_queries.)"""
+test_study_runs, test_recording, test_runs, test_queries.)"""
 
 import contextlib
 import json
