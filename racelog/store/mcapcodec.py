@@ -112,7 +112,7 @@ def varints(values: np.ndarray) -> bytes:
     top = int(u.max())
     if top < 0x80:
         return u.astype(np.uint8).tobytes()
-    if top < 0x4000:  # one or two bytes (episode and step numbers): 4x the general way
+    if top < 0x4000:  # one or two bytes (episode and step numbers)
         return _two_byte_varints(u.astype(np.uint16))
     kind = np.uint32 if top < 2**32 else np.uint64  # narrower arithmetic where it fits
     u = u.astype(kind, copy=False)
@@ -122,7 +122,7 @@ def varints(values: np.ndarray) -> bytes:
     more = np.stack([shifted[j + 1] > 0 for j in range(n)], axis=1)
     groups |= more.astype(np.uint8) << 7
     keep = np.concatenate([np.ones((len(u), 1), dtype=bool), more[:, :-1]], axis=1)
-    return np.compress(keep.ravel(), groups.ravel()).tobytes()  # 3x groups[keep] for a mix
+    return np.compress(keep.ravel(), groups.ravel()).tobytes()
 
 
 def _two_byte_varints(u: np.ndarray) -> bytes:
@@ -135,7 +135,7 @@ def _two_byte_varints(u: np.ndarray) -> bytes:
     groups[:, 1] = high
     keep = np.empty((len(u), 2), dtype=bool)
     keep[:, 0], keep[:, 1] = True, more
-    return np.compress(keep.ravel(), groups.ravel()).tobytes()  # 3x groups[keep] for a mix
+    return np.compress(keep.ravel(), groups.ravel()).tobytes()
 
 
 def zigzag(values: np.ndarray) -> np.ndarray:

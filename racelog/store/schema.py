@@ -92,8 +92,8 @@ CODED = {"outcome", "action_class"}  # int code columns stored as strings in Par
 MAX_MESSAGE_ROWS = 65_536
 # Row-group min/max only where they let DuckDB skip a part or row group: a run, a phase
 # (training or evaluation rows), an episode, a metric. The rest cost a quarter of the
-# Parquet write; agent and setting 5% of it (a part holds several settings, so their
-# ranges skip little).
+# Parquet write (docs/benchmarks.md); agent and setting are left out (a part holds several
+# settings, so their ranges skip little).
 STATISTICS = ["run_id", "phase", "episode", "metric"]
 
 

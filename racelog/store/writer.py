@@ -202,7 +202,7 @@ def arrow_table(table: str, constants: dict[str, str], cols: dict[str, np.ndarra
 # at level 1 with dictionaries is a third of the bytes of LZ4 with dictionaries for the
 # strings only, at about twice the writer's encoding CPU and the same DuckDB scan. Episode
 # and step numbers and positions, ordered and of many values, go without a dictionary
-# (PLAIN): 0.88x the encoding CPU for 1.04x the bytes of dictionaries everywhere.
+# (PLAIN): less encoding CPU for about the same bytes (bench_parquet.py, docs/benchmarks.md).
 PLAIN = ("episode", "step", "x", "y", "next_x", "next_y")
 PARQUET_OPTIONS: dict[str, Any] = {"compression": "zstd", "compression_level": 1,
                                    "use_dictionary": "all but PLAIN"}  # fmt: skip
