@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The README's install outside the repository, with the newest versions pyproject allows
-# (no constraints file): build the wheel, install it into a fresh venv in a temporary
-# folder, then record, replay (an episode, --compare, --training) and query from there.
+# (no constraints file) and no extra: build the wheel, install it into a fresh venv in a
+# temporary folder, then run the tour's base commands there (record, replay an episode,
+# --compare and --training, query, a smoke study and its report), and check that a command
+# needing an extra says so in one line.
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 work="$(mktemp -d)"
@@ -23,5 +25,21 @@ rl="$work/venv/bin/racelog"
   --out compare.rrd
 "$rl" replay fresh --training --root rec --out training.rrd
 "$rl" query success_rate --root rec
+"$rl" maps > /dev/null
+"$rl" map barto-small --setting NS-ZV-D > /dev/null
+"$rl" runs --root rec
+"$rl" show fresh --root rec > /dev/null
+"$rl" study --scale smoke --map barto-small --root rec --name st --jobs 2
+"$rl" report st --root rec --out report > /dev/null
+test -s report/report.md
+# a command that needs an extra: one line naming it, exit 2, before any work
+set +e
+err="$("$rl" study --scale smoke --method x=sb3:PPO --root rec 2>&1)"
+code=$?
+set -e
+if [ "$code" != 2 ] || [ "$(printf '%s\n' "$err" | wc -l)" != 1 ] || [[ "$err" != *"racelog[sb3]"* ]]; then
+  echo "expected one line naming racelog[sb3] and exit 2, got exit $code: $err"
+  exit 1
+fi
 "$work/venv/bin/rerun" rrd verify ep.rrd compare.rrd training.rrd
 echo "fresh install: record, replay, compare, training and query work"

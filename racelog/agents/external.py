@@ -22,6 +22,7 @@ import numpy as np
 
 from racelog.agents.policy import Agent, Policy
 from racelog.errors import RacelogError, first_line
+from racelog.extras import require
 from racelog.model.features import N_FEATURES, FeatureTable
 from racelog.model.oracles import oracle_for
 from racelog.model.track import Track
@@ -193,10 +194,9 @@ def describe(spec: Any, agent: Agent) -> dict[str, Any]:
 def onnx_agent(path: Path, name: str) -> Agent:
     """An ONNX file (onnxruntime, CPU) from features (N, 15) float32 to action values
     (N, 9), whose argmax is taken, or to action indices (N,)."""
-    try:
-        import onnxruntime as ort
-    except ImportError:
-        raise RacelogError("onnx agents need onnxruntime: pip install 'racelog[onnx]'") from None
+    require("onnx", "onnx agents", ("onnxruntime",))
+    import onnxruntime as ort
+
     if not path.is_file():
         raise RacelogError(f"unknown agent 'onnx:{path}': no such file")
     try:
@@ -231,12 +231,9 @@ def sb3_agent(path: Path, name: str, trust: bool) -> Agent:
             f"sb3:{path}: loading an SB3 model unpickles it, which can run code it holds; "
             "pass --trust (trust=True) if you trust the file (the run records it)"
         )
-    try:
-        from stable_baselines3.common.save_util import load_from_zip_file
-    except ImportError:
-        raise RacelogError(
-            "sb3 agents need Stable-Baselines3: pip install 'racelog[sb3]'"
-        ) from None
+    require("sb3", "sb3 agents")
+    from stable_baselines3.common.save_util import load_from_zip_file
+
     try:
         data, params, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
         policy = data["policy_class"](

@@ -23,6 +23,7 @@ from racelog.agents.greedy import MLP, LinearPolicy, greedy_policy, remembered
 from racelog.agents.policy import BUILTIN, Agent, builtin_agent
 from racelog.agents.torchfile import NotATensorFile, read_tensors
 from racelog.errors import RacelogError, first_line
+from racelog.extras import require
 from racelog.model.features import FEATURE_NAMES, N_FEATURES
 from racelog.model.physics import ACTIONS
 from racelog.model.track import Track
@@ -319,11 +320,10 @@ def export_onnx(agent_path: str | Path, out: str | Path) -> Path:
     """Write a saved racelog network agent (``NAME.pt``) as an ONNX model from the raw
     features (N, 15) float32 to its 9 action values, the input scale inside the graph
     (needs the ``onnx`` package); ``onnx:OUT`` then evaluates it."""
-    try:
-        import onnx
-        from onnx import TensorProto, helper, numpy_helper
-    except ImportError:
-        raise RacelogError("exporting to ONNX needs onnx: pip install onnx") from None
+    require("onnx", "exporting to ONNX", ("onnx",))
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
     saved = load_agent(Path(agent_path).with_suffix(""))
     mlp = getattr(saved, "mlp", None)
     if mlp is None:

@@ -8,7 +8,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from racelog.agents.evaluation import EvalOptions
-from racelog.errors import RacelogError
 from racelog.experiment.recording import (
     Config,
     RunResult,
@@ -21,6 +20,7 @@ from racelog.experiment.recording import (
     train_mode,
     training_run_config,
 )
+from racelog.extras import require
 from racelog.model.track import load_map
 from racelog.store.recorder import Recorder
 
@@ -47,14 +47,10 @@ def record_sb3(
     """Train a Stable-Baselines3 algorithm (``racelog[sb3]``), record every episode,
     save `best` (the paper's rule) and `final`, and evaluate them beside `expert` and
     `optimal`. Every ``SB3Config`` and ``EvalOptions`` field is settable as for DQN."""
-    try:
-        import torch
+    require("sb3", "record sb3")
+    import torch
 
-        from racelog.integrations import sb3
-    except ImportError:
-        raise RacelogError(
-            "record sb3 needs Stable-Baselines3: pip install 'racelog[sb3]'"
-        ) from None
+    from racelog.integrations import sb3
 
     torch.set_num_threads(1)
     given = {

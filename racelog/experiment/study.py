@@ -34,6 +34,7 @@ from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.errors import Failed, RacelogError, WriteFailed, first_line
 from racelog.experiment import selection
 from racelog.experiment.imitation import LEARNER_OPTIONS
+from racelog.extras import SB3_ALGOS, require
 from racelog.learners.datasets import RECIPES, default_path
 from racelog.model.track import Track, load_map
 from racelog.store.queries import format_table, run_query
@@ -277,8 +278,6 @@ def select_jobs(jobs: list[Job], skip: list[str]) -> list[Job]:
 def parse_methods(methods: list[str] | dict[str, str] | None) -> dict[str, str]:
     """``["ppo=sb3:PPO"]`` (or a dict) as name -> spec: methods beyond the paper's, each a
     Stable-Baselines3 algorithm trained like DQN in the four modes."""
-    from racelog.integrations.sb3 import ALGOS
-
     pairs = methods.items() if isinstance(methods, dict) else (
         m.partition("=")[::2] for m in methods or []
     )  # fmt: skip
@@ -290,8 +289,9 @@ def parse_methods(methods: list[str] | dict[str, str] | None) -> dict[str, str]:
             raise RacelogError(
                 f"--method NAME=sb3:ALGO: NAME is a lowercase word{taken}, got {name!r}"
             )
-        if spec.removeprefix("sb3:") not in ALGOS or not spec.startswith("sb3:"):
-            raise RacelogError(f"--method {name}=...: use sb3:{'|'.join(ALGOS)}, got {spec!r}")
+        if spec.removeprefix("sb3:") not in SB3_ALGOS or not spec.startswith("sb3:"):
+            raise RacelogError(f"--method {name}=...: use sb3:{'|'.join(SB3_ALGOS)}, got {spec!r}")
+        require("sb3", f"--method {name}={spec}")
         out[name] = spec
     return out
 
@@ -388,6 +388,8 @@ def check_backend(backend: str, jobs: int | None, address: str | None = None) ->
         raise RacelogError(f"jobs must be in [1, {most}] (4 per CPU), got {jobs}")
     if backend not in ("local", "ray"):
         raise RacelogError(f"unknown backend {backend!r}: use local or ray")
+    if backend == "ray":
+        require("ray", "--backend ray")
     if address is not None:
         _host_port(address)
 
@@ -495,10 +497,9 @@ class RayBackend:
     """The same jobs as Ray tasks, one CPU each; all workers must see the same root."""
 
     def __init__(self, jobs: int | None, address: str | None) -> None:
-        try:
-            import ray
-        except ImportError:
-            raise RacelogError("--backend ray needs Ray: pip install 'racelog[ray]'") from None
+        require("ray", "--backend ray")
+        import ray
+
         self.ray = ray
         self.owns_ray = (
             not ray.is_initialized()
@@ -852,6 +853,7 @@ def study_seeds(
     root = kwargs.get("root", "recordings")
     owned_ray = None  # one Ray for all the studies (it starts once per process)
     if kwargs.get("backend") == "ray":
+        require("ray", "--backend ray")
         import ray
 
         if not ray.is_initialized():

@@ -35,6 +35,7 @@ from racelog.experiment.study import (
     start_ray,
     study_sections,
 )
+from racelog.extras import require
 from racelog.model.settings import EVAL_SETTINGS
 from racelog.model.track import load_map
 from racelog.store.queries import format_table, run_query
@@ -250,11 +251,10 @@ def run_on_tune(
     ``slots`` at once); each Tune trial records its run and reports the metric. Names of
     the trials that failed."""
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # verbose=0: no tables on the terminal
-    try:
-        import ray
-        from ray import tune
-    except ImportError:
-        raise RacelogError("--backend ray needs Ray Tune: pip install 'racelog[ray]'") from None
+    require("ray", "--backend ray")
+    import ray
+    from ray import tune
+
     todo = pending_jobs(st, jobs)
     state = st.manifest["jobs"]
     if not todo:

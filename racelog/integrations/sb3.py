@@ -20,6 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from racelog.configs import MAX_TIMESTEPS, in_range, setting
 from racelog.errors import RacelogError
+from racelog.extras import SB3_ALGOS
 from racelog.integrations.record import RecordEpisodes, _Recording
 from racelog.model.env import RacetrackEnv
 from racelog.model.physics import GAMMA, MAX_STEPS, NOISE_PROB
@@ -27,7 +28,7 @@ from racelog.model.settings import DEFAULT_SPEED_BOUND
 from racelog.model.track import Track
 from racelog.store.recorder import Recorder
 
-ALGOS = ("PPO", "DQN", "A2C")
+ALGOS = SB3_ALGOS
 
 
 @dataclass
