@@ -31,6 +31,4 @@ def require(extra: str, what: str, modules: tuple[str, ...] | None = None) -> No
     says which part of the command needs it (``"--method ppo=sb3:PPO"``)."""
     missing = [m for m in (modules or EXTRAS[extra]) if not installed(m)]
     if missing:
-        raise RacelogError(
-            f"{what}: {missing[0]} is not installed; pip install 'racelog[{extra}]'"
-        )
+        raise RacelogError(f"{what}: {missing[0]} is not installed; pip install 'racelog[{extra}]'")
