@@ -27,10 +27,11 @@ SELECT e.run_id, e.agent, e.setting, e.initial_states,
        e.optimal_share, e.secure_share, e.fatal_share,
        s.n AS episodes,
        s.goal_rate AS sampled_goal_rate,
-       greatest(0.0, least(1.0, (s.goal_rate + 2.576^2 / (2 * s.n) - 2.576 * sqrt(s.goal_rate * (1 - s.goal_rate) / s.n + 2.576^2 / (4 * s.n^2)))
-             / (1 + 2.576^2 / s.n))) AS sampled_lo99,
-       greatest(0.0, least(1.0, (s.goal_rate + 2.576^2 / (2 * s.n) + 2.576 * sqrt(s.goal_rate * (1 - s.goal_rate) / s.n + 2.576^2 / (4 * s.n^2)))
-             / (1 + 2.576^2 / s.n))) AS sampled_hi99
+       -- CASE, not greatest/least alone: those skip NULLs (least(1.0, NULL) is 1.0)
+       CASE WHEN s.n > 0 THEN greatest(0.0, least(1.0, (s.goal_rate + 2.576^2 / (2 * s.n) - 2.576 * sqrt(s.goal_rate * (1 - s.goal_rate) / s.n + 2.576^2 / (4 * s.n^2)))
+             / (1 + 2.576^2 / s.n))) END AS sampled_lo99,
+       CASE WHEN s.n > 0 THEN greatest(0.0, least(1.0, (s.goal_rate + 2.576^2 / (2 * s.n) + 2.576 * sqrt(s.goal_rate * (1 - s.goal_rate) / s.n + 2.576^2 / (4 * s.n^2)))
+             / (1 + 2.576^2 / s.n))) END AS sampled_hi99
 FROM exact_means e
 LEFT JOIN sampled s USING (run_id, agent, setting)
 ORDER BY e.run_id, e.agent, list_position(['NS-ZV-D', 'NS-ZV-N', 'RS-ZV-D', 'RS-ZV-N', 'RS-RV-D', 'RS-RV-N'], e.setting), e.setting;  -- the paper's order

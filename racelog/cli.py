@@ -302,9 +302,10 @@ def _key_config(m: dict) -> str:
 
 
 def cmd_runs(args: argparse.Namespace) -> int:
-    """List the runs under a recordings root: filter, sort, and the headline goal rate (the
-    run's own agent, mean over the evaluated settings)."""
-    from racelog.store.runs import parse_tags, recorded_phases
+    """List the runs under a recordings root: filter, sort, and the headline goal rate of the
+    run's own agent, mean over the evaluated settings: sampled_goal over its evaluation
+    episodes, exact_goal the exact probability (empty where the run has none)."""
+    from racelog.store.runs import headline_goal, parse_tags, recorded_phases
     from racelog.store.studies import find_runs
 
     # racelog.api.runs without loading the learners (a quick answer over many runs)
@@ -314,18 +315,19 @@ def cmd_runs(args: argparse.Namespace) -> int:
         print(f"no runs under {args.root}" + (" match" if args.kind or args.tag else ""))
         return 0
     head = f"{'run_id':<40} {'kind':<7} {'status':<11} {'train_ep':>9} {'eval_ep':>9}"
-    print(f"{head} {'goal':>6} {'config':<18} {'started':<19} duration  tags")
+    head += f" {'sampled_goal':>12} {'exact_goal':>10} {'config':<18} {'started':<19}"
+    print(f"{head} duration  tags")
     for m in runs:
         phases = recorded_phases(args.root, m)
         train, evaluated = phases.get("train", 0), phases.get("eval", 0)
-        goal = (m.get("headline") or {}).get("goal_rate")
+        goal, p_goal = (f"{g:.4f}" if g >= 0 else "" for g in headline_goal(m))
         tags = " ".join(f"{k}={v}" for k, v in (m.get("tags") or {}).items())
         print(
             f"{m['run_id']:<40} {m.get('kind', ''):<7} {m.get('status', ''):<11} "
-            f"{train:>9} {evaluated:>9} {'' if goal is None else f'{goal:.4f}':>6} "
-            f"{_key_config(m):<18} "
+            f"{train:>9} {evaluated:>9} {goal:>12} {p_goal:>10} {_key_config(m):<18} "
             f"{(m.get('started_at') or '')[:19]:<19} {_duration(m):>8}  {tags}".rstrip()
         )
+
     for m in runs:
         if m["status"] == "corrupt":
             print(f"corrupt: {m['error']}")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from racelog.errors import RacelogError
-from racelog.store.queries import run_query
+from racelog.store.queries import available, run_query
 
 
 def test_success_rate_query_matches_python(recorded):
@@ -328,3 +328,39 @@ def test_compare_fits_100_columns_and_names_a_runs_own_agents_short(tmp_path):
     assert max(len(line.rstrip()) for line in out) <= 100, out
     agents_shown = {line.split()[2] for line in out[2:]}
     assert agents_shown == {"best", "expert"}
+
+
+def test_every_query_is_honest_over_runs_without_samples_or_without_exact_rows(tmp_path):
+    """A figure with no data behind it is NULL, never a certain 0 or 1: over an exact-only
+    run (``--episodes 0``) the sampled columns are NULL, and over a run with sampled episodes
+    but no exact rows (``random``) the exact query has no row of it; every shipped query
+    runs over both."""
+    import racelog
+
+    racelog.evaluate(["expert"], map="barto-small", episodes=0, settings="NS-ZV-D,NS-ZV-N",
+                     root=tmp_path, name="exact", progress=False)  # fmt: skip
+    racelog.evaluate(["random"], map="barto-small", episodes=20, settings="NS-ZV-N",
+                     root=tmp_path, name="sampled", progress=False)  # fmt: skip
+    cols, rows = run_query("exact_success", tmp_path)
+    got = {(r[0], r[1], r[2]): dict(zip(cols, r, strict=True)) for r in rows}
+    assert set(got) == {("exact", "expert", "NS-ZV-D"), ("exact", "expert", "NS-ZV-N")}
+    for row in got.values():
+        assert 0.0 < row["p_goal"] <= 1.0
+        sampled = ("episodes", "sampled_goal_rate", "sampled_lo99", "sampled_hi99")
+        assert [row[c] for c in sampled] == [None] * 4
+    heads = {m["run_id"]: m["headline"] for m in racelog.runs(tmp_path)}
+    assert heads["exact"]["goal_rate"] is None and 0 < heads["exact"]["p_goal"] <= 1
+    assert heads["sampled"]["p_goal"] is None and heads["sampled"]["goal_rate"] is not None
+    for name in available():
+        for run in ("exact", "sampled"):
+            if name == "sweep":
+                continue  # over a sweep's runs only; its own tests
+            cols, rows = run_query(name, tmp_path, [run])
+            if run == "exact" and name not in ("exact_success", "exact_start_cells"):
+                # no episodes: nothing sampled to show, not rows of zeros or ones
+                assert all(
+                    v is None
+                    for r in rows
+                    for c, v in zip(cols, r, strict=True)
+                    if c.endswith(("_rate", "_lo", "_hi", "lo99", "hi99"))
+                ), name

@@ -58,10 +58,18 @@ def test_runs_filter_sort_and_show_tags_and_headline(root, cli):
         "SELECT avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) AS g FROM episodes "
         "WHERE agent = 'expert'"
     )
-    assert racelog.open_run("e1", root=root).manifest["headline"] == {
+    exact = racelog.open_run("e1", root=root).sql(
+        "SELECT avg(p_goal) AS p FROM exact WHERE agent = 'expert'"
+    )
+    headline = racelog.open_run("e1", root=root).manifest["headline"]
+    assert headline == {
         "agent": "expert",
         "goal_rate": expert.column("g")[0].as_py(),
+        "p_goal": pytest.approx(exact.column("p")[0].as_py(), rel=1e-12),
     }
+    row = p.stdout.splitlines()[1].split()
+    assert p.stdout.split()[5:7] == ["sampled_goal", "exact_goal"]
+    assert row[5:7] == [f"{headline['goal_rate']:.4f}", f"{headline['p_goal']:.4f}"]
     bad = cli("runs", "--root", root, "--sort", "colour")
     assert bad.returncode == 2 and "unknown sort key 'colour'" in bad.stderr
 

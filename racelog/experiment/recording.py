@@ -152,12 +152,16 @@ def evaluate_into(
     if cfg.exact:
         exact = _exact_into(rec, track, agents, cfg)
     first = agents[0].name  # the run's own agent (best) or the first one evaluated
-    mine = [r["goal_rate"] for r in success if r["agent"] == first] or [
-        r["p_goal"] for r in exact if r["agent"] == first
-    ]
-    if mine:
-        rec.note(headline={"agent": first, "goal_rate": sum(mine) / len(mine)})
+    sampled_rates = [r["goal_rate"] for r in success if r["agent"] == first]
+    exact_rates = [r["p_goal"] for r in exact if r["agent"] == first]
+    if sampled_rates or exact_rates:
+        rec.note(headline={"agent": first, "goal_rate": _mean(sampled_rates),
+                           "p_goal": _mean(exact_rates)})  # fmt: skip
     return success, exact
+
+
+def _mean(values: list[float]) -> float | None:
+    return sum(values) / len(values) if values else None
 
 
 def _exact_into(

@@ -458,7 +458,7 @@ def select_runs(
         "kind": lambda m: (m.get("kind") or "", m["run_id"]),
         "status": lambda m: (m.get("status") or "", m["run_id"]),
         "episodes": lambda m: -((m.get("counts") or {}).get("episodes") or 0),
-        "goal": lambda m: -(m.get("headline") or {}).get("goal_rate", -1.0),
+        "goal": lambda m: -max(headline_goal(m)),  # sampled, else exact
     }
     out.sort(key=keys[sort])
     return out if limit is None else out[: max(limit, 0)]
@@ -538,3 +538,11 @@ def compact_runs(root: str | os.PathLike, run_ids: list[str] | None = None) -> d
             why = exc.strerror or type(exc).__name__
             raise WriteFailed(f"cannot compact run {run_id}: {why}") from None
     return done
+
+
+def headline_goal(m: dict) -> tuple[float, float]:
+    """A run's headline (its own agent's mean goal rate over the evaluated settings) as
+    (sampled, exact); -1.0 where it has none (runs.json of older runs: sampled)."""
+    h = m.get("headline") or {}
+    sampled, exact = h.get("goal_rate"), h.get("p_goal")
+    return (-1.0 if sampled is None else sampled), (-1.0 if exact is None else exact)
