@@ -9,9 +9,8 @@ import pytest
 from racelog import configs
 from racelog.agents.evaluation import EvalOptions
 from racelog.errors import RacelogError
+from racelog.learners.configs import BCConfig, DAggerConfig, DQNConfig, LinearConfig
 from racelog.learners.datasets import DatasetConfig
-from racelog.learners.dqn import DQNConfig
-from racelog.learners.imitation import BCConfig, DAggerConfig, LinearConfig
 
 CONFIGS = (DQNConfig, BCConfig, DAggerConfig, LinearConfig, EvalOptions)
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from racelog.learners.dqn import DQNConfig
+from racelog.learners.configs import DQNConfig
 from racelog.learners.rewards import TrainingReward
 from racelog.model.oracles import oracle_for
 from racelog.model.physics import CRASH, GOAL_REACHED, RUNNING, Simulator

@@ -65,12 +65,9 @@ def record_dqn(
 
     ``live``: stream the training curves and every 100th training episode to a rerun
     viewer (True spawns one; a ``rerun+http://...`` URL connects to a running one)."""
-    import torch
-
-    from racelog.learners.dqn import DQNConfig
+    from racelog.learners.configs import DQNConfig
     from racelog.learners.rewards import SHAPINGS
 
-    torch.set_num_threads(1)
     if resume is not None:
         return _resume_dqn(Path(root), resume, progress)
     given = {
@@ -115,7 +112,7 @@ def _resumable(rec: Recorder):
 def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
     """Continue a cut DQN run from its newest checkpoint (see ``record_dqn``)."""
     from racelog.learners import checkpoints
-    from racelog.learners.dqn import DQNConfig
+    from racelog.learners.configs import DQNConfig
     from racelog.store.runs import effective_status, find_run, pid_alive, read_manifest, run_track
 
     path = find_run(root, run_id)
@@ -201,10 +198,13 @@ def _train_dqn(
     checkpoint: tuple[dict, dict] | None = None,
 ) -> RunResult:
     """Train (or continue from ``checkpoint``) into ``rec``, save the agents, evaluate."""
+    import torch
+
     from racelog.learners.checkpoints import FOLDER, Checkpoints
     from racelog.learners.dqn import DQNTrainer
     from racelog.learners.exact_curve import CURVE_SETTINGS, ExactCurve
 
+    torch.set_num_threads(1)  # small batches: one thread
     trainer = DQNTrainer(track, cfg)
     loop = None if checkpoint is None else trainer.restore(*checkpoint)
     done = loop.done if loop else 0

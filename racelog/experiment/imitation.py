@@ -184,19 +184,8 @@ def record_imitation(
     Every ``BCConfig``, ``DAggerConfig``, ``LinearConfig`` and ``EvalOptions`` field is
     settable as in ``record_dqn`` (keys ``bc.*``, ``dagger.*``, ``linear.*``, ``eval.*``;
     a bare key names the learner's own section)."""
-    import torch
+    from racelog.learners.configs import BCConfig, DAggerConfig, LinearConfig
 
-    from racelog.agents.networks import net_policy
-    from racelog.learners.imitation import (
-        BCConfig,
-        BCTrainer,
-        DAggerConfig,
-        DAggerTrainer,
-        LinearConfig,
-        train_linear,
-    )
-
-    torch.set_num_threads(1)
     if learner not in IMITATION_LEARNERS:
         raise RacelogError(f"unknown learner {learner!r}: use {', '.join(IMITATION_LEARNERS)}")
     _refuse_others(learner, epochs=epochs, iterations=iterations, dagger_states=dagger_states)
@@ -243,6 +232,12 @@ def record_imitation(
         "eval": {"settings": list(eval_cfg.settings), "episodes": eval_episodes},
     }
     check_live(live)
+    import torch  # the input is checked: the learners load
+
+    from racelog.agents.networks import net_policy
+    from racelog.learners.imitation import BCTrainer, DAggerTrainer, train_linear
+
+    torch.set_num_threads(1)
     recorder = Recorder(root, learner, run_config, seed, track, name=name, tags=tags)
     with recorder as rec, live_view(rec, track, live):
         rec.note(config_sources=sources)

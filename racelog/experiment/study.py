@@ -110,9 +110,8 @@ class StudyConfig:
 def study_sections() -> dict[str, type]:
     """Every config section a study's jobs take; keys name their section (dqn.tau)."""
     from racelog.agents.evaluation import EvalOptions
+    from racelog.learners.configs import BCConfig, DAggerConfig, DQNConfig, LinearConfig
     from racelog.learners.datasets import DatasetConfig
-    from racelog.learners.dqn import DQNConfig
-    from racelog.learners.imitation import BCConfig, DAggerConfig, LinearConfig
 
     return {
         "dataset": DatasetConfig,

@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium.vector import VectorEnv, VectorWrapper
 
 from racelog.errors import RacelogError
-from racelog.learners.dqn import BestWindow
+from racelog.learners.best import BestWindow
 from racelog.model.env import RacetrackEnv, RacetrackVectorEnv
 from racelog.model.physics import OUTCOMES, RUNNING, discounted_return
 from racelog.store.recorder import Recorder

@@ -23,7 +23,6 @@ oracle's table, so a state is never planned twice.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -32,12 +31,12 @@ from torch import nn
 from racelog.agents.greedy import LinearPolicy
 from racelog.agents.networks import QNetwork, input_scale, net_policy
 from racelog.agents.rollout import rollout
-from racelog.configs import CAR_BYTES, MAX_EPOCHS, fits_in_memory, in_range, setting
 from racelog.errors import RacelogError
+from racelog.learners.configs import BCConfig, DAggerConfig
 from racelog.learners.datasets import Recipe, sampler
 from racelog.model.features import FeatureTable
 from racelog.model.oracles import oracle_for, simulator_for
-from racelog.model.physics import ACTIONS, MAX_STEPS
+from racelog.model.physics import ACTIONS
 from racelog.model.planning import OPTIMAL, UNREACHABLE
 from racelog.model.settings import parse_setting
 from racelog.model.track import Track
@@ -81,26 +80,6 @@ def train_linear(
         scale.astype(np.float64),
         model.classes_.astype(np.int64),
     )
-
-
-@dataclass
-class BCConfig:
-    """The imitation MLP's training (passive imitation, and DAgger's learner)."""
-
-    epochs: int = setting(20, "epochs on the data set (DAgger: pre-training)")
-    batch_size: int = setting(256, "examples per Adam step")
-    learning_rate: float = setting(1e-3, "Adam learning rate")
-    seed: int = setting(0, "seed of the network init and the example order")
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-    def check(self) -> None:
-        """One clear error for a value outside its range."""
-        in_range(self, "epochs", 1)  # the lower bound alone first: "must be positive"
-        in_range(self, "epochs", 1, MAX_EPOCHS)
-        in_range(self, "batch_size", 1)
-        in_range(self, "learning_rate", 0, lo_open=True)
 
 
 def _torch_seed(entropy: list[int]) -> int:
@@ -161,53 +140,6 @@ class BCTrainer:
         with torch.inference_mode():
             pred = self.net(torch.from_numpy(features)).argmax(dim=1).numpy()
         return float(np.mean(pred == actions))
-
-
-@dataclass
-class DAggerConfig:
-    """DAgger's rounds (beta 0: the current policy collects every state)."""
-
-    iterations: int = setting(20, "rounds of collect, label, retrain")
-    states_per_iteration: int = setting(5_000, "states the current policy visits per round")
-    epochs_per_iteration: int = setting(8, "epochs on the aggregate data after each round")
-    max_steps: int = setting(MAX_STEPS, "step cap of a collection episode")
-    warm_start: bool = setting(
-        False,
-        "keep training the pre-trained network and its optimiser each round (false: a new "
-        "network from scratch each round, as the paper)",
-    )
-    rollouts: str = setting(
-        "deterministic", "model of the collection episodes: deterministic or noisy"
-    )
-
-    def check(self) -> None:
-        """One clear error for a value outside its range."""
-        in_range(self, "iterations", 0)
-        in_range(self, "iterations", 0, MAX_EPOCHS)
-        in_range(self, "epochs_per_iteration", 1)
-        in_range(self, "epochs_per_iteration", 1, MAX_EPOCHS)
-        in_range(self, "max_steps", 1)
-        in_range(self, "states_per_iteration", 1)
-        fits_in_memory("states_per_iteration", self.states_per_iteration, CAR_BYTES,
-                       "the states of an iteration")  # fmt: skip
-        if self.rollouts not in ROLLOUT_MODELS:
-            raise RacelogError(
-                f"dagger.rollouts must be one of {', '.join(ROLLOUT_MODELS)}, got {self.rollouts!r}"
-            )
-
-
-@dataclass
-class LinearConfig:
-    """LR and LDA (scikit-learn) on standardised features."""
-
-    max_iter: int = setting(1000, "LR: iterations of the solver")
-
-    def check(self) -> None:
-        in_range(self, "max_iter", 1)
-        in_range(self, "max_iter", 1, MAX_EPOCHS)
-
-
-ROLLOUT_MODELS = ("noisy", "deterministic")
 
 
 class DAggerTrainer:
