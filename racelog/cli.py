@@ -241,6 +241,17 @@ def cmd_watch(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ui(args: argparse.Namespace) -> int:
+    """Serve a local web page over a recordings root (racelog[ui]), read-only: the runs
+    with filters and sorting, a run's success table beside its exact figures, training
+    curves, episodes and their replays in rerun's web viewer, runs side by side, studies'
+    verdicts and a SQL console. It binds 127.0.0.1 unless --host says otherwise."""
+    from racelog.views.ui import serve
+
+    serve(args.root, host=args.host, port=args.port)
+    return 0
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     """Run the paper's whole study on a map as parallel jobs: train every method, pick one
     agent per method on a validation seed, evaluate the picks beside expert and optimal."""
@@ -284,28 +295,11 @@ def _duration(m: dict) -> str:
     return f"{(datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds():.0f} s"
 
 
-def _key_config(m: dict) -> str:
-    """The few config values that tell runs apart at a glance."""
-    c = m.get("config") or {}
-    if "dqn" in c:
-        d = c["dqn"]
-        return f"{d.get('mode')} {d.get('episodes'):,} ep"
-    if "sb3" in c:
-        d = c["sb3"]
-        return f"{d.get('algo')} {d.get('mode')} {d.get('timesteps'):,} mv"
-    if "learner" in c:
-        return f"{(c.get('dataset_meta') or {}).get('recipe', '?')}"
-    if "agents" in c:
-        n = len(c["agents"])
-        return f"{n} agent{'s' if n != 1 else ''}"
-    return ""
-
-
 def cmd_runs(args: argparse.Namespace) -> int:
     """List the runs under a recordings root: filter, sort, and the headline goal rate of the
     run's own agent, mean over the evaluated settings: sampled_goal over its evaluation
     episodes, exact_goal the exact probability (empty where the run has none)."""
-    from racelog.store.runs import headline_goal, parse_tags, recorded_phases
+    from racelog.store.runs import headline_goal, key_config, parse_tags, recorded_phases
     from racelog.store.studies import find_runs
 
     # racelog.api.runs without loading the learners (a quick answer over many runs)
@@ -324,7 +318,7 @@ def cmd_runs(args: argparse.Namespace) -> int:
         tags = " ".join(f"{k}={v}" for k, v in (m.get("tags") or {}).items())
         print(
             f"{m['run_id']:<40} {m.get('kind', ''):<7} {m.get('status', ''):<11} "
-            f"{train:>9} {evaluated:>9} {goal:>12} {p_goal:>10} {_key_config(m):<18} "
+            f"{train:>9} {evaluated:>9} {goal:>12} {p_goal:>10} {key_config(m):<18} "
             f"{(m.get('started_at') or '')[:19]:<19} {_duration(m):>8}  {tags}".rstrip()
         )
 
@@ -787,6 +781,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", metavar="URL", help="a running viewer (default: spawn one)")
     p.add_argument("--poll", type=seconds_value, default=1.0, help="seconds between looks (1.0)")
     p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser("ui", help="a web page over a recordings root", description=cmd_ui.__doc__)
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--port", type=int, default=8765, help="port (8765)")
+    p.add_argument(
+        "--host", default="127.0.0.1",
+        help="address to listen on (127.0.0.1; another lets anyone who reaches it read the root)",
+    )  # fmt: skip
+    p.set_defaults(func=cmd_ui)
 
     p = sub.add_parser(
         "dataset",

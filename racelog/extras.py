@@ -12,7 +12,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "sb3": ("stable_baselines3",),
     "onnx": ("onnxruntime", "onnx"),
     "ray": ("ray",),
-    "ui": ("starlette", "uvicorn", "jinja2"),
+    "ui": ("starlette", "uvicorn", "jinja2", "plotly"),
 }
 
 SB3_ALGOS = ("PPO", "DQN", "A2C")  # the Stable-Baselines3 algorithms racelog trains

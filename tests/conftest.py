@@ -1,5 +1,6 @@
 import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -12,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 # Small, repeatable hypothesis runs; CI sets no profile of its own.
+from filelock import FileLock
 from hypothesis import settings
 
 from racelog.agents.evaluation import EvalConfig, evaluate
@@ -35,6 +37,32 @@ def recorded(tmp_path_factory):
     with Recorder(root, "eval", {"test": True}, 4, track, flush_seconds=0.05) as rec:
         results = evaluate(track, agents, cfg, rec)
     return root, rec, results
+
+
+@pytest.fixture(scope="session")
+def smoke_seeds(tmp_path_factory, worker_id):
+    """Two smoke studies of one design on barto-small, seeds 0 and 1 (``g-s0``, ``g-s1``),
+    and the report of ``g-s0`` (ROOT/report-s0): built once per test run and shared by
+    every worker (the first to ask builds it under a file lock; the tests only read it).
+    Its root."""
+    import racelog
+
+    shared = tmp_path_factory.getbasetemp()
+    shared = shared.parent if worker_id != "master" else shared
+    root = shared / "smoke-seeds"
+    with FileLock(str(shared / "smoke-seeds.lock")):
+        if not (root / "built").is_file():
+            shutil.rmtree(root, ignore_errors=True)
+            result = racelog.study(
+                scale="smoke", map="barto-small", seeds="0-1", name="g", root=root, jobs=2,
+                progress=False,
+            )  # fmt: skip
+            assert [r.study_id for r in result.studies] == ["g-s0", "g-s1"]
+            assert "racelog report g" in result.text()
+            one = racelog.report("g-s0", root=root, out=root / "report-s0")
+            assert one.path == root / "report-s0" / "report.md" and one.findings
+            (root / "built").write_text("")
+    return root
 
 
 RACELOG = [sys.executable, "-m", "racelog"]  # the command line, as a user types it

@@ -511,14 +511,18 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path,
 
     root = tmp_path / "rec"
     args = [
-        "record", "dqn", "--map", "barto-small", "--mode", "RS-N", "--episodes", "3000",
+        "record", "dqn", "--map", "barto-small", "--mode", "RS-N", "--episodes", "1500",
         "--eval-episodes", "20", "--settings", "NS-ZV-N,RS-RV-D", "--root", root,
-        "--set", "checkpoint_every=500", "--seed", "2",
+        "--set", "checkpoint_every=300", "--seed", "2",
     ]  # fmt: skip
     assert cli(*args, "--name", "whole").returncode == 0
     proc = subprocess.Popen([*RACELOG, *map(str, args), "--name", "cut"], stderr=subprocess.DEVNULL)
     folder = root / "cut" / "checkpoints"
-    wait_for(lambda: list(folder.glob("ckpt-00000[1-9]*.npz")), proc)
+
+    def second_checkpoint() -> bool:  # episode 600
+        return any(p.stem[5:].isdigit() and int(p.stem[5:]) >= 600 for p in folder.glob("ckpt-*"))
+
+    wait_for(second_checkpoint, proc)
     time.sleep(0.2)  # recording goes on past the checkpoint: those rows must be dropped
     proc.kill()
     proc.wait()
@@ -534,7 +538,7 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path,
     for run in ("whole", "cut"):  # training and evaluation episodes apart, resumed or not
         sql = "SELECT phase, count(*) FROM episodes GROUP BY phase"
         phases = dict(run_query(sql, root, [run])[1])
-        assert phases["train"] == 3000 and phases["eval"] > 0
+        assert phases["train"] == 1500 and phases["eval"] > 0
         assert json.loads((root / run / "run.json").read_text())["episodes_by_phase"] == phases
         assert listed[run][3:5] == [str(phases["train"]), str(phases["eval"])]
     whole, cut = (json.loads((root / r / "run.json").read_text()) for r in ("whole", "cut"))

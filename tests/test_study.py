@@ -21,16 +21,16 @@ from racelog.views.report import LEARNERS
 SMOKE = SCALES["smoke"]
 
 
+SID = "g-s0"  # seed 0 of the shared smoke studies (conftest.smoke_seeds)
+
+
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    """One smoke-scale study on barto-big and its report."""
-    root = tmp_path_factory.mktemp("study")
-    result = racelog.study(scale="smoke", root=root, name="s", jobs=2, progress=False)
-    assert result.study_id == "s" and set(result.picks) == set(METHODS)
-    out = root / "report"
-    report = racelog.report("s", root=root, out=out)
-    assert report.path == out / "report.md" and report.findings
-    return root, Study.load(root, "s"), out
+def smoke(smoke_seeds):
+    """One smoke-scale study on barto-small and its report."""
+    root = smoke_seeds
+    study = Study.load(root, SID)
+    assert set(study.manifest["picks"]) == set(METHODS)
+    return root, study, root / "report-s0"
 
 
 def test_every_job_recorded_a_finished_run(smoke):
@@ -48,11 +48,11 @@ def test_every_job_recorded_a_finished_run(smoke):
             assert run["status"] == "finished" and run["seed"] in (0, VALIDATION_SEED_OFFSET)
         else:
             assert Path(j["output"]).is_file()
-    dqn = json.loads((root / "s-dqn-RS-N" / "run.json").read_text())
+    dqn = json.loads((root / f"{SID}-dqn-RS-N" / "run.json").read_text())
     assert dqn["counts"]["episodes"] == SMOKE.dqn_episodes
     for mode in ("NS-D", "NS-N"):
-        paper = json.loads((root / f"s-dqn-{mode}" / "run.json").read_text())["config"]["dqn"]
-        x = json.loads((root / f"s-dqnx-{mode}" / "run.json").read_text())["config"]["dqn"]
+        paper = json.loads((root / f"{SID}-dqn-{mode}" / "run.json").read_text())["config"]["dqn"]
+        x = json.loads((root / f"{SID}-dqnx-{mode}" / "run.json").read_text())["config"]["dqn"]
         assert paper["explore_starts"] == 0 and x["explore_starts"] == 0.5
         assert {k: v for k, v in x.items() if k != "explore_starts"} == {
             k: v for k, v in paper.items() if k != "explore_starts"
@@ -133,7 +133,7 @@ def test_per_setting_picks_are_the_best_candidate_of_each_setting(smoke):
             run_id, _, name = pick["agent"].partition(":")
             assert (root / run_id / "agents" / f"{name}.json").is_file()
     paper = goal_rates(root, m["eval_paper_run"])
-    view = racelog.views.report.build(root, "s").per_setting
+    view = racelog.views.report.build(root, SID).per_setting
     for meth in METHODS:
         for s in EVAL_SETTINGS:
             assert view.value("success", meth, s, "goal_rate") == pytest.approx(

@@ -304,16 +304,11 @@ def test_sigint_or_sigterm_to_the_study_stops_it_and_its_workers(tmp_path, sig, 
 
 
 @pytest.fixture(scope="module")
-def seeds(tmp_path_factory):
-    """Two smoke studies of one design, seeds 0 and 1, and their multi-seed report."""
-    root = tmp_path_factory.mktemp("seeds")
-    result = racelog.study(
-        scale="smoke", map="barto-small", seeds="0-1", name="g", root=root, jobs=2, progress=False
-    )
-    assert [r.study_id for r in result.studies] == ["g-s0", "g-s1"]
-    assert "racelog report g" in result.text()
-    report = racelog.report("g", root=root, out=root / "report")
-    return root, report
+def seeds(smoke_seeds, tmp_path_factory):
+    """Two smoke studies of one design, seeds 0 and 1 (conftest.smoke_seeds), and their
+    multi-seed report."""
+    report = racelog.report("g", root=smoke_seeds, out=tmp_path_factory.mktemp("report"))
+    return smoke_seeds, report
 
 
 def _paired_by_hand(root: Path, run_id: str, a: str, b: str) -> dict[str, tuple[int, int]]:
@@ -338,7 +333,7 @@ def test_multi_seed_report_numbers_come_from_each_seed(seeds):
     from racelog.views.report import build
 
     root, report = seeds
-    numbers = json.loads((root / "report" / "report.json").read_text())
+    numbers = json.loads((report.path.parent / "report.json").read_text())
     per_seed = [build(root, s) for s in ("g-s0", "g-s1")]
     rates = [goal_rates(root, d.study["eval_run"]) for d in per_seed]
     for row in numbers["summary"]:
@@ -367,18 +362,18 @@ def test_multi_seed_report_numbers_come_from_each_seed(seeds):
     assert len(per_setting) == len(METHODS) * len(EVAL_SETTINGS)
     assert (
         report.smoke
-        and "say nothing about the methods" in (root / "report" / "report.md").read_text()
+        and "say nothing about the methods" in (report.path.parent / "report.md").read_text()
     )
-    assert (root / "report" / "fig_seeds_goal_rate.png").stat().st_size > 10_000
+    assert (report.path.parent / "fig_seeds_goal_rate.png").stat().st_size > 10_000
     for seed in (0, 1):  # the spread of each seed's candidates
-        assert (root / "report" / f"fig_candidates_s{seed}.png").stat().st_size > 10_000
+        assert (report.path.parent / f"fig_candidates_s{seed}.png").stat().st_size > 10_000
 
 
 def test_paired_comparisons_count_the_episodes_only_one_agent_finished(seeds):
     from racelog.views.report import build
 
-    root, _ = seeds
-    numbers = json.loads((root / "report" / "report.json").read_text())
+    root, report = seeds
+    numbers = json.loads((report.path.parent / "report.json").read_text())
     per_seed = {s: build(root, s) for s in ("g-s0", "g-s1")}
     pooled = {}
     for d in per_seed.values():
@@ -409,26 +404,6 @@ def test_a_multi_seed_report_needs_one_design(seeds, tmp_path):
         racelog.report(["g-s0", "g-s0"], root=root, out=tmp_path / "r")
 
 
-def test_a_study_without_skipped_jobs_runs_picks_and_reports_the_rest(tmp_path):
-    """--skip leaves the named training jobs out of the study, its validation and its
-    resume; the methods keep their picks from the other jobs, and the report is written."""
-    skip = ["dqn-NS-D", "dqn-NS-N"]
-    args = ["study", "--scale", "smoke", "--map", "barto-small", "--root", str(tmp_path)]
-    assert main([*args, "--name", "k", "--jobs", "2", "--skip", ",".join(skip)]) == 0
-    study = Study.load(tmp_path, "k")
-    assert study.manifest["config"]["skip"] == skip
-    assert not set(skip) & set(study.manifest["jobs"])
-    assert not (tmp_path / "k-dqn-NS-D").exists() and (tmp_path / "k-dqn-RS-D").is_dir()
-    picks = study.manifest["picks"]
-    assert set(picks) == set(METHODS) and picks["dqn"]["candidate"].startswith("dqn.RS-")
-    assert not [c for c in picks["dqn"]["candidates"] if c.startswith("dqn.NS-")]
-    assert main(["study", "--resume", "k", "--root", str(tmp_path), "--jobs", "2"]) == 0
-    assert not (tmp_path / "k-dqn-NS-D").exists()
-    out = tmp_path / "report"
-    assert main(["report", "k", "--root", str(tmp_path), "--out", str(out)]) == 0
-    assert (out / "report.md").is_file()
-
-
 @pytest.mark.slow
 def test_a_study_on_an_unreachable_ray_ends_in_one_line_and_is_marked_failed(tmp_path, cli):
     pytest.importorskip("ray")
@@ -445,16 +420,25 @@ def test_a_study_on_an_unreachable_ray_ends_in_one_line_and_is_marked_failed(tmp
 
 
 @pytest.mark.slow
-def test_a_method_beyond_the_paper_is_trained_picked_evaluated_and_reported(tmp_path, cli):
+def test_a_method_beyond_the_paper_and_skipped_jobs(tmp_path, cli):
     """--method ppo=sb3:PPO: four SB3 runs like DQN's modes, a pick by the same rule, the
-    shared evaluation and the report's tables; the paper's claims stay on its methods."""
-    skip = "dqn-NS-D,dqn-NS-N,dqnx-NS-D,dqnx-NS-N"
+    shared evaluation and the report's tables; the paper's claims stay on its methods.
+    --skip leaves the named training jobs out of the study, its validation and its
+    resume; the methods keep their picks from the other jobs, and the report is written."""
+    skip = ["dqn-NS-D", "dqn-NS-N"]
     p = cli("study", "--scale", "smoke", "--map", "barto-small", "--method", "ppo=sb3:PPO",
-            "--skip", skip, "--root", tmp_path, "--name", "m", "--jobs", "2")  # fmt: skip
+            "--skip", ",".join(skip), "--root", tmp_path, "--name", "m", "--jobs", "2")  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
     study = Study.load(tmp_path, "m")
     m = study.manifest
     assert m["config"]["methods"] == {"ppo": "sb3:PPO"}
+    assert m["config"]["skip"] == skip and not set(skip) & set(m["jobs"])
+    assert not (tmp_path / "m-dqn-NS-D").exists() and (tmp_path / "m-dqn-RS-D").is_dir()
+    picks = m["picks"]
+    assert set(picks) == {*METHODS, "ppo"} and picks["dqn"]["candidate"].startswith("dqn.RS-")
+    assert not [c for c in picks["dqn"]["candidates"] if c.startswith("dqn.NS-")]
+    assert main(["study", "--resume", "m", "--root", str(tmp_path), "--jobs", "2"]) == 0
+    assert not (tmp_path / "m-dqn-NS-D").exists()
     for mode in ("NS-D", "NS-N", "RS-D", "RS-N"):
         run = json.loads((tmp_path / f"m-ppo-{mode}" / "run.json").read_text())
         assert run["kind"] == "sb3" and run["status"] == "finished"

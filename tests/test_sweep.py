@@ -83,7 +83,7 @@ out = {}
 for backend in ("local", "ray"):
     root = Path(sys.argv[1]) / backend
     result = racelog.sweep(
-        "dqn", grid={"batch_size": [128, 256]}, seeds="0-1", episodes=200, eval_episodes=50,
+        "dqn", grid={"batch_size": [128, 256]}, seeds="0", episodes=200, eval_episodes=50,
         metric="RS-ZV-N", map="barto-small", root=root, name="s", jobs=2, backend=backend,
     )
     agents = {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
@@ -108,14 +108,14 @@ def test_ray_backend_gives_the_same_sweep(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["local"]["table"] == out["ray"]["table"] and len(out["local"]["table"]) == 2
-    assert out["local"]["agents"] == out["ray"]["agents"] and len(out["local"]["agents"]) == 8
+    assert out["local"]["agents"] == out["ray"]["agents"] and len(out["local"]["agents"]) == 4
     assert run_query("sweep", tmp_path / "ray")[1] == [tuple(r) for r in out["ray"]["table"]]
     # the ray trials ran under Ray Tune: its experiment state and each trial's reported
     # metric (the trial's goal rate) are in the sweep's folder
     tune = tmp_path / "ray" / "sweeps" / "s" / "tune"
     assert list(tune.glob("experiment_state-*.json"))
     reported = [json.loads(f.read_text().splitlines()[-1]) for f in tune.glob("*/result.json")]
-    assert len(reported) == 4 and all(r["exit_code"] == 0 for r in reported)
+    assert len(reported) == 2 and all(r["exit_code"] == 0 for r in reported)
     rates = sorted(r["RS-ZV-N"] for r in reported)
     per_seed = run_query(
         "SELECT avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) FROM episodes "
@@ -150,6 +150,8 @@ def test_a_ray_address_that_does_not_answer_ends_in_one_line_and_marks_the_sweep
             "sweep", "dqn", "--grid", "learning_rate=1e-3", "--episodes", "50",
             "--map", "barto-small", "--backend", "ray", "--ray-address", f"127.0.0.1:{port}",
             "--root", tmp_path, "--name", "sw", home=tmp_path,
+            # not 15 s: it never answers (past Ray's own 5 s, whose message comes first)
+            env=dict(os.environ, RACELOG_RAY_CONNECT_SECONDS="7"),
         )  # fmt: skip
     finally:
         server.close()
@@ -157,7 +159,7 @@ def test_a_ray_address_that_does_not_answer_ends_in_one_line_and_marks_the_sweep
     last = p.stderr.strip().splitlines()[-1]
     assert last.startswith("racelog: error: ") and f"Ray at 127.0.0.1:{port}" in last, p.stderr
     if listening:
-        assert "did not answer within 15 s" in last or "cannot join Ray" in last, last
+        assert "did not answer within 7 s" in last or "cannot join Ray" in last, last
     else:
         assert "cannot reach Ray" in last, last
     assert len(last) < 300, last

@@ -456,7 +456,8 @@ def ray_address(address: str | None) -> str:
     return address or "local"
 
 
-RAY_CONNECT_SECONDS = 15.0  # an address given to --ray-address answers within this or fails
+# an address given to --ray-address answers within this or fails (RACELOG_RAY_CONNECT_SECONDS)
+RAY_CONNECT_SECONDS = float(os.environ.get("RACELOG_RAY_CONNECT_SECONDS", "15"))
 
 
 def start_ray(address: str | None, **options: Any) -> None:

@@ -186,6 +186,11 @@ class _Recording:
             self.rec.close(status, error)
 
     def _at_exit(self) -> None:
+        from racelog.views.workers import hide_pandas
+
+        # pyarrow imports pandas at its first array conversion, which fails at exit (no
+        # new threads then); the run's rows never need pandas
+        hide_pandas()
         self.finish("interrupted", "the process ended before the run was closed")
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -546,3 +546,20 @@ def headline_goal(m: dict) -> tuple[float, float]:
     h = m.get("headline") or {}
     sampled, exact = h.get("goal_rate"), h.get("p_goal")
     return (-1.0 if sampled is None else sampled), (-1.0 if exact is None else exact)
+
+
+def key_config(m: dict) -> str:
+    """The few config values that tell runs apart at a glance."""
+    c = m.get("config") or {}
+    if "dqn" in c:
+        d = c["dqn"]
+        return f"{d.get('mode')} {d.get('episodes'):,} ep"
+    if "sb3" in c:
+        d = c["sb3"]
+        return f"{d.get('algo')} {d.get('mode')} {d.get('timesteps'):,} mv"
+    if "learner" in c:
+        return f"{(c.get('dataset_meta') or {}).get('recipe', '?')}"
+    if "agents" in c:
+        n = len(c["agents"])
+        return f"{n} agent{'s' if n != 1 else ''}"
+    return ""
