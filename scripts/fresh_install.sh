@@ -42,4 +42,19 @@ if [ "$code" != 2 ] || [ "$(printf '%s\n' "$err" | wc -l)" != 1 ] || [[ "$err" !
   exit 1
 fi
 "$work/venv/bin/rerun" rrd verify ep.rrd compare.rrd training.rrd
-echo "fresh install: record, replay, compare, training and query work"
+echo "fresh install: record, replay, compare, training, query, study and report work with no extra"
+# racelog[ui]: the page over the same root, each page fetched once
+"$pip" install -q "$(ls "$work"/wheels/racelog-*.whl)[ui]"
+port="$("$work/venv/bin/python" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+RACELOG_CACHE="$work/cache" "$rl" ui --root rec --port "$port" > ui.log 2>&1 &
+ui=$!
+trap 'kill "$ui" 2> /dev/null; rm -rf "$work"' EXIT
+for _ in $(seq 120); do curl -s -o /dev/null "http://127.0.0.1:$port/" && break; sleep 0.5; done
+for path in / /run/fresh /run/st-eval "/compare?run=st-eval&run=fresh" /studies /study/st \
+  "/sql?query=success_rate" "/api/curves?run=fresh" \
+  "/replay?view=episode&run=fresh&agent=expert&setting=NS-ZV-D&episode=0" \
+  /viewer/index.html /static/plotly.min.js; do
+  code="$(curl -s -o /dev/null -w '%{http_code}' "http://127.0.0.1:$port$path")"
+  [ "$code" = 200 ] || { echo "racelog ui: $path answered $code"; cat ui.log; exit 1; }
+done
+echo "fresh install: racelog[ui] serves every page"

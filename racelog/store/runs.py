@@ -291,21 +291,23 @@ def list_runs(root: str | os.PathLike) -> list[dict[str, Any]]:
     whose process is gone shows as interrupted, with its counts taken from the parts on
     disk (and ``unwritten_parts``, hand-overs its writer left); an unreadable run.json
     shows as 'corrupt' with the reason. Nothing is written."""
-    runs = []
-    for path in run_manifests(root):
-        try:
-            m = read_manifest(path)
-            status = effective_status(m)
-        except (RacelogError, ValueError, TypeError) as exc:
-            runs.append({"run_id": path.parent.name, "status": "corrupt", "error": str(exc)})
-            continue
-        if status == "interrupted" and m.get("status") == "running":
-            m["counts"] = counts_on_disk(path.parent) or m.get("counts")
-        if status == "interrupted":  # parts its writer never wrote: `racelog repair` writes them
-            m["unwritten_parts"] = len(list(path.parent.glob(".columns-*.json")))
-        m["status"] = status
-        runs.append(m)
+    runs = [manifest_now(path) for path in run_manifests(root)]
     return sorted(runs, key=lambda m: (m.get("started_at") or "", m["run_id"]))
+
+
+def manifest_now(path: Path) -> dict[str, Any]:
+    """One run's manifest as ``list_runs`` gives it (``path``: its run.json)."""
+    try:
+        m = read_manifest(path)
+        status = effective_status(m)
+    except (RacelogError, ValueError, TypeError) as exc:
+        return {"run_id": path.parent.name, "status": "corrupt", "error": str(exc)}
+    if status == "interrupted" and m.get("status") == "running":
+        m["counts"] = counts_on_disk(path.parent) or m.get("counts")
+    if status == "interrupted":  # parts its writer never wrote: `racelog repair` writes them
+        m["unwritten_parts"] = len(list(path.parent.glob(".columns-*.json")))
+    m["status"] = status
+    return m
 
 
 def counts_on_disk(run: Path) -> dict[str, int] | None:

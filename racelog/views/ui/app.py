@@ -13,6 +13,7 @@ import io
 import os
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 from jinja2 import Environment, PackageLoader, select_autoescape
 from starlette.applications import Starlette
@@ -65,6 +66,7 @@ def make_app(root: str | os.PathLike) -> Starlette:
     )
     env.filters["fmt"] = _fmt
     env.filters["duration"] = _duration
+    index = data.RunIndex(root)  # the runs table's rows, kept between requests
 
     def page(request: Request, template: str, status: int = 200, **values) -> HTMLResponse:
         html = env.get_template(template).render(request=request, root=str(root), **values)
@@ -88,7 +90,7 @@ def make_app(root: str | os.PathLike) -> Starlette:
         desc = q(request, "desc", "1") != "0"
         try:
             result = data.runs_page(root, **filters, sort=sort, desc=desc,
-                                    page=qint(request, "page", 1))  # fmt: skip
+                                    page=qint(request, "page", 1), index=index)  # fmt: skip
         except RacelogError as exc:
             return refused(request, exc, 400)
         return page(request, "runs.html", result=result, filters=filters, sort=sort, desc=desc,
@@ -178,7 +180,7 @@ def make_app(root: str | os.PathLike) -> Starlette:
         base = str(request.base_url).rstrip("/")
         url = f"{base}/rrd/{path.name}"
         return page(request, "replay.html", kind=kind, args=request_args, rrd=url,
-                    viewer=f"/viewer/index.html?url={url}")  # fmt: skip
+                    viewer=f"/viewer/index.html?persist=0&url={quote(url, safe='')}")  # fmt: skip
 
     def rrd(request: Request) -> Response:
         try:

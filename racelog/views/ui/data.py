@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,12 +14,14 @@ from racelog.errors import RacelogError
 from racelog.model.settings import EVAL_SETTINGS
 from racelog.store.queries import query_rows, run_query
 from racelog.store.runs import (
+    check_root,
     effective_status,
     find_run,
     headline_goal,
     key_config,
-    list_runs,
+    manifest_now,
     read_manifest,
+    run_manifests,
 )
 
 PAGE_SIZE = 50  # runs per page of the runs table
@@ -105,6 +108,41 @@ def run_row(m: dict[str, Any]) -> RunRow:
     )
 
 
+class RunIndex:
+    """The runs table's rows of a root, kept between requests: a run's run.json is read
+    again only when it changed (its stamp: modification time, size, inode) or while the
+    run is running, so a page over 10,000 runs stats their manifests and reads none."""
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = root
+        self.kept: dict[str, tuple[str, RunRow]] = {}
+        self.lock = threading.Lock()  # requests are served from a pool of threads
+
+    def rows(self) -> list[RunRow]:
+        with self.lock:
+            return self._rows()
+
+    def _rows(self) -> list[RunRow]:
+        from racelog.store.catalog import stamp
+
+        check_root(self.root)
+        out, kept = [], {}
+        for path in run_manifests(self.root):
+            run_id, now = path.parent.name, stamp(path.parent)
+            old = self.kept.get(run_id)
+            if old and now and old[0] == now and old[1].status != "running":
+                row = old[1]
+            else:
+                m = manifest_now(path)
+                if m.get("status") == "corrupt":
+                    continue
+                row = run_row(m)
+            kept[run_id] = (now, row)
+            out.append(row)
+        self.kept = kept
+        return sorted(out, key=lambda r: (r.started, r.run_id))
+
+
 def run_status(root: str | os.PathLike, run_id: str) -> RunRow:
     """A run's line as it is now (its manifest read anew: a live run's counts)."""
     return run_row(read_manifest(find_run(root, run_id) / "run.json"))
@@ -135,11 +173,13 @@ def runs_page(
     desc: bool = True,
     page: int = 1,
     size: int = PAGE_SIZE,
+    index: RunIndex | None = None,
 ) -> RunsPage:
-    """One page of the root's runs (from its catalog) that match every filter, sorted."""
+    """One page of the root's runs that match every filter, sorted (``index``: the rows
+    kept from an earlier call)."""
     if sort not in SORT_KEYS:
         raise RacelogError(f"unknown sort key {sort!r}: use {', '.join(SORT_KEYS)}")
-    rows = [run_row(m) for m in list_runs(root) if m.get("status") != "corrupt"]
+    rows = (index or RunIndex(root)).rows()
     kinds = sorted({r.kind for r in rows})
     maps = sorted({r.map for r in rows if r.map})
     statuses = sorted({r.status for r in rows})
@@ -268,9 +308,12 @@ def curves(
     for run_id in run_ids:
         find_run(root, run_id)
     rows = query_rows("_curves", root, list(run_ids), params={"points": int(points)})
+    agents: dict[str, set[str]] = {}
+    for r in rows:
+        agents.setdefault(r["run_id"], set()).add(r["agent"])
     out: dict[str, dict[str, dict[str, list]]] = {}
     for r in rows:
-        many = len({x["agent"] for x in rows if x["run_id"] == r["run_id"]}) > 1
+        many = len(agents[r["run_id"]]) > 1
         name = f"{r['run_id']}:{r['agent']}" if many else r["run_id"]
         series = out.setdefault(r["metric"], {}).setdefault(
             name, {"index": [], "value": [], "lo": [], "hi": []}

@@ -67,9 +67,7 @@ def viewer_dir() -> Path:
             tmp.mkdir(parents=True, exist_ok=True)
             for name in VIEWER_FILES:
                 (tmp / name).write_bytes(_fetch(f"http://127.0.0.1:{port}/{name}", proc))
-            page = (tmp / "index.html").read_text()
-            page = re.sub(r"<link[^>]*fonts\.(googleapis|gstatic)\.com[^>]*>", "", page)
-            (tmp / "index.html").write_text(page)
+            (tmp / "index.html").write_text(_offline((tmp / "index.html").read_text()))
             if folder.exists():
                 import shutil
 
@@ -79,6 +77,25 @@ def viewer_dir() -> Path:
             proc.kill()
             proc.wait()
     return folder
+
+
+# the viewer asks rerun's servers for usage reports and its latest release: answered
+# here (nothing), never sent; the page and the replays come from racelog's own server
+NO_OUTSIDE = """<script>
+const racelogFetch = window.fetch;
+window.fetch = (url, options) => {
+  const to = new URL(url instanceof Request ? url.url : String(url), location.href);
+  return to.origin === location.origin ? racelogFetch(url, options)
+    : Promise.resolve(new Response(null, {status: 204}));
+};
+</script>"""
+
+
+def _offline(page: str) -> str:
+    """rerun's viewer page without its web fonts (links to Google's servers) and with no
+    request beyond racelog's server."""
+    page = re.sub(r"<link[^>]*fonts\.(googleapis|gstatic)\.com[^>]*>", "", page)
+    return page.replace("<head>", "<head>\n" + NO_OUTSIDE, 1)
 
 
 def _fetch(url: str, proc: subprocess.Popen, seconds: float = 60.0) -> bytes:
