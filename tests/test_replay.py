@@ -496,3 +496,30 @@ def test_exact_heat_maps_show_each_agents_exact_goal_probability_beside_the_ceil
     assert (logged["/exact/expert-minus-ceiling"] == diff).all()
     bad = cli("replay", "ex", "--exact", "--setting", "NS-ZV-Q", "--root", root)
     assert bad.returncode == 2 and "has no exact figures in NS-ZV-Q" in bad.stderr
+
+
+def test_compare_refuses_another_model_and_names_an_agent_without_the_episode(
+    run, tmp_path, cli
+):
+    """An agent of a run recorded on another map is refused in one line, as `eval` refuses
+    it; an agent with no episode under the filters is named, never left out in silence; the
+    file's name names every run and agent it holds, so another set never overwrites it."""
+    root, _ = run
+    track = load_map("barto-small")
+    cfg = EvalConfig(settings=("RS-ZV-D",), episodes=5, seed=1)
+    with Recorder(root, "eval", {}, 1, track, name="small") as rec:
+        evaluate(track, [builtin_agent("expert", track, 5, 0.1, 1)], cfg, rec)
+    args = ["--root", root, "--setting", "RS-ZV-D", "--episode", "2"]
+    p = cli("replay", "r:expert", "--compare", "other=small:expert", *args, home=tmp_path)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "map barto-small" in p.stderr and "map barto-big" in p.stderr
+    p = cli("replay", "r:expert", "--compare", "r:nobody", *args, home=tmp_path)
+    assert p.returncode == 2 and "--compare r:nobody: no eval episode 2" in p.stderr, p.stderr
+    first = cli("replay", "r:expert", "--compare", "r:optimal", *args, home=tmp_path)
+    second = cli("replay", "r:expert", "--compare", "r:random", *args, home=tmp_path)
+    assert first.returncode == second.returncode == 0, first.stderr + second.stderr
+    files = sorted((root / "r" / "replays").glob("compare-RS-ZV-D-ep2-*.rrd"))
+    assert [f.name for f in files] == [
+        "compare-RS-ZV-D-ep2-r.expert+r.optimal.rrd",
+        "compare-RS-ZV-D-ep2-r.expert+r.random.rrd",
+    ]

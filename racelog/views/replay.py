@@ -158,29 +158,78 @@ def _compare_spec(spec: str) -> tuple[str | None, str, str]:
     return label or None, run_id, agent
 
 
+def _model(manifest: dict) -> tuple:
+    """The model a run's episodes were recorded in: map (name, sha256), speed bound, noise."""
+    info = manifest.get("map") or {}
+
+    def find(d: dict, key: str):
+        if key in d:
+            return d[key]
+        return next((v[key] for v in d.values() if isinstance(v, dict) and key in v), None)
+
+    config = manifest.get("config") or {}
+    return (
+        (info.get("name"), info.get("sha256")),
+        find(config, "speed_bound"),
+        find(config, "noise_prob"),
+    )
+
+
+def _model_text(model: tuple) -> str:
+    (name, _), bound, noise = model
+    return f"map {name} (speed bound {bound}, noise {noise})"
+
+
+def _names(chosen) -> str:
+    """The runs and agents of a compare file, as a file name part (a digest if too long)."""
+    import hashlib
+    import re
+
+    text = "+".join(sorted({ep.agent if ":" in ep.agent else f"{ep.run_id}:{ep.agent}"
+                            for ep in chosen}))  # fmt: skip
+    text = re.sub(r"[^A-Za-z0-9_.+-]", "_", text.replace(":", "."))
+    if len(text) > 120:
+        text = text[:100] + "-" + hashlib.sha256(text.encode()).hexdigest()[:12]
+    return text
+
+
 def _replay_compare(run, compare, root, setting, episodes, out) -> ReplayResult:
     """Overlay one evaluation episode of several runs or agents, the expert's in black."""
     if not setting or len(episodes) != 1:
         raise RacelogError("--compare needs --setting S and exactly one --episode N")
-    chosen, labels, track = [], [], None
+    chosen, labels, track, first = [], [], None, None
     for spec in [run, *compare]:
         label, run_id, agent = _compare_spec(spec)
-        path = find_run(root, run_id)
-        track = track or run_track(read_manifest(path / "run.json"))
+        manifest = read_manifest(find_run(root, run_id) / "run.json")
+        model = _model(manifest)
+        if first is None:
+            track, first = run_track(manifest), (run_id, model)
+        elif model != first[1]:
+            raise RacelogError(
+                f"--compare {spec}: run {run_id} was recorded on {_model_text(model)}, run "
+                f"{first[0]} on {_model_text(first[1])}: a compare file holds one model"
+            )
+        found = 0
         for ep in select_episodes(root, run_id, "eval", None, setting, episodes):
             wanted = not agent or ep.agent in (agent, f"{run_id}:{agent}")
+            found += wanted
             if wanted and all((e.run_id, e.agent) != (ep.run_id, ep.agent) for e in chosen):
                 chosen.append(ep)
                 labels.append(label or ep.agent.rpartition(":")[2])
-    if not chosen:
-        raise RacelogError(f"no eval episode {episodes[0]} in setting {setting} there")
+        if not found:
+            have = episode_range(root, run_id, "eval", None, setting)
+            raise RacelogError(
+                f"--compare {spec}: no eval episode {episodes[0]} in setting {setting} "
+                f"(episodes there: {have})"
+            )
     for i, label in enumerate(labels):  # the same short label twice: tell the runs apart
         if labels.count(label) > 1:
             labels[i] = f"{label} ({chosen[i].run_id[-6:]})"
     start = tuple(int(chosen[0].cols[c][0]) for c in ("x", "y", "vx", "vy"))
     expert = expert_episode(track, start, setting, episodes[0])
     default = find_run(root, _compare_spec(run)[1]) / "replays"
-    target = Path(out) if out else default / f"compare-{setting}-ep{episodes[0]}.rrd"
+    name = f"compare-{setting}-ep{episodes[0]}-{_names(chosen)}.rrd"  # names what it holds
+    target = Path(out) if out else default / name
     target.parent.mkdir(parents=True, exist_ok=True)
     write_compare(target, track, chosen, expert, labels)
     return ReplayResult([target], "compare")
