@@ -498,17 +498,17 @@ def test_exact_heat_maps_show_each_agents_exact_goal_probability_beside_the_ceil
     assert bad.returncode == 2 and "has no exact figures in NS-ZV-Q" in bad.stderr
 
 
-def test_compare_refuses_another_model_and_names_an_agent_without_the_episode(
-    run, tmp_path, cli
-):
+def test_compare_refuses_another_model_and_names_an_agent_without_the_episode(tmp_path, cli):
     """An agent of a run recorded on another map is refused in one line, as `eval` refuses
     it; an agent with no episode under the filters is named, never left out in silence; the
     file's name names every run and agent it holds, so another set never overwrites it."""
-    root, _ = run
-    track = load_map("barto-small")
+    root = tmp_path / "root"
     cfg = EvalConfig(settings=("RS-ZV-D",), episodes=5, seed=1)
-    with Recorder(root, "eval", {}, 1, track, name="small") as rec:
-        evaluate(track, [builtin_agent("expert", track, 5, 0.1, 1)], cfg, rec)
+    for name, map_name in (("r", "barto-big"), ("small", "barto-small")):
+        track = load_map(map_name)
+        agents = [builtin_agent(a, track, 5, 0.1, 1) for a in ("expert", "optimal", "random")]
+        with Recorder(root, "eval", {}, 1, track, name=name) as rec:
+            evaluate(track, agents, cfg, rec)
     args = ["--root", root, "--setting", "RS-ZV-D", "--episode", "2"]
     p = cli("replay", "r:expert", "--compare", "other=small:expert", *args, home=tmp_path)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
