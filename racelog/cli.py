@@ -241,6 +241,33 @@ def cmd_watch(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sql(args: argparse.Namespace) -> int:
+    """DuckDB's shell over a recordings root with racelog's views loaded (runs, episodes,
+    steps, metrics, exact): plain DuckDB SQL, no sandbox (the duckdb command of
+    racelog[cli]). SQL on standard input runs and exits. --views prints the path of the
+    shipped views.sql instead, for DuckDB from any client: in the root's folder,
+    `.read PATH` (or run its statements) defines the same views."""
+    import shutil
+
+    from racelog.resources import QUERIES_DIR
+    from racelog.store.runs import check_root
+
+    views = (QUERIES_DIR / "views.sql").resolve()
+    if args.views:
+        print(views)
+        return 0
+    check_root(args.root)
+    duckdb = shutil.which("duckdb")
+    if duckdb is None:
+        raise RacelogError(
+            "racelog sql opens DuckDB's shell, which is not installed; pip install "
+            f"'racelog[cli]' (or `racelog sql --views` for the views' file: {views})"
+        )
+    os.chdir(args.root)  # the views read the runs below the current directory
+    sys.stdout.flush()
+    os.execv(duckdb, [duckdb, "-cmd", f".read {views}"])
+
+
 def cmd_ui(args: argparse.Namespace) -> int:
     """Serve a local web page over a recordings root (racelog[ui]), read-only: the runs
     with filters and sorting, a run's success table beside its exact figures, training
@@ -781,6 +808,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", metavar="URL", help="a running viewer (default: spawn one)")
     p.add_argument("--poll", type=seconds_value, default=1.0, help="seconds between looks (1.0)")
     p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser(
+        "sql", help="DuckDB's shell with racelog's views over a root", description=cmd_sql.__doc__
+    )
+    p.add_argument("--root", default="recordings", help="recordings root (recordings)")
+    p.add_argument("--views", action="store_true", help="print the path of the shipped views.sql")
+    p.set_defaults(func=cmd_sql)
 
     p = sub.add_parser("ui", help="a web page over a recordings root", description=cmd_ui.__doc__)
     p.add_argument("--root", default="recordings", help="recordings root (recordings)")

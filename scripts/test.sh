@@ -16,7 +16,9 @@ fi
 python3 -m venv .venv
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q -c constraints.txt torch==2.13.0
-.venv/bin/pip install -q -c constraints.txt -e '.[test,ray,ui]'
+.venv/bin/pip install -q -c constraints.txt -e '.[test,ray,ui,cli]'
 .venv/bin/ruff check racelog tests benchmarks
-# two workers (pytest-xdist), each file's tests on one of them: they share its fixtures
+# the venv's commands (duckdb, rerun) on PATH, as in an activated venv; two workers
+# (pytest-xdist), each file's tests on one of them: they share its fixtures
+export PATH="$PWD/.venv/bin:$PATH"
 .venv/bin/python -m pytest -q -n 2 --dist loadfile --durations=25 "$@"

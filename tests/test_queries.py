@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -364,3 +365,21 @@ def test_every_query_is_honest_over_runs_without_samples_or_without_exact_rows(t
                     for c, v in zip(cols, r, strict=True)
                     if c.endswith(("_rate", "_lo", "_hi", "lo99", "hi99"))
                 ), name
+
+
+def test_racelog_sql_opens_duckdbs_shell_with_the_views(recorded, tmp_path, cli):
+    """Plain DuckDB SQL over a root from an installed racelog: `racelog sql` (the duckdb
+    command of racelog[cli], installed by the README's test command) with the views
+    loaded; `--views` names the shipped views.sql; without the shell, one line."""
+    root = recorded[0]
+    views = Path(cli("sql", "--views").stdout.strip())
+    assert views.is_file() and "CREATE OR REPLACE VIEW episodes" in views.read_text()
+    sql = "SELECT count(*) AS n FROM episodes WHERE outcome = 'goal';"
+    p = cli("sql", "--root", root, input=sql)
+    assert p.returncode == 0, p.stderr
+    (want,) = run_query("SELECT count(*) FROM episodes WHERE outcome = 'goal'", root)[1][0]
+    assert f" {want} " in p.stdout
+    env = dict(os.environ, PATH=str(tmp_path))  # a PATH with no duckdb on it
+    p = cli("sql", "--root", root, env=env)
+    assert p.returncode == 2 and "pip install 'racelog[cli]'" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
