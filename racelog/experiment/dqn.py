@@ -22,12 +22,12 @@ from racelog.experiment.recording import (
     eval_config,
     finish_run,
     live_view,
-    progress_bar,
     run_configs,
     train_mode,
     training_run_config,
 )
 from racelog.model.track import Track, load_map
+from racelog.progress import progress_bar
 from racelog.store.recorder import Recorder
 
 

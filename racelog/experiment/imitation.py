@@ -26,7 +26,6 @@ from racelog.experiment.recording import (
     eval_config,
     finish_run,
     live_view,
-    progress_bar,
     run_configs,
 )
 from racelog.learners import datasets
@@ -35,6 +34,7 @@ from racelog.model.settings import (
     DEFAULT_SPEED_BOUND,
 )
 from racelog.model.track import Track, load_map
+from racelog.progress import progress_bar
 from racelog.store.recorder import Recorder
 
 IMITATION_LEARNERS = ("lr", "lda", "mlp", "dagger")

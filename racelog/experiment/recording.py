@@ -24,6 +24,7 @@ from racelog.model.settings import (
     parse_setting,
 )
 from racelog.model.track import Track
+from racelog.progress import progress_bar
 from racelog.store.queries import format_table, query_rows
 from racelog.store.recorder import Recorder
 
@@ -123,12 +124,6 @@ def check_model(track: Track, speed_bound: int, noise: float) -> None:
     check_speed_bound(track, speed_bound)
     parse_setting("RS-RV-N", speed_bound, noise)  # noise in [0, 1)
     Simulator.check_size(track)
-
-
-def progress_bar(total: int, desc: str, unit: str, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit=unit, disable=not enabled)
 
 
 def evaluate_into(

@@ -15,13 +15,13 @@ from racelog.experiment.recording import (
     check_positive,
     eval_config,
     finish_run,
-    progress_bar,
     run_configs,
     train_mode,
     training_run_config,
 )
 from racelog.extras import require
 from racelog.model.track import load_map
+from racelog.progress import progress_bar
 from racelog.store.recorder import Recorder
 
 

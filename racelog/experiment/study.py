@@ -748,7 +748,7 @@ def study(
     ``skip`` ("dqn-NS-D,dqn-NS-N"): training jobs not to run, kept by ``resume``.
     ``methods`` (["ppo=sb3:PPO"]): methods beyond the paper's, trained like DQN in the four
     modes, picked by the same rule and evaluated beside the paper's (racelog[sb3])."""
-    from tqdm import tqdm
+    from racelog.progress import progress_bar
 
     check_backend(backend, jobs, ray_address)
     if seeds is not None:
@@ -791,7 +791,7 @@ def study(
         st.finish("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
         raise
     n_jobs = len(training_jobs(cfg, st.study_id, load_map(cfg.map))) + 3
-    bar = tqdm(total=n_jobs, desc=f"study {cfg.scale}", unit="job", disable=not progress)
+    bar = progress_bar(n_jobs, f"study {cfg.scale}", "job", progress)
 
     def report(job: str, entry: dict) -> None:
         bar.update(1)

@@ -29,6 +29,7 @@ from racelog.errors import RacelogError
 from racelog.learners.best import BestWindow
 from racelog.model.env import RacetrackEnv, RacetrackVectorEnv
 from racelog.model.physics import OUTCOMES, RUNNING, discounted_return
+from racelog.progress import progress_bar
 from racelog.store.recorder import Recorder
 
 FLUSH_ROWS = 4096  # step rows held here before they go to the recorder
@@ -50,6 +51,7 @@ class EpisodeBook:
         self.best_episode = -1  # episodes done when the window was last the best
         self._moves: list[dict[str, np.ndarray]] = []
         self._held = 0
+        self.bar = None  # a progress bar of the episodes ended, if any
 
     def begin(self, slots: np.ndarray, states: np.ndarray) -> None:
         """New episodes in ``slots`` from ``states``."""
@@ -123,6 +125,9 @@ class EpisodeBook:
                 self.best_episode = self.done
             means.append(self.window.mean)
         self.goals += int(np.count_nonzero(outcome == 1))
+        if self.bar is not None:
+            self.bar.set_postfix(goals=self.goals, ret100=f"{self.window.mean:.1f}", refresh=False)
+            self.bar.update(len(disc))
         index = np.arange(self.done - len(disc) + 1, self.done + 1)
         self.rec.metrics(self.agent, index, mean_return_100=np.array(means))
         self.episode[slots] = -1
@@ -150,12 +155,16 @@ class _Recording:
     rec: Recorder
     book: EpisodeBook
 
-    def _start(self, env, root, name, kind, agent, tags, config, seed, n, recorder) -> None:
+    def _start(
+        self, env, root, name, kind, agent, tags, config, seed, n, recorder, progress
+    ) -> None:
         self.owned = recorder is None  # a run of its own, or one its caller records and ends
         self.rec = (
             _open_run(env, root, name, kind, tags, config, seed, n) if self.owned else recorder
         )
         self.book = EpisodeBook(self.rec, agent, env.setting.name, n)
+        if self.owned and progress:  # a caller's own recorder has its own progress
+            self.book.bar = progress_bar(None, f"record {self.rec.run_id}", "ep")
         self._finished = False
         if self.owned:
             atexit.register(self._at_exit)
@@ -181,6 +190,8 @@ class _Recording:
             return
         self._finished = True
         self.book.flush()
+        if self.book.bar is not None:
+            self.book.bar.close()
         if self.owned:
             atexit.unregister(self._at_exit)
             self.rec.close(status, error)
@@ -224,13 +235,16 @@ class RecordEpisodes(_Recording, gym.Wrapper):
         config: dict[str, Any] | None = None,
         seed: int | None = None,
         recorder: Recorder | None = None,
+        progress: bool = True,
     ):
         if not isinstance(env.unwrapped, RacetrackEnv):
             raise RacelogError(
                 f"RecordEpisodes records racelog's environments, not {type(env.unwrapped).__name__}"
             )
         gym.Wrapper.__init__(self, env)
-        self._start(env.unwrapped, root, name, kind, agent, tags, config, seed, 1, recorder)
+        self._start(
+            env.unwrapped, root, name, kind, agent, tags, config, seed, 1, recorder, progress
+        )
         self._slot = np.zeros(1, dtype=np.int64)
 
     def reset(self, **kwargs):
@@ -274,6 +288,7 @@ class RecordVectorEpisodes(_Recording, VectorWrapper):
         config: dict[str, Any] | None = None,
         seed: int | None = None,
         recorder: Recorder | None = None,
+        progress: bool = True,
     ):
         if not isinstance(env.unwrapped, RacetrackVectorEnv):
             raise RacelogError(
@@ -282,8 +297,9 @@ class RecordVectorEpisodes(_Recording, VectorWrapper):
             )
         VectorWrapper.__init__(self, env)
         self._start(
-            env.unwrapped, root, name, kind, agent, tags, config, seed, env.num_envs, recorder
-        )
+            env.unwrapped, root, name, kind, agent, tags, config, seed, env.num_envs, recorder,
+            progress,
+        )  # fmt: skip
         self._all = np.arange(env.num_envs)
 
     def reset(self, **kwargs):

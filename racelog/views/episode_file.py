@@ -313,15 +313,13 @@ def write_episodes(
     process writes too; ``pool`` from replay_pool if started earlier), with a progress
     bar from MANY files on if ``progress``. With ``shared_layout`` each folder gets one
     ``layout.rbl`` and the files none; else each file holds its layout."""
-    from tqdm import tqdm
+    from racelog.progress import progress_bar
 
     embed = not shared_layout
     if workers is None:
         workers = default_workers()
     with (
-        tqdm(
-            total=len(jobs), desc="replay", unit="file", disable=not progress or len(jobs) < MANY
-        ) as bar,
+        progress_bar(len(jobs), "replay", "file", progress and len(jobs) >= MANY) as bar,
         pandas_hidden(),
     ):
         for folder in dict.fromkeys(path.parent for path, _ in jobs) if shared_layout else []:
