@@ -265,8 +265,10 @@ class ReportResult:
     def text(self) -> str:
         from racelog.store.queries import format_table
 
-        rows = [(f["verdict"], f["claim"]) for f in self.findings]
-        table = format_table(["verdict", "finding"], rows)
+        picks = {"overall": "one pick per method", "per setting": "best candidate per setting"}
+        rows = [(f["verdict"], picks.get(f.get("selection"), f.get("selection") or ""), f["claim"])
+                for f in self.findings]  # fmt: skip
+        table = format_table(["verdict", "pick", "finding"], rows)
         note = "smoke scale: these verdicts say nothing about the methods\n" if self.smoke else ""
         return f"{note}{table}\nwrote {self.path} and its figures in {self.path.parent}"
 
@@ -284,7 +286,10 @@ def report(
 
     path, data = write_report(root, study_id, out)
     if hasattr(data, "per_seed"):
-        findings = [{"verdict": f["overall"], "claim": f["claim"]} for f in data.findings]
+        findings = [
+            {"verdict": f["overall"], "claim": f["claim"], "selection": f.get("selection")}
+            for f in data.findings
+        ]
         return ReportResult(path, findings, data.smoke)
     return ReportResult(path, data.findings, data.smoke)
 

@@ -608,6 +608,7 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from racelog.learners.configs import LEARNER_OPTIONS
     from racelog.store.queries import available as available_queries
 
     parser = Parser(
@@ -740,12 +741,19 @@ def build_parser() -> argparse.ArgumentParser:
             "--size", type=int, default=100_000, help="rows when generating a recipe (100000)"
         )
         _velocities_arg(p)
-        p.add_argument("--epochs", type=int, help="MLP epochs / DAgger pre-training (20)")
-        p.add_argument("--iterations", type=int, help="DAgger iterations (20)")
+        uses = LEARNER_OPTIONS[learner]  # the others are refused in one line: not listed
+
+        def shown(option: str, text: str, uses=uses) -> str:
+            return text if option in uses else argparse.SUPPRESS
+
+        p.add_argument(
+            "--epochs", type=int, help=shown("epochs", "MLP epochs / DAgger pre-training (20)")
+        )
+        p.add_argument("--iterations", type=int, help=shown("iterations", "DAgger iterations (20)"))
         p.add_argument(
             "--dagger-states",
             type=int,
-            help="states DAgger collects per iteration (5000)",
+            help=shown("dagger_states", "states DAgger collects per iteration (5000)"),
         )
         p.add_argument(
             "--val-episodes",

@@ -260,8 +260,8 @@ def _train_dqn(
         result.notes.append(
             "note: no training episode reached the goal, so the agents never met its "
             "reward; from the start line (NS modes) of a large map DQN learns to stand "
-            "still unless some episodes start elsewhere (--set explore_starts=0.5; README, "
-            "'The learners')"
+            "still unless some episodes start elsewhere (--set explore_starts=0.5; "
+            "docs/learners.md)"
         )
     result.notes.append(f"agents saved in {rec.path / 'agents'} (best, final)")
     if trained.interrupted is not None:

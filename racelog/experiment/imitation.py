@@ -29,6 +29,7 @@ from racelog.experiment.recording import (
     run_configs,
 )
 from racelog.learners import datasets
+from racelog.learners.configs import LEARNER_OPTIONS
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import (
     DEFAULT_SPEED_BOUND,
@@ -119,15 +120,6 @@ def _dataset(
             f"unknown data set {spec!r}: give a file or a recipe ({', '.join(datasets.RECIPES)})"
         )
     return datasets.load(path, track)
-
-
-# The options of record_imitation each learner uses; a value given to another is refused.
-LEARNER_OPTIONS = {
-    "lr": (),
-    "lda": (),
-    "mlp": ("epochs",),
-    "dagger": ("epochs", "iterations", "dagger_states"),
-}
 
 
 def _refuse_others(learner: str, **given: int | None) -> None:

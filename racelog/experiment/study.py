@@ -33,8 +33,8 @@ from racelog import configs
 from racelog.agents.evaluation import VALIDATION_SEED_OFFSET
 from racelog.errors import Failed, RacelogError, WriteFailed, first_line
 from racelog.experiment import selection
-from racelog.experiment.imitation import LEARNER_OPTIONS
 from racelog.extras import SB3_ALGOS, require
+from racelog.learners.configs import LEARNER_OPTIONS
 from racelog.learners.datasets import RECIPES, default_path
 from racelog.model.track import Track, load_map
 from racelog.store.queries import format_table, run_query

@@ -159,3 +159,12 @@ class LinearConfig:
 
 
 ROLLOUT_MODELS = ("noisy", "deterministic")
+
+
+# The options of record_imitation each learner uses; a value given to another is refused.
+LEARNER_OPTIONS = {
+    "lr": (),
+    "lda": (),
+    "mlp": ("epochs",),
+    "dagger": ("epochs", "iterations", "dagger_states"),
+}
