@@ -184,6 +184,18 @@ def test_an_episode_opens_its_replay_in_rerun_web_viewer(server, page, smoke_see
         if colours > 500:
             break
     assert colours > 500, "the viewer's canvas drew nothing"
+    # every agent from that start, a training view of two runs, the exact heat maps
+    page.go_back()
+    page.click("#episodes a.compare >> nth=0")
+    files = [page.get_attribute("#rrd", "href")]
+    for view in ("view=training&run=g-s0-dqn-RS-N&with=g-s1-dqn-RS-N", "view=exact&run=g-s0-eval"):
+        page.goto(f"{server}/replay?{view}")
+        files.append(page.get_attribute("#rrd", "href"))
+    for i, url in enumerate(files):
+        with urllib.request.urlopen(url) as r:
+            (tmp_path / f"{i}.rrd").write_bytes(r.read())
+    verify = [rerun, "rrd", "verify", *(tmp_path / f"{i}.rrd" for i in range(len(files)))]
+    assert subprocess.run(verify, capture_output=True).returncode == 0
 
 
 def test_compare_puts_runs_side_by_side_with_their_curves(server, page, smoke_seeds):

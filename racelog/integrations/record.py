@@ -197,7 +197,7 @@ class _Recording:
             self.rec.close(status, error)
 
     def _at_exit(self) -> None:
-        from racelog.views.workers import hide_pandas
+        from racelog.store.nopandas import hide_pandas
 
         # pyarrow imports pandas at its first array conversion, which fails at exit (no
         # new threads then); the run's rows never need pandas

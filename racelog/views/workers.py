@@ -4,10 +4,10 @@ the replay code, so the command line can start the workers before it loads them.
 
 from __future__ import annotations
 
-import contextlib
-import importlib.abc
 import os
 import sys
+
+from racelog.store.nopandas import hide_pandas, pandas_hidden  # noqa: F401 - used by replays
 
 MANY = 64  # files from which writing is shared with worker processes
 
@@ -74,34 +74,3 @@ def _exit_now() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
-
-
-class _NoPandas(importlib.abc.MetaPathFinder):
-    """An import finder for which pandas is not installed."""
-
-    def find_spec(self, name, path=None, target=None):
-        if name == "pandas" or name.startswith("pandas."):
-            raise ImportError("pandas is hidden while replays are written")
-        return None
-
-
-def hide_pandas() -> _NoPandas | None:
-    """pyarrow imports pandas, where it is installed, at its first array conversion and
-    tries again on later ones while it is missing (0.2 s a process here, with the ray
-    extra); writing replays never converts to pandas. (Replay workers call this once.)"""
-    if "pandas" in sys.modules:  # imported already: nothing to save
-        return None
-    finder = _NoPandas()
-    sys.meta_path.insert(0, finder)
-    return finder
-
-
-@contextlib.contextmanager
-def pandas_hidden():
-    """pandas hidden from this process while it writes replays (see hide_pandas)."""
-    finder = hide_pandas()
-    try:
-        yield
-    finally:
-        if finder is not None:
-            sys.meta_path.remove(finder)

@@ -27,9 +27,10 @@ from starlette.responses import (
 )
 from starlette.routing import Route
 
+import racelog.views.ui.data as data
+import racelog.views.ui.viewer as viewer
 from racelog.errors import RacelogError, first_line
 from racelog.store.queries import available, format_json, run_query
-from racelog.views.ui import data, viewer
 
 STATIC = Path(__file__).parent / "static"
 STATIC_FILES = {"ui.css": "text/css", "ui.js": "text/javascript"}

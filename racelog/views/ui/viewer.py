@@ -113,7 +113,7 @@ def _fetch(url: str, proc: subprocess.Popen, seconds: float = 60.0) -> bytes:
 def replay_file(root: str | os.PathLike, request: dict) -> Path:
     """The .rrd of a replay request (``racelog.api.replay``'s keywords, ``run`` among
     them), written on first use into the cache and kept."""
-    from racelog.api import replay
+    from racelog.views.replay import replay
 
     key = json.dumps({"root": str(Path(root).resolve()), **request}, sort_keys=True)
     name = hashlib.sha256(key.encode()).hexdigest()[:24] + ".rrd"
