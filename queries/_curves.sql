@@ -1,21 +1,9 @@
--- racelog's own: the training curves of the runs in view (every metric of
--- _training_metrics), each downsampled to at most $points buckets of its index: per bucket
--- the mean index and value and the lowest and highest value (the envelope a plot shades).
+-- racelog's own: the training curves of the runs in view (the rows of the query
+-- _training_metrics, which racelog puts in the braces below), each downsampled to at most
+-- $points buckets of its index: per bucket the mean index and value and the lowest and
+-- highest value (the envelope a plot shades).
 WITH m AS (
-    SELECT run_id, agent, metric, index, value FROM (
-        SELECT run_id, agent, metric, index, value FROM metrics
-        UNION ALL
-        SELECT run_id, agent, 'goal_rate_100' AS metric, n AS index, rate AS value
-        FROM (
-            SELECT run_id, agent, episode + 1 AS n,
-                   avg(CASE WHEN outcome = 'goal' THEN 1.0 ELSE 0.0 END) OVER (
-                       PARTITION BY run_id, agent ORDER BY episode
-                       ROWS BETWEEN 99 PRECEDING AND CURRENT ROW
-                   ) AS rate
-            FROM episodes WHERE phase = 'train'
-        )
-    )
-    WHERE isfinite(value)
+    SELECT * FROM ({training_metrics}) WHERE isfinite(value)
 ), span AS (
     SELECT run_id, agent, metric, min(index) AS lo, max(index) AS hi, count(*) AS n
     FROM m GROUP BY ALL

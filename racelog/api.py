@@ -19,6 +19,7 @@ from typing import Any
 
 from racelog.agents.policy import Agent
 from racelog.agents.saved import resolve_agent
+from racelog.configs import flatten
 from racelog.errors import RacelogError
 from racelog.experiment.dqn import record_dqn
 from racelog.experiment.imitation import DatasetResult, make_dataset, record_imitation
@@ -148,22 +149,12 @@ class Run:
 
     def settings(self) -> dict[str, Any]:
         """Seed and config as flat ``section.key`` entries (what ``diff`` compares)."""
-        return {"seed": self.seed} | _flatten(self.config)
+        return {"seed": self.seed} | flatten(self.config)
 
     def disk_usage(self) -> tuple[int, int]:
         """Files and bytes in the run's folder."""
         sizes = [p.stat().st_size for p in self.path.rglob("*") if p.is_file()]
         return len(sizes), sum(sizes)
-
-
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out |= _flatten(v, f"{prefix}{k}.")
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
 
 
 @dataclass

@@ -308,3 +308,14 @@ def parse_seeds(text: str | int | list[int]) -> list[int]:
     for seed in seeds:
         check_seed(seed)
     return seeds
+
+
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config as flat ``section.key`` entries."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= flatten(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out

@@ -10,9 +10,10 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any
 
+from racelog.configs import flatten
 from racelog.errors import RacelogError
 from racelog.model.settings import EVAL_SETTINGS
-from racelog.store.queries import query_rows, run_query
+from racelog.store.queries import query_rows, run_query, sql_text
 from racelog.store.runs import (
     check_root,
     effective_status,
@@ -230,16 +231,6 @@ class RunView:
     curves: list[str] = field(default_factory=list)  # metric names with a curve
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out |= _flatten(v, f"{prefix}{k}.")
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def success_rows(root, run_id: str) -> list[SuccessRow]:
     """The run's evaluation rows of success_rate beside exact_success, the paper's order."""
     sampled = {
@@ -273,10 +264,8 @@ def run_view(root: str | os.PathLike, run_id: str) -> RunView:
     """Everything a run's page shows but its curves and episodes (fetched apart)."""
     path = find_run(root, run_id)  # one clear error for an id that names no run
     m = read_manifest(path / "run.json")
-    sources = _flatten(m.get("config_sources") or {})
-    config = [
-        (k, v, sources.get(k, "")) for k, v in sorted(_flatten(m.get("config") or {}).items())
-    ]
+    sources = flatten(m.get("config_sources") or {})
+    config = [(k, v, sources.get(k, "")) for k, v in sorted(flatten(m.get("config") or {}).items())]
     success = success_rows(root, run_id)
     cols, rows = run_query("action_quality", root, [run_id])
     quality = [dict(zip(cols, r, strict=True)) for r in rows]
@@ -307,7 +296,9 @@ def curves(
     at most ``points`` buckets (downsampled by the query ``_curves``)."""
     for run_id in run_ids:
         find_run(root, run_id)
-    rows = query_rows("_curves", root, list(run_ids), params={"points": int(points)})
+    metrics = sql_text("_training_metrics").strip().rstrip(";")
+    text = sql_text("_curves").replace("{training_metrics}", metrics)
+    rows = query_rows(text, root, list(run_ids), params={"points": int(points)})
     agents: dict[str, set[str]] = {}
     for r in rows:
         agents.setdefault(r["run_id"], set()).add(r["agent"])
