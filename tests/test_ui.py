@@ -85,7 +85,10 @@ def page(browser, request):
     yield pg
     if SHOTS:
         Path(SHOTS).mkdir(parents=True, exist_ok=True)
-        pg.screenshot(path=f"{SHOTS}/ui-{request.node.name.removeprefix('test_')}.png")
+        whole = pg.locator("#viewer").count() == 0  # a viewer's page: as it is on screen
+        pg.screenshot(
+            path=f"{SHOTS}/ui-{request.node.name.removeprefix('test_')}.png", full_page=whole
+        )
     pg.close()
     assert errors == [], errors
 
@@ -159,21 +162,27 @@ def test_run_page_shows_the_queries_numbers_and_its_curves(server, page, smoke_s
 def test_an_episode_opens_its_replay_in_rerun_web_viewer(server, page, smoke_seeds, tmp_path):
     from PIL import Image
 
-    page.goto(server + "/run/g-s0-eval?agent=expert&setting=NS-ZV-D")
+    rerun = Path(sys.executable).with_name("rerun")
+    episodes = server + "/run/g-s0-eval?agent=expert&setting=NS-ZV-D"
+    # every agent from an episode's start, a training view of two runs, the exact heat maps
+    page.goto(episodes)
+    page.click("#episodes a.compare >> nth=0")
+    files = [page.get_attribute("#rrd", "href")]
+    for view in ("view=training&run=g-s0-dqn-RS-N&with=g-s1-dqn-RS-N", "view=exact&run=g-s0-eval"):
+        page.goto(f"{server}/replay?{view}")
+        files.append(page.get_attribute("#rrd", "href"))
+    # one episode: its row, its replay file and the viewer drawing it
+    page.goto(episodes)
     first = _cells(page, "#episodes")[0]
     assert first[:2] == ["expert", "NS-ZV-D"]
     page.click("#episodes a.replay >> nth=0")
     page.wait_for_selector("#viewer")
-    rrd = page.get_attribute("#rrd", "href")
-    with urllib.request.urlopen(rrd) as r:
-        (tmp_path / "ep.rrd").write_bytes(r.read())
-    rerun = Path(sys.executable).with_name("rerun")
-    assert (
-        subprocess.run(
-            [rerun, "rrd", "verify", tmp_path / "ep.rrd"], capture_output=True
-        ).returncode
-        == 0
-    )
+    files.append(page.get_attribute("#rrd", "href"))
+    for i, url in enumerate(files):
+        with urllib.request.urlopen(url) as r:
+            (tmp_path / f"{i}.rrd").write_bytes(r.read())
+    verify = [rerun, "rrd", "verify", *(tmp_path / f"{i}.rrd" for i in range(len(files)))]
+    assert subprocess.run(verify, capture_output=True).returncode == 0
     frame = page.frame_locator("#viewer")
     frame.locator("canvas").wait_for(timeout=120_000)
     colours = 0
@@ -184,18 +193,7 @@ def test_an_episode_opens_its_replay_in_rerun_web_viewer(server, page, smoke_see
         if colours > 500:
             break
     assert colours > 500, "the viewer's canvas drew nothing"
-    # every agent from that start, a training view of two runs, the exact heat maps
-    page.go_back()
-    page.click("#episodes a.compare >> nth=0")
-    files = [page.get_attribute("#rrd", "href")]
-    for view in ("view=training&run=g-s0-dqn-RS-N&with=g-s1-dqn-RS-N", "view=exact&run=g-s0-eval"):
-        page.goto(f"{server}/replay?{view}")
-        files.append(page.get_attribute("#rrd", "href"))
-    for i, url in enumerate(files):
-        with urllib.request.urlopen(url) as r:
-            (tmp_path / f"{i}.rrd").write_bytes(r.read())
-    verify = [rerun, "rrd", "verify", *(tmp_path / f"{i}.rrd" for i in range(len(files)))]
-    assert subprocess.run(verify, capture_output=True).returncode == 0
+    time.sleep(3)  # the panels fill in after the first frame
 
 
 def test_compare_puts_runs_side_by_side_with_their_curves(server, page, smoke_seeds):

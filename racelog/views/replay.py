@@ -93,7 +93,7 @@ def replay(
     episodes = [episode] if isinstance(episode, int) else list(episode or [])
     if limit is not None and limit < 1:
         raise RacelogError(f"--limit must be positive, got {limit}")
-    if compare:
+    if compare is not None:  # [] : the agents of the run alone
         return _replay_compare(runs[0], compare, root, setting, episodes, out)
     paths = [find_run(root, r) for r in runs]
     if training:
