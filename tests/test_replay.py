@@ -338,6 +338,33 @@ def test_training_view_of_two_runs(tmp_path, cli):
         root,
     )[1][0][0]
     assert _series(chunks, "/training/goal_rate_100/s2")[-1] == pytest.approx(goals / 100)
+    # every panel's value axis holds all of both runs' values, inside its edges
+    reader = rrc.RrdReader(out)
+    (blueprint,) = reader.blueprints()
+    axes = {}
+    for chunk in reader.stream(store=blueprint):
+        d = chunk.to_record_batch().to_pydict()
+        parts = str(chunk.entity_path).split("/")
+        if len(parts) < 3:
+            continue
+        view = parts[2]
+        for key in ("ScalarAxis:range", "ViewContents:query"):
+            if key in d:
+                axes.setdefault(view, {})[key] = d[key][0]
+    checked = 0
+    for view in axes.values():
+        if "ScalarAxis:range" not in view or "ViewContents:query" not in view:
+            continue
+        lo, hi = view["ScalarAxis:range"][0]
+        for query in view["ViewContents:query"]:
+            metric = query.removeprefix("+ ").strip("/").split("/")[1]
+            for run_id in ("s1", "s2"):
+                values = _series(chunks, f"/training/{metric}/{run_id}")
+                finite = [v for v in values if np.isfinite(v)]
+                if finite:
+                    assert lo < min(finite) and max(finite) < hi, (metric, lo, hi)
+                    checked += 1
+    assert checked >= 10
     bad = cli("replay", "s1", "s2", "--root", root, home=tmp_path)
     assert bad.returncode == 2 and "only with --training" in bad.stderr
     for pair, name in ((("s1", "s2"), "training-s2.rrd"), (("s1",), "training.rrd")):
@@ -523,3 +550,34 @@ def test_compare_refuses_another_model_and_names_an_agent_without_the_episode(tm
         "compare-RS-ZV-D-ep2-r.expert+r.optimal.rrd",
         "compare-RS-ZV-D-ep2-r.expert+r.random.rrd",
     ]
+
+
+def _axis_ranges(path) -> list[tuple[float, float]]:
+    reader = rrc.RrdReader(path)
+    (blueprint,) = reader.blueprints()
+    return [
+        tuple(row[0])
+        for chunk in reader.stream(store=blueprint)
+        for key, rows in chunk.to_record_batch().to_pydict().items()
+        if key == "ScalarAxis:range"
+        for row in rows
+    ]
+
+
+def test_an_episode_files_axes_hold_all_its_values_clear_of_the_edges(run, tmp_path, cli):
+    """A crash's -50, the goal's 100 and every speed and velocity lie inside their panel's
+    axis, a margin from its edges (a value on the edge hides under the panel's labels)."""
+    root, results = run
+    crash = int(np.flatnonzero(results["random", "NS-ZV-N"]["outcome"] == 2)[0])  # a crash
+    out = tmp_path / "ep.rrd"
+    p = cli("replay", "r", "--root", root, "--agent", "random", "--setting", "NS-ZV-N",
+            "--episode", crash, "--out", out, home=tmp_path)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    (speed,) = run_query(
+        "SELECT max(greatest(abs(next_vx), abs(next_vy))) FROM steps WHERE agent = 'random' "
+        f"AND setting = 'NS-ZV-N' AND episode = {crash}", root,
+    )[1][0]  # fmt: skip
+    ranges = sorted(_axis_ranges(out), key=lambda r: r[1] - r[0])
+    motion, reward = ranges[0], ranges[-1]
+    assert motion[0] <= -speed - 1 and motion[1] >= speed + 1
+    assert reward[0] <= -50 - 10 and reward[1] >= 100 + 10

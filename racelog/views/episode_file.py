@@ -77,6 +77,17 @@ def _stored_blueprint(with_classes: bool, vmax: int | None) -> bytes:
         return path.read_bytes()
 
 
+# the reward axis: the crash's -50 and the goal's 100 inside the panel, clear of its edges
+REWARD_RANGE = (-70.0, 120.0)
+
+
+def motion_range(vmax: int) -> tuple[float, float]:
+    """The speed and velocity axis of an episode whose largest |v| is ``vmax``: every
+    value inside, a margin of a fifth of the range (at least 1) at either edge."""
+    pad = max(1.0, 0.2 * vmax)
+    return (-vmax - pad, vmax + pad)
+
+
 def _episode_layout(with_classes: bool, vmax: int | None) -> rrb.Blueprint:
     """Track on the left; reward, motion (and action classes) with their own fixed value
     axes (motion fitted to the data if ``vmax`` is None), and the episode's facts on the
@@ -86,12 +97,12 @@ def _episode_layout(with_classes: bool, vmax: int | None) -> rrb.Blueprint:
         rrb.TimeSeriesView(
             name="reward of each move",
             origin="/plots/reward",
-            axis_y=rrb.ScalarAxis(range=(-55.0, 105.0)),
+            axis_y=rrb.ScalarAxis(range=REWARD_RANGE),
         ),
         rrb.TimeSeriesView(
             name="speed and velocity after each move",
             origin="/plots/motion",
-            axis_y=None if vmax is None else rrb.ScalarAxis(range=(-vmax - 0.5, vmax + 0.5)),
+            axis_y=None if vmax is None else rrb.ScalarAxis(range=motion_range(vmax)),
         ),
     ]
     if with_classes:
@@ -103,7 +114,7 @@ def _episode_layout(with_classes: bool, vmax: int | None) -> rrb.Blueprint:
             )
         )
     panels.append(rrb.TextDocumentView(name="episode", origin="/facts"))
-    vertical = rrb.Vertical(*panels, row_shares=[2] * (len(panels) - 1) + [3])
+    vertical = rrb.Vertical(*panels, row_shares=[3] * (len(panels) - 1) + [2])
     return track_beside(vertical, [EPISODE_BASE])
 
 

@@ -13,7 +13,7 @@ from racelog.errors import RacelogError
 from racelog.views.layout import AGENT_COLORS, new_recording, steps_axis, write_file
 
 # Training-view panels: title -> the metrics drawn in it (each run its own colour), the
-# value axis (None: the viewer's fit) and the legend's corner, where the curve seldom is
+# value axis (None: fitted to the runs' values) and the legend's corner, where the curve seldom is
 # (returns and rates rise, epsilon and losses fall).
 RATE = (-0.02, 1.02)
 TRAINING_PANELS: dict[str, tuple[list[str], tuple[float, float] | None, str]] = {
@@ -29,6 +29,19 @@ TRAINING_PANELS: dict[str, tuple[list[str], tuple[float, float] | None, str]] = 
         "RightBottom",
     ),
 }
+
+
+def fitted(rows: dict[str, np.ndarray], metrics: list[str]) -> tuple[float, float] | None:
+    """A value axis that holds every finite value of ``metrics`` in ``rows``, with a
+    twentieth of its span at either edge: fixed in the file, so the viewer does not fit
+    it to the part of the data it has loaded when it first draws (and clip the rest)."""
+    values = rows["value"][np.isin(rows["metric"], metrics)].astype(float)
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return None
+    lo, hi = float(values.min()), float(values.max())
+    pad = (hi - lo) / 20 or max(abs(hi) / 20, 0.05)
+    return (lo - pad, hi + pad)
 
 
 def _panel(title: str, metrics: list[str], top: int, value_range, corner: str):
@@ -56,13 +69,18 @@ def write_training(path: Path, root: str | os.PathLike, run_ids: list[str]) -> P
     top = max(int(rows["index"].max()), 1)
     shown = {m for ms, _, _ in TRAINING_PANELS.values() for m in ms} | {"learning_step"}
     panels = [
-        _panel(title, ms, top, value_range, corner)
+        _panel(title, ms, top, value_range or fitted(rows, ms), corner)
         for title, (ms, value_range, corner) in TRAINING_PANELS.items()
         if metrics & set(ms)
     ]
-    others = sorted(metrics - shown)
+    exact = sorted(m for m in metrics if m.startswith("exact_goal_"))
+    if exact:  # the exact goal probability at each checkpoint, a curve per setting
+        title = "exact goal probability at each checkpoint"
+        panels.append(_panel(title, exact, top, RATE, "RightBottom"))
+    others = sorted(metrics - shown - set(exact))
     if others:
-        panels.append(_panel(f"other metrics ({', '.join(others)})", others, top, None, "RightTop"))
+        title = f"other metrics ({', '.join(others)})"
+        panels.append(_panel(title, others, top, fitted(rows, others), "RightTop"))
     rec, memory = new_recording(
         rrb.Blueprint(
             rrb.Grid(*panels),
