@@ -577,7 +577,20 @@ def test_an_episode_files_axes_hold_all_its_values_clear_of_the_edges(run, tmp_p
         "SELECT max(greatest(abs(next_vx), abs(next_vy))) FROM steps WHERE agent = 'random' "
         f"AND setting = 'NS-ZV-N' AND episode = {crash}", root,
     )[1][0]  # fmt: skip
-    ranges = sorted(_axis_ranges(out), key=lambda r: r[1] - r[0])
-    motion, reward = ranges[0], ranges[-1]
+    ranges = _axis_ranges(out)
+    motion = next(r for r in ranges if r[0] == -r[1])  # speed and velocity: about 0
+    reward = max(ranges, key=lambda r: r[1] - r[0])
     assert motion[0] <= -speed - 1 and motion[1] >= speed + 1
     assert reward[0] <= -50 - 10 and reward[1] >= 100 + 10
+    # a folder's shared layout holds the largest speed of every episode written to it
+    folder = tmp_path / "many"
+    for setting in ("NS-ZV-N", "RS-ZV-D"):
+        p = cli("replay", "r", "--root", root, "--setting", setting, "--limit", "6",
+                "--out", folder, home=tmp_path)  # fmt: skip
+        assert p.returncode == 0, p.stderr
+    (fastest,) = run_query(
+        "SELECT max(greatest(abs(next_vx), abs(next_vy))) FROM steps WHERE phase = 'eval' "
+        "AND setting IN ('NS-ZV-N', 'RS-ZV-D') AND episode < 6", root,
+    )[1][0]  # fmt: skip
+    motion = next(r for r in _axis_ranges(folder / "layout.rbl") if r[0] == -r[1])
+    assert motion[0] <= -fastest - 1 and motion[1] >= fastest + 1

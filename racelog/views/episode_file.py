@@ -45,26 +45,54 @@ from racelog.views.workers import (
 LAYOUT_FILE = "layout.rbl"  # the layout of a folder's episode files, beside them
 
 
+def largest_speed(ep: Episode) -> int:
+    """The largest |vx| or |vy| an episode reaches."""
+    c = ep.cols
+    return int(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
+
+
 def _episode_blueprint(ep: Episode) -> bytes:
     """The blueprint of one episode's file as .rbl bytes, one per kind of episode (with or
     without action classes, largest speed) and process: building one costs more than a
     short episode."""
-    c = ep.cols
-    vmax = int(max(np.abs(c["next_vx"]).max(initial=0), np.abs(c["next_vy"]).max(initial=0)))
-    return _stored_blueprint(has_classes(ep), vmax)
+    return _stored_blueprint(has_classes(ep), largest_speed(ep))
 
 
-def write_layout(folder: Path) -> Path:
+def write_layout(folder: Path, vmax: int) -> Path:
     """The shared layout of a folder of episode files, ``FOLDER/layout.rbl``: the same for
-    every episode a folder may get (later replays add files to it): the action-class
-    panel (empty for a noisy episode, whose facts say why) and a motion axis that fits
-    the episode shown."""
+    every episode of the folder (later replays add files to it): the action-class panel
+    (empty for a noisy episode, whose facts say why) and a motion axis that holds the
+    largest speed of every episode written to the folder (``vmax`` and the earlier ones)."""
     path = folder / LAYOUT_FILE
+    vmax = max(vmax, _layout_speed(path))
     try:
-        write_atomic(path, _stored_blueprint(True, None), durable=False)
+        write_atomic(path, _stored_blueprint(True, vmax), durable=False)
     except OSError as exc:
         raise WriteFailed(f"cannot write the replay layout {path}: {exc.strerror or exc}") from None
     return path
+
+
+def _layout_speed(path: Path) -> int:
+    """The largest speed the motion axis of a layout file holds (0: none, or no file)."""
+    import rerun.chunk as rrc
+
+    try:
+        (blueprint,) = rrc.RrdReader(path).blueprints()
+        ranges = [
+            tuple(row[0])
+            for chunk in rrc.RrdReader(path).stream(store=blueprint)
+            for key, rows in chunk.to_record_batch().to_pydict().items()
+            if key == "ScalarAxis:range"
+            for row in rows
+        ]
+    except Exception:  # noqa: BLE001 - no file, or not one racelog wrote: start afresh
+        return 0
+    for lo, hi in ranges:
+        if lo == -hi:  # the motion axis: the one symmetric about 0
+            for v in range(int(hi) + 1):
+                if motion_range(v)[1] == hi:
+                    return v
+    return 0
 
 
 @lru_cache(maxsize=64)
@@ -333,8 +361,11 @@ def write_episodes(
         progress_bar(len(jobs), "replay", "file", progress and len(jobs) >= MANY) as bar,
         pandas_hidden(),
     ):
-        for folder in dict.fromkeys(path.parent for path, _ in jobs) if shared_layout else []:
-            write_layout(folder)
+        speeds: dict[Path, int] = {}
+        for path, ep in jobs if shared_layout else []:
+            speeds[path.parent] = max(speeds.get(path.parent, 0), largest_speed(ep))
+        for folder, vmax in speeds.items():
+            write_layout(folder, vmax)
         if len(jobs) < MANY or workers < 1:
             for path, ep in jobs:
                 write_episode(path, track, ep, embed)
