@@ -9,7 +9,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from racelog.model.track import Track
-from racelog.views.episode_file import log_episode, log_speed
+from racelog.views.episode_file import largest_speed, log_episode, log_speed, motion_range
 from racelog.views.episodes import Episode
 from racelog.views.layout import (
     AGENT_COLORS,
@@ -34,8 +34,13 @@ def write_compare(
     earlier traces are drawn wider, so a trace that coincides with a later one still shows
     around it. The expert's optimal path is the thin black line."""
     labels = labels or [ep.agent for ep in episodes]
+    fastest = max(largest_speed(ep) for ep in episodes)
     right = rrb.Vertical(
-        rrb.TimeSeriesView(name="speed after each move", origin="/plots/speed"),
+        rrb.TimeSeriesView(
+            name="speed after each move",
+            origin="/plots/speed",
+            axis_y=rrb.ScalarAxis(range=(-1.0, motion_range(fastest)[1])),
+        ),
         rrb.TextDocumentView(name="traces", origin="/facts"),
         row_shares=[1, 1],
     )
