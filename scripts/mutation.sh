@@ -2,6 +2,7 @@
 # The mutation score of one module against the tests that guard it: mutmut in a clone of
 # the repository at COMMIT, with .venv's packages (bash scripts/test.sh makes .venv).
 #   bash scripts/mutation.sh COMMIT racelog/model/physics.py tests/test_physics.py ...
+# MUTMUT_CHILDREN sets mutmut's parallel test processes (2).
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 commit="$1"
@@ -21,6 +22,7 @@ source_paths = racelog/
 only_mutate = $module
 pytest_add_cli_args_test_selection =
 $tests
+timeout_multiplier = 5
 pytest_add_cli_args =
     -p
     no:cacheprovider
@@ -28,11 +30,13 @@ pytest_add_cli_args =
     no:xdist
 CFG
 "$repo/.venv/bin/pip" install -q mutmut==3.8.1 2> /dev/null
-"$repo/.venv/bin/mutmut" run > mutmut.log 2>&1 || { tail -30 mutmut.log; exit 1; }
+"$repo/.venv/bin/mutmut" run --max-children "${MUTMUT_CHILDREN:-2}" > mutmut.log 2>&1 ||
+  { tail -30 mutmut.log; exit 1; }
 "$repo/.venv/bin/mutmut" results --all true > results.txt 2>&1 || true
-killed=$(grep -c ": killed" results.txt || true)
+# a mutant that makes a test hang (timeout) counts as caught, as in mutmut's own score
+killed=$(grep -c -E ": (killed|timeout)$" results.txt || true)
 survived=$(grep -c ": survived" results.txt || true)
-other=$(grep -v -c -E ": (killed|survived)$" results.txt || true)
-echo "$module at $(git rev-parse --short HEAD) with $*: $killed killed, $survived survived, $other other"
+other=$(grep -v -c -E ": (killed|timeout|survived)$" results.txt || true)
+echo "$module at $(git rev-parse --short HEAD) with $*: $killed killed, $survived survived, $other not run (no test reaches them)"
 python3 -c "k, s = $killed, $survived; print(f'mutation score {k / (k + s):.3f} ({k} of {k + s})')"
 grep ": survived" results.txt | head -40
