@@ -285,3 +285,19 @@ def test_a_running_runs_page_follows_it_without_a_reload(page, tmp_path):
     finally:
         rec.kill()
         rec.wait()
+
+
+def test_a_bad_root_or_a_port_in_use_is_one_line(tmp_path):
+    import socket
+
+    p = subprocess.run([sys.executable, "-m", "racelog", "ui", "--root", tmp_path / "none"],
+                       capture_output=True, text=True)  # fmt: skip
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no recordings root" in p.stderr
+    (tmp_path / "r").mkdir()
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        args = ["ui", "--root", tmp_path / "r", "--port", str(port)]
+        p = subprocess.run([sys.executable, "-m", "racelog", *args], capture_output=True,
+                           text=True, timeout=60)  # fmt: skip
+    assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
+    assert f"cannot listen on 127.0.0.1:{port}: Address already in use" in p.stderr

@@ -26,8 +26,21 @@ def serve(
     check_root(root)
     if not 0 < port < 65536:
         raise RacelogError(f"--port must be in [1, 65535], got {port}")
+    _check_port(host, port)
     if host not in LOOPBACK:
         print(f"racelog ui: listening on {host}: anyone who can reach it can read {root}")
     shown = "127.0.0.1" if host in LOOPBACK else host
     print(f"racelog ui: http://{shown}:{port}/ over {Path(root)} (Ctrl-C stops it)", flush=True)
     uvicorn.run(make_app(root), host=host, port=port, log_level="warning")
+
+
+def _check_port(host: str, port: int) -> None:
+    """One line if the address cannot be listened on (a port in use, an unknown host)."""
+    import socket
+
+    try:
+        with socket.create_server((host, port)):
+            pass
+    except OSError as exc:
+        why = os.strerror(exc.errno) if exc.errno else str(exc)
+        raise RacelogError(f"cannot listen on {host}:{port}: {why} (give another --port)") from None
