@@ -13,7 +13,7 @@ from conftest import RACELOG
 HIDE = """
 import sys
 
-HIDDEN = {"stable_baselines3", "onnxruntime", "onnx", "ray"}
+HIDDEN = {"stable_baselines3", "onnxruntime", "onnx", "ray", "starlette", "uvicorn", "plotly"}
 
 
 class Hide:
@@ -64,6 +64,7 @@ def test_base_commands_run_with_the_extras_hidden(base, tmp_path):
         (("record", "sb3", "--timesteps", "10"), "sb3", "record sb3"),
         (("eval", "--agent", "onnx:model.onnx", "--episodes", "1"), "onnx", "onnx agents"),
         (("eval", "--agent", "sb3:m.zip", "--trust", "--episodes", "1"), "sb3", "sb3 agents"),
+        (("ui",), "ui", "racelog ui"),
     ],
 )
 def test_a_command_needing_an_extra_says_so_in_one_line_before_any_work(
