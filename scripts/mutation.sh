@@ -37,6 +37,7 @@ CFG
 killed=$(grep -c -E ": (killed|timeout)$" results.txt || true)
 survived=$(grep -c ": survived" results.txt || true)
 other=$(grep -v -c -E ": (killed|timeout|survived)$" results.txt || true)
-echo "$module at $(git rev-parse --short HEAD) with $*: $killed killed, $survived survived, $other not run (no test reaches them)"
+timeouts=$(grep -c ": timeout$" results.txt || true)
+echo "$module at $(git rev-parse --short HEAD) with $*: $killed killed ($timeouts by a timeout), $survived survived, $other not run (no test reaches them)"
 python3 -c "k, s = $killed, $survived; print(f'mutation score {k / (k + s):.3f} ({k} of {k + s})')"
 grep ": survived" results.txt | head -40
