@@ -187,6 +187,9 @@ def test_api_results_are_data(tmp_path):
     assert [row["agent"] for row in e.success] == ["best", "random"]
     assert e.goal_rate("best", "NS-ZV-D") == r.goal_rate("d:best", "NS-ZV-D")
     assert len(e.replays) == 2 and all(p.is_file() for p in e.replays)
+    folder = e.replays[0].parent  # it says how to open them, as `racelog replay` says it
+    assert f"(open with: rerun {folder}/" in e.text() and f"{folder}/layout.rbl" in e.text()
+    assert (folder / "layout.rbl").is_file()
     shown = racelog.replay(e.run_id, root=tmp_path, agent="random", episode=[0, 1])
     assert len(shown.paths) == 2 and all(p.suffix == ".rrd" for p in shown.paths)
     with pytest.raises(racelog.errors.RacelogError, match="no run 'nope'"):

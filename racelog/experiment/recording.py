@@ -70,11 +70,12 @@ class RunResult:
             rows = [tuple(r[c] for c in EXACT_COLUMNS) for r in self.exact]
             lines.append("exact (the map's Markov chain, mean over each setting's starts):")
             lines.append(format_table(EXACT_COLUMNS, rows))
-        if self.replays:
-            folder = self.replays[0].parent
-            lines.append(
-                f"wrote {len(self.replays)} replays to {folder} (open with: rerun FILE.rrd)"
-            )
+        if self.replays:  # the same lines as `racelog replay` (the folder shares a layout)
+            from racelog.views.episode_file import LAYOUT_FILE
+            from racelog.views.replay import ReplayResult
+
+            layout = self.replays[0].parent / LAYOUT_FILE
+            lines.append(ReplayResult(self.replays, "episodes", layout=layout).text())
         lines.append(f"recorded run {self.run_id} in {self.path}")
         return "\n".join(lines)
 
