@@ -73,12 +73,13 @@ def write_exact_map(path: Path, root, run_id: str, track: Track, setting: str) -
             + "; evaluate with: racelog eval --agent ... (exact is on by default)"
         )
     ceiling = ceiling_grid(rows, track, setting, DEFAULT_SPEED_BOUND)  # B: RV starts only
-    panels = [("ceiling", f"{CEILING}: highest goal probability", ceiling, "viridis", 0, 1)]
+    panels = [("ceiling", f"{CEILING}: the ceiling", ceiling, "viridis", 0, 1)]
     for agent in agents:
         grid = cell_grid(rows, track, agent, setting)
-        panels.append((agent, f"{agent}: exact goal probability", grid, "viridis", 0, 1))
+        short = agent.removeprefix(f"{run_id}:")  # the run is in the facts: titles stay short
+        panels.append((agent, f"{short}: exact goal", grid, "viridis", 0, 1))
         panels.append(
-            (f"{agent}-minus-ceiling", f"{agent} minus the ceiling", grid - ceiling, "RdBu", -1, 1)
+            (f"{agent}-minus-ceiling", f"{short} minus ceiling", grid - ceiling, "RdBu", -1, 1)
         )
     views = [rrb.Spatial2DView(origin=f"exact/{name}", name=title) for name, title, *_ in panels]
     text = rrb.TextDocumentView(origin="facts", name="what the colours say")
