@@ -383,3 +383,30 @@ def test_racelog_sql_opens_duckdbs_shell_with_the_views(recorded, tmp_path, cli)
     p = cli("sql", "--root", root, env=env)
     assert p.returncode == 2 and "pip install 'racelog[cli]'" in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_query_views_lists_the_views_and_their_columns(recorded, cli):
+    from racelog.store.schema import TABLES
+
+    p = cli("query", "views", "--root", recorded[0], "--format", "json")
+    assert p.returncode == 0, p.stderr
+    rows = {r["view"]: r["columns"] for r in json.loads(p.stdout)}
+    assert list(rows) == ["runs", "episodes", "steps", "metrics", "exact"]
+    for table, fields in TABLES.items():
+        assert rows[table] == ", ".join(f.name for f in fields)
+        cols, _ = run_query(f"SELECT * FROM {table} LIMIT 0", recorded[0])
+        assert cols == [f.name for f in fields]  # what the view really has
+
+
+def test_an_evaluation_that_would_record_nothing_is_one_line(tmp_path, cli):
+    import racelog
+
+    for args, words in (
+        (["--agent", "random"], "random is not deterministic"),
+        (["--agent", "expert", "--set", "exact=false"], "eval.episodes must be positive"),
+    ):
+        p = cli("eval", *args, "--episodes", "0", "--map", "barto-small", "--root", tmp_path)
+        assert p.returncode == 2 and words in p.stderr and p.stderr.count("\n") == 1, p.stderr
+    assert not list(tmp_path.glob("eval-*")), "a run was written"
+    with pytest.raises(RacelogError, match="tags are a mapping of key to value"):
+        racelog.tag("anything", "team=a", root=tmp_path)

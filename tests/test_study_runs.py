@@ -96,6 +96,7 @@ def test_resume_after_sigkill_reruns_only_what_is_missing(tmp_path):
         (["study", "--skip", "dataset-RS-RV"], "needs dataset-RS-RV; skip both or neither"),
         (["study", "--skip", "dqn-NS-D,"], "an empty job name"),
         (["study", "--resume", "x", "--skip", "dqn-NS-D"], "a resumed one keeps its jobs"),
+        (["study", "--method", "ppo=sb3:PPO", "--method", "ppo=sb3:A2C"], "ppo is given twice"),
     ],
 )
 def test_bad_study_input_is_one_line(tmp_path, capsys, argv, words):

@@ -99,6 +99,13 @@ def evaluate(
         )
     pairs = list(zip(agents, resolved, strict=True))
     resolved = [_probed(spec, a, track, speed_bound, noise) for spec, a in pairs]
+    chance = [a.name for a in resolved if not a.deterministic]
+    if opts.episodes == 0 and len(chance) == len(resolved):  # exact only: nothing to compute
+        raise RacelogError(
+            f"--episodes 0 records nothing here: {', '.join(chance)} "
+            f"{'is' if len(chance) == 1 else 'are'} not deterministic, so there is no exact "
+            "figure to compute; give --episodes N"
+        )
     run_config = {
         "map": track.name,
         "agents": [a if isinstance(a, str) else r.name for a, r in pairs],

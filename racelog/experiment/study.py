@@ -291,6 +291,8 @@ def parse_methods(methods: list[str] | dict[str, str] | None) -> dict[str, str]:
         if spec.removeprefix("sb3:") not in SB3_ALGOS or not spec.startswith("sb3:"):
             raise RacelogError(f"--method {name}=...: use sb3:{'|'.join(SB3_ALGOS)}, got {spec!r}")
         require("sb3", f"--method {name}={spec}")
+        if name in out:
+            raise RacelogError(f"--method {name} is given twice ({out[name]} and {spec})")
         out[name] = spec
     return out
 

@@ -64,8 +64,23 @@ def available() -> list[str]:
     )
 
 
+def views_list() -> str:
+    """``racelog query views``: the views racelog defines over a root, each with its
+    columns (runs: the manifest's keys, one row per run)."""
+    from racelog.store.schema import TABLES
+
+    rows = [("runs", "run_id, kind, status, seed, config, tags, ... (from each run.json)")]
+    rows += [
+        (t, ", ".join(f.name for f in TABLES[t])) for t in ("episodes", "steps", "metrics", "exact")
+    ]
+    values = ", ".join(f"('{v}', '{c}')" for v, c in rows)
+    return f"SELECT * FROM (VALUES {values}) AS t(view, columns)"
+
+
 def sql_text(name: str, where: str | None = None) -> str:
     """The SQL of ``queries/NAME.sql``; ``where`` fills its ``{where}`` condition."""
+    if name == "views":  # the file that defines the views: the query lists them
+        return views_list()
     path = QUERIES_DIR / f"{name}.sql"
     if not _NAME.fullmatch(name) or not path.is_file():
         raise RacelogError(f"unknown query {name!r}: available: {', '.join(available())}")

@@ -14,6 +14,7 @@ import secrets
 import shutil
 import socket
 import subprocess
+from collections.abc import Mapping
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -408,6 +409,11 @@ SORT_KEYS = ("started", "run_id", "kind", "status", "episodes", "goal")
 
 def check_tags(tags: dict[str, str]) -> dict[str, str]:
     """Tags are short names and values: what filters and tables show."""
+    if not isinstance(tags, Mapping):
+        raise RacelogError(
+            f"tags are a mapping of key to value ({{'team': 'a'}}), got {type(tags).__name__} "
+            f"{tags!r}"[:200]
+        )
     for key, value in tags.items():
         text = str(value)
         if not TAG_RE.match(str(key)) or not 0 < len(text) <= 80 or not text.isprintable():
@@ -489,8 +495,9 @@ def _not_running(run_id: str, manifest: dict[str, Any]) -> None:
 
 def tag_run(root: str | os.PathLike, run_id: str, tags: dict[str, str]) -> dict[str, str]:
     """Add (or change) tags of a finished run; its tags afterwards."""
+    tags = check_tags(tags)  # before the run is looked up: a bad argument says so first
     path, manifest = _writable(root, run_id)
-    manifest["tags"] = (manifest.get("tags") or {}) | check_tags(tags)
+    manifest["tags"] = (manifest.get("tags") or {}) | tags
     write_atomic(path / "run.json", json.dumps(manifest, indent=2, default=json_default).encode())
     return manifest["tags"]
 
