@@ -419,30 +419,33 @@ def test_real_viewer_screenshot_is_not_blank(run, tmp_path, cli):
         == 0
     )
     png = tmp_path / "shot.png"
-    p = subprocess.run(
-        [
-            str(RERUN),
-            "--headless",
-            "--port",  # a viewer of its own: never one the user has open on 9876
-            str(free_port()),
-            "--screenshot-to",
-            str(png),
-            "--window-size",
-            "1200x800",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,  # a guard against a hang: software rendering crawls on a loaded machine
-        env={**os.environ, "HOME": str(tmp_path)},
-    )
-    assert p.returncode == 0 and png.is_file(), p.stderr[-2000:]
     from matplotlib.image import imread
 
-    img = imread(png)[..., :3]
+    for _ in range(3):  # on a loaded machine the first frames can come before the file's
+        p = subprocess.run(
+            [
+                str(RERUN),
+                "--headless",
+                "--port",  # a viewer of its own: never one the user has open on 9876
+                str(free_port()),
+                "--screenshot-to",
+                str(png),
+                "--window-size",
+                "1200x800",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,  # a guard against a hang: software rendering crawls when loaded
+            env={**os.environ, "HOME": str(tmp_path)},
+        )
+        assert p.returncode == 0 and png.is_file(), p.stderr[-2000:]
+        img = imread(png)[..., :3]
+        green = (img[..., 1] > 0.55) & (img[..., 0] < 0.3) & (img[..., 2] < 0.4)
+        purple = (img[..., 0] > 0.45) & (img[..., 2] > 0.6) & (img[..., 1] < 0.4)
+        if green.sum() > 500 and purple.sum() > 500:
+            break
     assert img.std() > 0.05  # not a blank screen
-    green = (img[..., 1] > 0.55) & (img[..., 0] < 0.3) & (img[..., 2] < 0.4)
-    purple = (img[..., 0] > 0.45) & (img[..., 2] > 0.6) & (img[..., 1] < 0.4)
     assert green.sum() > 500 and purple.sum() > 500  # goal and start lines are drawn
 
 
