@@ -79,6 +79,9 @@ __all__ = [
     "sweep",
     "SweepResult",
     "tag",
+    "sql_shell",
+    "ui",
+    "views_file",
     "watch",
 ]
 
@@ -318,6 +321,42 @@ def replay(run: str | list[str], **options: Any):
     from racelog.views.replay import replay as render
 
     return render(run, **options)
+
+
+def views_file() -> Path:
+    """The shipped views.sql: in a root's folder, any DuckDB client that reads it gets
+    racelog's views (runs, episodes, steps, metrics, exact)."""
+    from racelog.resources import QUERIES_DIR
+
+    return (QUERIES_DIR / "views.sql").resolve()
+
+
+def sql_shell(root: str | os.PathLike = "recordings") -> None:
+    """Replace this process with DuckDB's shell (the duckdb command of racelog[cli]) in
+    ``root`` with racelog's views loaded: plain DuckDB SQL, no sandbox."""
+    import shutil
+    import sys
+
+    from racelog.store.runs import check_root
+
+    check_root(root)
+    duckdb = shutil.which("duckdb")
+    if duckdb is None:
+        raise RacelogError(
+            "racelog sql opens DuckDB's shell, which is not installed; pip install "
+            f"'racelog[cli]' (or `racelog sql --views` for the views' file: {views_file()})"
+        )
+    os.chdir(root)  # the views read the runs below the current directory
+    sys.stdout.flush()
+    os.execv(duckdb, [duckdb, "-cmd", f".read {views_file()}"])
+
+
+def ui(root: str | os.PathLike = "recordings", host: str = "127.0.0.1", port: int = 8765) -> None:
+    """Serve the web page over ``root`` until Ctrl-C (``racelog.views.ui.serve``,
+    racelog[ui])."""
+    from racelog.views.ui import serve
+
+    serve(root, host=host, port=port)
 
 
 def watch(

@@ -247,25 +247,11 @@ def cmd_sql(args: argparse.Namespace) -> int:
     racelog[cli]). SQL on standard input runs and exits. --views prints the path of the
     shipped views.sql instead, for DuckDB from any client: in the root's folder,
     `.read PATH` (or run its statements) defines the same views."""
-    import shutil
-
-    from racelog.resources import QUERIES_DIR
-    from racelog.store.runs import check_root
-
-    views = (QUERIES_DIR / "views.sql").resolve()
     if args.views:
-        print(views)
+        print(_api().views_file())
         return 0
-    check_root(args.root)
-    duckdb = shutil.which("duckdb")
-    if duckdb is None:
-        raise RacelogError(
-            "racelog sql opens DuckDB's shell, which is not installed; pip install "
-            f"'racelog[cli]' (or `racelog sql --views` for the views' file: {views})"
-        )
-    os.chdir(args.root)  # the views read the runs below the current directory
-    sys.stdout.flush()
-    os.execv(duckdb, [duckdb, "-cmd", f".read {views}"])
+    _api().sql_shell(args.root)
+    return 0
 
 
 def cmd_ui(args: argparse.Namespace) -> int:
@@ -273,9 +259,7 @@ def cmd_ui(args: argparse.Namespace) -> int:
     with filters and sorting, a run's success table beside its exact figures, training
     curves, episodes and their replays in rerun's web viewer, runs side by side, studies'
     verdicts and a SQL console. It binds 127.0.0.1 unless --host says otherwise."""
-    from racelog.views.ui import serve
-
-    serve(args.root, host=args.host, port=args.port)
+    _api().ui(args.root, host=args.host, port=args.port)
     return 0
 
 

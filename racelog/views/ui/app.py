@@ -12,25 +12,18 @@ import csv
 import io
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
-
-from jinja2 import Environment, PackageLoader, select_autoescape
-from starlette.applications import Starlette
-from starlette.requests import Request
-from starlette.responses import (
-    FileResponse,
-    HTMLResponse,
-    JSONResponse,
-    PlainTextResponse,
-    Response,
-)
-from starlette.routing import Route
 
 import racelog.views.ui.data as data
 import racelog.views.ui.viewer as viewer
 from racelog.errors import RacelogError, first_line
 from racelog.store.queries import available, format_json, run_query
+
+if TYPE_CHECKING:
+    from starlette.applications import Starlette
+    from starlette.requests import Request
+    from starlette.responses import HTMLResponse, Response
 
 STATIC = Path(__file__).parent / "static"
 STATIC_FILES = {"ui.css": "text/css", "ui.js": "text/javascript"}
@@ -59,7 +52,18 @@ def _duration(seconds: float | None) -> str:
 
 
 def make_app(root: str | os.PathLike) -> Starlette:
-    """The app over ``root``."""
+    """The app over ``root`` (racelog[ui]: its packages load here, not on import)."""
+    from jinja2 import Environment, PackageLoader, select_autoescape
+    from starlette.applications import Starlette
+    from starlette.responses import (
+        FileResponse,
+        HTMLResponse,
+        JSONResponse,
+        PlainTextResponse,
+        Response,
+    )
+    from starlette.routing import Route
+
     root = Path(root)
     env = Environment(
         loader=PackageLoader("racelog.views.ui", "templates"),
