@@ -7,11 +7,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import os
 import sys
 from collections.abc import Sequence
-from datetime import datetime
 
 from racelog import __version__, configs
 from racelog.errors import RacelogError
@@ -300,10 +298,10 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def _duration(m: dict) -> str:
-    start, end = m.get("started_at"), m.get("finished_at") or m.get("heartbeat_at")
-    if not (start and end):
-        return ""
-    return f"{(datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds():.0f} s"
+    from racelog.store.runs import run_seconds
+
+    seconds = run_seconds(m)
+    return "" if seconds is None else f"{seconds:.0f} s"
 
 
 def cmd_runs(args: argparse.Namespace) -> int:
@@ -325,7 +323,7 @@ def cmd_runs(args: argparse.Namespace) -> int:
     for m in runs:
         phases = recorded_phases(args.root, m)
         train, evaluated = phases.get("train", 0), phases.get("eval", 0)
-        goal, p_goal = (f"{g:.4f}" if g >= 0 else "" for g in headline_goal(m))
+        goal, p_goal = ("" if g is None else f"{g:.4f}" for g in headline_goal(m))
         tags = " ".join(f"{k}={v}" for k, v in (m.get("tags") or {}).items())
         print(
             f"{m['run_id']:<40} {m.get('kind', ''):<7} {m.get('status', ''):<11} "
@@ -454,16 +452,20 @@ def cmd_query(args: argparse.Namespace) -> int:
     """Run a query from queries/ (or SELECT statements) over a recordings root. DuckDB
     reaches only the files under the root; an unreadable Parquet part is left out with a
     warning (or, with --run, named in the error)."""
-    from racelog.store.queries import format_json, format_table, run_query, sweep_variables
+    from racelog.store.queries import (
+        format_csv,
+        format_json,
+        format_table,
+        run_query,
+        sweep_variables,
+    )
 
     variables = sweep_variables(args.root, args.name, args.sweep)
     columns, rows = run_query(
         args.name, args.root, args.run, variables=variables, unsafe=args.unsafe
     )
     if args.format == "csv":
-        writer = csv.writer(sys.stdout)
-        writer.writerow(columns)
-        writer.writerows(rows)
+        sys.stdout.write(format_csv(columns, rows))
     elif args.format == "json":
         print(format_json(columns, rows))
     else:

@@ -553,6 +553,18 @@ def format_json(columns: list[str], rows: list[tuple]) -> str:
     return json.dumps(objects, indent=1, allow_nan=False)
 
 
+def format_csv(columns: list[str], rows: list[tuple]) -> str:
+    """Rows as CSV with a header line."""
+    import csv
+    import io
+
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(columns)
+    writer.writerows(rows)
+    return out.getvalue()
+
+
 def format_table(columns: list[str], rows: list[tuple]) -> str:
     """A plain-text table: numbers right-aligned, text left-aligned."""
     cells = [[_fmt(v) for v in row] for row in rows]

@@ -466,7 +466,7 @@ def select_runs(
         "kind": lambda m: (m.get("kind") or "", m["run_id"]),
         "status": lambda m: (m.get("status") or "", m["run_id"]),
         "episodes": lambda m: -((m.get("counts") or {}).get("episodes") or 0),
-        "goal": lambda m: -max(headline_goal(m)),  # sampled, else exact
+        "goal": lambda m: -max((g for g in headline_goal(m) if g is not None), default=-1.0),
     }
     out.sort(key=keys[sort])
     return out if limit is None else out[: max(limit, 0)]
@@ -549,12 +549,20 @@ def compact_runs(root: str | os.PathLike, run_ids: list[str] | None = None) -> d
     return done
 
 
-def headline_goal(m: dict) -> tuple[float, float]:
+def headline_goal(m: dict) -> tuple[float | None, float | None]:
     """A run's headline (its own agent's mean goal rate over the evaluated settings) as
-    (sampled, exact); -1.0 where it has none (runs.json of older runs: sampled)."""
+    (sampled, exact); None where it has none (run.json of older runs: sampled only)."""
     h = m.get("headline") or {}
-    sampled, exact = h.get("goal_rate"), h.get("p_goal")
-    return (-1.0 if sampled is None else sampled), (-1.0 if exact is None else exact)
+    return h.get("goal_rate"), h.get("p_goal")
+
+
+def run_seconds(m: dict) -> float | None:
+    """Seconds from a run's start to its end (or its last heartbeat); None if unknown."""
+    start, end = m.get("started_at"), m.get("finished_at") or m.get("heartbeat_at")
+    try:
+        return (datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds()
+    except (TypeError, ValueError):
+        return None
 
 
 def key_config(m: dict) -> str:

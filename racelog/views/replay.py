@@ -151,7 +151,7 @@ def _replay_episodes(
     return ReplayResult(paths, "episodes", matching - len(chosen), limit, layout)
 
 
-def _compare_spec(spec: str) -> tuple[str | None, str, str]:
+def compare_spec(spec: str) -> tuple[str | None, str, str]:
     """[LABEL=]RUN[:AGENT] -> (label or None, run id, agent or '')."""
     label, _, rest = spec.rpartition("=")
     run_id, _, agent = rest.partition(":")
@@ -199,7 +199,7 @@ def _replay_compare(run, compare, root, setting, episodes, out) -> ReplayResult:
         raise RacelogError("--compare needs --setting S and exactly one --episode N")
     chosen, labels, track, first = [], [], None, None
     for spec in [run, *compare]:
-        label, run_id, agent = _compare_spec(spec)
+        label, run_id, agent = compare_spec(spec)
         manifest = read_manifest(find_run(root, run_id) / "run.json")
         model = _model(manifest)
         if first is None:
@@ -227,7 +227,7 @@ def _replay_compare(run, compare, root, setting, episodes, out) -> ReplayResult:
             labels[i] = f"{label} ({chosen[i].run_id[-6:]})"
     start = tuple(int(chosen[0].cols[c][0]) for c in ("x", "y", "vx", "vy"))
     expert = expert_episode(track, start, setting, episodes[0])
-    default = find_run(root, _compare_spec(run)[1]) / "replays"
+    default = find_run(root, compare_spec(run)[1]) / "replays"
     name = f"compare-{setting}-ep{episodes[0]}-{_names(chosen)}.rrd"  # names what it holds
     target = Path(out) if out else default / name
     target.parent.mkdir(parents=True, exist_ok=True)

@@ -8,8 +8,6 @@ from the plotly package); replays open in rerun's web viewer, served from this o
 
 from __future__ import annotations
 
-import csv
-import io
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -18,7 +16,7 @@ from urllib.parse import quote
 import racelog.views.ui.data as data
 import racelog.views.ui.viewer as viewer
 from racelog.errors import RacelogError, first_line
-from racelog.store.queries import available, format_json, run_query
+from racelog.store.queries import available, format_csv, format_json, run_query
 
 if TYPE_CHECKING:
     from starlette.applications import Starlette
@@ -98,8 +96,7 @@ def make_app(root: str | os.PathLike) -> Starlette:
                                     page=qint(request, "page", 1), index=index)  # fmt: skip
         except RacelogError as exc:
             return refused(request, exc, 400)
-        return page(request, "runs.html", result=result, filters=filters, sort=sort, desc=desc,
-                    sort_keys=data.SORT_KEYS)  # fmt: skip
+        return page(request, "runs.html", result=result, filters=filters, sort=sort, desc=desc)
 
     def run(request: Request) -> Response:
         run_id = request.path_params["run_id"]
@@ -151,24 +148,17 @@ def make_app(root: str | os.PathLike) -> Starlette:
         return page(request, "study.html", view=view)
 
     def sql(request: Request) -> Response:
-        text = q(request, "q")
-        name = q(request, "query")
+        text = q(request, "q") or q(request, "query")  # SQL, or a shipped query's name
         cols: list[str] = []
         rows: list[tuple] = []
         error = ""
-        if name and not text:
-            text = name
         if text:
             try:
                 cols, rows = run_query(text, root)
             except RacelogError as exc:
                 error = first_line(exc)
         if q(request, "format") == "csv" and not error:
-            out = io.StringIO()
-            w = csv.writer(out)
-            w.writerow(cols)
-            w.writerows(rows)
-            return PlainTextResponse(out.getvalue(), media_type="text/csv")
+            return PlainTextResponse(format_csv(cols, rows), media_type="text/csv")
         if q(request, "format") == "json" and not error:
             return Response(format_json(cols, rows), media_type="application/json")
         return page(request, "sql.html", text=text, cols=cols, rows=rows[:SQL_ROWS],

@@ -16,13 +16,12 @@ from racelog.model.settings import EVAL_SETTINGS
 from racelog.store.queries import query_rows, run_query, sql_text
 from racelog.store.runs import (
     check_root,
-    effective_status,
     find_run,
     headline_goal,
     key_config,
     manifest_now,
-    read_manifest,
     run_manifests,
+    run_seconds,
 )
 
 PAGE_SIZE = 50  # runs per page of the runs table
@@ -51,15 +50,14 @@ class RunRow:
     started: str
     duration: float | None  # seconds
 
-    def key(self, sort: str):
-        values = {
+    def value(self, sort: str):
+        """The column ``sort`` names (None: the run has no such figure)."""
+        return {
             "started": self.started, "run_id": self.run_id, "kind": self.kind,
             "status": self.status, "map": self.map, "seed": self.seed,
             "episodes": self.train_episodes + self.eval_episodes, "goal": self.goal,
             "exact_goal": self.exact_goal, "duration": self.duration,
-        }  # fmt: skip
-        v = values[sort]
-        return (v is None, v if v is not None else 0)
+        }[sort]  # fmt: skip
 
 
 @dataclass
@@ -73,39 +71,26 @@ class RunsPage:
     statuses: list[str]
 
 
-def _seconds(start: str | None, end: str | None) -> float | None:
-    from datetime import datetime
-
-    if not start or not end:
-        return None
-    try:
-        return (datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds()
-    except ValueError:
-        return None
-
-
 def run_row(m: dict[str, Any]) -> RunRow:
-    """A manifest as a line of the runs table."""
+    """A manifest, as ``manifest_now`` gives it, as a line of the runs table."""
     phases = m.get("episodes_by_phase") or {}
     c = m.get("config") or {}
     learner = c.get("dqn") or c.get("sb3") or {}
     sampled, exact = headline_goal(m)
-    status = effective_status(m) if m.get("status") == "running" else m.get("status", "")
-    end = m.get("finished_at") or m.get("heartbeat_at")
     return RunRow(
         run_id=m["run_id"],
         kind=m.get("kind", ""),
-        status=status,
+        status=m.get("status", ""),  # as manifest_now gives it: a dead writer's interrupted
         map=(m.get("map") or {}).get("name") or c.get("map") or "",
         mode=learner.get("mode") or key_config(m),
         seed=m.get("seed"),
         tags={str(k): str(v) for k, v in (m.get("tags") or {}).items()},
         train_episodes=int(phases.get("train", 0)),
         eval_episodes=int(phases.get("eval", 0)),
-        goal=None if sampled < 0 else sampled,
-        exact_goal=None if exact < 0 else exact,
+        goal=sampled,
+        exact_goal=exact,
         started=(m.get("started_at") or "")[:19],
-        duration=_seconds(m.get("started_at"), end),
+        duration=run_seconds(m),
     )
 
 
@@ -146,7 +131,7 @@ class RunIndex:
 
 def run_status(root: str | os.PathLike, run_id: str) -> RunRow:
     """A run's line as it is now (its manifest read anew: a live run's counts)."""
-    return run_row(read_manifest(find_run(root, run_id) / "run.json"))
+    return run_row(manifest_now(find_run(root, run_id) / "run.json"))
 
 
 def _matches(row: RunRow, kind, status, map_, tag, text) -> bool:
@@ -185,10 +170,9 @@ def runs_page(
     maps = sorted({r.map for r in rows if r.map})
     statuses = sorted({r.status for r in rows})
     chosen = [r for r in rows if _matches(r, kind, status, map, tag, q)]
-    present = [r for r in chosen if r.key(sort)[0] is False]
-    absent = [r for r in chosen if r.key(sort)[0] is True]
-    present.sort(key=lambda r: r.key(sort)[1], reverse=desc)
-    chosen = present + absent  # runs without the figure last, either way
+    present = sorted((r for r in chosen if r.value(sort) is not None),
+                     key=lambda r: r.value(sort), reverse=desc)  # fmt: skip
+    chosen = present + [r for r in chosen if r.value(sort) is None]  # those last, either way
     pages = max(1, math.ceil(len(chosen) / size))
     page = min(max(1, page), pages)
     return RunsPage(
@@ -221,7 +205,6 @@ class SuccessRow:
 @dataclass
 class RunView:
     run_id: str
-    manifest: dict[str, Any]
     row: RunRow
     config: list[tuple[str, Any, str]]  # key, value, source (default / file / flag)
     success: list[SuccessRow]
@@ -263,12 +246,14 @@ def success_rows(root, run_id: str) -> list[SuccessRow]:
 def run_view(root: str | os.PathLike, run_id: str) -> RunView:
     """Everything a run's page shows but its curves and episodes (fetched apart)."""
     path = find_run(root, run_id)  # one clear error for an id that names no run
-    m = read_manifest(path / "run.json")
+    m = manifest_now(path / "run.json")  # a dead writer's run shows as interrupted
+    if m.get("status") == "corrupt":
+        raise RacelogError(m["error"])
     sources = flatten(m.get("config_sources") or {})
-    config = [(k, v, sources.get(k, "")) for k, v in sorted(flatten(m.get("config") or {}).items())]
+    flat = sorted(flatten(m.get("config") or {}).items())
+    config = [(k, v, sources.get(k, "")) for k, v in flat]
     success = success_rows(root, run_id)
-    cols, rows = run_query("action_quality", root, [run_id])
-    quality = [dict(zip(cols, r, strict=True)) for r in rows]
+    quality = query_rows("action_quality", root, [run_id])
     _, found = run_query(
         "SELECT DISTINCT agent, setting FROM episodes ORDER BY 1, 2", root, [run_id]
     )
@@ -278,7 +263,6 @@ def run_view(root: str | os.PathLike, run_id: str) -> RunView:
         curves.append("goal_rate_100")
     return RunView(
         run_id,
-        m,
         run_row(m),
         config,
         success,
@@ -346,7 +330,7 @@ def episodes_page(
     )
     pages = max(1, math.ceil(total / size))
     page = min(max(1, page), pages)
-    cols, rows = run_query(
+    rows = query_rows(
         "SELECT phase, agent, setting, episode, outcome, steps, total_reward, start_x, start_y, "
         f"start_vx, start_vy FROM episodes WHERE {cond} ORDER BY agent, setting, episode "
         f"LIMIT {size} OFFSET {(page - 1) * size}",
@@ -354,7 +338,7 @@ def episodes_page(
         [run_id],
         params,
     )
-    return EpisodesPage([dict(zip(cols, r, strict=True)) for r in rows], total, page, pages)
+    return EpisodesPage(rows, total, page, pages)
 
 
 # --- several runs --------------------------------------------------------------------
@@ -363,7 +347,6 @@ def episodes_page(
 @dataclass
 class CompareView:
     runs: list[RunView]
-    settings: list[str]
     # (agent, setting) -> [goal rate of each run or None]
     table: list[tuple[str, str, list[SuccessRow | None]]]
     paired: list[dict[str, Any]]  # paired tests of agents evaluated in one run (McNemar)
@@ -384,8 +367,7 @@ def compare_view(root: str | os.PathLike, run_ids: list[str]) -> CompareView:
     table = [
         (a, s, keys[a, s]) for a, s in sorted(keys, key=lambda k: (k[0], _setting_order(k[1])))
     ]
-    settings = sorted({s for _, s in keys}, key=_setting_order)
-    return CompareView(views, settings, table, paired_tests(root, run_ids))
+    return CompareView(views, table, paired_tests(root, run_ids))
 
 
 def paired_tests(root: str | os.PathLike, run_ids: list[str]) -> list[dict[str, Any]]:
@@ -429,7 +411,7 @@ def studies(root: str | os.PathLike) -> list[dict[str, Any]]:
     out = []
     for p in sorted(Path(root, "studies").glob("*/study.json")):
         try:
-            out.append(Study.load(root, p.parent.name).manifest | {"study_id": p.parent.name})
+            out.append(Study.load(root, p.parent.name).manifest)  # it holds its study_id
         except RacelogError:
             continue
     return sorted(out, key=lambda m: m.get("started_at") or "", reverse=True)
@@ -445,7 +427,7 @@ def study_view(root: str | os.PathLike, study_id: str) -> StudyView:
     from racelog.views.report.seeds import collect_seeds
 
     ids = study_ids(root, study_id)
-    manifests = [Study.load(root, s).manifest | {"study_id": s} for s in ids]
+    manifests = [Study.load(root, s).manifest for s in ids]
     unfinished = [m for m in manifests if m.get("status") != "finished"]
     if unfinished:
         return StudyView(study_id, manifests, [], [], False, unfinished[0].get("status", ""))

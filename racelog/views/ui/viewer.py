@@ -112,10 +112,17 @@ def _fetch(url: str, proc: subprocess.Popen, seconds: float = 60.0) -> bytes:
 
 def replay_file(root: str | os.PathLike, request: dict) -> Path:
     """The .rrd of a replay request (``racelog.api.replay``'s keywords, ``run`` among
-    them), written on first use into the cache and kept."""
-    from racelog.views.replay import replay
+    them), written on first use into the cache and kept while its runs stay as they are."""
+    from racelog.store.catalog import stamp
+    from racelog.store.runs import find_run
+    from racelog.views.replay import compare_spec, replay
 
-    key = json.dumps({"root": str(Path(root).resolve()), **request}, sort_keys=True)
+    runs = request["run"] if isinstance(request["run"], list) else [request["run"]]
+    runs += [compare_spec(spec)[1] for spec in request.get("compare") or []]
+    # the runs' manifests as they are now: a run that records on is rendered anew
+    stamps = [stamp(find_run(root, r)) for r in runs]
+    key = json.dumps({"root": str(Path(root).resolve()), "stamps": stamps, **request},
+                     sort_keys=True)  # fmt: skip
     name = hashlib.sha256(key.encode()).hexdigest()[:24] + ".rrd"
     folder = cache_dir() / "replays"
     path = folder / name
