@@ -282,6 +282,7 @@ def test_a_running_runs_page_follows_it_without_a_reload(page, tmp_path):
             count = "document.querySelector('#train-episodes').innerText.replace(/,/g, '')"
             page.wait_for_function(f"parseInt({count}) > {before}", timeout=120_000)
             page.wait_for_function("document.querySelector('#curves').dataset.curves > 0")
+            page.goto("about:blank")  # stop polling before the server stops
     finally:
         rec.kill()
         rec.wait()

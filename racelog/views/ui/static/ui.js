@@ -70,8 +70,11 @@ function racelogFollow(runId) {  // a running run: counts and curves without a r
       document.getElementById("run-status").textContent = s.status;
       document.getElementById("train-episodes").textContent = s.train_episodes.toLocaleString("en");
       document.getElementById("eval-episodes").textContent = s.eval_episodes.toLocaleString("en");
-      if (window.racelogReloadCurves) window.racelogReloadCurves();
+      if (window.racelogReloadCurves) window.racelogReloadCurves().catch(() => {});
       if (s.status === "running") setTimeout(tick, 2000);
+    }, () => {  // the server stopped or restarts: say so and keep asking
+      document.getElementById("run-status").textContent = "server unreachable, retrying";
+      setTimeout(tick, 5000);
     });
   setTimeout(tick, 2000);
 }
