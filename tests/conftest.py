@@ -132,6 +132,18 @@ def episode_table(root: Path, run_id: str) -> dict[str, np.ndarray]:
     return {c: np.asarray(table.column(c).to_pylist()) for c in table.column_names}
 
 
+def exact_means(root: Path, run_id: str, column: str) -> dict[tuple[str, str], float]:
+    """A run's exact figure per (agent, setting): its ``exact`` rows' weighted mean, read
+    with pyarrow, not DuckDB."""
+    table = pq.ParquetDataset(sorted((root / run_id / "exact").glob("*.parquet"))).read()
+    ex = {c: np.asarray(table.column(c).to_pylist()) for c in table.column_names}
+    out = {}
+    for a, s in set(zip(ex["agent"], ex["setting"], strict=True)):
+        mine = (ex["agent"] == a) & (ex["setting"] == s)
+        out[a, s] = float(ex["weight"][mine] @ ex[column][mine] / ex["weight"][mine].sum())
+    return out
+
+
 def goal_rates(root: Path, run_id: str) -> dict[tuple[str, str], float]:
     """Goal rate of a run's episodes per (agent, setting)."""
     ep = episode_table(root, run_id)

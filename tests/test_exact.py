@@ -44,6 +44,9 @@ def test_the_corridor_by_hand():
         assert m["p_goal"] == pytest.approx(1 - 0.1 ** (t - 1), abs=1e-15)
         assert m["p_timeout"] == pytest.approx(0.1 ** (t - 1), abs=1e-15)
         assert m["p_crash"] == 0.0
+        # the goal in 2 steps if the first try succeeds (0.9), in 3 if the second does
+        goal_steps = {2: 0.9 * 2, 3: 0.9 * 2 + 0.09 * 3}.get(t, 1 / 0.9 + 1)
+        assert m["expected_goal_steps"] == pytest.approx(goal_steps, rel=1e-12)
     q = 0.9
     assert m["expected_steps"] == pytest.approx(1 / q + 1, rel=1e-12)
     assert m["expected_return"] == pytest.approx(100 * q * GAMMA / (1 - (1 - q) * GAMMA), rel=1e-12)
@@ -78,25 +81,27 @@ def _network_agent(track, seed: int) -> Agent:
 
 
 def _recursive_values(track, policy, start, noise: float, t: int):
-    """(p_goal, p_crash, expected steps) by plain recursion over the single-car model."""
+    """(p_goal, p_crash, expected steps, E[steps; goal]) by plain recursion over the
+    single-car model."""
     features = FeatureTable(track)
 
     @functools.cache
-    def value(state: tuple, k: int) -> tuple[float, float, float]:
+    def value(state: tuple, k: int) -> tuple[float, float, float, float]:
         if k == 0:
-            return 0.0, 0.0, 0.0
+            return 0.0, 0.0, 0.0, 0.0
         s = np.array([state])
         a = int(policy(features.of_states(s), s, 0)[0])
-        out = np.zeros(3)
+        out = np.zeros(4)
         for applied, p in ((a, 1 - noise), (NOOP, noise)):
             if p == 0:
                 continue
             move = step_single(track, *state, *map(int, ACTIONS[applied]))
             if move.outcome == RUNNING:
-                g, c, n = value((move.x, move.y, move.vx, move.vy), k - 1)
-                out += p * np.array([g, c, n + 1])
+                g, c, n, gn = value((move.x, move.y, move.vx, move.vy), k - 1)
+                out += p * np.array([g, c, n + 1, gn + g])  # this step, if it ends at the goal
             else:
-                out += p * np.array([move.outcome == GOAL_REACHED, move.outcome != GOAL_REACHED, 1])
+                goal = move.outcome == GOAL_REACHED
+                out += p * np.array([goal, not goal, 1, goal])
         return tuple(out)
 
     return value(tuple(int(v) for v in start), t)
@@ -111,10 +116,11 @@ def test_the_chain_agrees_with_a_recursion_over_the_single_car_model(noise):
     rows = rows["net", setting]
     for i in range(0, len(rows["p_goal"]), 7):
         start = (rows["start_x"][i], rows["start_y"][i], rows["start_vx"][i], rows["start_vy"][i])
-        g, c, n = _recursive_values(track, agent.policy, start, noise, 12)
+        g, c, n, gn = _recursive_values(track, agent.policy, start, noise, 12)
         assert rows["p_goal"][i] == pytest.approx(g, abs=1e-12)
         assert rows["p_crash"][i] == pytest.approx(c, abs=1e-12)
         assert rows["expected_steps"][i] == pytest.approx(n, abs=1e-9)
+        assert rows["expected_goal_steps"][i] == pytest.approx(gn, abs=1e-9)
 
 
 def test_the_agent_acts_in_the_chain_as_in_its_sampled_episodes():

@@ -92,6 +92,7 @@ def test_a_truncated_part_is_left_out_with_a_warning_unless_its_run_is_named(
 )
 def test_query_reaches_nothing_outside_the_root(recorded, tmp_path, cli, sql, message):
     root, _, _ = recorded
+    assert cli("query", "SELECT 1", "--root", root).returncode == 0  # the catalog, built once
     before = sorted(p.name for p in root.rglob("*"))
     proc = cli("query", sql, "--root", root, cwd=tmp_path)
     assert proc.returncode == 2, proc.stdout

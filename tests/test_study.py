@@ -6,7 +6,7 @@ from pathlib import Path
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
-from conftest import episode_table, goal_rates
+from conftest import episode_table, exact_means, goal_rates
 
 import racelog
 import racelog.views.report
@@ -170,13 +170,29 @@ def test_report_numbers_are_the_queries_numbers(smoke):
 def test_findings_follow_from_the_numbers(smoke):
     root, study, out = smoke
     report = json.loads((out / "report.json").read_text())
-    rates = goal_rates(root, study.manifest["eval_run"])
-    by_claim = {f["claim"]: f["verdict"] for f in report["findings"] if f["selection"] == "overall"}
-    assert len(by_claim) == 13
+    run = study.manifest["eval_run"]
+    overall = [f for f in report["findings"] if f["selection"] == "overall"]
+    assert len(overall) == 13
     per_setting = [f for f in report["findings"] if f["selection"] == "per setting"]
-    assert {f["claim"] for f in per_setting} == set(by_claim)
-    # the paper's further claims, judged here from the episodes themselves
+    assert {f["claim"] for f in per_setting} == {f["claim"] for f in overall}
+    # every agent of the study is deterministic: each claim is judged on exact figures
+    assert {f["basis"] for f in report["findings"]} == {"exact"}
+    exact = {f["claim"]: f["verdict"] for f in overall}
+    p_goal, p_crash = exact_means(root, run, "p_goal"), exact_means(root, run, "p_crash")
     learned = [a for a in LEARNERS]
+    perfect = sum(p_goal[a, "NS-ZV-D"] == 1.0 for a in learned)
+    verdict = exact["every learned agent reaches the goal in 100% of NS-ZV-D episodes"]
+    assert verdict.startswith({len(learned): "confirmed", 0: "not confirmed"}.get(perfect, "partly"))
+    above = sum(
+        100 * p_goal["expert", s] - 50 * p_crash["expert", s]
+        > 100 * p_goal["dqn", s] - 50 * p_crash["dqn", s]
+        for s in EVAL_SETTINGS
+    )
+    verdict = exact["the A* expert's cumulative reward is above DQN's"]
+    assert verdict.startswith({6: "confirmed", 0: "not confirmed"}.get(above, "partly confirmed"))
+    # the verdicts on the sampled rates alone, judged here from the episodes themselves
+    rates = goal_rates(root, run)
+    by_claim = {f["claim"]: f["sampled_verdict"] for f in overall}
     perfect = sum(rates[a, "NS-ZV-D"] == 1.0 for a in learned)
     verdict = by_claim["every learned agent reaches the goal in 100% of NS-ZV-D episodes"]
     want = {len(learned): "confirmed", 0: "not confirmed"}.get(perfect, "partly confirmed")
@@ -234,3 +250,36 @@ def test_figures_are_real_images(smoke):
         assert rgb.std() > 0.05, name
         assert len(np.unique((rgb * 255).astype(np.uint8), axis=0)) > 20, name
         assert f"]({name})" in md
+
+
+def test_a_claim_is_judged_on_exact_figures_only_where_every_agent_compared_has_them():
+    from racelog.views.report.data import ReportData
+    from racelog.views.report.findings import findings
+
+    def rows(agent, setting, goal, crash):  # sampled rates with wide 95% intervals
+        return {"agent": agent, "setting": setting, "goal_rate": goal, "crash_rate": crash,
+                "goal_lo": goal - 0.1, "goal_hi": goal + 0.1,
+                "crash_lo": crash - 0.1, "crash_hi": crash + 0.1}  # fmt: skip
+
+    agents = ["dqn", "dagger", "mlp"]
+    # sampled: DAgger ahead of DQN in NS-ZV-D; exact: DQN ahead in both settings
+    success = [rows("dqn", s, 0.50, 0.5) for s in ("NS-ZV-D", "RS-ZV-D")]
+    success += [rows(a, s, 0.55, 0.45) for a in agents[1:] for s in ("NS-ZV-D", "RS-ZV-D")]
+    exact = [{"agent": a, "setting": s, "p_goal": 0.9 if a == "dqn" else 0.8}
+             for a in agents for s in ("NS-ZV-D", "RS-ZV-D")]  # fmt: skip
+    d = ReportData(study={}, success=success, exact=exact)
+    claim = "DQN reaches the goal most often of the learned agents in every setting"
+
+    def judged(data):
+        return next(f for f in findings(data) if f["claim"] == claim)
+
+    f = judged(d)
+    assert (f["verdict"], f["basis"]) == ("confirmed", "exact")
+    f = judged(d.sampled_view())
+    assert f["basis"] == "sampled"
+    assert f["verdict"] == "not confirmed; the rest within the 95% intervals"
+    # MLP has no exact figure in RS-ZV-D: that setting falls back to sampled rates
+    d.exact = [r for r in exact if (r["agent"], r["setting"]) != ("mlp", "RS-ZV-D")]
+    f = judged(d)
+    assert f["basis"] == "exact in 1 of 2 settings, sampled in the rest"
+    assert f["verdict"].startswith("partly confirmed (1 of 2")

@@ -5,8 +5,10 @@ the successor of each of the 9 actions. A deterministic, stationary agent picks 
 action per state; under noise the applied action is (0, 0) with probability p. Its
 goal, crash and timeout probabilities within the step limit, its expected steps and
 discounted return (the paper's reward), and its expected number of decisions of each
-action class (the chosen action's class, as the sampled episodes record it) follow
-from every state by backward induction over the step limit: V_0 = "time out now",
+action class (the chosen action's class, as the sampled episodes record it) and
+E[steps; goal] (the steps of the episodes that reach the goal, times their probability:
+over p_goal, the mean steps to the goal) follow from every state by backward induction
+over the step limit: V_0 = "time out now",
 V_k = immediate + (1 - p) V_{k-1}[chosen successor] + p V_{k-1}[idle successor].
 A setting's figure is the mean over its start law (uniform over its initial states).
 """
@@ -111,12 +113,17 @@ def chain_values(
     ret = rows.index("expected_return")
     arrival[m, rows.index("p_crash")], arrival[m, ret] = 1.0, REWARD_CRASH
     arrival[m + 1, rows.index("p_goal")], arrival[m + 1, ret] = 1.0, REWARD_GOAL
+    # E[steps; goal]: this step counts once the car reaches the goal, so arriving in a
+    # running state adds its goal probability to its own E[steps; goal]
+    goal_steps, goal = rows.index("expected_goal_steps"), rows.index("p_goal")
+    arrival[m + 1, goal_steps] = 1.0
     carry = np.ones(len(rows))  # a reward one step later counts GAMMA less
     carry[ret] = GAMMA
     value = np.zeros((m, len(rows)))  # no decision left: nothing more happens
     new, other = np.empty_like(value), np.empty_like(value)
     for _ in range(max_steps):
         np.multiply(value, carry, out=arrival[:m])
+        arrival[:m, goal_steps] += value[:, goal]
         np.take(arrival, chosen, axis=0, out=new)  # rows gathered whole: one copy each
         if noisy:
             np.take(arrival, idle, axis=0, out=other)

@@ -37,7 +37,7 @@ EXACT_FIELDS = [
     ("start_y", "s32"), ("start_vx", "s32"), ("start_vy", "s32"), ("weight", "f64"),
     ("p_goal", "f64"), ("p_crash", "f64"), ("p_timeout", "f64"), ("expected_steps", "f64"),
     ("expected_return", "f64"), ("expected_optimal", "f64"), ("expected_secure", "f64"),
-    ("expected_fatal", "f64"),
+    ("expected_fatal", "f64"), ("expected_goal_steps", "f64"),
 ]  # fmt: skip
 ENUMS = {
     "MoveOutcome": ["MOVE_RUNNING", "MOVE_GOAL", "MOVE_CRASH"],

@@ -307,7 +307,11 @@ def _views_without(con, listing: _Listing, skip: set[str], views) -> None:
             con.register(f"_empty_{table}", empty_table(TABLES[table]))
             con.execute(f"CREATE OR REPLACE VIEW {table} AS SELECT * FROM _empty_{table}")
             continue
-        con.execute(f"CREATE OR REPLACE VIEW {table} AS {_scan(files)}")
+        scan = _scan(files)
+        if table == "exact":  # its columns grew: runs recorded before read as NULL there
+            con.register("_empty_exact", empty_table(TABLES["exact"]))
+            scan += " UNION ALL BY NAME SELECT * FROM _empty_exact"
+        con.execute(f"CREATE OR REPLACE VIEW {table} AS {scan}")
 
 
 def _scan(files: list[tuple[str, str | None, list[str] | None]]) -> str:

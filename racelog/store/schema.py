@@ -39,7 +39,7 @@ METRIC_SCHEMA = pa.schema(
 # One row per agent, setting and initial state: the exact figures of racelog.agents.exact.
 EXACT_VALUES = (
     "p_goal", "p_crash", "p_timeout", "expected_steps", "expected_return",
-    "expected_optimal", "expected_secure", "expected_fatal",
+    "expected_optimal", "expected_secure", "expected_fatal", "expected_goal_steps",
 )  # fmt: skip
 EXACT_SCHEMA = pa.schema(
     [("run_id", _STR), ("agent", _STR), ("setting", _STR)]

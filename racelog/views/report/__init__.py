@@ -29,10 +29,20 @@ def build(root: str | os.PathLike, study_id: str) -> ReportData:
     """The numbers and findings of a finished study."""
     root = Path(root)
     data = collect(root, Study.load(root, study_id))
-    data.findings = [f | {"selection": "overall"} for f in findings(data)]
+    data.findings = judged(data, "overall")
     if data.per_setting is not None:
-        data.findings += [f | {"selection": "per setting"} for f in findings(data.per_setting)]
+        data.findings += judged(data.per_setting, "per setting")
     return data
+
+
+def judged(data: ReportData, selection: str) -> list[dict]:
+    """The findings on exact figures where the chains were solved, each with its verdict
+    on sampled rates alone beside it (what sampling noise would have said)."""
+    sampled = findings(data.sampled_view())
+    return [
+        f | {"selection": selection, "sampled_verdict": s["verdict"]}
+        for f, s in zip(findings(data), sampled, strict=True)
+    ]
 
 
 def study_ids(root: str | os.PathLike, given: str | list[str]) -> list[str]:

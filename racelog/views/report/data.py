@@ -3,6 +3,8 @@ and the ceiling (the exact goal probability of ``optimal``) from the oracle."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -11,7 +13,7 @@ import numpy as np
 
 from racelog.errors import RacelogError
 from racelog.model.oracles import oracle_for
-from racelog.model.physics import NOISE_PROB
+from racelog.model.physics import NOISE_PROB, REWARD_CRASH, REWARD_GOAL, REWARD_STEP
 from racelog.model.planning import UNREACHABLE
 from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, parse_setting
 from racelog.model.track import load_map
@@ -43,6 +45,16 @@ COLORS = {
     "optimal": "#7f7f7f",
 }
 QUALITY_SETTINGS = ("NS-ZV-D", "RS-ZV-D", "RS-RV-D")
+# A claim's quantity, named by its sampled (table, column): its exact_success column
+EXACT_COLUMNS = {
+    ("success", "goal_rate"): "p_goal",
+    ("success", "crash_rate"): "p_crash",
+    ("returns", "mean_total_reward"): "expected_total_reward",
+    ("steps_to_goal", "mean_steps"): "goal_steps",
+    ("action_quality", "optimal"): "optimal_share",
+    ("action_quality", "secure"): "secure_share",
+    ("action_quality", "fatal"): "fatal_share",
+}
 TRACE_SETTINGS = ("NS-ZV-D", "RS-ZV-D")
 
 
@@ -72,6 +84,8 @@ class ReportData:
     # the method (None: a study from before racelog picked both ways)
     per_setting: ReportData | None = None
     candidates: list[dict] = field(default_factory=list)  # every candidate's validation rates
+    exact: list[dict] = field(default_factory=list)  # exact_success of the evaluation run
+    use_exact: bool = True  # judge on exact figures where every agent compared has them
 
     @property
     def smoke(self) -> bool:
@@ -89,9 +103,26 @@ class ReportData:
     def value(self, table: str, agent: str, setting: str, column: str) -> float:
         for row in getattr(self, table):
             if row["agent"] == agent and row["setting"] == setting:
-                v = row[column]
+                v = row.get(column)  # absent: a run recorded before the column
                 return float("nan") if v is None else float(v)
         return float("nan")
+
+    def figures(
+        self, table: str, column: str, agents: list[str], setting: str
+    ) -> tuple[dict[str, float], bool]:
+        """The agents' values of a claim's quantity in a setting, and whether they are
+        exact: exact when every one of them has its exact figure (like with like),
+        sampled otherwise (or when ``use_exact`` is off)."""
+        name = EXACT_COLUMNS.get((table, column))
+        if self.use_exact and name is not None:
+            exact = {a: self.value("exact", a, setting, name) for a in agents}
+            if not any(math.isnan(v) for v in exact.values()):
+                return exact, True
+        return {a: self.value(table, a, setting, column) for a in agents}, False
+
+    def sampled_view(self) -> ReportData:
+        """The same numbers, judged on sampled rates alone (to show what noise changes)."""
+        return dataclasses.replace(self, use_exact=False)
 
 
 def collect(root: Path, study: Study) -> ReportData:
@@ -111,6 +142,7 @@ def collect(root: Path, study: Study) -> ReportData:
     data.start_cells = query("start_cells", root, run)
     data.exact_cells = query("exact_start_cells", root, run)
     data.traces = query("traces", root, run)
+    data.exact = exact_figures(root, run)
     for name, job in sorted(m["jobs"].items()):
         if name.startswith(("dqn-", "dqnx-")) and job.get("run_id"):
             data.training_curve[name] = query("training_curve", root, [job["run_id"]])
@@ -147,7 +179,22 @@ def per_setting_view(root: Path, m: dict, data: ReportData) -> ReportData:
     view.returns = keep(query("returns", root, run), data.returns)
     view.steps_to_goal = keep(query("steps_to_goal", root, run), data.steps_to_goal)
     view.action_quality = keep(query("action_quality", root, run), data.action_quality)
+    view.exact = keep(exact_figures(root, run), data.exact)
     return view
+
+
+def exact_figures(root: Path, runs: list[str]) -> list[dict]:
+    """exact_success's rows, with the expected total reward (the sampled tables' total:
+    the reward is paid at the end of an episode) from the exact outcome probabilities."""
+    return [
+        r
+        | {
+            "expected_total_reward": REWARD_GOAL * r["p_goal"]
+            + REWARD_CRASH * r["p_crash"]
+            + REWARD_STEP * r["expected_steps"]
+        }
+        for r in query("exact_success", root, runs)
+    ]
 
 
 def paired(root: Path, eval_run: str, agents: list[str]) -> list[dict]:

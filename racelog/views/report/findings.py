@@ -24,6 +24,15 @@ def _verdict(ok: int, total: int, close: int = 0) -> str:
     return f"partly confirmed ({ok} of {total}{note})" if ok else f"not confirmed{note}"
 
 
+def _basis(exact: list[bool]) -> str:
+    """What a verdict was judged on: exact figures, sampled rates, or both by setting."""
+    if exact and all(exact):
+        return "exact"
+    if not any(exact):
+        return "sampled"
+    return f"exact in {sum(exact)} of {len(exact)} settings, sampled in the rest"
+
+
 def _overlap(d: ReportData, a: str, b: str, s: str, rate: str) -> bool:
     """Do the 95% Wilson intervals of two agents' rates in one setting overlap?"""
     lo, hi = rate.replace("_rate", "_lo"), rate.replace("_rate", "_hi")
@@ -45,25 +54,28 @@ def _leads(
     """A claim that `agent` has the highest (or lowest) value of `rivals` in every setting
     (a rate of the success table, with its intervals, or a column of another table)."""
     settings = d.settings()
-    ok, close, evidence = 0, 0, []
+    ok, close, evidence, exact = 0, 0, [], []
     for s in settings:
-        mine = d.value(table, agent, s, rate)
-        vals = {a: d.value(table, a, s, rate) for a in rivals}
-        best = (max if higher else min)(vals, key=vals.get)
+        got, is_exact = d.figures(table, rate, [agent, *rivals], s)
+        mine = got.pop(agent)
+        best = (max if higher else min)(got, key=got.get)
         if higher:
-            wins = mine > vals[best] if strict else mine >= vals[best]
+            wins = mine > got[best] if strict else mine >= got[best]
         else:
-            wins = mine < vals[best] if strict else mine <= vals[best]
-        near = table == "success" and not wins and _overlap(d, agent, best, s, rate)
+            wins = mine < got[best] if strict else mine <= got[best]
+        sampled_rate = table == "success" and not is_exact
+        near = sampled_rate and not wins and _overlap(d, agent, best, s, rate)
         ok, close = ok + wins, close + near
+        exact.append(is_exact)
         evidence.append(
-            f"{s}: {agent} {mine:.4f} vs {best} {vals[best]:.4f}"
+            f"{s}: {agent} {mine:.4f} vs {best} {got[best]:.4f}"
             + (" (within the 95% intervals)" if near else "")
         )
     return {
         "claim": claim,
         "evidence": "; ".join(evidence),
         "verdict": _verdict(ok, len(settings), close),
+        "basis": _basis(exact),
     }
 
 
@@ -84,8 +96,8 @@ def findings(d: ReportData) -> list[dict]:
         )
     for dqn, who in (("dqn", "DQN"), ("dqnx", "DQN trained from the start line")):
         if {dqn, "dagger"} <= agents and "NS-ZV-N" in settings:
-            g = d.value("success", dqn, "NS-ZV-N", "goal_rate")
-            h = d.value("success", "dagger", "NS-ZV-N", "goal_rate")
+            got, is_exact = d.figures("success", "goal_rate", [dqn, "dagger"], "NS-ZV-N")
+            g, h = got[dqn], got["dagger"]
             ratio = g / h if h > 0 else math.inf
             out.append(
                 {
@@ -94,6 +106,7 @@ def findings(d: ReportData) -> list[dict]:
                     "evidence": f"{who} {g:.4f}, DAgger {h:.4f}: "
                     + (f"ratio {ratio:.2f}" if h > 0 else "no ratio (DAgger never reached it)"),
                     "verdict": _verdict(int(g > 0 and ratio > 1.5), 1),
+                    "basis": _basis([is_exact]),
                 }
             )
     passive = [a for a in PASSIVE if a in agents]
@@ -111,11 +124,8 @@ def findings(d: ReportData) -> list[dict]:
     q_settings = [s for s in QUALITY_SETTINGS if s in settings]
     rivals = [a for a in ("dagger", "dqn") if a in agents]
     if "mlp" in agents and rivals and q_settings:
-        opt = {
-            (a, s): d.value("action_quality", a, s, "optimal")
-            for a in ["mlp", *rivals]
-            for s in q_settings
-        }
+        got = {s: d.figures("action_quality", "optimal", ["mlp", *rivals], s) for s in q_settings}
+        opt = {(a, s): got[s][0][a] for a in ["mlp", *rivals] for s in q_settings}
         wins = [s for s in q_settings if all(opt["mlp", s] > opt[a, s] for a in rivals)]
         out.append(
             {
@@ -127,25 +137,21 @@ def findings(d: ReportData) -> list[dict]:
                     for s in q_settings
                 ),
                 "verdict": _verdict(len(wins), len(q_settings)),
+                "basis": _basis([got[s][1] for s in q_settings]),
             }
         )
     if {"dqn", "expert"} <= agents:
-        pairs = [
-            (
-                s,
-                d.value("steps_to_goal", "dqn", s, "mean_steps"),
-                d.value("steps_to_goal", "expert", s, "mean_steps"),
-            )
-            for s in settings
-        ]
+        got = {s: d.figures("steps_to_goal", "mean_steps", ["dqn", "expert"], s) for s in settings}
+        pairs = [(s, v["dqn"], v["expert"], e) for s, (v, e) in got.items()]
         pairs = [p for p in pairs if not (math.isnan(p[1]) or math.isnan(p[2]))]
         more = [p for p in pairs if p[1] > p[2]]
         out.append(
             {
                 "claim": "DQN takes more steps to the goal than the optimal expert",
-                "evidence": "; ".join(f"{s}: DQN {a:.2f} vs expert {b:.2f}" for s, a, b in pairs)
+                "evidence": "; ".join(f"{s}: DQN {a:.2f} vs expert {b:.2f}" for s, a, b, _ in pairs)
                 or "DQN reached the goal in no setting",
                 "verdict": _verdict(len(more), len(pairs)),
+                "basis": _basis([p[3] for p in pairs]),
             }
         )
     if "dqn" in agents and others:
@@ -168,31 +174,34 @@ def _more_findings(d: ReportData, agents: set, settings: list[str], others: list
     out = []
     learned = [a for a in LEARNERS if a in agents]
     if learned and "NS-ZV-D" in settings:
-        rates = {a: d.value("success", a, "NS-ZV-D", "goal_rate") for a in learned}
+        rates, is_exact = d.figures("success", "goal_rate", learned, "NS-ZV-D")
         out.append(
             {
                 "claim": "every learned agent reaches the goal in 100% of NS-ZV-D episodes",
                 "evidence": ", ".join(f"{a} {r:.4f}" for a, r in rates.items()),
                 "verdict": _verdict(sum(r == 1.0 for r in rates.values()), len(rates)),
+                "basis": _basis([is_exact]),
             }
         )
     linear = [a for a in ("lr", "lda") if a in agents]
     nonlinear = [a for a in ("dqn", "dagger", "mlp") if a in agents]
     shown = [s for s in settings if s != "NS-ZV-D"]  # the paper plots these
     if linear and nonlinear and shown:
-        ok, evidence = 0, []
+        ok, evidence, exact = 0, [], []
         for s in shown:
-            top = max(d.value("success", a, s, "goal_rate") for a in linear)
-            low = min(nonlinear, key=lambda a, s=s: d.value("success", a, s, "goal_rate"))
-            low_rate = d.value("success", low, s, "goal_rate")
-            ok += top < low_rate
-            evidence.append(f"{s}: best linear {top:.4f} vs {low} {low_rate:.4f}")
+            got, is_exact = d.figures("success", "goal_rate", linear + nonlinear, s)
+            top = max(got[a] for a in linear)
+            low = min(nonlinear, key=got.get)
+            ok += top < got[low]
+            exact.append(is_exact)
+            evidence.append(f"{s}: best linear {top:.4f} vs {low} {got[low]:.4f}")
         out.append(
             {
                 "claim": "the linear agents (LR, LDA) reach the goal least often (settings "
                 "but NS-ZV-D)",
                 "evidence": "; ".join(evidence),
                 "verdict": _verdict(ok, len(shown)),
+                "basis": _basis(exact),
             }
         )
     if "dqn" in agents and others:
@@ -207,30 +216,26 @@ def _more_findings(d: ReportData, agents: set, settings: list[str], others: list
             )
         )
     if {"dqn", "expert"} <= agents:
-        rows = [
-            (
-                s,
-                d.value("returns", "expert", s, "mean_total_reward"),
-                d.value("returns", "dqn", s, "mean_total_reward"),
-            )
-            for s in settings
-        ]
+        got = {s: d.figures("returns", "mean_total_reward", ["expert", "dqn"], s) for s in settings}
+        rows = [(s, v["expert"], v["dqn"]) for s, (v, _) in got.items()]
         out.append(
             {
                 "claim": "the A* expert's cumulative reward is above DQN's",
                 "evidence": "; ".join(f"{s}: expert {e:.2f} vs DQN {q:.2f}" for s, e, q in rows),
                 "verdict": _verdict(sum(e > q for _, e, q in rows), len(rows)),
+                "basis": _basis([e for _, e in got.values()]),
             }
         )
     if "dqn" in agents and linear:
-        ok, total, evidence = 0, 0, []
+        ok, total, evidence, exact = 0, 0, [], []
         for s in settings:
-            mine = d.value("steps_to_goal", "dqn", s, "mean_steps")
-            theirs = {a: d.value("steps_to_goal", a, s, "mean_steps") for a in linear}
-            theirs = {a: v for a, v in theirs.items() if not math.isnan(v)}
+            got, is_exact = d.figures("steps_to_goal", "mean_steps", ["dqn", *linear], s)
+            mine = got.pop("dqn")
+            theirs = {a: v for a, v in got.items() if not math.isnan(v)}
             if math.isnan(mine) or not theirs:
                 continue
             total += 1
+            exact.append(is_exact)
             ok += all(mine > v for v in theirs.values())
             evidence.append(
                 f"{s}: DQN {mine:.2f} vs " + ", ".join(f"{a} {v:.2f}" for a, v in theirs.items())
@@ -240,19 +245,21 @@ def _more_findings(d: ReportData, agents: set, settings: list[str], others: list
                 "claim": "DQN takes more steps to the goal than even the linear classifiers",
                 "evidence": "; ".join(evidence) or "no setting where both reach the goal",
                 "verdict": _verdict(ok, total),
+                "basis": _basis(exact),
             }
         )
     q_settings = [s for s in QUALITY_SETTINGS if s in settings]
     active = [a for a in ("dagger", "dqn") if a in agents]
     if "mlp" in agents and active and q_settings:
-        ok, evidence = 0, []
+        ok, evidence, exact = 0, [], []
         for s in q_settings:
-            ref = {k: d.value("action_quality", "mlp", s, k) for k in ("secure", "fatal")}
-            parts = [f"MLP secure {ref['secure']:.4f} fatal {ref['fatal']:.4f}"]
+            secure, e1 = d.figures("action_quality", "secure", ["mlp", *active], s)
+            fatal, e2 = d.figures("action_quality", "fatal", ["mlp", *active], s)
+            exact.append(e1 and e2)
+            parts = [f"MLP secure {secure['mlp']:.4f} fatal {fatal['mlp']:.4f}"]
             for a in active:
-                v = {k: d.value("action_quality", a, s, k) for k in ("secure", "fatal")}
-                ok += v["secure"] > ref["secure"] and v["fatal"] > ref["fatal"]
-                parts.append(f"{a} secure {v['secure']:.4f} fatal {v['fatal']:.4f}")
+                ok += secure[a] > secure["mlp"] and fatal[a] > fatal["mlp"]
+                parts.append(f"{a} secure {secure[a]:.4f} fatal {fatal[a]:.4f}")
             evidence.append(f"{s}: " + ", ".join(parts))
         out.append(
             {
@@ -260,6 +267,7 @@ def _more_findings(d: ReportData, agents: set, settings: list[str], others: list
                 "passive MLP imitation",
                 "evidence": "; ".join(evidence),
                 "verdict": _verdict(ok, len(q_settings) * len(active)),
+                "basis": _basis(exact),
             }
         )
     return out

@@ -121,12 +121,21 @@ def markdown(d: ReportData, root: Path) -> str:
         "",
         "Each claim under both selections: *overall* (one agent per method) and *per "
         "setting* (each method's best candidate in each setting, as the paper presents "
-        "its agents).",
+        "its agents). A claim is judged on the agents' exact figures (table `exact`: "
+        "goal and crash probabilities, expected total reward, mean steps to the goal, "
+        "action-class shares) in every setting where each agent it compares has them, "
+        "and on the sampled rates with their 95% intervals elsewhere; each verdict says "
+        "which, and where the sampled rates alone would say otherwise, it says what.",
         "",
     ]
     for f in d.findings:
         sel = f" ({f['selection']} pick)" if f.get("selection") else ""
-        lines.append(f"- **{f['claim']}**{sel}: {f['verdict']}. {f['evidence']}.")
+        other = f.get("sampled_verdict", f["verdict"])
+        aside = "" if other == f["verdict"] else f" On sampled rates alone: {other}."
+        lines.append(
+            f"- **{f['claim']}**{sel}: {f['verdict']} (judged on {f['basis']} figures). "
+            f"{f['evidence']}.{aside}"
+        )
     if d.paired:
         lines += ["", *paired_section(d.paired)]
     cols = [

@@ -60,22 +60,28 @@ def collect_seeds(root: Path, per_seed: list[ReportData]) -> SeedsData:
 
 def _findings(per_seed: list[ReportData]) -> list[dict]:
     """Each claim's verdict in every seed, and in how many it is confirmed."""
-    claims: dict[tuple[str, str], list[str]] = {}
+    claims: dict[tuple[str, str], list[dict]] = {}
     for d in per_seed:
         for f in d.findings:
-            claims.setdefault((f["claim"], f.get("selection", "")), []).append(f["verdict"])
+            claims.setdefault((f["claim"], f.get("selection", "")), []).append(f)
     n = len(per_seed)
     out = []
-    for (claim, sel), verdicts in claims.items():
+    for (claim, sel), found in claims.items():
+        verdicts = [f["verdict"] for f in found]
+        sampled = [f.get("sampled_verdict", f["verdict"]) for f in found]
+        bases = sorted({f.get("basis", "sampled") for f in found})
         confirmed = sum(v == "confirmed" for v in verdicts)
+        testable = "" if len(verdicts) == n else f" (testable in {len(verdicts)})"
         out.append(
             {
                 "claim": claim,
                 "selection": sel,
                 "verdicts": verdicts,
-                "overall": f"confirmed in {confirmed} of {n} seeds"
-                + ("" if len(verdicts) == n else f" (testable in {len(verdicts)})"),
+                "overall": f"confirmed in {confirmed} of {n} seeds{testable}",
                 "confirmed": confirmed,
+                "basis": bases[0] if len(bases) == 1 else "by seed: " + "; ".join(bases),
+                "sampled_verdicts": sampled,
+                "sampled_confirmed": sum(v == "confirmed" for v in sampled),
             }
         )
     return out
@@ -112,6 +118,24 @@ def _pooled(per_seed: list[ReportData]) -> list[dict]:
     return out
 
 
+def _changed(d: SeedsData) -> str:
+    """The claims and seeds whose verdict the exact figures changed, in one sentence."""
+    changed = [
+        f"{f['claim']} ({f['selection']}: seed "
+        + ", ".join(
+            str(s)
+            for s, a, b in zip(d.seeds, f["verdicts"], f["sampled_verdicts"], strict=False)
+            if a != b
+        )
+        + ")"
+        for f in d.findings
+        if f["verdicts"] != f["sampled_verdicts"]
+    ]
+    if not changed:
+        return "No verdict differs between the two."
+    return "Verdicts that differ between the two: " + "; ".join(changed) + "."
+
+
 def _order(rows: list[dict]) -> list[dict]:
     agent = {a: i for i, a in enumerate(ORDER)}
     setting = {s: i for i, s in enumerate(EVAL_SETTINGS)}
@@ -141,11 +165,26 @@ def markdown_seeds(d: SeedsData, root: Path) -> str:
                     "pick": f["selection"],
                     **{f"seed {s}": v for s, v in zip(d.seeds, f["verdicts"], strict=False)},
                     "overall": f["overall"],
+                    "judged on": f["basis"],
+                    "on sampled rates alone": f"confirmed in {f['sampled_confirmed']} of "
+                    f"{len(d.seeds)} seeds",
                 }
                 for f in d.findings
             ],
-            ["finding", "pick", *[f"seed {s}" for s in d.seeds], "overall"],
+            [
+                "finding",
+                "pick",
+                *[f"seed {s}" for s in d.seeds],
+                "overall",
+                "judged on",
+                "on sampled rates alone",
+            ],  # fmt: skip
         ),
+        "",
+        "A claim is judged on the agents' exact figures (table `exact`) wherever each agent "
+        "it compares has them, else on sampled rates with their 95% intervals; the last "
+        "column gives the verdicts on the sampled rates alone, as sampling noise would have "
+        "them. " + _changed(d),
         "",
         "## Goal rate across seeds",
         "",
