@@ -182,7 +182,8 @@ def test_findings_follow_from_the_numbers(smoke):
     learned = [a for a in LEARNERS]
     perfect = sum(p_goal[a, "NS-ZV-D"] == 1.0 for a in learned)
     verdict = exact["every learned agent reaches the goal in 100% of NS-ZV-D episodes"]
-    assert verdict.startswith({len(learned): "confirmed", 0: "not confirmed"}.get(perfect, "partly"))
+    want = {len(learned): "confirmed", 0: "not confirmed"}.get(perfect, "partly")
+    assert verdict.startswith(want)
     above = sum(
         100 * p_goal["expert", s] - 50 * p_crash["expert", s]
         > 100 * p_goal["dqn", s] - 50 * p_crash["dqn", s]
