@@ -215,26 +215,45 @@ def _expand(sim: Simulator, states: np.ndarray):
     return rep, acts, sim.step(rep, acts)
 
 
+CHUNK = 1 << 15  # states expanded at once: the simulator's temporaries stay small
+
+
+def _sorted_unique(keys: np.ndarray) -> np.ndarray:
+    """np.unique by sorting (faster here than numpy's hash-based unique)."""
+    keys = np.sort(keys)
+    return keys[np.concatenate(([True], keys[1:] != keys[:-1]))] if len(keys) else keys
+
+
+def _running_keys(sim: Simulator, index: StateIndex, states: np.ndarray) -> np.ndarray:
+    """Sorted keys of the running successors of ``states`` (expanded in chunks)."""
+    out = [np.zeros(0, dtype=np.int64)]
+    for i in range(0, len(states), CHUNK):
+        _, _, res = _expand(sim, states[i : i + CHUNK])
+        out.append(index.encode(res.states[res.outcome == RUNNING]))
+    return _sorted_unique(np.concatenate(out))
+
+
 def _reachable(sim: Simulator, index: StateIndex, initial: np.ndarray):
-    keys = np.unique(index.encode(initial))
+    keys = _sorted_unique(index.encode(initial))
     frontier = keys
     while len(frontier):
-        _, _, res = _expand(sim, index.decode(frontier))
-        run = res.outcome == RUNNING
-        succ = res.states[run]
-        new = np.setdiff1d(np.unique(index.encode(succ)), keys, assume_unique=True)
-        keys = np.union1d(keys, new)
-        frontier = new
+        succ = _running_keys(sim, index, index.decode(frontier))
+        held = keys[np.minimum(np.searchsorted(keys, succ), len(keys) - 1)] == succ
+        frontier = succ[~held]
+        # two sorted runs: the stable sort (timsort) merges them in linear time
+        keys = np.sort(np.concatenate((keys, frontier)), kind="stable")
     return keys, index.decode(keys)
 
 
 def _transitions(sim: Simulator, index: StateIndex, keys: np.ndarray, states: np.ndarray):
-    _, _, res = _expand(sim, states)
-    succ = res.states
-    run = res.outcome == RUNNING
-    nxt = np.where(res.outcome == GOAL_REACHED, NEXT_GOAL, NEXT_CRASH).astype(np.int64)
-    nxt[run] = np.searchsorted(keys, index.encode(succ[run]))
-    return nxt.reshape(len(states), 9)
+    nxt = np.empty((len(states), 9), dtype=np.int64)
+    for i in range(0, len(states), CHUNK):
+        _, _, res = _expand(sim, states[i : i + CHUNK])
+        run = res.outcome == RUNNING
+        out = np.where(res.outcome == GOAL_REACHED, NEXT_GOAL, NEXT_CRASH).astype(np.int64)
+        out[run] = np.searchsorted(keys, index.encode(res.states[run]))
+        nxt[i : i + CHUNK] = out.reshape(-1, 9)
+    return nxt
 
 
 def _sentinel_index(nxt: np.ndarray) -> np.ndarray:
