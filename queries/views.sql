@@ -4,10 +4,13 @@
 -- `racelog query` sets file_search_path to --root and racelog_runs to the --run ids.
 SET VARIABLE racelog_runs = coalesce(getvariable('racelog_runs'), ['*']);
 
+-- smc (racelog eval --precision) is in every runs view, NULL where a run has none
 CREATE OR REPLACE VIEW runs AS
 SELECT * FROM read_json(
     list_transform(getvariable('racelog_runs'), lambda r: r || '/run.json'),
-    union_by_name = true, format = 'auto');
+    union_by_name = true, format = 'auto')
+UNION ALL BY NAME SELECT NULL::STRUCT(precision DOUBLE, confidence DOUBLE, bound VARCHAR,
+    episodes BIGINT) AS smc WHERE false;
 
 CREATE OR REPLACE VIEW episodes AS
 SELECT * FROM read_parquet(

@@ -95,7 +95,12 @@ def _run_kwargs(args: argparse.Namespace) -> dict:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate agents on the paper's settings with shared initial states and noise, recorded."""
-    kwargs = _run_kwargs(args) | _given(episodes=args.episodes, exact=args.exact)
+    kwargs = _run_kwargs(args) | _given(
+        episodes=args.episodes,
+        exact=args.exact,
+        precision=args.precision,
+        confidence=args.confidence,
+    )
     kwargs["trust"] = args.trust
     print(_api().evaluate(args.agent, **kwargs).text())
     return 0
@@ -494,6 +499,14 @@ def _run_args(p: argparse.ArgumentParser) -> None:
         metavar="K",
         help="write .rrd replays of the first K eval episodes per agent and setting",
     )
+    p.add_argument(
+        "--max-states",
+        type=positive_value,
+        metavar="N",
+        help="largest oracle (states) to build for the expert, optimal, exact figures and "
+        "action classes (default: what 80%% of the memory available holds; a bigger map "
+        "is refused in one line; env RACELOG_MAX_STATES)",
+    )
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
@@ -666,7 +679,22 @@ def build_parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         help="also evaluate every deterministic agent exactly on the map's Markov chain: "
         "goal, crash and timeout probabilities, expected steps and return from every "
-        "initial state (table exact, query exact_success; default: on, eval.exact)",
+        "initial state (table exact, query exact_success; default: on, eval.exact; off "
+        "on a map too big for an oracle)",
+    )
+    p.add_argument(
+        "--precision",
+        type=float,
+        metavar="EPS",
+        help="statistical model checking: as many episodes per setting as make each goal "
+        "and crash rate lie within EPS of its probability with probability at least "
+        "--confidence (Okamoto bound; e.g. 0.01: 18,445 episodes at 0.95; query smc)",
+    )
+    p.add_argument(
+        "--confidence",
+        type=float,
+        metavar="KAPPA",
+        help="confidence of --precision (0.95)",
     )
     _run_args(p)
     p.set_defaults(func=cmd_eval)
@@ -1045,6 +1073,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     """A parsed command, its failures as one line and an exit code."""
+    if getattr(args, "max_states", None) is not None:  # read where an oracle is built
+        os.environ["RACELOG_MAX_STATES"] = str(args.max_states)
     try:
         return int(args.func(args) or 0)
     except RacelogError as exc:  # bad input 2, a write the disk refused 1 (WriteFailed)

@@ -18,6 +18,7 @@ from racelog.agents.policy import Agent
 from racelog.agents.rollout import rollout
 from racelog.configs import CAR_BYTES, fits_in_memory, in_range, setting
 from racelog.model.features import FeatureTable
+from racelog.model.limits import fits
 from racelog.model.oracles import oracle_for, simulator_for
 from racelog.model.physics import MAX_STEPS, NOISE_PROB, Simulator
 from racelog.model.settings import DEFAULT_SPEED_BOUND, EVAL_SETTINGS, Setting, parse_setting
@@ -93,7 +94,9 @@ def run_setting(
     phase: str = "eval",
 ) -> dict[str, np.ndarray]:
     """Evaluate one agent on one setting; returns the episode columns (also recorded)."""
-    oracle = None if setting.noisy else oracle_for(track, cfg.speed_bound, cfg.noise_prob)
+    # action classes where the oracle fits (a map too big for it records none)
+    classify = not setting.noisy and fits(track, cfg.speed_bound)
+    oracle = oracle_for(track, cfg.speed_bound, cfg.noise_prob) if classify else None
     n = cfg.episodes
     return rollout(
         sim or simulator_for(track, cfg.speed_bound, cfg.noise_prob),

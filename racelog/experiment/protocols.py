@@ -25,6 +25,7 @@ from racelog.agents import external
 from racelog.agents.evaluation import EvalOptions
 from racelog.agents.policy import Agent
 from racelog.agents.saved import resolve_agent
+from racelog.agents.smc import Precision
 from racelog.errors import RacelogError
 from racelog.experiment.dqn import record_dqn
 from racelog.experiment.imitation import make_dataset, record_imitation
@@ -39,6 +40,7 @@ from racelog.experiment.recording import (
     write_replays,
 )
 from racelog.experiment.sb3 import record_sb3
+from racelog.model import limits
 from racelog.model.physics import NOISE_PROB
 from racelog.model.settings import (
     DEFAULT_SPEED_BOUND,
@@ -66,6 +68,8 @@ def evaluate(
     progress: bool = True,
     exact: bool | None = None,
     trust: bool = False,
+    precision: float | None = None,
+    confidence: float | None = None,
 ) -> RunResult:
     """Evaluate agents on the settings with shared initial states and noise, recorded.
 
@@ -78,16 +82,31 @@ def evaluate(
     ``episodes`` and ``settings`` default to EvalOptions' (10,000, all six); ``exact``
     (default on) adds every deterministic agent's exact figures (table ``exact``), and
     with it ``episodes`` may be 0; ``config`` sets ``eval.*`` keys (a dict, or
-    ``["key=value", ...]``)."""
+    ``["key=value", ...]``). ``precision`` (with ``confidence``, default 0.95) sets the
+    episodes per agent and setting by the Okamoto bound (``racelog.agents.smc``): each
+    rate is then within ``precision`` of the true probability with probability at least
+    ``confidence``; the manifest's ``smc`` and the query ``smc`` say so. On a map too big
+    for an oracle (``racelog.model.limits``) the exact figures are left out unless
+    ``exact`` asks for them (then it is refused in one line)."""
     one = isinstance(agents, str) or not isinstance(agents, Sequence)
     agents = [agents] if one else list(agents)
     if not agents:
         raise RacelogError("evaluate needs at least one agent")
+    smc = _precision(precision, confidence, episodes)
+    track = load_map(map)
+    check_model(track, speed_bound, noise)
+    notes = []
+    if exact is None and not limits.fits(track, speed_bound):
+        exact = False
+        notes.append(f"exact figures left out: map {track.name} is too big for an oracle "
+                     f"(up to {limits.closure_bound(track, speed_bound):,} states)")  # fmt: skip
+    if smc is not None:
+        episodes = smc.episodes
     given = {"eval.episodes": episodes, "eval.settings": settings, "eval.exact": exact}
     sections, sources = run_configs({"eval": EvalOptions}, given, config, config_file)
     opts = sections["eval"]
-    track = load_map(map)
-    check_model(track, speed_bound, noise)
+    if opts.exact:
+        limits.check_fits(track, speed_bound)  # asked for: refused before any run
     cfg = eval_config(opts, seed, speed_bound, noise, zero=opts.exact)
     check_positive("replays", replays, allow_zero=True)
     resolved = [_agent_of(a, track, Path(root), speed_bound, noise, seed, trust) for a in agents]
@@ -118,12 +137,32 @@ def evaluate(
     with Recorder(root, "eval", run_config, seed, track, name=name, tags=tags) as rec:
         rec.note(config_sources=sources, trust=trust)
         rec.note(agent_sources=[external.describe(a, r) for a, r in pairs])
-        result = RunResult(rec.run_id, rec.path, "eval")
+        if smc is not None:
+            rec.note(smc=smc.manifest())
+            notes.append(
+                f"{smc.episodes:,} episodes per agent and setting (Okamoto bound): each rate "
+                f"is within {smc.precision} of its probability with probability at least "
+                f"{smc.confidence} (racelog query smc)"
+            )
+        result = RunResult(rec.run_id, rec.path, "eval", notes=notes)
         result.success, result.exact = evaluate_into(
             rec, track, resolved, cfg, progress, sampled=opts.episodes > 0
         )
         result.replays = write_replays(rec, track, replays)
     return result
+
+
+def _precision(
+    precision: float | None, confidence: float | None, episodes: int | None
+) -> Precision | None:
+    """Statistical model checking's precision and confidence, checked; None without them."""
+    if precision is None:
+        if confidence is not None:
+            raise RacelogError("--confidence needs --precision EPS (the half-width it holds)")
+        return None
+    if episodes is not None:
+        raise RacelogError("--precision sets the episodes per setting: drop --episodes")
+    return Precision(precision, 0.95 if confidence is None else confidence)
 
 
 def _agent_of(spec, track, root, speed_bound, noise, seed, trust) -> Agent:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from racelog.model.limits import check_fits, fits
 from racelog.model.physics import NOISE_PROB, Simulator
 from racelog.model.planning import Oracle
 from racelog.model.settings import (
@@ -27,6 +28,7 @@ def oracle_for(track: Track, speed_bound: int, noise_prob: float) -> Oracle:
     """The oracle over every state reachable from all evaluation starts of a map."""
     key = (track.sha256, speed_bound, noise_prob)
     if key not in _ORACLES:
+        check_fits(track, speed_bound)  # one line, before a build that cannot fit
         if len(_ORACLES) >= _MAX_CACHED:
             _ORACLES.pop(next(iter(_ORACLES)))
         _ORACLES[key] = _build_oracle(track, speed_bound, noise_prob)
@@ -85,13 +87,16 @@ def simulator_for(
 ) -> Simulator:
     """A map's simulator with its transition table attached (from ``oracle_for``'s closure:
     every state reachable from the evaluation starts), built once per process. States off
-    the table (other speed bounds, odd starts) take the direct path."""
+    the table (other speed bounds, odd starts), and maps too big for an oracle, take the
+    direct path."""
     from racelog.model.transitions import TransitionTable
 
     key = (track.sha256, speed_bound, noise_prob)
     if key not in _SIMULATORS:
         if len(_SIMULATORS) >= _MAX_CACHED:
             _SIMULATORS.pop(next(iter(_SIMULATORS)))
+        if not fits(track, speed_bound):  # no closure to take moves from: the direct path
+            return Simulator(track)
         table = TransitionTable(oracle_for(track, speed_bound, noise_prob))
         _SIMULATORS[key] = Simulator(track).attach(table)
     return _SIMULATORS[key]

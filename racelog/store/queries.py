@@ -39,6 +39,11 @@ from racelog.store.schema import TABLES, empty_table
 
 # The views over a run's tables; episodes listed before steps (see ``_views_without``).
 VIEW_TABLES = ("episodes", "steps", "metrics", "exact")
+# manifest fields a shipped query reads that not every run has: always in the runs view
+RUNS_ALWAYS = (
+    "UNION ALL BY NAME SELECT NULL::STRUCT(precision DOUBLE, confidence DOUBLE, "
+    "bound VARCHAR, episodes BIGINT) AS smc WHERE false"
+)
 ALL_VIEWS = frozenset(("runs", *VIEW_TABLES))
 
 
@@ -297,7 +302,7 @@ def _views_without(con, listing: _Listing, skip: set[str], views) -> None:
         con.execute(
             "CREATE OR REPLACE VIEW runs AS SELECT r.* REPLACE (CASE WHEN list_contains("
             "getvariable('racelog_gone'), r.run_id) THEN 'interrupted' ELSE r.status END "
-            f"AS status) FROM read_json({listing.manifests()}) r"
+            f"AS status) FROM read_json({listing.manifests()}) r {RUNS_ALWAYS}"
         )
     for table in VIEW_TABLES:
         if table not in views:
