@@ -7,7 +7,9 @@ import functools
 import math
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
+from conftest import exact_means
 
 from racelog.agents import exact
 from racelog.agents.greedy import MLP, greedy_policy
@@ -312,7 +314,7 @@ def test_the_exact_curve_records_the_networks_exact_goal_probability(tmp_path):
 def test_a_dqn_run_records_its_exact_curve_at_every_checkpoint(tmp_path, cli):
     root = tmp_path / "R"
     p = cli("record", "dqn", "--map", "barto-small", "--episodes", "2000", "--eval-episodes",
-            "0", "--set", "checkpoint_every=500", "--root", root, "--name", "c")  # fmt: skip
+            "10", "--set", "checkpoint_every=500", "--root", root, "--name", "c")  # fmt: skip
     assert p.returncode == 0, p.stderr
     from racelog.store.queries import run_query
 
@@ -324,3 +326,16 @@ def test_a_dqn_run_records_its_exact_curve_at_every_checkpoint(tmp_path, cli):
     assert [m for m, _ in got] == ["exact_goal_NS-ZV-N", "exact_goal_RS-ZV-N"]
     for _, episodes in got:  # at the first finished episode from each multiple of 500 on
         assert [e // 500 for e in episodes] == [1, 2, 3, 4] and episodes[-1] == 2000
+    # where `best` stands among the checkpoints, exactly (query best_rank), checked against
+    # the run's exact table and metrics read with pyarrow
+    best = exact_means(root, "c", "p_goal")
+    metrics = pq.ParquetDataset(sorted((root / "c" / "metrics").glob("*.parquet"))).read()
+    metrics = metrics.to_pylist()
+    ranked = query_rows("best_rank", root, ["c"])
+    assert [r["setting"] for r in ranked] == ["NS-ZV-N", "RS-ZV-N"]
+    for r in ranked:
+        curve = [m["value"] for m in metrics if m["metric"] == f"exact_goal_{r['setting']}"]
+        mine = best["c:best", r["setting"]]
+        assert r["best_p_goal"] == pytest.approx(mine, abs=1e-12) and r["checkpoints"] == 4
+        assert r["best_rank"] == 1 + sum(v > mine + 1e-12 for v in curve)
+        assert r["top_p_goal"] == max(curve) and r["gap"] == pytest.approx(max(curve) - mine)

@@ -85,6 +85,7 @@ class ReportData:
     per_setting: ReportData | None = None
     candidates: list[dict] = field(default_factory=list)  # every candidate's validation rates
     exact: list[dict] = field(default_factory=list)  # exact_success of the evaluation run
+    best_ranks: list[dict] = field(default_factory=list)  # DQN `best` among its checkpoints
     use_exact: bool = True  # judge on exact figures where every agent compared has them
 
     @property
@@ -147,6 +148,7 @@ def collect(root: Path, study: Study) -> ReportData:
         if name.startswith(("dqn-", "dqnx-")) and job.get("run_id"):
             data.training_curve[name] = query("training_curve", root, [job["run_id"]])
     data.ceiling = ceiling(root, study, data)
+    data.best_ranks = best_ranks(root, m)
     data.paired = paired(root, m["eval_run"], data.agents())
     data.candidates = distinct_candidates(m.get("candidate_scores", []))
     if m.get("eval_paper_run"):
@@ -181,6 +183,39 @@ def per_setting_view(root: Path, m: dict, data: ReportData) -> ReportData:
     view.action_quality = keep(query("action_quality", root, run), data.action_quality)
     view.exact = keep(exact_figures(root, run), data.exact)
     return view
+
+
+def best_ranks(root: Path, m: dict) -> list[dict]:
+    """Each DQN job's `best` among its checkpoints, exactly (as the query best_rank does
+    for a run that evaluates its own `best`): its exact goal probability (the validation
+    run's exact figures of ``METHOD.MODE.best``) against the exact curve of the job's run
+    (the online network at every checkpoint): its rank (1: none higher) and the gap."""
+    if not m.get("validation_run"):
+        return []
+    exact = {(r["agent"], r["setting"]): r["p_goal"]
+             for r in query("exact_success", root, [m["validation_run"]])}  # fmt: skip
+    out = []
+    for name, job in sorted(m["jobs"].items()):
+        if not (name.startswith(("dqn-", "dqnx-")) and job.get("run_id")):
+            continue
+        method, mode = name.split("-", 1)
+        curve: dict[str, list[tuple[int, float]]] = {}
+        for r in query("_training_metrics", root, [job["run_id"]]):
+            if r["metric"].startswith("exact_goal_"):
+                curve.setdefault(r["metric"].removeprefix("exact_goal_"), []).append(
+                    (r["index"], r["value"])
+                )
+        for setting, points in curve.items():
+            best = exact.get((f"{method}.{mode}.best", setting))
+            if best is None:
+                continue
+            top_episode, top = max(points, key=lambda p: p[1])
+            out.append({"job": name, "setting": setting, "best_p_goal": best,
+                        "checkpoints": len(points),
+                        "best_rank": 1 + sum(v > best + 1e-12 for _, v in points),
+                        "top_episode": top_episode, "top_p_goal": top,
+                        "gap": top - best})  # fmt: skip
+    return out
 
 
 def exact_figures(root: Path, runs: list[str]) -> list[dict]:

@@ -207,6 +207,7 @@ def markdown(d: ReportData, root: Path) -> str:
         "started as the mode starts); in the NS panels the runs with exploring starts "
         "(`explore_starts`) beside the paper's.",
         "",
+        *_best_ranks_section(d),
         "## 6. Where agents lose: goal rate by start cell",
         "",
         f"![{FIGURES['fig6_start_cells.png']}](fig6_start_cells.png)",
@@ -318,5 +319,32 @@ def _exact_cells_section(d) -> list[str]:
         "",
         "Query `exact_start_cells`: each agent's exact goal probability from every cell "
         "(no sampling noise) and its difference from the ceiling.",
+        "",
+    ]
+
+
+def _best_ranks_section(d) -> list[str]:
+    """DQN's `best` among its checkpoints, by their exact goal probabilities."""
+    if not d.best_ranks:
+        return []
+    return [
+        "`best` (picked by the sampled goal rate of a window of training episodes) among "
+        "the run's checkpoints (the online network every `checkpoint_every` episodes), "
+        "by exact goal probability: its rank (1: no checkpoint is higher) and the gap to "
+        "the exactly best checkpoint (negative: `best` is above them all).",
+        "",
+        _table(
+            d.best_ranks,
+            [
+                "job",
+                "setting",
+                "best_p_goal",
+                "checkpoints",
+                "best_rank",
+                "top_episode",
+                "top_p_goal",
+                "gap",
+            ],
+        ),  # fmt: skip
         "",
     ]
