@@ -424,7 +424,7 @@ def cmd_compact(args: argparse.Namespace) -> int:
     done = _api().compact(args.runs or None, root=args.root)
     for run_id, n in done.items():
         if isinstance(n, str):
-            print(f"left run {run_id} as it is: {n}, not finished")
+            print(f"left run {run_id} as it is: {n}")
         elif n:
             print(f"compacted run {run_id}: {n} files merged or removed")
     files = sum(n for n in done.values() if not isinstance(n, str))

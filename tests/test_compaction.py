@@ -275,3 +275,22 @@ def test_racelog_compact_leaves_runs_that_have_not_finished_and_names_unknown_on
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert missing.stderr.strip().splitlines() == [missing.stderr.strip()]
     assert "no run 'nope'" in missing.stderr
+
+
+def test_compact_over_an_emptied_part_names_it_and_goes_on_with_the_other_runs(tmp_path, cli):
+    root = tmp_path / "R"
+    for name in ("a", "b"):
+        p = cli("eval", "--map", "barto-small", "--agent", "random", "--episodes", "3",
+                "--settings", "NS-ZV-D", "--root", root, "--name", name)  # fmt: skip
+        assert p.returncode == 0, p.stderr
+    (part,) = sorted((root / "a" / "episodes").glob("*.parquet"))
+    part.write_bytes(b"")  # emptied by something outside racelog
+    before = {p: p.read_bytes() for p in (root / "b").rglob("*.parquet")}
+    p = cli("compact", "--root", root)
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    assert f"left run a as it is: unreadable part {part}" in p.stdout
+    assert part.exists() and part.stat().st_size == 0  # nothing of it removed or rewritten
+    assert "compacted" in p.stdout.splitlines()[-1]
+    q = cli("query", "SELECT count(*) AS n FROM episodes", "--root", root, "--run", "b",
+            "--format", "csv")  # fmt: skip
+    assert q.stdout.split() == ["n", "3"] and len(before) > 0

@@ -18,6 +18,7 @@ import os
 import re
 from pathlib import Path
 
+from racelog.errors import RacelogError, first_line
 from racelog.signals import deferred, pid_alive
 from racelog.store.schema import SORT_KEYS, TABLES
 
@@ -73,7 +74,7 @@ def compact_table(run: Path, table: str) -> int:
     folder = run / table
     _remove_dead_temporaries(folder)
     files = visible(_spans(folder))
-    footers = {f: pq.read_metadata(f) for f in files}
+    footers = {f: _footer(f) for f in files}
     filled = [f for f in files if footers[f].num_rows]
     stretches = _small_stretches(filled, [footers[f].num_rows for f in filled])
     replaced = sum(
@@ -87,6 +88,21 @@ def compact_table(run: Path, table: str) -> int:
             replaced += 1
     _remove_hidden(_spans(folder))
     return replaced
+
+
+class DamagedPart(RacelogError):
+    """A part that is not a whole Parquet file (emptied or cut by something outside)."""
+
+
+def _footer(path: Path):
+    """A part's Parquet footer; DamagedPart naming the file if it has none."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_metadata(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise DamagedPart(f"unreadable part {path} ({first_line(exc)})") from None
 
 
 KEEP_ROWS = ROW_GROUP_ROWS // 2  # a file this big stays as it is (see compact_table)

@@ -27,7 +27,7 @@ from racelog import __version__
 from racelog.errors import RacelogError, WriteFailed, first_line
 from racelog.model.track import load_map
 from racelog.signals import pid_alive
-from racelog.store.parts import compact_run, table_files
+from racelog.store.parts import DamagedPart, compact_run, table_files
 from racelog.store.schema import TABLES
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
@@ -526,8 +526,9 @@ def remove_run(root: str | os.PathLike, run_id: str, purge: bool = False) -> Pat
 
 def compact_runs(root: str | os.PathLike, run_ids: list[str] | None = None) -> dict[str, Any]:
     """Compact the parts of finished runs into one file per table (every run under the
-    root if none are named): per run the number of files replaced, or its status if it
-    has not finished (its parts are kept: an interrupted run resumes from them)."""
+    root if none are named): per run the number of files replaced, or why it was left as
+    it is: it has not finished (its parts are kept: an interrupted run resumes from
+    them), or a part is not a whole Parquet file."""
     check_root(root)
     if run_ids is None:
         run_ids = [path.parent.name for path in run_manifests(root)]
@@ -539,10 +540,12 @@ def compact_runs(root: str | os.PathLike, run_ids: list[str] | None = None) -> d
         except RacelogError:  # `racelog runs` shows it corrupt
             status = "corrupt"
         if status != "finished":
-            done[run_id] = status
+            done[run_id] = f"{status}, not finished"
             continue
         try:
             done[run_id] = compact_run(path)
+        except DamagedPart as exc:  # left as it is; the other runs go on
+            done[run_id] = f"{exc}; queries leave it out with a warning"
         except OSError as exc:
             why = exc.strerror or type(exc).__name__
             raise WriteFailed(f"cannot compact run {run_id}: {why}") from None
