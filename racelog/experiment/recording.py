@@ -239,11 +239,16 @@ def training_run_config(track: Track, section: str, cfg, opts, eval_cfg, replays
 
 
 def check_live(live: bool | str) -> None:
-    """A viewer to spawn needs a display: refused before the run exists."""
+    """A viewer to spawn needs a display, one to connect to must listen: refused before
+    the run exists."""
     if live is True:
         from racelog.views.live import need_display
 
         need_display()
+    elif isinstance(live, str):
+        from racelog.views.live import check_viewer
+
+        check_viewer(live)
 
 
 @contextlib.contextmanager

@@ -77,6 +77,26 @@ def need_display() -> None:
         raise RacelogError(NO_DISPLAY)
 
 
+def check_viewer(url: str, seconds: float = 5.0) -> None:
+    """A viewer listens at ``url``, or one line says it does not (rerun's stream would
+    retry in the background and fail only when it flushes)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        host, port = parts.hostname, parts.port or 9876
+    except ValueError as exc:
+        raise RacelogError(f"--connect {url!r}: not a URL ({exc})") from None
+    if not host or not parts.scheme.startswith("rerun"):
+        raise RacelogError(f"--connect {url!r}: expected rerun+http://HOST:PORT/proxy")
+    try:
+        socket.create_connection((host, port), timeout=seconds).close()
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        raise RacelogError(f"cannot reach a rerun viewer at {url}: {why}") from None
+
+
 class LiveView:
     """Streams a run's metrics (and every ``every``-th training episode's path) to a viewer,
     at most once per ``period`` seconds."""
@@ -93,6 +113,7 @@ class LiveView:
         blueprint = _blueprint()
         try:
             if connect:
+                check_viewer(connect)
                 self.rec.connect_grpc(connect, default_blueprint=blueprint)
             else:
                 need_display()
