@@ -23,9 +23,7 @@ def test_live_without_a_display_is_refused_before_the_run_exists(cli, tmp_path):
     assert "no display" in p.stderr and not (tmp_path / "l").exists()
 
 
-def test_watch_and_live_to_a_port_where_no_viewer_listens_end_in_one_line(
-    recorded, cli, tmp_path
-):
+def test_watch_and_live_to_a_port_where_no_viewer_listens_end_in_one_line(recorded, cli, tmp_path):
     import socket
 
     with socket.create_server(("127.0.0.1", 0)) as s:

@@ -69,7 +69,6 @@ def compact_table(run: Path, table: str) -> int:
     rows (a run's start writes one per table) is removed, not merged, unless the table
     has no other. The number of files replaced (0: nothing to merge, or files of
     different schemas)."""
-    import pyarrow.parquet as pq
 
     folder = run / table
     _remove_dead_temporaries(folder)
