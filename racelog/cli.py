@@ -42,9 +42,9 @@ def cmd_map(args: argparse.Namespace) -> int:
     from racelog.model.track import load_map
 
     track = load_map(args.map)
+    f = map_facts(track, args.setting, args.speed_bound, args.noise)  # a refusal prints alone
     print(f"{track.name}: {track.height} rows x {track.width} columns, sha256 {track.sha256[:12]}")
     print(track.render())
-    f = map_facts(track, args.setting, args.speed_bound, args.noise)
     print(f"\noracle over states reachable from {f['setting']} starts ({f['seconds']:.2f} s):")
     print(f"  reachable states           {f['reachable_states']:,}")
     print(f"  dead states                {f['dead_states']:,}")
@@ -1071,8 +1071,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     return code
 
 
+# commands that write under --root (or list it as folders): a URL root is refused up front
+WRITES = ("eval", "record", "dataset", "study", "sweep", "tag", "rm", "catalog", "compact",
+          "repair", "runs", "show", "diff", "replay", "watch", "ui")  # fmt: skip
+
+
 def _run(args: argparse.Namespace) -> int:
     """A parsed command, its failures as one line and an exit code."""
+    if args.command in WRITES and getattr(args, "root", None) is not None:
+        from racelog.store.runs import check_local_root
+
+        try:
+            check_local_root(str(args.root), f"racelog {args.command}")
+        except RacelogError as exc:
+            print(f"racelog: error: {exc}", file=sys.stderr)
+            return exc.exit_code
     if getattr(args, "max_states", None) is not None:  # read where an oracle is built
         os.environ["RACELOG_MAX_STATES"] = str(args.max_states)
     try:

@@ -245,3 +245,36 @@ def test_a_query_naming_runs_reads_their_entries_alone(runs, tmp_path, monkeypat
         part = catalog.load(root, names)
         assert sorted(part.entries) == sorted(names) and part.packs == {}
         assert run_query("success_rate", root, names)[1] == [x for r in names for x in want[r]]
+
+
+def test_a_catalog_held_by_another_process_is_waited_on_for_a_bounded_time(runs, tmp_path, cli):
+    import subprocess
+    import sys
+    import time
+
+    root = _copy(runs, tmp_path)
+    assert cli("query", "SELECT 1", "--root", root).returncode == 0  # the catalog exists
+    hold = ("import sys, time; from pathlib import Path; from racelog.store.runs import "
+            "folder_lock\nwith folder_lock(Path(sys.argv[1]), 5, 'x'):\n"
+            "    print('held', flush=True); time.sleep(120)")  # fmt: skip
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(root / ".catalog")],
+                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        env = {"RACELOG_LOCK_SECONDS": "2"}
+        start = time.monotonic()
+        p = cli("tag", "r0", "team=a", "--root", root, env=os.environ | env)
+        assert time.monotonic() - start < 30
+        # the tag is written; the catalog is left stale (queries read past it), and said so
+        assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+        assert f"held by pid {holder.pid}" in p.stderr and "catalog not updated" in p.stderr
+        assert json.loads((root / "r0" / "run.json").read_text())["tags"] == {"team": "a"}
+        q = cli("query", "SELECT tags.team AS team FROM runs WHERE run_id = 'r0'", "--root",
+                root, "--format", "csv", env=os.environ | env)  # fmt: skip
+        assert q.stdout.split() == ["team", "a"], q.stderr
+        p = cli("catalog", "--rebuild", "--root", root, env=os.environ | env)
+        assert p.returncode != 0 and "Traceback" not in p.stderr
+        assert f"is held by pid {holder.pid} for over 2 s" in p.stderr.strip().splitlines()[-1]
+    finally:
+        holder.kill()
+        holder.wait()

@@ -162,3 +162,42 @@ def test_a_bad_object_and_a_bad_onnx_file_end_in_one_line(tmp_path, cli):
     p = cli("eval", "--agent", f"onnx:{bad}", "--map", MAP, "--root", tmp_path / "R")
     assert p.returncode != 0 and "not a readable ONNX model" in p.stderr
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def _onnx_gemm(path, w: np.ndarray, b: np.ndarray):
+    """An ONNX model features (N, 15) -> features @ w.T + b, written with the onnx helpers."""
+    onnx = pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from onnx import TensorProto, helper, numpy_helper
+
+    graph = helper.make_graph(
+        [helper.make_node("Gemm", ["features", "w", "b"], ["values"], transB=1)],
+        "gemm",
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", N_FEATURES])],
+        [helper.make_tensor_value_info("values", TensorProto.FLOAT, ["n", len(b)])],
+        [numpy_helper.from_array(w.astype(np.float32), "w"),
+         numpy_helper.from_array(b.astype(np.float32), "b")],  # fmt: skip
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return path
+
+
+def test_an_onnx_model_of_the_wrong_shape_or_nan_values_is_refused_before_any_run(
+    tmp_path, cli
+):
+    five = _onnx_gemm(tmp_path / "five.onnx", np.ones((5, N_FEATURES)), np.zeros(5))
+    nan = _onnx_gemm(tmp_path / "nan.onnx", np.ones((9, N_FEATURES)), np.full(9, np.nan))
+    for path, message in ((five, "gives 5 values a state: expected 9"),
+                          (nan, "non-finite action value")):  # fmt: skip
+        p = cli("eval", "--agent", f"onnx:{path}", "--map", MAP, "--root", tmp_path / "R")
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        (line,) = p.stderr.strip().splitlines()
+        assert message in line
+    assert not (tmp_path / "R").exists()
+    for spec, message in (("onnx:", "names no file: give onnx:PATH.onnx"),
+                          (f"onnx:{tmp_path}", "is a folder, not a .onnx file"),
+                          ("sb3:", "names no file: give sb3:PATH.zip")):  # fmt: skip
+        p = cli("eval", "--agent", spec, "--trust", "--map", MAP, "--root", tmp_path / "R")
+        assert p.returncode == 2 and message in p.stderr, p.stderr

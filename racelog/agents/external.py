@@ -191,14 +191,23 @@ def describe(spec: Any, agent: Agent) -> dict[str, Any]:
 # --- files --------------------------------------------------------------------------
 
 
+def _check_file(kind: str, path: Path, suffix: str) -> None:
+    """The file of an ``onnx:``/``sb3:`` agent, or one line saying what it is instead."""
+    if str(path) in ("", "."):
+        raise RacelogError(f"agent '{kind}:' names no file: give {kind}:PATH{suffix}")
+    if path.is_dir():
+        raise RacelogError(f"agent '{kind}:{path}': {path} is a folder, not a {suffix} file")
+    if not path.is_file():
+        raise RacelogError(f"unknown agent '{kind}:{path}': no such file")
+
+
 def onnx_agent(path: Path, name: str) -> Agent:
     """An ONNX file (onnxruntime, CPU) from features (N, 15) float32 to action values
     (N, 9), whose argmax is taken, or to action indices (N,)."""
     require("onnx", "onnx agents", ("onnxruntime",))
     import onnxruntime as ort
 
-    if not path.is_file():
-        raise RacelogError(f"unknown agent 'onnx:{path}': no such file")
+    _check_file("onnx", path, ".onnx")
     try:
         options = ort.SessionOptions()  # small batches: one thread, as for torch
         options.intra_op_num_threads = options.inter_op_num_threads = 1
@@ -215,7 +224,16 @@ def onnx_agent(path: Path, name: str) -> Agent:
 
     def act(features, states, t):
         out = session.run(None, {feed: np.asarray(features, dtype=np.float32)})[0]
-        return out.argmax(axis=1) if out.ndim == 2 else out.reshape(-1)
+        if out.ndim == 2:
+            if out.shape[1] != 9:
+                raise RacelogError(
+                    f"onnx:{path} gives {out.shape[1]} values a state: expected 9 action "
+                    "values (or one action index)"
+                )
+            if out.dtype.kind == "f" and not np.isfinite(out).all():
+                raise RacelogError(f"onnx:{path} gives a non-finite action value (NaN or inf)")
+            return out.argmax(axis=1)
+        return out.reshape(-1)
 
     return Agent(name, checked(name, act))
 
@@ -224,8 +242,7 @@ def sb3_agent(path: Path, name: str, trust: bool) -> Agent:
     """A Stable-Baselines3 model file (``.zip``): its policy, rebuilt from the file's
     policy class and weights. SB3 unpickles parts of the file to read it, which can run
     any code the file holds: only with ``trust``."""
-    if not path.is_file():
-        raise RacelogError(f"unknown agent 'sb3:{path}': no such file")
+    _check_file("sb3", path, ".zip")
     if not trust:
         raise RacelogError(
             f"sb3:{path}: loading an SB3 model unpickles it, which can run code it holds; "

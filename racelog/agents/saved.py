@@ -277,10 +277,14 @@ def resolve_agent(
         return builtin_agent(spec, track, speed_bound, noise_prob, seed)
     if spec.startswith("onnx:"):
         path = Path(spec[len("onnx:") :])
-        return external.onnx_agent(path, validate_label(path.stem))
+        agent = external.onnx_agent(path, path.stem)  # the file first, then its name
+        validate_label(agent.name)
+        return agent
     if spec.startswith("sb3:"):
         path = Path(spec[len("sb3:") :])
-        return external.sb3_agent(path, validate_label(path.stem), trust)
+        agent = external.sb3_agent(path, path.stem, trust)
+        validate_label(agent.name)
+        return agent
     if ":" in spec and not Path(spec).exists():
         run_id, name = spec.split(":", 1)
         run = run_folder(root, run_id)

@@ -51,6 +51,7 @@ def map_facts(track: Track, setting_name: str, speed_bound: int, noise_prob: flo
 
     setting = parse_setting(setting_name, speed_bound, noise_prob)
     check_speed_bound(track, speed_bound)
+    check_fits(track, speed_bound)
     t0 = time.perf_counter()
     initial = setting.initial_states(track)
     oracle = Oracle.build(track, initial, noise_prob=noise_prob)

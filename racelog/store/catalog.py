@@ -26,6 +26,7 @@ import json
 import os
 import secrets
 import shutil
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -35,10 +36,18 @@ import pyarrow.parquet as pq
 
 from racelog.errors import RacelogError
 from racelog.store.parts import table_files
-from racelog.store.runs import NAME_RE, RESERVED, check_root, folder_lock, write_atomic
+from racelog.store.runs import (
+    NAME_RE,
+    RESERVED,
+    LockHeld,
+    check_root,
+    folder_lock,
+    write_atomic,
+)
 from racelog.store.schema import TABLES
 
 CATALOG = ".catalog"
+LOCK_SECONDS = float(os.environ.get("RACELOG_LOCK_SECONDS", "30"))  # a held catalog waited on
 KEEP_SECONDS = 60.0  # an old generation outlives its replacement this long (readers in flight)
 _ENTRY_SCHEMA = pa.schema(
     [("run_id", pa.string()), ("stamp", pa.string()), ("status", pa.string())]
@@ -267,7 +276,7 @@ def _remove_old(folder: Path, keep: str) -> None:
 def _locked(root: Path):
     folder = root / CATALOG
     folder.mkdir(exist_ok=True)
-    with folder_lock(folder):
+    with folder_lock(folder, LOCK_SECONDS, f"the catalog {folder}"):
         yield folder
 
 
@@ -309,10 +318,14 @@ def _without_line(entry: Entry) -> Entry:
 
 def note(root: str | os.PathLike, run_ids: list[str]) -> None:
     """Bring the named runs' entries up to date after a change (best effort: a root this
-    process cannot write keeps a stale catalog, which the next query reads past)."""
-    with contextlib.suppress(OSError, pa.ArrowException, RacelogError):
-        if (Path(root) / CATALOG / "current").exists():
-            update(root, run_ids)
+    process cannot write, or whose catalog another process holds too long, keeps a stale
+    catalog, which the next query reads past)."""
+    try:
+        with contextlib.suppress(OSError, pa.ArrowException):
+            if (Path(root) / CATALOG / "current").exists():
+                update(root, run_ids)
+    except RacelogError as exc:
+        print(f"racelog: warning: catalog not updated: {exc}", file=sys.stderr)
 
 
 def _signature(entry: Entry) -> tuple:
@@ -424,10 +437,10 @@ def snapshot(root: str | os.PathLike, runs: list[str] | None = None) -> Snapshot
     if changed:
         try:
             catalog = update(root, None if len(changed) > len(held) else changed)
-        except OSError:  # a root this process cannot write
+        except (OSError, LockHeld):  # a root this process cannot write, or held too long
             catalog = Catalog({r: e for r, e in held.items() if r in on_disk}, None)
     if runs is None and catalog.generation is not None and _packing_due(catalog):
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError, LockHeld):
             catalog = pack(root)
     entries = catalog.entries
     for r in on_disk:  # running runs the update passed over
@@ -464,6 +477,12 @@ _NONE = Entry("", "", "", "{}")
 def refresh(root: str | os.PathLike, rebuild: bool = False) -> Catalog:
     """The catalog brought up to date with the run folders (made anew with ``rebuild``)."""
     check_root(root)
+    folder = Path(root) / CATALOG
+    if folder.exists() and not folder.is_dir():  # queries read past it; this command cannot
+        raise RacelogError(
+            f"{folder} is a file, not racelog's catalog folder: move it away, then run "
+            "racelog catalog again"
+        )
     if rebuild:
         return update(root, None)
     snapshot(root)

@@ -37,6 +37,7 @@ from racelog.signals import deferred, process_start
 from racelog.store import catalog
 from racelog.store.parts import compact_run, span, table_files
 from racelog.store.runs import (
+    check_local_root,
     check_tags,
     episodes_by_phase,
     json_default,
@@ -87,6 +88,7 @@ class Recorder:
         tags: dict[str, str] | None = None,
         compact: bool = True,
     ):
+        check_local_root(root, "recording a run")
         tags = check_tags(tags or {})
         self.compact = compact  # its parts compacted when it finishes (store.parts)
         self.root = Path(root)

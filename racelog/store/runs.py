@@ -11,6 +11,8 @@ import os
 import platform
 import re
 import secrets
+import sys
+import time
 import shutil
 import socket
 import subprocess
@@ -43,6 +45,8 @@ def new_run_id(kind: str) -> str:
 
 
 RESERVED = ("datasets", "studies", "sweeps", "trash")  # folders of a recordings root
+RESERVED_WHAT = {"datasets": "expert data sets", "studies": "studies", "sweeps": "sweeps",
+                 "trash": "removed runs (racelog rm)"}  # fmt: skip
 
 
 def validate_name(name: str) -> str:
@@ -176,16 +180,54 @@ def rename_into_place(tmp: Path, final: Path) -> bool:
     return True
 
 
+class LockHeld(RacelogError):
+    """A bounded folder lock that another process held past the bound."""
+
+
+HOLDER = ".lock-holder"  # the pid of the process that holds a bounded folder lock
+
+
 @contextlib.contextmanager
-def folder_lock(folder: Path):
+def folder_lock(folder: Path, seconds: float | None = None, what: str = ""):
     """An exclusive advisory lock on a folder (flock on its descriptor: nothing to clean
-    up, released when the process dies), for renames that must happen together."""
+    up, released when the process dies), for renames that must happen together. With
+    ``seconds`` the wait is bounded: after a second one line says who holds ``what``,
+    and past ``seconds`` a RacelogError says so."""
     fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        if seconds is None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        else:
+            _bounded_flock(fd, folder, seconds, what)
+            with contextlib.suppress(OSError):
+                (folder / HOLDER).write_text(str(os.getpid()))
         yield
     finally:
         os.close(fd)
+
+
+def _bounded_flock(fd: int, folder: Path, seconds: float, what: str) -> None:
+    start, told = time.monotonic(), False
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            pass
+        waited = time.monotonic() - start
+        if waited > seconds or (waited > 1.0 and not told):
+            try:
+                holder = f"pid {int((folder / HOLDER).read_text())}"
+            except (OSError, ValueError):
+                holder = "another process"
+            if waited > seconds:
+                raise LockHeld(
+                    f"{what} is held by {holder} for over {seconds:.0f} s; try again when it "
+                    "ends"
+                )
+            print(f"racelog: waiting for {what}, held by {holder}", file=sys.stderr)
+            told = True
+        time.sleep(0.05)
 
 
 def write_atomic(path: Path, data: bytes, durable: bool = True) -> None:
@@ -375,7 +417,12 @@ def run_folder(root: str | os.PathLike, run_id: str) -> Path:
 
 def check_run_id(run_id: str) -> str:
     """A run id that names a folder directly under a root, or one line saying why not."""
-    if not isinstance(run_id, str) or not NAME_RE.match(run_id) or run_id in RESERVED:
+    if run_id in RESERVED:
+        raise RacelogError(
+            f"{run_id!r} is not a run: ROOT/{run_id} is racelog's folder of "
+            f"{RESERVED_WHAT[run_id]}"
+        )
+    if not isinstance(run_id, str) or not NAME_RE.match(run_id):
         raise RacelogError(
             f"invalid run id {run_id!r}: a run is a folder directly under the root, named "
             "with letters, digits, '.', '_' or '-' (no '/', no '..')"
@@ -472,8 +519,22 @@ def select_runs(
     return out if limit is None else out[: max(limit, 0)]
 
 
+URL_ROOT = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")  # file:///..., s3://...
+
+
+def check_local_root(root: str | os.PathLike, what: str) -> None:
+    """A root that ``what`` writes to or lists is a folder here, not a URL (URL roots are
+    read by the queries alone: docs/storage.md)."""
+    if isinstance(root, str) and URL_ROOT.match(root):
+        raise RacelogError(
+            f"--root {root}: {what} needs a folder on this machine; a URL root is read by "
+            "racelog query and racelog sql only"
+        )
+
+
 def check_root(root: str | os.PathLike) -> None:
     """A root to read from exists (a mistyped --root is not an empty one)."""
+    check_local_root(root, "this command")
     if not os.path.isdir(root):
         raise RacelogError(
             f"no recordings root {str(root)!r} here (record a run first, or give --root)"

@@ -6,7 +6,9 @@ as a root on disk; no catalog (a stat of every run.json is a request each there)
 from __future__ import annotations
 
 import json
+import os
 import re
+import threading
 from pathlib import PurePosixPath
 
 import duckdb
@@ -25,16 +27,39 @@ def is_url(root) -> bool:
     return isinstance(root, str) and URL.match(root) is not None
 
 
+ANSWER_SECONDS = float(os.environ.get("RACELOG_URL_SECONDS", "30"))
+
+
 def open_root(url: str):
-    """The filesystem and path of a root URL; one line if it cannot be opened or is not
-    a folder."""
+    """The filesystem and path of a root URL; one line if it cannot be opened, is not a
+    folder, or its store does not answer within ANSWER_SECONDS (some filesystems retry
+    for minutes before they give up)."""
     import pyarrow.fs as pafs
 
-    try:
-        fs, path = pafs.FileSystem.from_uri(url)
-        info = fs.get_file_info(path)
-    except (pa.ArrowException, ValueError, OSError) as exc:
+    got: dict = {}
+
+    def first_contact():
+        try:
+            fs, path = pafs.FileSystem.from_uri(url)
+            got["answer"] = fs, path, fs.get_file_info(path)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+            got["error"] = exc
+
+    # a daemon thread: a contact still retrying does not hold the process at its exit
+    contact = threading.Thread(target=first_contact, name="racelog-url", daemon=True)
+    contact.start()
+    contact.join(ANSWER_SECONDS)
+    if contact.is_alive():
+        raise RacelogError(
+            f"the recordings root {url} did not answer within {ANSWER_SECONDS:.0f} s "
+            "(no network, or no access to the store?)"
+        )
+    exc = got.get("error")
+    if isinstance(exc, (pa.ArrowException, ValueError, OSError)):
         raise RacelogError(f"cannot open the recordings root {url}: {first_line(exc)}") from None
+    if exc is not None:
+        raise exc
+    fs, path, info = got["answer"]
     if info.type != pafs.FileType.Directory:
         raise RacelogError(f"no recordings root {url!r} (record a run first, or give --root)")
     return fs, path.rstrip("/")
