@@ -278,3 +278,16 @@ def test_a_catalog_held_by_another_process_is_waited_on_for_a_bounded_time(runs,
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_reserved_names_and_a_catalog_that_is_a_file_are_said_for_what_they_are(
+    runs, tmp_path, cli
+):
+    root = _copy(runs, tmp_path, names=("r0",))
+    p = cli("rm", "trash", "--root", root)
+    assert p.returncode == 2 and "'trash' is not a run: ROOT/trash is racelog's folder" in p.stderr
+    (root / ".catalog").write_text("not a folder")
+    p = cli("catalog", "--rebuild", "--root", root)
+    assert p.returncode == 2 and "is a file, not racelog's catalog folder" in p.stderr
+    q = cli("query", "SELECT count(*) AS n FROM runs", "--root", root, "--format", "csv")
+    assert q.returncode == 0 and q.stdout.split() == ["n", "1"]  # queries read past it

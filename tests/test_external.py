@@ -175,8 +175,10 @@ def _onnx_gemm(path, w: np.ndarray, b: np.ndarray):
         "gemm",
         [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", N_FEATURES])],
         [helper.make_tensor_value_info("values", TensorProto.FLOAT, ["n", len(b)])],
-        [numpy_helper.from_array(w.astype(np.float32), "w"),
-         numpy_helper.from_array(b.astype(np.float32), "b")],  # fmt: skip
+        [
+            numpy_helper.from_array(w.astype(np.float32), "w"),
+            numpy_helper.from_array(b.astype(np.float32), "b"),
+        ],  # fmt: skip
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
@@ -184,9 +186,7 @@ def _onnx_gemm(path, w: np.ndarray, b: np.ndarray):
     return path
 
 
-def test_an_onnx_model_of_the_wrong_shape_or_nan_values_is_refused_before_any_run(
-    tmp_path, cli
-):
+def test_an_onnx_model_of_the_wrong_shape_or_nan_values_is_refused_before_any_run(tmp_path, cli):
     five = _onnx_gemm(tmp_path / "five.onnx", np.ones((5, N_FEATURES)), np.zeros(5))
     nan = _onnx_gemm(tmp_path / "nan.onnx", np.ones((9, N_FEATURES)), np.full(9, np.nan))
     for path, message in ((five, "gives 5 values a state: expected 9"),

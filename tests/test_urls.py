@@ -1,6 +1,8 @@
 """A recordings root given as a URL (store.urls): the query side reads it through
 pyarrow's filesystems, here the local one behind file://, with the same rows as the path."""
 
+import os
+
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -67,3 +69,27 @@ def test_bad_url_roots_are_one_line(root, url, runs, message, cli):
     url = url.replace("ROOT", f"file://{root}")
     p = cli("query", "success_rate", "--root", url, *[a for r in runs or [] for a in ("--run", r)])
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and message in p.stderr, p.stderr
+
+
+def test_commands_that_write_refuse_a_url_root_up_front(tmp_path, cli):
+    url = f"file://{tmp_path}/rec"
+    for args in (["eval", "--agent", "random", "--map", "barto-small", "--episodes", "2"],
+                 ["record", "dqn", "--map", "barto-small", "--episodes", "5"],
+                 ["runs"], ["compact"]):  # fmt: skip
+        p = cli(*args, "--root", url, cwd=tmp_path)
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        (line,) = p.stderr.strip().splitlines()
+        assert f"--root {url}: racelog {args[0]} needs a folder on this machine" in line
+    assert list(tmp_path.iterdir()) == []  # no literal ./file:/... tree, no root
+
+
+def test_a_store_that_never_answers_ends_in_one_line(tmp_path, cli):
+    import time
+
+    start = time.monotonic()
+    p = cli("query", "success_rate", "--root", "gs://racelog-no-such-bucket/rec",
+            env=os.environ | {"RACELOG_URL_SECONDS": "3"})  # fmt: skip
+    assert time.monotonic() - start < 30
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    (line,) = p.stderr.strip().splitlines()
+    assert "gs://racelog-no-such-bucket/rec" in line  # no answer within 3 s, or an error

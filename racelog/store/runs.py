@@ -11,11 +11,11 @@ import os
 import platform
 import re
 import secrets
-import sys
-import time
 import shutil
 import socket
 import subprocess
+import sys
+import time
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from importlib import metadata
@@ -222,8 +222,7 @@ def _bounded_flock(fd: int, folder: Path, seconds: float, what: str) -> None:
                 holder = "another process"
             if waited > seconds:
                 raise LockHeld(
-                    f"{what} is held by {holder} for over {seconds:.0f} s; try again when it "
-                    "ends"
+                    f"{what} is held by {holder} for over {seconds:.0f} s; try again when it ends"
                 )
             print(f"racelog: waiting for {what}, held by {holder}", file=sys.stderr)
             told = True
@@ -419,8 +418,7 @@ def check_run_id(run_id: str) -> str:
     """A run id that names a folder directly under a root, or one line saying why not."""
     if run_id in RESERVED:
         raise RacelogError(
-            f"{run_id!r} is not a run: ROOT/{run_id} is racelog's folder of "
-            f"{RESERVED_WHAT[run_id]}"
+            f"{run_id!r} is not a run: ROOT/{run_id} is racelog's folder of {RESERVED_WHAT[run_id]}"
         )
     if not isinstance(run_id, str) or not NAME_RE.match(run_id):
         raise RacelogError(
