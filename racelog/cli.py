@@ -918,7 +918,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--grid",
         action="append",
         metavar="KEY=V1,V2",
-        help="config values to try, repeatable (e.g. learning_rate=2.5e-4,5e-4)",
+        help="config values to try, repeatable (e.g. learning_rate=2.5e-4,5e-4); the grid's "
+        "points times the seeds are at most 1,000 trials",
     )
     p.add_argument("--seeds", default="0", help="seeds of every grid point: 0-3 or 0,2,5 (0)")
     p.add_argument("--episodes", type=int, default=100_000, help="training episodes (100000)")

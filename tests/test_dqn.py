@@ -1,4 +1,5 @@
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -677,3 +678,22 @@ def test_record_with_seeds_makes_a_run_per_seed_and_the_goal_rate_across_them(tm
     assert float(line.split()[3]) == pytest.approx(np.mean(list(rates.values())), abs=5e-5)
     both = cli(*args, "--seeds", "0-1", "--seed", "2")
     assert both.returncode == 2 and "--seed or --seeds" in both.stderr
+
+
+def test_a_dead_writer_whose_pid_is_reused_does_not_block_the_resume(tmp_path, cli):
+    root = tmp_path / "rec"
+    args = ["record", "dqn", "--map", "barto-small", "--mode", "RS-N", "--episodes", "2000",
+            "--eval-episodes", "0", "--root", root, "--name", "cut"]  # fmt: skip
+    proc = subprocess.Popen([*RACELOG, *map(str, args)], stderr=subprocess.DEVNULL,
+                            preexec_fn=interruptible)  # fmt: skip
+    wait_for(lambda: list((root / "cut" / "steps").glob("part-000001.parquet")), proc)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    path = root / "cut" / "run.json"
+    m = json.loads(path.read_text())
+    assert isinstance(m["writer_pid_start"], str)  # recorded beside writer_pid
+    # the writer's pid now belongs to a live process that is not the writer (this one)
+    m |= {"writer_pid": os.getpid(), "writer_pid_start": "another-boot:1"}
+    path.write_text(json.dumps(m))
+    res = cli("record", "dqn", "--resume", "cut", "--root", root)
+    assert res.returncode == 0 and "still writing" not in res.stderr, res.stderr

@@ -193,3 +193,19 @@ def test_a_later_run_removes_what_a_kill_left_under_a_temporary_name(tmp_path):
         pass
     left = {what for what, name in names.items() if (tmp_path / name).exists()}
     assert left == {"dead-young", "live-old", "other"}
+
+
+def test_a_run_folder_copied_by_hand_is_named_and_never_counted_twice(tmp_path, cli):
+    import shutil
+
+    root = tmp_path / "R"
+    p = cli("eval", "--map", "barto-small", "--agent", "random", "--episodes", "4",
+            "--settings", "NS-ZV-D", "--root", root, "--name", "a")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    shutil.copytree(root / "a", root / "a-copy")
+    runs = cli("runs", "--root", root)
+    assert "run folder a-copy holds run 'a' (a copy of it?)" in runs.stdout
+    q = cli("query", "SELECT run_id, count(*) AS n FROM episodes GROUP BY 1", "--root", root,
+            "--format", "csv")  # fmt: skip
+    assert q.returncode == 0 and q.stdout.split() == ["run_id,n", "a,4"]
+    assert "run folder a-copy holds run 'a'" in q.stderr

@@ -113,7 +113,13 @@ def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
     """Continue a cut DQN run from its newest checkpoint (see ``record_dqn``)."""
     from racelog.learners import checkpoints
     from racelog.learners.configs import DQNConfig
-    from racelog.store.runs import effective_status, find_run, pid_alive, read_manifest, run_track
+    from racelog.store.runs import (
+        effective_status,
+        find_run,
+        read_manifest,
+        run_track,
+        writer_alive,
+    )
 
     path = find_run(root, run_id)
     manifest = read_manifest(path / "run.json")
@@ -126,7 +132,7 @@ def _resume_dqn(root: Path, run_id: str, progress: bool) -> RunResult:
         raise RacelogError(f"run {run_id} has finished; there is nothing to resume")
     writer = int(manifest.get("writer_pid") or -1)
     for _ in range(100):  # the cut run's writer process finishes the parts it was handed
-        if not pid_alive(writer):
+        if not writer_alive(manifest):
             break
         time.sleep(0.1)
     else:

@@ -42,6 +42,7 @@ from racelog.store.runs import (
     LockHeld,
     check_root,
     folder_lock,
+    misnamed,
     write_atomic,
 )
 from racelog.store.schema import TABLES
@@ -131,6 +132,9 @@ def read_entry(root: Path, run_id: str, files: bool = True) -> Entry | None:
     except (OSError, ValueError):
         manifest = None
     if not isinstance(manifest, dict):
+        return Entry(run_id, before, "unreadable", "{}")
+    if manifest.get("run_id") != run_id:  # a copied folder: never counted under another run
+        print(f"racelog: warning: {misnamed(run / 'run.json', manifest)}", file=sys.stderr)
         return Entry(run_id, before, "unreadable", "{}")
     status = str(manifest.get("status"))
     found = {}

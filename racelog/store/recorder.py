@@ -208,6 +208,7 @@ class Recorder:
         self._acked = threading.Condition()
         self._process = take_writer()
         self.manifest["writer_pid"] = self._process.pid
+        self.manifest["writer_pid_start"] = process_start(self._process.pid)
         self._write_manifest()
         self._acks = threading.Thread(
             target=self._read_acks, name=f"racelog-acks-{self.run_id}", daemon=True

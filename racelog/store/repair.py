@@ -23,9 +23,9 @@ from racelog.store.runs import (
     episodes_by_phase,
     json_default,
     now_iso,
-    pid_alive,
     read_manifest,
     write_atomic,
+    writer_alive,
 )
 from racelog.store.schema import TABLES
 from racelog.store.writer import (
@@ -65,7 +65,7 @@ def repair_run(path: Path, by_its_writer: bool = False) -> Repair:
         pid = manifest.get("pid")
         raise RacelogError(f"run {path.name} is running (pid {pid}); nothing to repair")
     writer = int(manifest.get("writer_pid") or -1)
-    busy = not by_its_writer and pid_alive(writer) and _writes(writer, path)
+    busy = not by_its_writer and writer_alive(manifest) and _writes(writer, path)
     if manifest.get("status") == "running" and busy:
         raise RacelogError(
             f"run {path.name}: its writer process {writer} is still writing; try again when it ends"

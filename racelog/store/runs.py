@@ -270,6 +270,7 @@ MANIFEST_FIELDS: dict[str, tuple[type, ...]] = {
     "episodes_by_phase": (dict,),
     "pid": (int,),
     "pid_start": (str, type(None)),
+    "writer_pid_start": (str, type(None)),
 }
 REQUIRED_FIELDS = ("run_id", "status")  # what every reader of a run needs
 
@@ -304,6 +305,15 @@ def pid_start_of(manifest: dict[str, Any]) -> str | None:
     """The writer's recorded start (a manifest from before it was recorded has none)."""
     value = manifest.get("pid_start")
     return value if isinstance(value, str) else None
+
+
+def writer_alive(manifest: dict[str, Any]) -> bool:
+    """Whether the run's writer process still runs: its pid, and its recorded start where
+    the manifest has one (a pid reused by another process is not the writer)."""
+    start = manifest.get("writer_pid_start")
+    return pid_alive(
+        int(manifest.get("writer_pid") or -1), start if isinstance(start, str) else None
+    )
 
 
 def effective_status(manifest: dict[str, Any], stale_after: float = 120.0) -> str:
@@ -344,12 +354,22 @@ def manifest_now(path: Path) -> dict[str, Any]:
         status = effective_status(m)
     except (RacelogError, ValueError, TypeError) as exc:
         return {"run_id": path.parent.name, "status": "corrupt", "error": str(exc)}
+    if m["run_id"] != path.parent.name:
+        return {"run_id": path.parent.name, "status": "corrupt", "error": misnamed(path, m)}
     if status == "interrupted" and m.get("status") == "running":
         m["counts"] = counts_on_disk(path.parent) or m.get("counts")
     if status == "interrupted":  # parts its writer never wrote: `racelog repair` writes them
         m["unwritten_parts"] = len(list(path.parent.glob(".columns-*.json")))
     m["status"] = status
     return m
+
+
+def misnamed(path: Path, m: dict[str, Any]) -> str:
+    """Why a run folder whose run.json names another run is left out (a copy, ``cp -r``)."""
+    return (
+        f"run folder {path.parent.name} holds run {m['run_id']!r} (a copy of it?): left out "
+        "of runs and queries, never merged into that run; give the copy its own run id"
+    )
 
 
 def counts_on_disk(run: Path) -> dict[str, int] | None:
