@@ -53,8 +53,70 @@ def run(args: list[str], expect: str, timeout: float = 60.0) -> tuple[str, str]:
 
 
 def trials(root: Path) -> list[tuple[str, list[str], str]]:
-    """(name, arguments, expected end): the named cases, the doors, then the matrix."""
-    return [*named(root), *doors(root), *matrix(root)]
+    """(name, arguments, expected end): the named cases, the doors, the holes, the matrix."""
+    return [*named(root), *doors(root), *holes(root), *matrix(root)]
+
+
+def holes(root: Path) -> list[tuple[str, list[str], str]]:
+    """Waits without end, inputs counted twice or accepted wrong, tracebacks and misleading
+    messages: a case of each class (files from ``prepare_holes``)."""
+    ev = ["eval", "--map", "barto-small", "--episodes", "3", "--settings", "NS-ZV-D"]
+    big = root.parent / "open300.track"
+    big.write_text("dim: 300 300\n" + "\n".join(["g" * 300] + ["." * 300] * 298 + ["s" * 300]))
+    return [
+        ("hole: gs:// root that never answers", ["query", "success_rate", "--root",
+                                                   "gs://racelog-no-such-bucket/x"], "error"),
+        ("hole: eval into a file:// root", [*ev, "--agent", "random", "--root",
+                                            f"file://{root}"], "error"),
+        ("hole: runs over a file:// root", ["runs", "--root", f"file://{root}"], "error"),
+        ("hole: exact on a 300x300 map", [*ev[:1], "--map", big, "--agent", "expert",
+                                          "--episodes", "0", "--root", root], "error"),
+        ("hole: map of a 300x300 map", ["map", big], "error"),
+        ("hole: SMC on a 300x300 map", ["eval", "--map", big, "--agent", "random",
+                                        "--precision", "0.3", "--confidence", "0.6",
+                                        "--settings", "NS-ZV-D", "--root", root], "ok"),
+        ("hole: onnx with 5 outputs", [*ev, "--agent", f"onnx:{root.parent / 'five.onnx'}",
+                                       "--root", root], "error"),
+        ("hole: onnx of NaN", [*ev, "--agent", f"onnx:{root.parent / 'nan.onnx'}", "--root",
+                               root], "error"),
+        ("hole: onnx: without a path", [*ev, "--agent", "onnx:", "--root", root], "error"),
+        ("hole: onnx: of a folder", [*ev, "--agent", f"onnx:{root}", "--root", root], "error"),
+        ("hole: rm trash", ["rm", "trash", "--root", root], "error"),
+        ("hole: compact over an emptied part", ["compact", "--root", root], "ok"),
+        ("hole: watch to a closed port", ["watch", "emptied", "--root", root, "--connect",
+                                          "rerun+http://127.0.0.1:9/proxy"], "error"),
+        ("hole: a copied run folder in runs", ["runs", "--root", root], "ok"),
+        ("hole: precision and episodes both", [*ev, "--agent", "random", "--precision", "0.1",
+                                               "--root", root], "error"),
+        ("hole: --max-states 10", [*ev, "--agent", "expert", "--max-states", "10", "--root",
+                                   root], "error"),
+    ]  # fmt: skip
+
+
+def prepare_holes(root: Path) -> None:
+    """The files of ``holes``: ONNX models of a wrong shape and of NaN, a run with an
+    emptied part, a run folder copied by hand."""
+    import shutil
+
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    for name, outputs, bias in (("five", 5, 0.0), ("nan", 9, float("nan"))):
+        graph = helper.make_graph(
+            [helper.make_node("Gemm", ["features", "w", "b"], ["values"], transB=1)], name,
+            [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", 15])],
+            [helper.make_tensor_value_info("values", TensorProto.FLOAT, ["n", outputs])],
+            [numpy_helper.from_array(np.ones((outputs, 15), np.float32), "w"),
+             numpy_helper.from_array(np.full(outputs, bias, np.float32), "b")],
+        )  # fmt: skip
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+        model.ir_version = 8
+        onnx.save(model, str(root.parent / f"{name}.onnx"))
+    subprocess.run([*RACELOG, "eval", "--agent", "random", "--episodes", "3", "--map",
+                    "barto-small", "--root", root, "--name", "emptied"], capture_output=True,
+                   check=True)  # fmt: skip
+    sorted((root / "emptied" / "episodes").glob("part-*.parquet"))[0].write_bytes(b"")
+    shutil.copytree(root / "emptied", root / "emptied-copy")
 
 
 def doors(root: Path) -> list[tuple[str, list[str], str]]:
@@ -607,6 +669,7 @@ def main() -> int:
         root = Path(tmp) / "root"
         prepare(root)
         prepare_doors(root)
+        prepare_holes(root)
         before = (root.parent / "outside" / "victim" / "run.json").read_bytes()
         counts: dict[str, int] = {}
         for name, args, expect in trials(root):

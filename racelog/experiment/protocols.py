@@ -97,6 +97,8 @@ def evaluate(
     check_model(track, speed_bound, noise)
     notes = []
     if exact is None and not limits.fits(track, speed_bound):
+        if episodes == 0:  # exact figures alone were asked for: say why there are none
+            limits.check_fits(track, speed_bound)
         exact = False
         notes.append(f"exact figures left out: map {track.name} is too big for an oracle "
                      f"(up to {limits.closure_bound(track, speed_bound):,} states)")  # fmt: skip
