@@ -13,6 +13,7 @@ within the window, so kills land in its evaluation and its compaction too.
     .venv/bin/python scripts/fault_injection.py --kills 20 --what record
     .venv/bin/python scripts/fault_injection.py --kills 20 --what study --within 8
     .venv/bin/python scripts/fault_injection.py --kills 20 --what sweep --within 20
+    .venv/bin/python scripts/fault_injection.py --kills 20 --what compact --within 2
 """
 
 from __future__ import annotations
@@ -111,6 +112,65 @@ def wait_quiet(run: Path, limit: float = 20.0) -> list[str]:
     return [f"left {len(list(run.glob('.columns-*')))} .columns files"]
 
 
+def parts_run(folder: Path) -> Path:
+    """A finished evaluation run in many small parts (not compacted): what `racelog
+    compact` merges."""
+    from racelog.agents.evaluation import EvalConfig, evaluate
+    from racelog.agents.policy import builtin_agent
+    from racelog.model.track import load_map
+    from racelog.store.recorder import Recorder
+
+    track = load_map("barto-small")
+    cfg = EvalConfig(settings=("NS-ZV-N", "RS-RV-N"), episodes=400, seed=7)
+    agents = [builtin_agent(a, track, 5, 0.1, 7) for a in ("random", "expert")]
+    with Recorder(folder, "eval", {}, 7, track, name="parts", max_rows=60, compact=False) as rec:
+        evaluate(track, agents, cfg, rec)
+    return rec.path
+
+
+def rows(run: Path, table: str) -> list[tuple]:
+    files = [str(p) for p in table_files(run, table)]
+    sql = f"SELECT * EXCLUDE (run_id) FROM read_parquet({files}) ORDER BY ALL"
+    return duckdb.sql(sql).fetchall()
+
+
+def compact_trial(root: Path, source: Path, k: int, rng: random.Random, within: float) -> dict:
+    """SIGKILL `racelog compact` over a copy of a run in many parts, then compact again:
+    every row once, before and after, one file a table at the end."""
+    import shutil
+
+    from racelog.store.schema import TABLES
+
+    name = f"compact-{k}"
+    root = root / name  # a root of its own: the run keeps its id and its folder name
+    shutil.copytree(source, root / source.name)
+    name = source.name
+    want = {t: rows(source, t) for t in TABLES}
+    proc = subprocess.Popen([*RACELOG, "compact", name, "--root", str(root)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)  # fmt: skip
+    delay = rng.uniform(0.0, within)
+    time.sleep(delay)
+    cut = proc.poll() is None
+    kill_group(proc.pid) if cut else None
+    proc.wait()
+    problems = [
+        f"{t}: rows differ after the kill" for t in TABLES if rows(root / name, t) != want[t]
+    ]
+    problems += check_root(root)
+    again = subprocess.run([*RACELOG, "compact", name, "--root", str(root)], capture_output=True,
+                           text=True)  # fmt: skip
+    if again.returncode != 0:
+        problems.append(f"compact again failed: {again.stderr.strip()[-200:]}")
+    problems += [f"{t}: rows differ after compacting again" for t in TABLES
+                 if rows(root / name, t) != want[t]]  # fmt: skip
+    problems += [f"{t}: {n} files after compacting again" for t in TABLES
+                 if (n := len(table_files(root / name, t))) != 1]  # fmt: skip
+    status = "cut and compacted again" if cut else "had finished"
+    return {"trial": root.name, "killed_after_s": round(delay, 2), "status": status,
+            "problems": problems}  # fmt: skip
+
+
 def trial(
     kind: str, root: Path, k: int, rng: random.Random, within: float = 12.0, episodes: int = 6000
 ) -> dict:
@@ -179,7 +239,7 @@ def trial(
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--kills", type=int, default=20)
-    p.add_argument("--what", choices=("record", "study", "sweep"), default="record")
+    p.add_argument("--what", choices=("record", "study", "sweep", "compact"), default="record")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--within", type=float, default=12.0, help="kill at a uniform moment in 1..WITHIN s"
@@ -189,8 +249,16 @@ def main() -> None:
     rng = random.Random(args.seed)
     root = Path(tempfile.mkdtemp(prefix="racelog-faults-"))
     results = []
+    source = (
+        parts_run(Path(tempfile.mkdtemp(prefix="racelog-parts-")))
+        if args.what == "compact"
+        else None
+    )
     for k in range(args.kills):  # each trial's line as it ends
-        r = trial(args.what, root, k, rng, args.within, args.episodes)
+        if source is not None:
+            r = compact_trial(root, source, k, rng, args.within)
+        else:
+            r = trial(args.what, root, k, rng, args.within, args.episodes)
         results.append(r)
         mark = "ok " if not r["problems"] else "BAD"
         print(f"{mark} {r['trial']:<12} killed after {r['killed_after_s']:>4} s: {r['status']}")
