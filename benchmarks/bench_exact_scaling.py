@@ -5,6 +5,7 @@ bottom, goal line at the top: the densest closures for their size).
 
     .venv/bin/python benchmarks/bench_exact_scaling.py
     .venv/bin/python benchmarks/bench_exact_scaling.py --maps barto-big --open 50,80,120
+    PYTHONPATH=TREE .venv/bin/python -P benchmarks/bench_exact_scaling.py   # another tree
 
 Columns: states (the oracle's), bound (racelog.model.limits.closure_bound, the limit
 checked before building), CPU seconds of the build and of the exact figures, peak RSS,
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -24,7 +26,10 @@ ONE = """
 import json, resource, sys, time
 from racelog.agents.exact import ExactConfig, evaluate_exact
 from racelog.agents.policy import builtin_agent
-from racelog.model.limits import closure_bound
+try:
+    from racelog.model.limits import closure_bound
+except ImportError:  # a tree from before the bound
+    closure_bound = lambda track, speed: 0
 from racelog.model.oracles import oracle_for
 from racelog.model.track import load_map
 track = load_map(sys.argv[1])
@@ -60,7 +65,8 @@ def main() -> None:
         print("| " + " | ".join(head) + " |")
         print("|---|---|---|---|---|---|---|")
         for m in maps:
-            out = subprocess.run([sys.executable, "-c", ONE, m], capture_output=True, text=True)
+            out = subprocess.run([sys.executable, "-P", "-c", ONE, m], capture_output=True, text=True,
+                                 env=os.environ)  # fmt: skip
             if out.returncode:
                 print(f"| {Path(m).stem} | failed: {out.stderr.strip().splitlines()[-1]} |")
                 continue
