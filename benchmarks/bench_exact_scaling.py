@@ -65,8 +65,8 @@ def main() -> None:
         print("| " + " | ".join(head) + " |")
         print("|---|---|---|---|---|---|---|")
         for m in maps:
-            out = subprocess.run([sys.executable, "-P", "-c", ONE, m], capture_output=True, text=True,
-                                 env=os.environ)  # fmt: skip
+            cmd = [sys.executable, "-P", "-c", ONE, m]
+            out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
             if out.returncode:
                 print(f"| {Path(m).stem} | failed: {out.stderr.strip().splitlines()[-1]} |")
                 continue
