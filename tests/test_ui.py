@@ -220,8 +220,14 @@ def test_a_study_page_gives_each_verdict_and_the_runs_behind_it(server, page, sm
     page.click("a[href='/study/g-s0']")
     page.wait_for_selector("#findings")
     rows = _cells(page, "#findings")
-    want = [(f["claim"], f["selection"], f["verdict"]) for f in report["findings"]]
-    assert [(r[0], r[1], r[2]) for r in rows] == want
+
+    def shown(f):  # the verdict, and what the sampled rates alone say where it differs
+        other = f["sampled_verdict"]
+        aside = "" if other == f["verdict"] else f"\non sampled rates alone: {other}"
+        return f["claim"], f["selection"], f["verdict"] + aside, f["basis"]
+
+    want = [shown(f) for f in report["findings"]]
+    assert [tuple(r[:4]) for r in rows] == want
     page.click("#findings a.behind >> nth=0")
     assert page.inner_text("h1").startswith("g-s0-eval")
     page.goto(server + "/study/g")  # both seeds: each verdict per seed
