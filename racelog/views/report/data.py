@@ -117,9 +117,17 @@ class ReportData:
         name = EXACT_COLUMNS.get((table, column))
         if self.use_exact and name is not None:
             exact = {a: self.value("exact", a, setting, name) for a in agents}
-            if not any(math.isnan(v) for v in exact.values()):
+            if all(self._exact_known(a, setting, name, v) for a, v in exact.items()):
                 return exact, True
         return {a: self.value(table, a, setting, column) for a in agents}, False
+
+    def _exact_known(self, agent: str, setting: str, name: str, v: float) -> bool:
+        """An exact figure the chain gave: a number, or the mean steps to a goal that is
+        never reached (NaN, exactly so; a run from before the column has NaN too, with
+        its goal probability above 0)."""
+        if not math.isnan(v):
+            return True
+        return name == "goal_steps" and self.value("exact", agent, setting, "p_goal") == 0.0
 
     def sampled_view(self) -> ReportData:
         """The same numbers, judged on sampled rates alone (to show what noise changes)."""
