@@ -43,6 +43,23 @@ def runs(tmp_path_factory):
     return root
 
 
+def _as_run(src, dst) -> None:
+    """A copy of run ``src`` that is a run of its own, named by its folder: its run.json
+    and its rows carry the new run id (a plain ``cp -r`` is left out as a copy)."""
+    import pyarrow as pa
+
+    shutil.copytree(src, dst)
+    manifest = json.loads((dst / "run.json").read_text())
+    (dst / "run.json").write_text(json.dumps(manifest | {"run_id": dst.name}))
+    for part in dst.glob("*/*.parquet"):
+        table = pq.read_table(part)
+        if "run_id" in table.column_names and table.num_rows:
+            i = table.column_names.index("run_id")
+            field = table.schema.field(i)  # the same type and nullability: the same schema
+            ids = pa.array([dst.name] * table.num_rows).cast(field.type)
+            pq.write_table(table.set_column(i, field, ids), part)
+
+
 def _copy(runs, tmp_path, names=("r0", "r1", "r2")):
     root = tmp_path / "root"
     root.mkdir()
@@ -165,7 +182,7 @@ def test_concurrent_writers_lose_no_entry(runs, tmp_path):
     root.mkdir()
     names = [f"c{i}-{k}" for i in range(8) for k in range(4)]
     for name in names:
-        shutil.copytree(runs / "r0", root / name)
+        _as_run(runs / "r0", root / name)
     ctx = multiprocessing.get_context("spawn")
     start = ctx.Barrier(8)
     procs = [
@@ -219,8 +236,8 @@ def test_packs_merge_into_one(runs, tmp_path, packing, monkeypatch):
     root = _copy(runs, tmp_path, ("r0", "r1"))
     _all(root)
     shutil.copytree(runs / "r2", root / "r2")
-    for name in ("r3", "r4"):  # copies under new names: their rows twice, as a glob sees them
-        shutil.copytree(runs / "r2", root / name)
+    for name in ("r3", "r4"):  # runs of their own with r2's rows
+        _as_run(runs / "r2", root / name)
     assert _all(root) == [_plain(root, sql) for sql in QUERIES]
     (name,) = catalog.load(root).packs
     assert catalog.load(root).packs[name] == ["r0", "r1", "r2", "r3", "r4"]
