@@ -284,3 +284,16 @@ def test_a_claim_is_judged_on_exact_figures_only_where_every_agent_compared_has_
     f = judged(d)
     assert f["basis"] == "exact in 1 of 2 settings, sampled in the rest"
     assert f["verdict"].startswith("partly confirmed (1 of 2")
+
+
+def test_the_seeds_table_names_only_verdicts_that_differ_beyond_the_interval_note():
+    from racelog.views.report.seeds import SeedsData, _changed
+
+    d = SeedsData(studies=["a", "b"], seeds=[0, 1], per_seed=[])
+    claim = {"claim": "c", "selection": "overall"}
+    d.findings = [claim | {"verdicts": ["partly confirmed (3 of 6)", "confirmed"],
+                           "sampled_verdicts": ["partly confirmed (3 of 6; 2 more within the "
+                                                "95% intervals)", "confirmed"]}]  # fmt: skip
+    assert _changed(d).startswith("No verdict differs")
+    d.findings[0]["verdicts"][1] = "partly confirmed (5 of 6)"
+    assert _changed(d).endswith("c (overall: seed 1).")

@@ -118,22 +118,26 @@ def _pooled(per_seed: list[ReportData]) -> list[dict]:
     return out
 
 
+def _count(verdict: str) -> str:
+    """A verdict without its note on the 95% intervals (exact figures have none)."""
+    return verdict.split(";")[0].removesuffix(")") + (")" if "(" in verdict else "")
+
+
 def _changed(d: SeedsData) -> str:
-    """The claims and seeds whose verdict the exact figures changed, in one sentence."""
-    changed = [
-        f"{f['claim']} ({f['selection']}: seed "
-        + ", ".join(
-            str(s)
-            for s, a, b in zip(d.seeds, f["verdicts"], f["sampled_verdicts"], strict=False)
-            if a != b
-        )
-        + ")"
-        for f in d.findings
-        if f["verdicts"] != f["sampled_verdicts"]
-    ]
+    """The claims and seeds whose verdict the exact figures changed (beyond the note on
+    the intervals that only sampled rates carry), in one sentence."""
+    changed = []
+    for f in d.findings:
+        pairs = zip(d.seeds, f["verdicts"], f["sampled_verdicts"], strict=False)
+        seeds = [str(s) for s, a, b in pairs if _count(a) != _count(b)]
+        if seeds:
+            changed.append(f"{f['claim']} ({f['selection']}: seed {', '.join(seeds)})")
     if not changed:
-        return "No verdict differs between the two."
-    return "Verdicts that differ between the two: " + "; ".join(changed) + "."
+        return "No verdict differs between the two beyond the sampled rates' note on intervals."
+    return (
+        "Verdicts that differ between the two (beyond the sampled rates' note on their "
+        "intervals): " + "; ".join(changed) + "."
+    )
 
 
 def _order(rows: list[dict]) -> list[dict]:
