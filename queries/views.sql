@@ -10,7 +10,7 @@ SELECT * FROM read_json(
     list_transform(getvariable('racelog_runs'), lambda r: r || '/run.json'),
     union_by_name = true, format = 'auto')
 UNION ALL BY NAME SELECT NULL::STRUCT(precision DOUBLE, confidence DOUBLE, bound VARCHAR,
-    episodes BIGINT) AS smc WHERE false;
+    episodes BIGINT, per_cell BOOLEAN) AS smc WHERE false;
 
 CREATE OR REPLACE VIEW episodes AS
 SELECT * FROM read_parquet(

@@ -100,6 +100,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         exact=args.exact,
         precision=args.precision,
         confidence=args.confidence,
+        per_cell=args.per_cell or None,
     )
     kwargs["trust"] = args.trust
     print(_api().evaluate(args.agent, **kwargs).text())
@@ -695,6 +696,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="KAPPA",
         help="confidence of --precision (0.95)",
+    )
+    p.add_argument(
+        "--per-cell",
+        action="store_true",
+        help="with --precision: that many episodes from every start cell of each setting, "
+        "each cell estimated alone (query smc, cell_x and cell_y)",
     )
     _run_args(p)
     p.set_defaults(func=cmd_eval)

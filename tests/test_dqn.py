@@ -680,20 +680,26 @@ def test_record_with_seeds_makes_a_run_per_seed_and_the_goal_rate_across_them(tm
     assert both.returncode == 2 and "--seed or --seeds" in both.stderr
 
 
-def test_a_dead_writer_whose_pid_is_reused_does_not_block_the_resume(tmp_path, cli):
+def test_a_dead_writer_whose_pid_is_reused_does_not_block_the_resume_or_repair(tmp_path, cli):
+    from racelog.signals import process_start
+    from racelog.store.runs import writer_alive
+
+    me = os.getpid()  # a live process that is not a run's writer
+    assert writer_alive({"writer_pid": me, "writer_pid_start": process_start(me)})
+    assert not writer_alive({"writer_pid": me, "writer_pid_start": "another-boot:1"})
     root = tmp_path / "rec"
-    args = ["record", "dqn", "--map", "barto-small", "--mode", "RS-N", "--episodes", "2000",
+    args = ["record", "dqn", "--map", "barto-small", "--mode", "RS-N", "--episodes", "8000",
             "--eval-episodes", "0", "--root", root, "--name", "cut"]  # fmt: skip
     proc = subprocess.Popen([*RACELOG, *map(str, args)], stderr=subprocess.DEVNULL,
                             preexec_fn=interruptible)  # fmt: skip
     wait_for(lambda: list((root / "cut" / "steps").glob("part-000001.parquet")), proc)
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=60) == 130
+    proc.kill()  # a SIGKILL: the run stays 'running' on disk, its writer finishes and ends
+    proc.wait()
     path = root / "cut" / "run.json"
+    wait_for(lambda: not writer_alive(json.loads(path.read_text())), None)
     m = json.loads(path.read_text())
     assert isinstance(m["writer_pid_start"], str)  # recorded beside writer_pid
     # the writer's pid now belongs to a live process that is not the writer (this one)
-    m |= {"writer_pid": os.getpid(), "writer_pid_start": "another-boot:1"}
-    path.write_text(json.dumps(m))
-    res = cli("record", "dqn", "--resume", "cut", "--root", root)
+    path.write_text(json.dumps(m | {"writer_pid": me, "writer_pid_start": "another-boot:1"}))
+    res = cli("repair", "cut", "--root", root)
     assert res.returncode == 0 and "still writing" not in res.stderr, res.stderr

@@ -23,7 +23,8 @@ def test_the_okamoto_bound_by_hand():
     # ceil(ln(20) / (2 * 0.05^2)) = ceil(2.9957 / 0.005) = ceil(599.1)
     assert okamoto_episodes(0.05, 0.9) == 600
     assert Precision(0.05, 0.9).manifest() == {
-        "precision": 0.05, "confidence": 0.9, "bound": "okamoto", "episodes": 600
+        "precision": 0.05, "confidence": 0.9, "bound": "okamoto", "episodes": 600,
+        "per_cell": False,
     }  # fmt: skip
     for bad in ((0.0, 0.9), (0.5, 0.9), (0.1, 1.0), (0.1, 0.0)):
         with pytest.raises(RacelogError):
@@ -87,7 +88,7 @@ def test_a_map_too_big_for_exact_work_is_refused_in_one_line_and_estimated(tmp_p
     assert "exact figures left out" in p.stdout and "38 episodes per agent and setting" in p.stdout
     manifest = json.loads((root / "smc" / "run.json").read_text())
     assert manifest["smc"] == {"precision": 0.2, "confidence": 0.9, "bound": "okamoto",
-                               "episodes": 38}  # fmt: skip
+                               "episodes": 38, "per_cell": False}  # fmt: skip
     q = cli("query", "smc", "--root", root, "--format", "json")
     rows = json.loads(q.stdout)
     assert [(r["setting"], r["episodes"], r["precision"]) for r in rows] == [
@@ -117,3 +118,30 @@ def test_precision_and_episodes_conflict_in_one_line(tmp_path, cli):
         assert p.returncode == 2 and message in p.stderr, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1
     assert not list(tmp_path.iterdir())
+
+
+def test_per_cell_estimates_lie_within_the_precision_of_each_cells_exact_value(tmp_path, cli):
+    track = load_map("barto-small")
+    expert = builtin_agent("expert", track, 5, 0.1, 0)
+    rows = exact.evaluate_exact(track, [expert], exact.ExactConfig(("NS-ZV-N",)))
+    rows = rows["expert", "NS-ZV-N"]
+    truth = {(x, y): g for x, y, g in zip(rows["start_x"], rows["start_y"], rows["p_goal"],
+                                          strict=True)}  # fmt: skip
+    smc = Precision(0.1, 0.9, per_cell=True)
+    hits = total = 0
+    for seed in range(20):
+        cfg = EvalConfig(settings=("NS-ZV-N",), episodes=smc.episodes, seed=seed, per_cell=True)
+        ep = evaluate(track, [expert], cfg)["expert", "NS-ZV-N"]
+        assert len(ep["outcome"]) == smc.episodes * len(truth)  # every start cell, n each
+        for cell, p in truth.items():
+            mine = (ep["start_x"] == cell[0]) & (ep["start_y"] == cell[1])
+            assert mine.sum() == smc.episodes
+            hits += abs(np.mean(ep["outcome"][mine] == GOAL_REACHED) - p) <= smc.precision
+            total += 1
+    assert hits / total >= smc.confidence, (hits, total)
+    p = cli("eval", "--map", "barto-small", "--agent", "expert", "--precision", "0.2",
+            "--per-cell", "--settings", "NS-ZV-N", "--root", tmp_path, "--name", "pc")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    got = json.loads(cli("query", "smc", "--root", tmp_path, "--format", "json").stdout)
+    assert sorted((r["cell_x"], r["cell_y"]) for r in got) == sorted(truth)
+    assert {r["episodes"] for r in got} == {okamoto_episodes(0.2, 0.95)}

@@ -37,6 +37,7 @@ class EvalConfig:
     speed_bound: int = DEFAULT_SPEED_BOUND
     noise_prob: float = NOISE_PROB
     exact: bool = False  # also evaluate each deterministic agent exactly (agents.exact)
+    per_cell: bool = False  # ``episodes`` from every start cell of a setting, not in all
 
     def validation(self, episodes: int) -> EvalConfig:
         """The same protocol on the validation seed, with ``episodes`` per setting."""
@@ -72,9 +73,20 @@ class EvalOptions:
         )
 
 
-def initial_states(track: Track, setting: Setting, k: int, n: int, seed: int) -> np.ndarray:
-    """Initial states of setting number k: the same for every agent under one seed."""
-    return setting.sample(track, n, np.random.default_rng([seed, k]))
+def initial_states(
+    track: Track, setting: Setting, k: int, n: int, seed: int, per_cell: bool = False
+) -> np.ndarray:
+    """Initial states of setting number k: the same for every agent under one seed
+    (``per_cell``: n from each of the setting's start cells, cell after cell)."""
+    rng = np.random.default_rng([seed, k])
+    if not per_cell:
+        return setting.sample(track, n, rng)
+    cells = setting.cells(track)
+    states = np.zeros((len(cells) * n, 4), dtype=np.int64)
+    states[:, :2] = np.repeat(cells, n, axis=0)
+    if setting.random_velocity:
+        states[:, 2:] = rng.integers(0, setting.speed_bound, size=(len(states), 2))
+    return states
 
 
 def noise_draws(k: int, t: int, n: int, seed: int) -> np.ndarray:
@@ -97,12 +109,12 @@ def run_setting(
     # action classes where the oracle fits (a map too big for it records none)
     classify = not setting.noisy and fits(track, cfg.speed_bound)
     oracle = oracle_for(track, cfg.speed_bound, cfg.noise_prob) if classify else None
-    n = cfg.episodes
+    n = cfg.episodes * (len(setting.cells(track)) if cfg.per_cell else 1)
     return rollout(
         sim or simulator_for(track, cfg.speed_bound, cfg.noise_prob),
         features or FeatureTable(track),
         agent.policy,
-        initial_states(track, setting, k, n, cfg.seed),
+        initial_states(track, setting, k, cfg.episodes, cfg.seed, cfg.per_cell),
         cfg.max_steps,
         noise=(lambda t: noise_draws(k, t, n, cfg.seed)) if setting.noisy else None,
         noise_prob=setting.noise,

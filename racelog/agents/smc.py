@@ -25,6 +25,7 @@ class Precision:
 
     precision: float
     confidence: float
+    per_cell: bool = False  # an estimate per start cell, each over ``episodes``
 
     def __post_init__(self) -> None:
         if not 0.0 < self.precision < 0.5:
@@ -39,7 +40,8 @@ class Precision:
 
     def manifest(self) -> dict:
         return {"precision": float(self.precision), "confidence": float(self.confidence),
-                "bound": BOUND, "episodes": self.episodes}  # fmt: skip
+                "bound": BOUND, "episodes": self.episodes,
+                "per_cell": bool(self.per_cell)}  # fmt: skip
 
 
 def okamoto_episodes(precision: float, confidence: float) -> int:

@@ -17,7 +17,7 @@ result is what the command line prints. Defaults are the paper's budgets.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +70,7 @@ def evaluate(
     trust: bool = False,
     precision: float | None = None,
     confidence: float | None = None,
+    per_cell: bool = False,
 ) -> RunResult:
     """Evaluate agents on the settings with shared initial states and noise, recorded.
 
@@ -85,14 +86,15 @@ def evaluate(
     ``["key=value", ...]``). ``precision`` (with ``confidence``, default 0.95) sets the
     episodes per agent and setting by the Okamoto bound (``racelog.agents.smc``): each
     rate is then within ``precision`` of the true probability with probability at least
-    ``confidence``; the manifest's ``smc`` and the query ``smc`` say so. On a map too big
+    ``confidence``; the manifest's ``smc`` and the query ``smc`` say so; ``per_cell``
+    makes that many episodes from every start cell, each cell estimated alone. On a map too big
     for an oracle (``racelog.model.limits``) the exact figures are left out unless
     ``exact`` asks for them (then it is refused in one line)."""
     one = isinstance(agents, str) or not isinstance(agents, Sequence)
     agents = [agents] if one else list(agents)
     if not agents:
         raise RacelogError("evaluate needs at least one agent")
-    smc = _precision(precision, confidence, episodes)
+    smc = _precision(precision, confidence, episodes, per_cell)
     track = load_map(map)
     check_model(track, speed_bound, noise)
     notes = []
@@ -110,6 +112,7 @@ def evaluate(
     if opts.exact:
         limits.check_fits(track, speed_bound)  # asked for: refused before any run
     cfg = eval_config(opts, seed, speed_bound, noise, zero=opts.exact)
+    cfg = replace(cfg, per_cell=per_cell)
     check_positive("replays", replays, allow_zero=True)
     resolved = [_agent_of(a, track, Path(root), speed_bound, noise, seed, trust) for a in agents]
     labels = [a.name for a in resolved]
@@ -141,9 +144,10 @@ def evaluate(
         rec.note(agent_sources=[external.describe(a, r) for a, r in pairs])
         if smc is not None:
             rec.note(smc=smc.manifest())
+            where = "start cell, setting and agent" if per_cell else "agent and setting"
             notes.append(
-                f"{smc.episodes:,} episodes per agent and setting (Okamoto bound): each rate "
-                f"is within {smc.precision} of its probability with probability at least "
+                f"{smc.episodes:,} episodes per {where} (Okamoto bound): each rate is within "
+                f"{smc.precision} of its probability with probability at least "
                 f"{smc.confidence} (racelog query smc)"
             )
         result = RunResult(rec.run_id, rec.path, "eval", notes=notes)
@@ -155,16 +159,18 @@ def evaluate(
 
 
 def _precision(
-    precision: float | None, confidence: float | None, episodes: int | None
+    precision: float | None, confidence: float | None, episodes: int | None, per_cell: bool
 ) -> Precision | None:
     """Statistical model checking's precision and confidence, checked; None without them."""
     if precision is None:
         if confidence is not None:
             raise RacelogError("--confidence needs --precision EPS (the half-width it holds)")
+        if per_cell:
+            raise RacelogError("--per-cell needs --precision EPS (each cell's estimate)")
         return None
     if episodes is not None:
         raise RacelogError("--precision sets the episodes per setting: drop --episodes")
-    return Precision(precision, 0.95 if confidence is None else confidence)
+    return Precision(precision, 0.95 if confidence is None else confidence, per_cell)
 
 
 def _agent_of(spec, track, root, speed_bound, noise, seed, trust) -> Agent:

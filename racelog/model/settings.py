@@ -56,9 +56,13 @@ class Setting:
             )
         )
 
+    def cells(self, track: Track) -> np.ndarray:
+        """(k, 2) the cells a car starts on: start cells (NS) or every spawn cell (RS)."""
+        return track.spawn_cells if self.random_start else track.start_cells
+
     def sample(self, track: Track, n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, 4) int64 array of initial states (x, y, vx, vy)."""
-        cells = track.spawn_cells if self.random_start else track.start_cells
+        cells = self.cells(track)
         states = np.zeros((n, 4), dtype=np.int64)
         states[:, :2] = cells[rng.integers(0, len(cells), size=n)]
         if self.random_velocity:

@@ -42,7 +42,7 @@ VIEW_TABLES = ("episodes", "steps", "metrics", "exact")
 # manifest fields a shipped query reads that not every run has: always in the runs view
 RUNS_ALWAYS = (
     "UNION ALL BY NAME SELECT NULL::STRUCT(precision DOUBLE, confidence DOUBLE, "
-    "bound VARCHAR, episodes BIGINT) AS smc WHERE false"
+    "bound VARCHAR, episodes BIGINT, per_cell BOOLEAN) AS smc WHERE false"
 )
 ALL_VIEWS = frozenset(("runs", *VIEW_TABLES))
 
