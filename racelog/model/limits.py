@@ -62,8 +62,8 @@ def max_states() -> tuple[int, str]:
             return int(given), f"{ENV} / --max-states"
         except ValueError:
             raise RacelogError(f"{ENV} must be a whole number of states, got {given!r}") from None
-    gb = memory_available() / 1e9
-    return int(memory_available() * MEMORY_SHARE / BYTES_PER_STATE), f"{gb:.1f} GB available"
+    free = memory_available()
+    return int(free * MEMORY_SHARE / BYTES_PER_STATE), f"{free / 1e9:.1f} GB available"
 
 
 def fits(track: Track, speed_bound: int) -> bool:
