@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import threading
 from pathlib import PurePosixPath
 
@@ -16,10 +15,10 @@ import pyarrow as pa
 
 from racelog.errors import RacelogError, first_line
 from racelog.store.parts import span, visible
-from racelog.store.runs import NAME_RE, RESERVED, check_run_id
+from racelog.store.runs import NAME_RE, RESERVED, URL_ROOT, check_run_id
 from racelog.store.schema import TABLES, empty_table
 
-URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+URL = URL_ROOT  # scheme://: one pattern for what is a URL root
 
 
 def is_url(root) -> bool:
